@@ -1,0 +1,504 @@
+"""Compiled closed-loop runner: plant (sim) + sensors (sim) + real-time step (controller).
+
+The composed system is a fixed recipe (:class:`ClosedLoop`: parameter bank, structural
+integers, drive); its state is an explicit bundle (:class:`LoopState`). :func:`advance` runs N
+ticks in compiled code, with no Python per tick, and returns the new state and the recorded
+signals; the input state is never modified. A run cut into chunks of any size gives the same
+bits as one straight run, and a batch of B vehicles gives the same bits as B single runs.
+
+Order at tick k, per vehicle (the one clock of DESIGN.md):
+
+1. plant outputs at x_k: T_gear(x_k), T_load(x_k), T_mot(k) (max |T_gear| accumulated here);
+2. sensors sample x_k (CAN ring written with w2(k), the frame of k - delay read);
+3. real-time step: observer and controller give T_ctrl(k); T_ref(k) = T_driver(k) + T_ctrl(k);
+4. plant: ``rk4_substeps`` RK4 steps from x_k to x_{k+1} with T_ref(k), T_load and T_brake held;
+5. on recorded ticks (k a multiple of the decimation) the signals of tick k are stored.
+
+Vehicles are lanes of tiles (:mod:`sim.layout`); a batch runs steps outer and vehicles inner,
+one chunk of tiles per thread.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import numba
+import numpy as np
+from numba import literally, njit, prange
+
+from controller.kernels import CTRL_FIELDS, CTRL_STATE_FIELDS, initial_controller_state, seed_step
+from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
+from sim.layout import Layout, at, n_tiles, pack_lanes, unpack_lanes
+from sim.plant import (
+    MODELS,
+    PLANT_FIELDS,
+    STATE_FIELDS,
+    extended_outputs,
+    extended_step,
+    initial_plant_state,
+    plant_record,
+    two_mass_outputs,
+    two_mass_step,
+)
+from sim.plant import C0 as _C0
+from sim.profiles import Drive, drive_at, make_drive
+from sim.sensors import (
+    SENSOR_FIELDS,
+    SENSOR_STATE_FIELDS,
+    initial_sensor_state,
+    sensor_keys,
+    sensor_record,
+    sensor_timing,
+    sense,
+    next_counters,
+    tick_counters,
+)
+
+__all__ = [
+    "SIGNALS",
+    "CONTROLLERS",
+    "ClosedLoop",
+    "LoopState",
+    "make_closed_loop",
+    "initial_state",
+    "advance",
+    "simulate",
+    "SimResult",
+]
+
+#: recordable signals (column names of the time series)
+SIGNALS = (
+    "T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm",
+    "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_load_meas_Nm",
+    "T_brake_Nm", "T_dist_Nm", "dphi_rad", "w1_meas_rad_s", "w2_age_samples", "w3_rad_s",
+)  # fmt: skip
+STATS = ("max_abs_T_gear_Nm", "max_abs_T_ctrl_Nm")
+#: real-time step in the loop: "none" (T_ref = T_driver) or the seed's observer + G_c(z)
+CONTROLLERS = {"none": 0, "seed": 1}
+
+PARAM_LAYOUT = Layout.of(plant=PLANT_FIELDS, sensors=SENSOR_FIELDS, controller=CTRL_FIELDS)
+STATE_LAYOUT = Layout.of(
+    plant=STATE_FIELDS["extended"],  # the widest model; two_mass leaves the last fields at 0
+    sensors=SENSOR_STATE_FIELDS,
+    controller=CTRL_STATE_FIELDS,
+    signals=SIGNALS,
+    stats=STATS,
+)
+# compile-time constants of the banks (kernels need constant section offsets to vectorise)
+NP = PARAM_LAYOUT.n_fields
+NS = STATE_LAYOUT.n_fields
+OP_PLANT, OP_SENS, OP_CTRL = (PARAM_LAYOUT[n].offset for n in ("plant", "sensors", "controller"))
+OS_PLANT, OS_SENS, OS_CTRL, OS_SIG, OS_STAT = (
+    STATE_LAYOUT[n].offset for n in ("plant", "sensors", "controller", "signals", "stats")
+)
+(G_TDRV, G_TREF, G_TMOT, G_TCTRL, G_TGEAR, G_TGH, G_TLOAD, G_W1, G_W2, G_W2M, G_W2V, G_TME, G_TLM,
+ G_TB, G_TDIST, G_DPHI, G_W1M, G_AGE, G_W3) = range(len(SIGNALS))  # fmt: skip
+# structural integers shared by all lanes
+I_N, I_J, I_PF, I_L, I_TIMEOUT, I_NOBS, I_NSUB = range(7)
+
+#: lanes per tile for batches (AVX-512 holds 8 doubles)
+BATCH_TILE = 8
+
+
+# ---------------------------------------------------------------------------------------------
+# compiled core
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _run_tiles(W, model, ctrl, jitter, P, S, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, g0):
+    """Run every tile of the banks over ticks k0 .. k0+n-1 of the drive record D, in place."""
+    W = literally(W)
+    model = literally(model)
+    ctrl = literally(ctrl)
+    jitter = literally(jitter)
+    NT = S.size // (NS * W)
+    N = ints[I_N]
+    J = ints[I_J]
+    Pf = ints[I_PF]
+    L = ints[I_L]
+    timeout = ints[I_TIMEOUT]
+    nobs = ints[I_NOBS]
+    nsub = ints[I_NSUB]
+    h = ts / nsub
+    nrings = max(nobs, 1)
+    n_sel = sel.size
+    Bp = REC.shape[2]
+    # tick counters, advanced without integer division (see sim.sensors.next_counters)
+    wslot, s_nj, rslot_nj = tick_counters(k0, N, Pf, L)
+    fph = (k0 - N) % Pf
+    oslot = k0 % nrings
+    rec_in = (rec_first - k0) if rec_every > 0 else -1  # ticks until the next recorded one
+    j_rec = 0
+    for k in range(n):
+        kk = k0 + k
+        Td, Tb, Tdist = drive_at(D, kk)
+        rec_now = rec_in == 0
+        for t in range(NT):
+            pp = t * NP * W + OP_PLANT * W
+            ps = t * NP * W + OP_SENS * W
+            pc = t * NP * W + OP_CTRL * W
+            sp = t * NS * W + OS_PLANT * W
+            ss = t * NS * W + OS_SENS * W
+            sc = t * NS * W + OS_CTRL * W
+            sg = t * NS * W + OS_SIG * W
+            st = t * NS * W + OS_STAT * W
+            rs = t * L * W
+            rc = t * nrings * W
+            for i in range(W):
+                Tl = P[at(pp, _C0, W, i)] + Tdist
+                if model == 0:
+                    Tg, TL, Tm = two_mass_outputs(P, pp, S, sp, W, i, Tl, Tb)
+                else:
+                    Tg, TL, Tm = extended_outputs(P, pp, S, sp, W, i, Tl, Tb)
+                w1 = S[at(sp, 0, W, i)]
+                w2 = S[at(sp, 1, W, i)]
+                w1m, w2m, w2v, tme, tlm, age = sense(
+                    P, ps, S, ss, SR, rs, W, i, kk, w1, w2, Tm, TL, wslot, s_nj, rslot_nj,
+                    N, J, Pf, L, timeout, jitter,
+                )  # fmt: skip
+                if ctrl == 1:
+                    Tref, Tc, Tgh = seed_step(P, pc, S, sc, CR, rc, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td)
+                else:
+                    Tref = Td
+                    Tc = 0.0
+                    Tgh = 0.0
+                S[at(sg, G_TREF, W, i)] = Tref
+                S[at(st, 0, W, i)] = max(S[at(st, 0, W, i)], abs(Tg))
+                S[at(st, 1, W, i)] = max(S[at(st, 1, W, i)], abs(Tc))
+                if rec_now:
+                    S[at(sg, G_TDRV, W, i)] = Td
+                    S[at(sg, G_TMOT, W, i)] = Tm
+                    S[at(sg, G_TCTRL, W, i)] = Tc
+                    S[at(sg, G_TGEAR, W, i)] = Tg
+                    S[at(sg, G_TGH, W, i)] = Tgh
+                    S[at(sg, G_TLOAD, W, i)] = TL
+                    S[at(sg, G_W1, W, i)] = w1
+                    S[at(sg, G_W2, W, i)] = w2
+                    S[at(sg, G_W2M, W, i)] = w2m
+                    S[at(sg, G_W2V, W, i)] = w2v
+                    S[at(sg, G_TME, W, i)] = tme
+                    S[at(sg, G_TLM, W, i)] = tlm
+                    S[at(sg, G_TB, W, i)] = Tb
+                    S[at(sg, G_TDIST, W, i)] = Tdist
+                    S[at(sg, G_DPHI, W, i)] = S[at(sp, 2, W, i)]
+                    S[at(sg, G_W1M, W, i)] = w1m
+                    S[at(sg, G_AGE, W, i)] = age
+                    S[at(sg, G_W3, W, i)] = S[at(sp, 5, W, i)]
+            for _ in range(nsub):
+                for i in range(W):
+                    Tl = P[at(pp, _C0, W, i)] + Tdist
+                    Tref = S[at(sg, G_TREF, W, i)]
+                    if model == 0:
+                        two_mass_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h)
+                    else:
+                        extended_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h)
+            if rec_now:
+                for i in range(W):
+                    g = g0 + t * W + i
+                    if g < Bp:
+                        for r in range(n_sel):
+                            REC[r, j_rec, g] = S[at(sg, sel[r], W, i)]
+        wslot, s_nj, rslot_nj, fph = next_counters(wslot, s_nj, rslot_nj, fph, kk, N, Pf, L)
+        oslot += 1
+        if oslot == nrings:
+            oslot = 0
+        if rec_now:
+            j_rec += 1
+            rec_in = rec_every
+        rec_in -= 1
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _run_batch(W, model, ctrl, jitter, P, S, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, n_chunks):
+    """The tiles split into ``n_chunks`` contiguous chunks, one per thread."""
+    W = literally(W)
+    model = literally(model)
+    ctrl = literally(ctrl)
+    jitter = literally(jitter)
+    NT = S.size // (NS * W)
+    L = ints[I_L]
+    nrings = max(ints[I_NOBS], 1)
+    per = (NT + n_chunks - 1) // n_chunks
+    for c in prange(n_chunks):
+        t0 = c * per
+        t1 = min(NT, t0 + per)
+        if t1 > t0:
+            _run_tiles(
+                W, model, ctrl, jitter,
+                P[t0 * NP * W : t1 * NP * W], S[t0 * NS * W : t1 * NS * W],
+                SR[t0 * L * W : t1 * L * W], CR[t0 * nrings * W : t1 * nrings * W],
+                D, k0, n, ints, ts, REC, sel, rec_every, rec_first, t0 * W,
+            )  # fmt: skip
+
+
+def _call_specialised(dispatcher, literals: tuple, args: tuple):
+    """Call ``dispatcher(*literals, *args)`` with ``literals`` as compile-time constants.
+
+    numba's ``literally`` re-runs type inference on every call (about a second); once the
+    specialisation exists, its compiled entry point is called directly instead.
+    """
+    sig = tuple(numba.types.literal(v) for v in literals) + tuple(numba.typeof(a) for a in args)
+    cres = dispatcher.overloads.get(sig)
+    if cres is None:
+        return dispatcher(*literals, *args)
+    return cres.entry_point(*literals, *args)
+
+
+# ---------------------------------------------------------------------------------------------
+# Python API
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """A composed closed loop of one or more vehicles: the recipe of a run (immutable).
+
+    Build it with :func:`make_closed_loop`. ``P`` is the parameter bank (read only), ``ints``
+    the structural integers shared by all vehicles.
+    """
+
+    n_lanes: int
+    W: int
+    model: int
+    ctrl: int
+    jitter: bool
+    P: np.ndarray
+    ints: np.ndarray
+    ts: float
+    drive: Drive
+    n_threads: int
+
+    @property
+    def n_ticks(self) -> int:
+        """Ticks of the configured drive."""
+        return self.drive.n_ticks
+
+
+@dataclass(frozen=True)
+class LoopState:
+    """State of a closed loop at tick ``k``: the state bank and the two delay lines."""
+
+    k: int
+    S: np.ndarray
+    SR: np.ndarray
+    CR: np.ndarray
+
+    def copy(self) -> "LoopState":
+        return LoopState(self.k, self.S.copy(), self.SR.copy(), self.CR.copy())
+
+
+def _as_list(x, n: int, name: str) -> list:
+    if isinstance(x, (list, tuple)):
+        if len(x) != n:
+            raise ValueError(f"{name}: got {len(x)} entries for {n} vehicles")
+        return list(x)
+    return [x] * n
+
+
+def make_closed_loop(
+    plants: PlantConfig | Sequence[PlantConfig],
+    sensors: SensorConfig,
+    timing: TimingConfig,
+    drive: DriveConfig,
+    controller: np.ndarray | Sequence[np.ndarray] | None = None,
+    *,
+    observer_delay_samples: int | None = None,
+    seed: int = 0,
+    n_threads: int | None = None,
+) -> ClosedLoop:
+    """Compose plant(s), sensors, drive and a real-time step into a runnable closed loop.
+
+    ``controller`` is a parameter record of :func:`controller.kernels.seed_record` (one for all
+    vehicles, or one per vehicle), or None to run without control. ``observer_delay_samples``
+    is the CAN delay the observer assumes (default: the sensors' delay). ``seed`` seeds the
+    sensor noise of every vehicle (vehicle i gets the i-th SeedSequence child).
+    """
+    plants = list(plants) if isinstance(plants, (list, tuple)) else [plants]
+    B = len(plants)
+    if B < 1:
+        raise ValueError("need at least one plant")
+    models = {p.model for p in plants}
+    if len(models) != 1:
+        raise ValueError(f"all vehicles of a batch must use the same plant model, got {sorted(models)}")
+    model = MODELS[models.pop()]
+    W = 1 if B == 1 else BATCH_TILE
+    ctrl = 0 if controller is None else CONTROLLERS["seed"]
+    ctrl_recs = _as_list(controller, B, "controller") if controller is not None else [None] * B
+    keys = sensor_keys(seed, B)
+    rows = np.zeros((B, NP))
+    for i, (p, c) in enumerate(zip(plants, ctrl_recs)):
+        rows[i, PARAM_LAYOUT["plant"].offset : OP_PLANT + len(PLANT_FIELDS)] = plant_record(p, timing)
+        rows[i, OP_SENS : OP_SENS + len(SENSOR_FIELDS)] = sensor_record(sensors, timing, keys[i])
+        if c is not None:
+            c = np.asarray(c, dtype=np.float64)
+            if c.shape != (len(CTRL_FIELDS),):
+                raise ValueError(f"controller record must have shape ({len(CTRL_FIELDS)},), got {c.shape}")
+            rows[i, OP_CTRL : OP_CTRL + len(CTRL_FIELDS)] = c
+    P = pack_lanes(rows, W)
+    P.flags.writeable = False
+    N, J, Pf, L, timeout = sensor_timing(sensors)
+    nobs = N if observer_delay_samples is None else int(observer_delay_samples)
+    if nobs < 0:
+        raise ValueError(f"observer_delay_samples must be >= 0, got {nobs}")
+    ints = np.array([N, J, Pf, L, timeout, nobs, timing.rk4_substeps], dtype=np.int64)
+    ints.flags.writeable = False
+    threads = n_threads or numba.get_num_threads()
+    return ClosedLoop(
+        n_lanes=B,
+        W=W,
+        model=model,
+        ctrl=ctrl,
+        jitter=J > 0,
+        P=P,
+        ints=ints,
+        ts=timing.sample_time_s,
+        drive=make_drive(drive, timing.sample_time_s),
+        n_threads=max(1, min(threads, n_tiles(B, W))),
+    )
+
+
+def initial_state(
+    loop: ClosedLoop, plants: PlantConfig | Sequence[PlantConfig] | None = None, speed_rad_s: float = 0.0
+) -> LoopState:
+    """State at tick 0: plants at rest (or rolling at ``speed_rad_s``), empty delay lines."""
+    B = loop.n_lanes
+    rows = np.zeros((B, NS))
+    for i in range(B):
+        if plants is not None:
+            p = _as_list(plants, B, "plants")[i]
+            x = initial_plant_state(p, speed_rad_s)
+            rows[i, OS_PLANT : OS_PLANT + x.size] = x
+        rows[i, OS_SENS : OS_SENS + len(SENSOR_STATE_FIELDS)] = initial_sensor_state()
+        rows[i, OS_CTRL : OS_CTRL + len(CTRL_STATE_FIELDS)] = initial_controller_state()
+    if plants is None and speed_rad_s:
+        raise ValueError("give the plant configs to start at a non-zero speed")
+    S = pack_lanes(rows, loop.W)
+    T = n_tiles(B, loop.W)
+    SR = np.zeros(T * int(loop.ints[I_L]) * loop.W)
+    CR = np.zeros(T * max(int(loop.ints[I_NOBS]), 1) * loop.W)
+    return LoopState(0, S, SR, CR)
+
+
+def _signal_index(names: Sequence[str]) -> np.ndarray:
+    bad = [n for n in names if n not in SIGNALS]
+    if bad:
+        raise ValueError(f"unknown signal(s) {bad}; recordable signals are {list(SIGNALS)}")
+    return np.array([SIGNALS.index(n) for n in names], dtype=np.int64)
+
+
+def advance(
+    loop: ClosedLoop,
+    state: LoopState,
+    n: int,
+    *,
+    record: Sequence[str] = (),
+    decimation: int = 1,
+) -> tuple[LoopState, dict[str, np.ndarray]]:
+    """Run ticks ``state.k .. state.k + n - 1``; return the new state and the recorded signals.
+
+    Recorded are the ticks that are multiples of ``decimation``; each signal is an array of
+    shape (n_recorded, n_vehicles). The given state is not modified.
+    """
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    if decimation < 1:
+        raise ValueError(f"decimation must be >= 1, got {decimation}")
+    sel = _signal_index(record)
+    k0 = state.k
+    # One workspace for parameters, state and delay lines: their relative offsets are then
+    # fixed and small, so loads never alias stores modulo 4 KiB (which made the speed of a
+    # run depend on where the allocator happened to put the arrays).
+    sizes = np.cumsum([0, loop.P.size, state.S.size, state.SR.size, state.CR.size])
+    work = np.empty(sizes[-1])
+    P, S, SR, CR = (work[a:b] for a, b in zip(sizes[:-1], sizes[1:]))
+    P[:] = loop.P
+    S[:] = state.S
+    SR[:] = state.SR
+    CR[:] = state.CR
+    new = LoopState(k0, S, SR, CR)
+    first = -(-k0 // decimation) * decimation
+    n_rec = max(0, -(-(k0 + n - first) // decimation)) if sel.size else 0
+    REC = np.full((sel.size, n_rec, loop.n_lanes), np.nan)
+    if n == 0:
+        return new, {name: REC[r] for r, name in enumerate(record)}
+    rec_every = decimation if sel.size else 0
+    args = (P, S, SR, CR, loop.drive.record, k0, n, loop.ints, loop.ts, REC, sel, rec_every, first)
+    literals = (loop.W, loop.model, loop.ctrl, loop.jitter)
+    if loop.n_threads > 1:
+        _call_specialised(_run_batch, literals, args + (loop.n_threads,))
+    else:
+        _call_specialised(_run_tiles, literals, args + (0,))
+    return replace(new, k=k0 + n), {name: REC[r] for r, name in enumerate(record)}
+
+
+def lane_values(loop: ClosedLoop, state: LoopState, section: str) -> np.ndarray:
+    """Copy of one state section, shape (n_vehicles, n_fields)."""
+    rows = unpack_lanes(state.S, NS, loop.W, loop.n_lanes)
+    sec = STATE_LAYOUT[section]
+    return rows[:, sec.offset : sec.offset + sec.size]
+
+
+def plant_state(loop: ClosedLoop, state: LoopState) -> np.ndarray:
+    """Plant states (n_vehicles, n_state) of the loop's model."""
+    model = [m for m, c in MODELS.items() if c == loop.model][0]
+    return lane_values(loop, state, "plant")[:, : len(STATE_FIELDS[model])]
+
+
+def stats(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:
+    """Running statistics per vehicle since tick 0 (STATS)."""
+    v = lane_values(loop, state, "stats")
+    return {name: v[:, j] for j, name in enumerate(STATS)}
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """Outcome of :func:`simulate`: final state, recorded signals, statistics and time axis."""
+
+    state: LoopState
+    signals: dict[str, np.ndarray]
+    t_s: np.ndarray
+    stats: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def simulate(
+    loop: ClosedLoop,
+    state: LoopState | None = None,
+    n: int | None = None,
+    *,
+    record: Sequence[str] = (),
+    decimation: int = 1,
+    chunk_ticks: int = 1 << 16,
+    progress: bool = False,
+) -> SimResult:
+    """Run ``n`` ticks (default: the whole drive) in chunks; concatenate the recordings."""
+    state = initial_state(loop) if state is None else state
+    n = loop.n_ticks - state.k if n is None else n
+    if chunk_ticks < 1:
+        raise ValueError(f"chunk_ticks must be >= 1, got {chunk_ticks}")
+    parts: dict[str, list[np.ndarray]] = {name: [] for name in record}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="tick", unit_scale=True, disable=not progress)
+    done = 0
+    k_start = state.k
+    while done < n:
+        m = min(chunk_ticks, n - done)
+        state, rec = advance(loop, state, m, record=record, decimation=decimation)
+        for name in record:
+            parts[name].append(rec[name])
+        done += m
+        if bar is not None:
+            bar.update(m)
+    if bar is not None:
+        bar.close()
+    first = -(-k_start // decimation) * decimation
+    t = np.arange(first, k_start + n, decimation) * loop.ts if record else np.empty(0)
+    signals = {
+        name: (np.concatenate(v, axis=0) if v else np.empty((0, loop.n_lanes))) for name, v in parts.items()
+    }
+    return SimResult(state, signals, t, stats(loop, state))
+

@@ -1,0 +1,362 @@
+"""Drive-train plants: the design two-mass model (seed eq. 1) and the extended validation model.
+
+Sign convention (DESIGN.md): ``dphi = phi1 - phi2``; ``T_gear = C*b(dphi) (+ d*(w1 - w2) in
+contact)``; ``J1*dw1 = T_mot - T_gear``; ``J2*dw2 = T_gear - T_load`` with T_load positive when
+it resists motion. Everything is motor-referred SI.
+
+The equations exist once, here, as compiled lane kernels (see :mod:`sim.layout`); the
+conversion from :class:`sim.config.PlantConfig` to the float64 parameter record is
+:func:`plant_record`, the only place where derived constants are computed.
+
+Integration: classical RK4 with step ``h = ts / rk4_substeps``, inputs held over the tick.
+Order of one component update: ``x + h6*(k1 + 2*k2 + 2*k3 + k4)``, stages ``x + h2*k1``,
+``x + h2*k2``, ``x + h*k3``.
+
+Sign-dependent forces (Coulomb friction, rolling resistance, brakes) are regularised near
+standstill as ``clip(w * J/h, -T, T)``: full force once the speed would reverse within one
+step, linear below, with a slope that keeps RK4 stable (slope*h/J = 1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from sim.config import PlantConfig, TimingConfig
+from sim.layout import at
+
+__all__ = [
+    "PLANT_FIELDS",
+    "STATE_FIELDS",
+    "MODELS",
+    "plant_record",
+    "effective_J2",
+    "first_mode_hz",
+    "initial_plant_state",
+    "gear_torque",
+    "two_mass_step",
+    "two_mass_outputs",
+    "extended_step",
+    "extended_outputs",
+    "spring_energy",
+]
+
+G_M_PER_S2 = 9.80665
+
+#: model name -> kernel code used by the runners
+MODELS = {"two_mass": 0, "extended": 1}
+
+#: fields of the plant parameter record (one layout for both models)
+PLANT_FIELDS = (
+    "iJ1",  # 1/J1
+    "iJ2",  # 1/J2 (two_mass: effective, with the lumped vehicle)
+    "C",  # shaft stiffness
+    "d",  # shaft damping, in contact only
+    "phiB",  # backlash half width
+    "wm2",  # motor loop: omega^2
+    "zw2",  # motor loop: 2*zeta*omega
+    "c0",  # wheel side: constant load torque
+    "c1",  # wheel side: viscous load, per rad/s
+    "c2",  # wheel side: quadratic load, w2*|w2|
+    "cc2",  # wheel side: sign-dependent load (two_mass: rolling; extended: wheel Coulomb)
+    "slope2",  # J2/h: regularisation slope on the wheel side
+    # extended model only
+    "iJ1x",  # 1/J1 (motor Coulomb friction and ripple act on it too)
+    "slope1",  # J1/h
+    "Tc1",  # motor Coulomb friction
+    "iJ3",  # 1/J3, vehicle inertia referred to the motor, m*(r/i)^2
+    "slope3",  # J3/h
+    "c0_3",  # vehicle side: grade
+    "c2_3",  # vehicle side: aerodynamic drag, w3*|w3|
+    "cc3",  # vehicle side: rolling resistance
+    "tyre_rate",  # (r/i)/sigma: transient slip rate per rad/s of slip speed
+    "slip_torque",  # C_kappa*(r/i): tyre torque per unit slip
+    "tyre_max",  # mu*m*g*(r/i): saturation of the tyre torque
+    "C3",  # progressive (cubic) shaft stiffness
+    "dHC",  # Hunt-Crossley contact damping per rad of penetration
+    "ripA",  # torque ripple amplitude
+    "ripN",  # ripple order (periods per revolution)
+)
+
+STATE_FIELDS = {
+    "two_mass": ("w1", "w2", "dphi", "Tm", "dTm"),
+    "extended": ("w1", "w2", "dphi", "Tm", "dTm", "w3", "z", "theta"),
+}
+
+_F = {name: i for i, name in enumerate(PLANT_FIELDS)}
+iJ1, iJ2, C_, D_, PHIB, WM2, ZW2, C0, C1, C2, CC2, SLOPE2 = (_F[n] for n in PLANT_FIELDS[:12])
+iJ1X, SLOPE1, TC1, iJ3, SLOPE3, C0_3, C2_3, CC3, TYRE_RATE, SLIP_T, TYRE_MAX, C3, DHC, RIPA, RIPN = (
+    _F[n] for n in PLANT_FIELDS[12:]
+)
+# state fields
+W1, W2, DPHI, TM, DTM, W3, Z, THETA = range(8)
+
+
+def effective_J2(cfg: PlantConfig) -> float:
+    """Wheel-side inertia the two-mass model uses: J2 plus the lumped vehicle if so configured."""
+    load = cfg.load
+    if cfg.model == "two_mass" and load.kind == "road" and load.lump_vehicle_into_J2:
+        ri = load.wheel_radius_m / load.gear_ratio
+        return cfg.J2_kgm2 + load.vehicle_mass_kg * ri * ri
+    return cfg.J2_kgm2
+
+
+def first_mode_hz(cfg: PlantConfig) -> float:
+    """In-contact eigenfrequency of the two-mass model, sqrt(C (1/J1 + 1/J2)) / 2 pi."""
+    return math.sqrt(cfg.stiffness_Nm_per_rad * (1.0 / cfg.J1_kgm2 + 1.0 / effective_J2(cfg))) / (2.0 * math.pi)
+
+
+def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:
+    """Convert a plant config into its float64 parameter record (read only)."""
+    h = timing.sample_time_s / timing.rk4_substeps
+    rec = dict.fromkeys(PLANT_FIELDS, 0.0)
+    wm = 2.0 * math.pi * cfg.motor.bandwidth_hz
+    J2 = effective_J2(cfg)
+    rec.update(
+        iJ1=1.0 / cfg.J1_kgm2,
+        iJ2=1.0 / J2,
+        C=cfg.stiffness_Nm_per_rad,
+        d=cfg.damping_Nms_per_rad,
+        phiB=cfg.backlash_half_width_rad,
+        wm2=wm * wm,
+        zw2=2.0 * cfg.motor.damping_ratio * wm,
+        slope2=J2 / h,
+    )
+    load = cfg.load
+    if load.kind == "coefficients":
+        rec.update(c0=load.constant_Nm, c1=load.linear_Nms_per_rad, c2=load.quadratic_Nms2_per_rad2, cc2=load.coulomb_Nm)
+    else:
+        ri = load.wheel_radius_m / load.gear_ratio
+        theta = math.atan(load.grade_percent / 100.0)
+        weight = load.vehicle_mass_kg * G_M_PER_S2
+        grade = weight * math.sin(theta) * ri
+        rolling = weight * math.cos(theta) * load.rolling_resistance_coeff * ri
+        aero = 0.5 * load.air_density_kg_per_m3 * load.drag_area_m2 * ri**3
+        rec["c1"] = load.driveline_loss_Nms_per_rad
+        if cfg.model == "two_mass":
+            rec.update(c0=grade, c2=aero, cc2=rolling)
+        else:
+            ext = cfg.extended
+            J3 = load.vehicle_mass_kg * ri * ri
+            rec.update(
+                cc2=ext.wheel_coulomb_Nm,
+                iJ1x=1.0 / cfg.J1_kgm2,
+                slope1=cfg.J1_kgm2 / h,
+                Tc1=ext.motor_coulomb_Nm,
+                iJ3=1.0 / J3,
+                slope3=J3 / h,
+                c0_3=grade,
+                c2_3=aero,
+                cc3=rolling,
+                tyre_rate=ri / ext.tyre_relaxation_length_m,
+                slip_torque=ext.tyre_slip_stiffness_N * ri,
+                tyre_max=ext.tyre_friction_coeff * weight * math.cos(theta) * ri,
+                C3=ext.progressive_stiffness_Nm_per_rad3,
+                dHC=ext.impact_damping_Nms_per_rad2,
+                ripA=ext.ripple_amplitude_Nm,
+                ripN=float(ext.ripple_order),
+            )
+    out = np.array([rec[n] for n in PLANT_FIELDS], dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
+def initial_plant_state(cfg: PlantConfig, speed_rad_s: float = 0.0) -> np.ndarray:
+    """State at rest or rolling at ``speed_rad_s`` (motor side), shaft untwisted, no torque."""
+    x = np.zeros(len(STATE_FIELDS[cfg.model]))
+    x[W1] = x[W2] = speed_rad_s
+    if cfg.model == "extended":
+        x[W3] = speed_rad_s
+    return x
+
+
+def spring_energy(cfg: PlantConfig, dphi: np.ndarray) -> np.ndarray:
+    """Potential energy of the shaft spring with backlash (linear stiffness), J."""
+    phiB = cfg.backlash_half_width_rad
+    e = np.asarray(dphi) - np.clip(dphi, -phiB, phiB)
+    return 0.5 * cfg.stiffness_Nm_per_rad * e * e
+
+
+# ---------------------------------------------------------------------------------------------
+# compiled kernels
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(inline="always")
+def _clip(x, lo, hi):
+    return min(max(x, lo), hi)
+
+
+@njit(inline="always")
+def gear_torque(dphi, dw, C, d, phiB):
+    """Shaft torque with a dead zone of half width phiB: C*(dphi -+ phiB) + d*dw in contact, else 0.
+
+    Branch free (min/max), so that lane loops vectorise; continuous at contact.
+    """
+    e = dphi - min(max(dphi, -phiB), phiB)
+    return C * e + (d * dw if e != 0.0 else 0.0)
+
+
+@njit(inline="always")
+def _wheel_load(c1, c2, cc, slope, w):
+    """Speed-dependent load on an inertia: viscous, quadratic and regularised sign-dependent."""
+    return c1 * w + c2 * w * abs(w) + _clip(w * slope, -cc, cc)
+
+
+@njit(inline="always")
+def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, Tm, dTm, Tref, Tl):
+    T = gear_torque(phi, w1 - w2, C, d, phiB)
+    return (
+        (Tm - T) * ij1,
+        (T - Tl - _wheel_load(c1, c2, cc, slope2, w2)) * ij2,
+        w1 - w2,
+        dTm,
+        wm2 * (Tref - Tm) - zw2 * dTm,
+    )
+
+
+@njit(inline="always")
+def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
+    """One RK4 step of length h of the two-mass model for lane i, in place on X.
+
+    Tref: torque reference, Tl: held load torque (constant part plus disturbance),
+    Tb: brake torque (>= 0, opposes w2). All held over the step.
+    """
+    ij1 = P[at(pb, iJ1, W, i)]
+    ij2 = P[at(pb, iJ2, W, i)]
+    C = P[at(pb, C_, W, i)]
+    d = P[at(pb, D_, W, i)]
+    phiB = P[at(pb, PHIB, W, i)]
+    wm2 = P[at(pb, WM2, W, i)]
+    zw2 = P[at(pb, ZW2, W, i)]
+    c1 = P[at(pb, C1, W, i)]
+    c2 = P[at(pb, C2, W, i)]
+    cc = P[at(pb, CC2, W, i)] + Tb
+    s2 = P[at(pb, SLOPE2, W, i)]
+    x0 = X[at(xb, W1, W, i)]
+    x1 = X[at(xb, W2, W, i)]
+    x2 = X[at(xb, DPHI, W, i)]
+    x3 = X[at(xb, TM, W, i)]
+    x4 = X[at(xb, DTM, W, i)]
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    a0, a1, a2, a3, a4 = _tm_deriv(C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2, x0, x1, x2, x3, x4, Tref, Tl)
+    b0, b1, b2, b3, b4 = _tm_deriv(
+        C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2,
+        x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, x3 + h2 * a3, x4 + h2 * a4, Tref, Tl,
+    )  # fmt: skip
+    e0, e1, e2, e3, e4 = _tm_deriv(
+        C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2,
+        x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, x3 + h2 * b3, x4 + h2 * b4, Tref, Tl,
+    )  # fmt: skip
+    f0, f1, f2, f3, f4 = _tm_deriv(
+        C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2,
+        x0 + h * e0, x1 + h * e1, x2 + h * e2, x3 + h * e3, x4 + h * e4, Tref, Tl,
+    )  # fmt: skip
+    X[at(xb, W1, W, i)] = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * e0 + f0)
+    X[at(xb, W2, W, i)] = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * e1 + f1)
+    X[at(xb, DPHI, W, i)] = x2 + h6 * (a2 + 2.0 * b2 + 2.0 * e2 + f2)
+    X[at(xb, TM, W, i)] = x3 + h6 * (a3 + 2.0 * b3 + 2.0 * e3 + f3)
+    X[at(xb, DTM, W, i)] = x4 + h6 * (a4 + 2.0 * b4 + 2.0 * e4 + f4)
+
+
+@njit(inline="always")
+def two_mass_outputs(P, pb, X, xb, W, i, Tl, Tb):
+    """(T_gear, T_load, T_mot) of lane i at the current state; T_load = everything resisting w2."""
+    w1 = X[at(xb, W1, W, i)]
+    w2 = X[at(xb, W2, W, i)]
+    Tg = gear_torque(
+        X[at(xb, DPHI, W, i)], w1 - w2, P[at(pb, C_, W, i)], P[at(pb, D_, W, i)], P[at(pb, PHIB, W, i)]
+    )
+    TL = Tl + _wheel_load(
+        P[at(pb, C1, W, i)], P[at(pb, C2, W, i)], P[at(pb, CC2, W, i)] + Tb, P[at(pb, SLOPE2, W, i)], w2
+    )
+    return Tg, TL, X[at(xb, TM, W, i)]
+
+
+# --- extended validation model ---------------------------------------------------------------
+
+
+@njit(inline="always")
+def _shaft_torque_ext(dphi, dw, C, C3, d, dHC, phiB):
+    e = dphi - min(max(dphi, -phiB), phiB)
+    return C * e + C3 * e * e * e + ((d + dHC * abs(e)) * dw if e != 0.0 else 0.0)
+
+
+@njit(inline="always")
+def _tyre_torque(slip_torque, tyre_max, z):
+    return _clip(slip_torque * z, -tyre_max, tyre_max)
+
+
+@njit
+def _ext_deriv(p, x, Tref, Tl, Tb):
+    (C, C3, d, dHC, phiB, wm2, zw2, ij1, ij2, ij3, c1, c2, cc2, s2, s1, Tc1,
+     s3, c0_3, c2_3, cc3, rate, slipT, tmax, ripA, ripN) = p  # fmt: skip
+    w1, w2, phi, Tm, dTm, w3, z, th = x
+    T = _shaft_torque_ext(phi, w1 - w2, C, C3, d, dHC, phiB)
+    Tt = _tyre_torque(slipT, tmax, z)
+    Tair = Tm + (ripA * math.sin(ripN * th) if ripA != 0.0 else 0.0)
+    dw1 = (Tair - T - _clip(w1 * s1, -Tc1, Tc1)) * ij1
+    dw2 = (T - Tt - Tl - _wheel_load(c1, c2, cc2 + Tb, s2, w2)) * ij2
+    dw3 = (Tt - c0_3 - _wheel_load(0.0, c2_3, cc3, s3, w3)) * ij3
+    dz = rate * ((w2 - w3) - abs(w3) * z)
+    return (dw1, dw2, w1 - w2, dTm, wm2 * (Tref - Tm) - zw2 * dTm, dw3, dz, w1)
+
+
+@njit(inline="always")
+def _axpy8(x, a, k):
+    return (
+        x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2], x[3] + a * k[3],
+        x[4] + a * k[4], x[5] + a * k[5], x[6] + a * k[6], x[7] + a * k[7],
+    )  # fmt: skip
+
+
+@njit(inline="always")
+def _ext_params(P, pb, W, i):
+    return (
+        P[at(pb, C_, W, i)], P[at(pb, C3, W, i)], P[at(pb, D_, W, i)], P[at(pb, DHC, W, i)],
+        P[at(pb, PHIB, W, i)], P[at(pb, WM2, W, i)], P[at(pb, ZW2, W, i)], P[at(pb, iJ1X, W, i)],
+        P[at(pb, iJ2, W, i)], P[at(pb, iJ3, W, i)], P[at(pb, C1, W, i)], P[at(pb, C2, W, i)],
+        P[at(pb, CC2, W, i)], P[at(pb, SLOPE2, W, i)], P[at(pb, SLOPE1, W, i)], P[at(pb, TC1, W, i)],
+        P[at(pb, SLOPE3, W, i)], P[at(pb, C0_3, W, i)], P[at(pb, C2_3, W, i)], P[at(pb, CC3, W, i)],
+        P[at(pb, TYRE_RATE, W, i)], P[at(pb, SLIP_T, W, i)], P[at(pb, TYRE_MAX, W, i)],
+        P[at(pb, RIPA, W, i)], P[at(pb, RIPN, W, i)],
+    )  # fmt: skip
+
+
+@njit(inline="always")
+def extended_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
+    """One RK4 step of the extended validation model for lane i (same conventions as two_mass)."""
+    p = _ext_params(P, pb, W, i)
+    x = (
+        X[at(xb, W1, W, i)], X[at(xb, W2, W, i)], X[at(xb, DPHI, W, i)], X[at(xb, TM, W, i)],
+        X[at(xb, DTM, W, i)], X[at(xb, W3, W, i)], X[at(xb, Z, W, i)], X[at(xb, THETA, W, i)],
+    )  # fmt: skip
+    k1 = _ext_deriv(p, x, Tref, Tl, Tb)
+    k2 = _ext_deriv(p, _axpy8(x, 0.5 * h, k1), Tref, Tl, Tb)
+    k3 = _ext_deriv(p, _axpy8(x, 0.5 * h, k2), Tref, Tl, Tb)
+    k4 = _ext_deriv(p, _axpy8(x, h, k3), Tref, Tl, Tb)
+    h6 = h / 6.0
+    for j in range(7):
+        X[at(xb, j, W, i)] = x[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    th = x[7] + h6 * (k1[7] + 2.0 * k2[7] + 2.0 * k3[7] + k4[7])
+    # the ripple order is an integer, so wrapping the angle keeps sin(order*theta) continuous
+    X[at(xb, THETA, W, i)] = th - 2.0 * math.pi * math.floor(th / (2.0 * math.pi))
+
+
+@njit(inline="always")
+def extended_outputs(P, pb, X, xb, W, i, Tl, Tb):
+    """(T_gear, T_load, T_mot) of lane i; T_load is everything resisting w2 (tyre torque included)."""
+    w1 = X[at(xb, W1, W, i)]
+    w2 = X[at(xb, W2, W, i)]
+    Tg = _shaft_torque_ext(
+        X[at(xb, DPHI, W, i)], w1 - w2, P[at(pb, C_, W, i)], P[at(pb, C3, W, i)], P[at(pb, D_, W, i)],
+        P[at(pb, DHC, W, i)], P[at(pb, PHIB, W, i)],
+    )  # fmt: skip
+    Tt = _tyre_torque(P[at(pb, SLIP_T, W, i)], P[at(pb, TYRE_MAX, W, i)], X[at(xb, Z, W, i)])
+    TL = Tt + Tl + _wheel_load(
+        P[at(pb, C1, W, i)], P[at(pb, C2, W, i)], P[at(pb, CC2, W, i)] + Tb, P[at(pb, SLOPE2, W, i)], w2
+    )
+    return Tg, TL, X[at(xb, TM, W, i)]

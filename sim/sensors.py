@@ -1,0 +1,205 @@
+"""Sensors a series vehicle has, as a compiled lane kernel.
+
+- ``w1``: motor encoder speed, optional noise and speed quantum ``2 pi / (counts * ts)``.
+- ``w2``: wheel speed over CAN. Sampled every tick, noise added, quantised
+  (``Q*floor(w2/Q + 0.5)``), marked invalid below a minimum speed, sent every
+  ``frame_period`` ticks and received ``delay_samples`` (+ random jitter) ticks later; frames can
+  be lost. The receiver holds the newest frame; w2 is *valid* when a frame has been received,
+  its sample was above the minimum speed, and it is not older than the timeout. An invalid w2
+  reads 0.
+- ``T_mot`` estimate: ``gain * lag(T_mot)`` with a first-order lag.
+- ``T_load`` measurement (the seed's measuring wheels), optional noise.
+
+Timing (the order the runners follow at tick k): the plant state x_k is sampled, the frame
+carrying w2(k) is written into the CAN ring, then the receiver looks at the frame sent at
+``k - delay - jitter(k)`` (rounded down to a frame tick). With no jitter and a frame every tick,
+the value read at tick k is exactly the one sampled at tick k - delay (and invalid for k < delay).
+Random values are counter-based (see :mod:`sim.rng`): pure functions of the vehicle's key and
+the tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from sim.config import SensorConfig, TimingConfig
+from sim.layout import at
+from sim.rng import float_to_key, key_to_float, normal_approx, stream_keys, uniform
+
+__all__ = [
+    "SENSOR_FIELDS",
+    "SENSOR_STATE_FIELDS",
+    "SENSOR_OUTPUTS",
+    "sensor_record",
+    "sensor_timing",
+    "initial_sensor_state",
+    "sense",
+]
+
+SENSOR_FIELDS = (
+    "sd_w1",
+    "q_w1",  # speed quantum of w1, 0: none
+    "iq_w1",
+    "sd_w2",
+    "q_w2",
+    "iq_w2",
+    "w2_min",
+    "p_loss",
+    "tm_gain",
+    "tm_alpha",  # lag: y = alpha*y + (1 - alpha)*T_mot
+    "sd_tl",
+    "key_w1",
+    "key_w2",
+    "key_can",
+    "key_tl",
+)
+SENSOR_STATE_FIELDS = ("tm_lag", "last_frame", "accept_tick", "held")
+#: what `sense` returns, in order
+SENSOR_OUTPUTS = ("w1_meas", "w2_meas", "w2_valid", "T_mot_est", "T_load_meas", "w2_age")
+
+(SD_W1, Q_W1, IQ_W1, SD_W2, Q_W2, IQ_W2, W2_MIN, P_LOSS, TM_GAIN, TM_ALPHA, SD_TL,
+ KEY_W1, KEY_W2, KEY_CAN, KEY_TL) = range(len(SENSOR_FIELDS))  # fmt: skip
+TM_LAG, LAST_FRAME, ACCEPT_TICK, HELD = range(len(SENSOR_STATE_FIELDS))
+
+#: random streams per vehicle: w1 noise, w2 noise, CAN (jitter and loss), T_load noise
+N_STREAMS = 4
+_LOSS_SALT = np.uint64(0xD1B54A32D192ED03)
+
+
+def sensor_record(cfg: SensorConfig, timing: TimingConfig, keys: np.ndarray) -> np.ndarray:
+    """Float64 record of one vehicle's sensors; ``keys`` are its N_STREAMS uint64 stream keys."""
+    ts = timing.sample_time_s
+    keys = np.asarray(keys, dtype=np.uint64)
+    if keys.shape != (N_STREAMS,):
+        raise ValueError(f"keys must have shape ({N_STREAMS},), got {keys.shape}")
+    q1 = 2.0 * math.pi / (cfg.w1_encoder_counts_per_rev * ts) if cfg.w1_encoder_counts_per_rev else 0.0
+    q2 = cfg.w2_quantisation_rad_s
+    kf = key_to_float(keys)
+    rec = dict(
+        sd_w1=cfg.w1_noise_rad_s,
+        q_w1=q1,
+        iq_w1=1.0 / q1 if q1 else 0.0,
+        sd_w2=cfg.w2_noise_rad_s,
+        q_w2=q2,
+        iq_w2=1.0 / q2 if q2 else 0.0,
+        w2_min=cfg.w2_min_speed_rad_s,
+        p_loss=cfg.w2_frame_loss_probability,
+        tm_gain=cfg.T_mot_gain,
+        tm_alpha=math.exp(-ts / cfg.T_mot_lag_s) if cfg.T_mot_lag_s > 0.0 else 0.0,
+        sd_tl=cfg.T_load_noise_Nm,
+        key_w1=kf[0],
+        key_w2=kf[1],
+        key_can=kf[2],
+        key_tl=kf[3],
+    )
+    out = np.array([rec[n] for n in SENSOR_FIELDS], dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
+def sensor_keys(seed: int, n_lanes: int) -> np.ndarray:
+    """Stream keys of shape (n_lanes, N_STREAMS) for the sensors of n_lanes vehicles."""
+    return stream_keys(seed, n_lanes, N_STREAMS)
+
+
+def sensor_timing(cfg: SensorConfig) -> tuple[int, int, int, int, int]:
+    """Structural integers shared by all lanes: (delay, jitter, frame period, ring length, timeout)."""
+    N, J, Pf = cfg.w2_delay_samples, cfg.w2_jitter_samples, cfg.w2_frame_period_samples
+    return N, J, Pf, N + J + Pf, cfg.w2_timeout_samples
+
+
+def initial_sensor_state() -> np.ndarray:
+    """No frame received yet; the T_mot lag starts at 0."""
+    s = np.zeros(len(SENSOR_STATE_FIELDS))
+    s[LAST_FRAME] = -1.0
+    s[ACCEPT_TICK] = -1.0e18
+    return s
+
+
+@njit(inline="always")
+def _noise(sd, keyf, kk):
+    """sd * noise, skipped (exactly 0) when sd == 0."""
+    return sd * normal_approx(float_to_key(keyf), kk) if sd != 0.0 else 0.0
+
+
+@njit(inline="always")
+def _quantise(x, q, iq):
+    return q * np.floor(x * iq + 0.5) if q != 0.0 else x
+
+
+@njit(inline="always")
+def sense(P, pb, S, sb, R, rb, W, i, k, w1, w2, Tm, TL, wslot, s_nj, rslot_nj, N, J, Pf, L, timeout, jitter):
+    """Sample lane i's sensors at tick k from the plant values (w1, w2, Tm, TL) of x_k.
+
+    Updates the sensor state (section at ``sb`` of S) and the CAN ring (R, base ``rb``, L slots),
+    and returns SENSOR_OUTPUTS. The caller keeps the tick counters, so that no integer division
+    runs per lane: ``wslot = k mod L`` (slot written now), ``s_nj`` the newest frame tick at or
+    before ``k - N`` and ``rslot_nj = s_nj mod L``. ``jitter`` is a compile-time flag; when it is
+    False every lane reads slot ``rslot_nj``, else each lane adds its own random latency.
+    """
+    kk = np.uint64(k)
+    # --- w1
+    w1m = _quantise(
+        w1 + _noise(P[at(pb, SD_W1, W, i)], P[at(pb, KEY_W1, W, i)], kk),
+        P[at(pb, Q_W1, W, i)],
+        P[at(pb, IQ_W1, W, i)],
+    )
+    # --- w2: sample and send (NaN marks a sample below the minimum speed)
+    w2n = w2 + _noise(P[at(pb, SD_W2, W, i)], P[at(pb, KEY_W2, W, i)], kk)
+    q = _quantise(w2n, P[at(pb, Q_W2, W, i)], P[at(pb, IQ_W2, W, i)])
+    R[at(rb, wslot, W, i)] = q if abs(w2) >= P[at(pb, W2_MIN, W, i)] else np.nan
+    # --- receive: the newest frame sent at or before k - N - d
+    key_can = float_to_key(P[at(pb, KEY_CAN, W, i)])
+    s = s_nj
+    rslot = rslot_nj
+    if jitter:
+        s = k - N - np.int64(uniform(key_can, kk) * (J + 1))
+        s = s - s % Pf
+        rslot = s % L
+    last = S[at(sb, LAST_FRAME, W, i)]
+    p_loss = P[at(pb, P_LOSS, W, i)]
+    lost = p_loss > 0.0 and uniform(key_can ^ _LOSS_SALT, np.uint64(max(s, 0))) < p_loss
+    if s >= 0 and s > last and not lost:
+        S[at(sb, LAST_FRAME, W, i)] = s
+        S[at(sb, ACCEPT_TICK, W, i)] = k
+        S[at(sb, HELD, W, i)] = R[at(rb, rslot, W, i)]
+    held = S[at(sb, HELD, W, i)]
+    last = S[at(sb, LAST_FRAME, W, i)]
+    fresh = last >= 0.0 and (k - S[at(sb, ACCEPT_TICK, W, i)]) <= timeout
+    valid = fresh and held == held
+    w2m = held if valid else 0.0
+    # --- T_mot estimate
+    a = P[at(pb, TM_ALPHA, W, i)]
+    lag = a * S[at(sb, TM_LAG, W, i)] + (1.0 - a) * Tm
+    S[at(sb, TM_LAG, W, i)] = lag
+    tme = P[at(pb, TM_GAIN, W, i)] * lag
+    # --- T_load measurement
+    tlm = TL + _noise(P[at(pb, SD_TL, W, i)], P[at(pb, KEY_TL, W, i)], kk)
+    return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last
+
+
+@njit(inline="always")
+def tick_counters(k, N, Pf, L):
+    """(wslot, s_nj, rslot_nj) of tick k for :func:`sense`, with divisions (once per chunk)."""
+    s = k - N
+    s = s - s % Pf
+    return k % L, s, s % L
+
+
+@njit(inline="always")
+def next_counters(wslot, s_nj, rslot_nj, fph, k, N, Pf, L):
+    """Counters of tick k+1 from those of tick k, without division; ``fph = (k - N) mod Pf``."""
+    wslot += 1
+    if wslot == L:
+        wslot = 0
+    fph += 1
+    if fph == Pf:
+        fph = 0
+        s_nj = k + 1 - N
+        rslot_nj = wslot - N
+        if rslot_nj < 0:
+            rslot_nj += L
+    return wslot, s_nj, rslot_nj, fph
