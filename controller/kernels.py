@@ -99,12 +99,12 @@ def initial_controller_state() -> np.ndarray:
     return np.zeros(len(CTRL_STATE_FIELDS))
 
 
-@njit(inline="always")
+@njit("uint64(int64, int64, int64, int64)", cache=True)
 def _at(base, field, W, lane):
     return np.uint64(base + field * W + lane)
 
 
-@njit(inline="always")
+@njit(cache=True)
 def dead_zone(x, phiB):
     """Backlash function b(x) of the observer model: x -+ phiB outside the dead zone, else 0."""
     return x - min(max(x, -phiB), phiB)

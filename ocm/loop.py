@@ -36,13 +36,12 @@ from sim.plant import (
     STATE_FIELDS,
     extended_outputs,
     extended_step,
-    initial_plant_state,
     plant_record,
     two_mass_outputs,
     two_mass_step,
 )
 from sim.plant import C0 as _C0
-from sim.profiles import Drive, drive_at, make_drive
+from sim.profiles import Drive, drive_at, drive_has_brake, make_drive
 from sim.sensors import (
     SENSOR_FIELDS,
     SENSOR_STATE_FIELDS,
@@ -94,6 +93,9 @@ OS_PLANT, OS_SENS, OS_CTRL, OS_SIG, OS_STAT = (
 )
 (G_TDRV, G_TREF, G_TMOT, G_TCTRL, G_TGEAR, G_TGH, G_TLOAD, G_W1, G_W2, G_W2M, G_W2V, G_TME, G_TLM,
  G_TB, G_TDIST, G_DPHI, G_W1M, G_AGE, G_W3) = range(len(SIGNALS))  # fmt: skip
+# compile-time feature flags of a run
+F_JITTER = 1  # CAN latency jitter: each lane reads its own ring slot
+F_FULL_LOAD = 2  # quadratic, sign-dependent or brake load terms are present
 # structural integers shared by all lanes
 I_N, I_J, I_PF, I_L, I_TIMEOUT, I_NOBS, I_NSUB = range(7)
 
@@ -107,12 +109,15 @@ BATCH_TILE = 8
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _run_tiles(W, model, ctrl, jitter, P, S, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, g0):
+def _run_tiles(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, g0):
     """Run every tile of the banks over ticks k0 .. k0+n-1 of the drive record D, in place."""
-    W = literally(W)
-    model = literally(model)
-    ctrl = literally(ctrl)
-    jitter = literally(jitter)
+    # compile-time constants; not reassigned, so that numba prunes the dead branches
+    literally(W)
+    literally(model)
+    literally(ctrl)
+    literally(features)
+    jitter = (features & F_JITTER) != 0
+    full = (features & F_FULL_LOAD) != 0
     NT = S.size // (NS * W)
     N = ints[I_N]
     J = ints[I_J]
@@ -149,7 +154,7 @@ def _run_tiles(W, model, ctrl, jitter, P, S, SR, CR, D, k0, n, ints, ts, REC, se
             for i in range(W):
                 Tl = P[at(pp, _C0, W, i)] + Tdist
                 if model == 0:
-                    Tg, TL, Tm = two_mass_outputs(P, pp, S, sp, W, i, Tl, Tb)
+                    Tg, TL, Tm = two_mass_outputs(P, pp, S, sp, W, i, Tl, Tb, full)
                 else:
                     Tg, TL, Tm = extended_outputs(P, pp, S, sp, W, i, Tl, Tb)
                 w1 = S[at(sp, 0, W, i)]
@@ -191,7 +196,7 @@ def _run_tiles(W, model, ctrl, jitter, P, S, SR, CR, D, k0, n, ints, ts, REC, se
                     Tl = P[at(pp, _C0, W, i)] + Tdist
                     Tref = S[at(sg, G_TREF, W, i)]
                     if model == 0:
-                        two_mass_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h)
+                        two_mass_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h, full)
                     else:
                         extended_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h)
             if rec_now:
@@ -211,12 +216,12 @@ def _run_tiles(W, model, ctrl, jitter, P, S, SR, CR, D, k0, n, ints, ts, REC, se
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _run_batch(W, model, ctrl, jitter, P, S, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, n_chunks):
+def _run_batch(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, n_chunks):
     """The tiles split into ``n_chunks`` contiguous chunks, one per thread."""
-    W = literally(W)
-    model = literally(model)
-    ctrl = literally(ctrl)
-    jitter = literally(jitter)
+    literally(W)
+    literally(model)
+    literally(ctrl)
+    literally(features)
     NT = S.size // (NS * W)
     L = ints[I_L]
     nrings = max(ints[I_NOBS], 1)
@@ -226,7 +231,7 @@ def _run_batch(W, model, ctrl, jitter, P, S, SR, CR, D, k0, n, ints, ts, REC, se
         t1 = min(NT, t0 + per)
         if t1 > t0:
             _run_tiles(
-                W, model, ctrl, jitter,
+                W, model, ctrl, features,
                 P[t0 * NP * W : t1 * NP * W], S[t0 * NS * W : t1 * NS * W],
                 SR[t0 * L * W : t1 * L * W], CR[t0 * nrings * W : t1 * nrings * W],
                 D, k0, n, ints, ts, REC, sel, rec_every, rec_first, t0 * W,
@@ -242,7 +247,8 @@ def _call_specialised(dispatcher, literals: tuple, args: tuple):
     sig = tuple(numba.types.literal(v) for v in literals) + tuple(numba.typeof(a) for a in args)
     cres = dispatcher.overloads.get(sig)
     if cres is None:
-        return dispatcher(*literals, *args)
+        dispatcher.compile(sig)  # straight to the literal signature (or load it from the cache)
+        cres = dispatcher.overloads[sig]
     return cres.entry_point(*literals, *args)
 
 
@@ -263,7 +269,7 @@ class ClosedLoop:
     W: int
     model: int
     ctrl: int
-    jitter: bool
+    features: int
     P: np.ndarray
     ints: np.ndarray
     ts: float
@@ -274,6 +280,10 @@ class ClosedLoop:
     def n_ticks(self) -> int:
         """Ticks of the configured drive."""
         return self.drive.n_ticks
+
+    @property
+    def model_name(self) -> str:
+        return next(m for m, c in MODELS.items() if c == self.model)
 
 
 @dataclass(frozen=True)
@@ -306,6 +316,7 @@ def make_closed_loop(
     *,
     observer_delay_samples: int | None = None,
     seed: int = 0,
+    vehicle_ids: Sequence[int] | None = None,
     n_threads: int | None = None,
 ) -> ClosedLoop:
     """Compose plant(s), sensors, drive and a real-time step into a runnable closed loop.
@@ -313,7 +324,8 @@ def make_closed_loop(
     ``controller`` is a parameter record of :func:`controller.kernels.seed_record` (one for all
     vehicles, or one per vehicle), or None to run without control. ``observer_delay_samples``
     is the CAN delay the observer assumes (default: the sensors' delay). ``seed`` seeds the
-    sensor noise of every vehicle (vehicle i gets the i-th SeedSequence child).
+    sensor noise: vehicle ``vehicle_ids[j]`` (default ``j``) gets that child of
+    ``SeedSequence(seed)``, so a vehicle has the same noise alone and in any batch.
     """
     plants = list(plants) if isinstance(plants, (list, tuple)) else [plants]
     B = len(plants)
@@ -326,7 +338,10 @@ def make_closed_loop(
     W = 1 if B == 1 else BATCH_TILE
     ctrl = 0 if controller is None else CONTROLLERS["seed"]
     ctrl_recs = _as_list(controller, B, "controller") if controller is not None else [None] * B
-    keys = sensor_keys(seed, B)
+    ids = list(range(B)) if vehicle_ids is None else [int(v) for v in vehicle_ids]
+    if len(ids) != B or min(ids) < 0:
+        raise ValueError(f"vehicle_ids must be {B} integers >= 0, got {vehicle_ids}")
+    keys = sensor_keys(seed, max(ids) + 1)[ids]
     rows = np.zeros((B, NP))
     for i, (p, c) in enumerate(zip(plants, ctrl_recs)):
         rows[i, PARAM_LAYOUT["plant"].offset : OP_PLANT + len(PLANT_FIELDS)] = plant_record(p, timing)
@@ -345,35 +360,41 @@ def make_closed_loop(
     ints = np.array([N, J, Pf, L, timeout, nobs, timing.rk4_substeps], dtype=np.int64)
     ints.flags.writeable = False
     threads = n_threads or numba.get_num_threads()
+    drv = make_drive(drive, timing.sample_time_s)
+    pl = PARAM_LAYOUT["plant"]
+    nonlinear = rows[:, [pl.index("c2"), pl.index("cc2")]].any() or drive_has_brake(drv)
+    features = (F_JITTER if J > 0 else 0) | (F_FULL_LOAD if nonlinear or model != MODELS["two_mass"] else 0)
     return ClosedLoop(
         n_lanes=B,
         W=W,
         model=model,
         ctrl=ctrl,
-        jitter=J > 0,
+        features=features,
         P=P,
         ints=ints,
         ts=timing.sample_time_s,
-        drive=make_drive(drive, timing.sample_time_s),
+        drive=drv,
         n_threads=max(1, min(threads, n_tiles(B, W))),
     )
 
 
-def initial_state(
-    loop: ClosedLoop, plants: PlantConfig | Sequence[PlantConfig] | None = None, speed_rad_s: float = 0.0
-) -> LoopState:
-    """State at tick 0: plants at rest (or rolling at ``speed_rad_s``), empty delay lines."""
+def initial_state(loop: ClosedLoop, plant_state: np.ndarray | None = None) -> LoopState:
+    """State at tick 0: empty delay lines, observer and controller at 0, the plants at rest or at
+    ``plant_state`` (shape (n_state,) for all vehicles or (n_vehicles, n_state); fields
+    :data:`sim.plant.STATE_FIELDS` of the loop's model, see also
+    :func:`sim.plant.initial_plant_state`)."""
     B = loop.n_lanes
+    n_x = len(STATE_FIELDS[loop.model_name])
     rows = np.zeros((B, NS))
-    for i in range(B):
-        if plants is not None:
-            p = _as_list(plants, B, "plants")[i]
-            x = initial_plant_state(p, speed_rad_s)
-            rows[i, OS_PLANT : OS_PLANT + x.size] = x
-        rows[i, OS_SENS : OS_SENS + len(SENSOR_STATE_FIELDS)] = initial_sensor_state()
-        rows[i, OS_CTRL : OS_CTRL + len(CTRL_STATE_FIELDS)] = initial_controller_state()
-    if plants is None and speed_rad_s:
-        raise ValueError("give the plant configs to start at a non-zero speed")
+    if plant_state is not None:
+        x = np.asarray(plant_state, dtype=np.float64)
+        if x.shape not in ((n_x,), (B, n_x)):
+            raise ValueError(f"plant_state must have shape ({n_x},) or ({B}, {n_x}), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("plant_state must be finite")
+        rows[:, OS_PLANT : OS_PLANT + n_x] = x
+    rows[:, OS_SENS : OS_SENS + len(SENSOR_STATE_FIELDS)] = initial_sensor_state()
+    rows[:, OS_CTRL : OS_CTRL + len(CTRL_STATE_FIELDS)] = initial_controller_state()
     S = pack_lanes(rows, loop.W)
     T = n_tiles(B, loop.W)
     SR = np.zeros(T * int(loop.ints[I_L]) * loop.W)
@@ -425,7 +446,7 @@ def advance(
         return new, {name: REC[r] for r, name in enumerate(record)}
     rec_every = decimation if sel.size else 0
     args = (P, S, SR, CR, loop.drive.record, k0, n, loop.ints, loop.ts, REC, sel, rec_every, first)
-    literals = (loop.W, loop.model, loop.ctrl, loop.jitter)
+    literals = (loop.W, loop.model, loop.ctrl, loop.features)
     if loop.n_threads > 1:
         _call_specialised(_run_batch, literals, args + (loop.n_threads,))
     else:
@@ -442,8 +463,7 @@ def lane_values(loop: ClosedLoop, state: LoopState, section: str) -> np.ndarray:
 
 def plant_state(loop: ClosedLoop, state: LoopState) -> np.ndarray:
     """Plant states (n_vehicles, n_state) of the loop's model."""
-    model = [m for m, c in MODELS.items() if c == loop.model][0]
-    return lane_values(loop, state, "plant")[:, : len(STATE_FIELDS[model])]
+    return lane_values(loop, state, "plant")[:, : len(STATE_FIELDS[loop.model_name])]
 
 
 def stats(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:

@@ -27,7 +27,7 @@ from numba import njit
 __all__ = ["at", "Section", "Layout", "pack_lanes", "unpack_lanes"]
 
 
-@njit(inline="always")
+@njit("uint64(int64, int64, int64, int64)", cache=True)
 def at(base, field, W, lane):
     """Flat index of ``(field, lane)`` in the section starting at ``base`` (an unsigned int)."""
     return np.uint64(base + field * W + lane)

@@ -184,33 +184,50 @@ def spring_energy(cfg: PlantConfig, dphi: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-@njit(inline="always")
-def gear_torque(dphi, dw, C, d, phiB):
+@njit(cache=True)
+def gear_torque(dphi, dw, C, d, phiB, W=8):
     """Shaft torque with a dead zone of half width phiB: C*(dphi -+ phiB) + d*dw in contact, else 0.
 
-    Branch free (min/max), so that lane loops vectorise; continuous at contact.
+    Continuous at contact. Two forms with the same bits: branch free (min/max) for tiles of
+    several lanes, so that lane loops vectorise, and with branches for single lanes, where
+    they are well predicted and shorten the latency chain of RK4.
     """
+    if W == 1:
+        if dphi > phiB:
+            return C * (dphi - phiB) + d * dw
+        if dphi < -phiB:
+            return C * (dphi + phiB) + d * dw
+        return 0.0
     e = dphi - min(max(dphi, -phiB), phiB)
     return C * e + (d * dw if e != 0.0 else 0.0)
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _wheel_load(c1, c2, cc, slope, w):
     """Speed-dependent load on an inertia: viscous, quadratic and regularised sign-dependent."""
     return c1 * w + c2 * w * abs(w) + _clip(w * slope, -cc, cc)
 
 
-@njit(inline="always")
-def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, Tm, dTm, Tref, Tl):
-    T = gear_torque(phi, w1 - w2, C, d, phiB)
+@njit(cache=True)
+def _nonlinear_load(c2, cc, slope, w):
+    """The quadratic and regularised sign-dependent part of the wheel-side load."""
+    return c2 * w * abs(w) + _clip(w * slope, -cc, cc)
+
+
+@njit(cache=True)
+def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, Tm, dTm, Tref, Tl, W, full):
+    T = gear_torque(phi, w1 - w2, C, d, phiB, W)
+    dw2 = T - Tl - c1 * w2
+    if full:
+        dw2 -= _nonlinear_load(c2, cc, slope2, w2)
     return (
         (Tm - T) * ij1,
-        (T - Tl - _wheel_load(c1, c2, cc, slope2, w2)) * ij2,
+        dw2 * ij2,
         w1 - w2,
         dTm,
         wm2 * (Tref - Tm) - zw2 * dTm,
@@ -218,11 +235,13 @@ def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, T
 
 
 @njit(inline="always")
-def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
+def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h, full=True):
     """One RK4 step of length h of the two-mass model for lane i, in place on X.
 
     Tref: torque reference, Tl: held load torque (constant part plus disturbance),
-    Tb: brake torque (>= 0, opposes w2). All held over the step.
+    Tb: brake torque (>= 0, opposes w2). All held over the step. ``full`` (a compile-time
+    flag) includes the quadratic, sign-dependent and brake terms; the runners drop them when
+    every vehicle has them at zero, which leaves the same bits.
     """
     ij1 = P[at(pb, iJ1, W, i)]
     ij2 = P[at(pb, iJ2, W, i)]
@@ -242,18 +261,18 @@ def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
     x4 = X[at(xb, DTM, W, i)]
     h2 = 0.5 * h
     h6 = h / 6.0
-    a0, a1, a2, a3, a4 = _tm_deriv(C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2, x0, x1, x2, x3, x4, Tref, Tl)
+    a0, a1, a2, a3, a4 = _tm_deriv(C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2, x0, x1, x2, x3, x4, Tref, Tl, W, full)
     b0, b1, b2, b3, b4 = _tm_deriv(
         C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2,
-        x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, x3 + h2 * a3, x4 + h2 * a4, Tref, Tl,
+        x0 + h2 * a0, x1 + h2 * a1, x2 + h2 * a2, x3 + h2 * a3, x4 + h2 * a4, Tref, Tl, W, full,
     )  # fmt: skip
     e0, e1, e2, e3, e4 = _tm_deriv(
         C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2,
-        x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, x3 + h2 * b3, x4 + h2 * b4, Tref, Tl,
+        x0 + h2 * b0, x1 + h2 * b1, x2 + h2 * b2, x3 + h2 * b3, x4 + h2 * b4, Tref, Tl, W, full,
     )  # fmt: skip
     f0, f1, f2, f3, f4 = _tm_deriv(
         C, d, phiB, c1, c2, cc, s2, wm2, zw2, ij1, ij2,
-        x0 + h * e0, x1 + h * e1, x2 + h * e2, x3 + h * e3, x4 + h * e4, Tref, Tl,
+        x0 + h * e0, x1 + h * e1, x2 + h * e2, x3 + h * e3, x4 + h * e4, Tref, Tl, W, full,
     )  # fmt: skip
     X[at(xb, W1, W, i)] = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * e0 + f0)
     X[at(xb, W2, W, i)] = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * e1 + f1)
@@ -263,29 +282,29 @@ def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
 
 
 @njit(inline="always")
-def two_mass_outputs(P, pb, X, xb, W, i, Tl, Tb):
+def two_mass_outputs(P, pb, X, xb, W, i, Tl, Tb, full=True):
     """(T_gear, T_load, T_mot) of lane i at the current state; T_load = everything resisting w2."""
     w1 = X[at(xb, W1, W, i)]
     w2 = X[at(xb, W2, W, i)]
     Tg = gear_torque(
-        X[at(xb, DPHI, W, i)], w1 - w2, P[at(pb, C_, W, i)], P[at(pb, D_, W, i)], P[at(pb, PHIB, W, i)]
+        X[at(xb, DPHI, W, i)], w1 - w2, P[at(pb, C_, W, i)], P[at(pb, D_, W, i)], P[at(pb, PHIB, W, i)], W
     )
-    TL = Tl + _wheel_load(
-        P[at(pb, C1, W, i)], P[at(pb, C2, W, i)], P[at(pb, CC2, W, i)] + Tb, P[at(pb, SLOPE2, W, i)], w2
-    )
+    TL = Tl + P[at(pb, C1, W, i)] * w2
+    if full:
+        TL += _nonlinear_load(P[at(pb, C2, W, i)], P[at(pb, CC2, W, i)] + Tb, P[at(pb, SLOPE2, W, i)], w2)
     return Tg, TL, X[at(xb, TM, W, i)]
 
 
 # --- extended validation model ---------------------------------------------------------------
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _shaft_torque_ext(dphi, dw, C, C3, d, dHC, phiB):
     e = dphi - min(max(dphi, -phiB), phiB)
     return C * e + C3 * e * e * e + ((d + dHC * abs(e)) * dw if e != 0.0 else 0.0)
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _tyre_torque(slip_torque, tyre_max, z):
     return _clip(slip_torque * z, -tyre_max, tyre_max)
 
@@ -305,7 +324,7 @@ def _ext_deriv(p, x, Tref, Tl, Tb):
     return (dw1, dw2, w1 - w2, dTm, wm2 * (Tref - Tm) - zw2 * dTm, dw3, dz, w1)
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _axpy8(x, a, k):
     return (
         x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2], x[3] + a * k[3],

@@ -214,7 +214,12 @@ def drive_at(D, k):
         if k < start:
             Td = D[H_B]
         else:
-            phase = (k - start) % np.int64(D[H_PERIOD])
+            # phase in the period with a float division (exact for k < 2**52; no integer idiv)
+            period = D[H_PERIOD]
+            x = np.float64(k - start)
+            phase = x - period * math.floor(x / period)
+            if phase >= period:
+                phase -= period
             on = D[H_ON]
             ramp = D[H_RAMP]
             if ramp == 0.0:
@@ -268,3 +273,8 @@ def drive_block(drive: Drive, k0: int, n: int) -> np.ndarray:
     out = np.empty((3, n))
     _drive_block(drive.record, np.int64(k0), out)
     return out
+
+
+def drive_has_brake(drive: Drive) -> bool:
+    """True if the brake torque is anywhere non-zero."""
+    return any(v != 0.0 for _, v in drive.cfg.brake.points)

@@ -119,13 +119,13 @@ def initial_sensor_state() -> np.ndarray:
     return s
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _noise(sd, keyf, kk):
     """sd * noise, skipped (exactly 0) when sd == 0."""
     return sd * normal_approx(float_to_key(keyf), kk) if sd != 0.0 else 0.0
 
 
-@njit(inline="always")
+@njit(cache=True)
 def _quantise(x, q, iq):
     return q * np.floor(x * iq + 0.5) if q != 0.0 else x
 
@@ -181,7 +181,7 @@ def sense(P, pb, S, sb, R, rb, W, i, k, w1, w2, Tm, TL, wslot, s_nj, rslot_nj, N
     return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last
 
 
-@njit(inline="always")
+@njit(cache=True)
 def tick_counters(k, N, Pf, L):
     """(wslot, s_nj, rslot_nj) of tick k for :func:`sense`, with divisions (once per chunk)."""
     s = k - N
@@ -189,7 +189,7 @@ def tick_counters(k, N, Pf, L):
     return k % L, s, s % L
 
 
-@njit(inline="always")
+@njit(cache=True)
 def next_counters(wslot, s_nj, rslot_nj, fph, k, N, Pf, L):
     """Counters of tick k+1 from those of tick k, without division; ``fph = (k - N) mod Pf``."""
     wslot += 1

@@ -1,0 +1,115 @@
+"""The ``ocm`` command line. Exit codes: 0 success, 2 bad input (a message names what is wrong),
+1 internal failure."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    no_args_is_help=True,
+    help="Self-optimising active damping of EV drive-train oscillations (operator-controller module).",
+)
+
+
+def _fail_input(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def bench(
+    json_out: bool = typer.Option(False, "--json", help="print one JSON object only"),
+    quick: bool = typer.Option(False, "--quick", help="shorter horizons (10^6 steps, 200 vehicles)"),
+    no_cold: bool = typer.Option(False, "--no-cold-compile", help="skip the cold-cache compile measurement"),
+) -> None:
+    """Measure the closed-loop reference workload of shared/bench/SPEC.md."""
+    from ocm.bench import run_benchmark
+
+    res = run_benchmark(quick=quick, cold_compile=not no_cold)
+    if json_out:
+        typer.echo(json.dumps(res))
+        return
+    typer.echo(json.dumps(res, indent=2))
+    if not res["checks_pass"]:
+        typer.echo("check values disagree with the SPEC's reference values", err=True)
+        raise typer.Exit(1)
+
+
+@app.command()
+def schema() -> None:
+    """Print the JSON Schema of the experiment config."""
+    from ocm.config import ExperimentConfig
+
+    typer.echo(json.dumps(ExperimentConfig.model_json_schema(), indent=2))
+
+
+@app.command()
+def validate(config: Path = typer.Argument(..., help="experiment config (TOML)")) -> None:
+    """Check an experiment config without running it."""
+    from ocm.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(config)
+    except ConfigError as e:
+        _fail_input(str(e))
+    from sim.plant import first_mode_hz
+
+    typer.echo(
+        f"{config}: valid; plant {cfg.plant.model}, first mode {first_mode_hz(cfg.plant):.3f} Hz, "
+        f"{len(cfg.scenario)} scenario(s): {', '.join(s.name for s in cfg.scenario)}"
+    )
+
+
+@app.command()
+def simulate(
+    config: Path = typer.Argument(..., help="experiment config (TOML)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="write the recorded signals as CSV files into this folder"),
+    decimation: int = typer.Option(1, "--decimation", min=1, help="record every n-th tick"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow writing into an existing folder"),
+) -> None:
+    """Simulate every scenario of a config open loop (no damping control) and summarise it."""
+    from ocm.config import ConfigError, load_config
+    from ocm.simulate import run_open_loop
+
+    try:
+        cfg = load_config(config)
+    except ConfigError as e:
+        _fail_input(str(e))
+    if out is not None and out.exists() and any(out.iterdir()) and not overwrite:
+        _fail_input(f"{out} exists and is not empty; pass --overwrite to write into it")
+    summary = run_open_loop(cfg, out=out, decimation=decimation)
+    typer.echo(json.dumps(summary, indent=2))
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("results/demo"), "--out", help="results folder"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow writing into an existing folder"),
+) -> None:
+    """The SPEC drive train without and with the seed's observer and controller, plus the bench."""
+    from ocm.simulate import run_demo
+
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        _fail_input(f"{out} exists and is not empty; pass --overwrite to write into it")
+    typer.echo(json.dumps(run_demo(out), indent=2))
+
+
+def main() -> None:
+    try:
+        app()
+    except SystemExit:
+        raise
+    except Exception as e:  # an internal failure, not bad input
+        typer.echo(f"internal error: {type(e).__name__}: {e}", err=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,71 @@
+"""Open-loop simulation of a config's scenarios, and the demo run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ocm import loop as lp
+from ocm.config import ExperimentConfig
+from sim.analysis import oscillation_rms
+from sim.plant import first_mode_hz
+
+__all__ = ["run_open_loop", "run_demo", "write_csv"]
+
+RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm",
+          "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid")  # fmt: skip
+
+
+def write_csv(path: Path, t_s: np.ndarray, signals: dict[str, np.ndarray], lane: int = 0) -> None:
+    """Write one vehicle's recorded signals with a header line of column names."""
+    names = ["t_s", *signals]
+    data = np.column_stack([t_s, *(signals[n][:, lane] for n in signals)])
+    np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt="%.10g")
+
+
+def _summary(res: lp.SimResult, ts: float, f0: float, t0_s: float) -> dict:
+    tg = res.signals["T_gear_Nm"][:, 0]
+    dur = tg.size * ts
+    return {
+        "max_abs_T_gear_Nm": float(res.stats["max_abs_T_gear_Nm"][0]),
+        "oscillation_rms_T_gear_Nm": oscillation_rms(tg, ts, f0, min(t0_s, 0.5 * dur)),
+        "max_abs_T_ctrl_Nm": float(res.stats["max_abs_T_ctrl_Nm"][0]),
+    }
+
+
+def run_open_loop(cfg: ExperimentConfig, out: Path | None = None, decimation: int = 1) -> dict:
+    """Simulate each scenario without damping control; per scenario a summary (and a CSV)."""
+    f0 = first_mode_hz(cfg.plant)
+    result: dict = {"first_mode_hz": f0, "scenarios": {}}
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    for sc in cfg.scenario:
+        loop = lp.make_closed_loop(cfg.plant, cfg.sensors, cfg.timing, sc, None, seed=cfg.seed)
+        res = lp.simulate(loop, record=RECORD)
+        result["scenarios"][sc.name] = _summary(res, cfg.timing.sample_time_s, f0, 0.0)
+        if out is not None and decimation >= 1:
+            sig = {k: v[::decimation] for k, v in res.signals.items()}
+            write_csv(out / f"{sc.name}.csv", res.t_s[::decimation], sig)
+    return result
+
+
+def run_demo(out: Path) -> dict:
+    """The SPEC drive train, 24 s, without and with the SPEC's observer and controller."""
+    from ocm.bench import spec_setup
+
+    out.mkdir(parents=True, exist_ok=True)
+    plant, sensors, timing, drive, ctrl = spec_setup(duration_s=24.0)
+    f0 = first_mode_hz(plant)
+    summary: dict = {"first_mode_hz": f0}
+    for name, c in (("without_control", None), ("with_control", ctrl)):
+        loop = lp.make_closed_loop(plant, sensors, timing, drive, c)
+        res = lp.simulate(loop, record=RECORD)
+        summary[name] = _summary(res, timing.sample_time_s, f0, 4.0)
+        write_csv(out / f"{name}.csv", res.t_s, res.signals)
+    a, b = summary["without_control"], summary["with_control"]
+    summary["oscillation_reduction_db"] = float(
+        20.0 * np.log10(a["oscillation_rms_T_gear_Nm"] / b["oscillation_rms_T_gear_Nm"])
+    )
+    (out / "summary.json").write_text(__import__("json").dumps(summary, indent=2))
+    return summary

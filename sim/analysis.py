@@ -1,0 +1,47 @@
+"""Measures of drive-train oscillation computed from recorded signals (no simulation here)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import uniform_filter1d
+
+__all__ = ["oscillation", "oscillation_rms", "dominant_frequency_hz"]
+
+
+def oscillation(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
+    """``x`` minus its moving mean over one period of ``f0_hz`` (the oscillating part)."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"x must be 1-D, got shape {x.shape}")
+    if not (f0_hz > 0.0 and ts > 0.0):
+        raise ValueError(f"need f0_hz > 0 and ts > 0, got f0_hz={f0_hz}, ts={ts}")
+    width = max(1, int(round(1.0 / (f0_hz * ts))))
+    return x - uniform_filter1d(x, size=width, mode="nearest")
+
+
+def oscillation_rms(x: np.ndarray, ts: float, f0_hz: float, t0_s: float = 0.0, t1_s: float | None = None) -> float:
+    """RMS of :func:`oscillation` of x over the window [t0_s, t1_s) of the record."""
+    osc = oscillation(x, ts, f0_hz)
+    i0 = int(round(t0_s / ts))
+    i1 = osc.size if t1_s is None else int(round(t1_s / ts))
+    seg = osc[i0:i1]
+    if seg.size == 0:
+        raise ValueError(f"empty window [{t0_s}, {t1_s}) s of a record of {osc.size * ts} s")
+    return float(np.sqrt(np.mean(seg * seg)))
+
+
+def dominant_frequency_hz(x: np.ndarray, ts: float, f_lo: float = 0.0, f_hi: float | None = None) -> float:
+    """Frequency of the largest peak of the amplitude spectrum of x (mean removed, Hann window),
+    refined by parabolic interpolation of the log-magnitude around the peak bin."""
+    x = np.asarray(x, dtype=np.float64)
+    x = (x - x.mean()) * np.hanning(x.size)
+    spec = np.abs(np.fft.rfft(x))
+    f = np.fft.rfftfreq(x.size, ts)
+    sel = (f >= f_lo) & (f <= (f_hi if f_hi is not None else f[-1]))
+    idx = np.flatnonzero(sel)
+    j = idx[np.argmax(spec[idx])]
+    if 0 < j < spec.size - 1:
+        a, b, c = np.log(spec[j - 1 : j + 2] + 1e-300)
+        delta = 0.5 * (a - c) / (a - 2.0 * b + c)
+        return float(f[j] + delta * (f[1] - f[0]))
+    return float(f[j])
