@@ -341,7 +341,7 @@ def make_closed_loop(
     ids = list(range(B)) if vehicle_ids is None else [int(v) for v in vehicle_ids]
     if len(ids) != B or min(ids) < 0:
         raise ValueError(f"vehicle_ids must be {B} integers >= 0, got {vehicle_ids}")
-    keys = sensor_keys(seed, max(ids) + 1)[ids]
+    keys = sensor_keys(seed, ids)
     rows = np.zeros((B, NP))
     for i, (p, c) in enumerate(zip(plants, ctrl_recs)):
         rows[i, PARAM_LAYOUT["plant"].offset : OP_PLANT + len(PLANT_FIELDS)] = plant_record(p, timing)

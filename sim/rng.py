@@ -59,10 +59,14 @@ def normal_approx(key, counter):
     return (s - 2.0) * _SQRT3
 
 
-def stream_keys(seed: int, n_lanes: int, n_streams: int) -> np.ndarray:
-    """Keys of shape (n_lanes, n_streams): lane i's streams come from SeedSequence(seed).spawn."""
-    children = np.random.SeedSequence(seed).spawn(n_lanes)
-    return np.array([c.generate_state(n_streams, np.uint64) for c in children], dtype=np.uint64)
+def stream_keys(seed: int, vehicle_ids, n_streams: int) -> np.ndarray:
+    """Keys of shape (n_vehicles, n_streams); vehicle v's come from the v-th child of
+    ``SeedSequence(seed)`` (``SeedSequence(seed, spawn_key=(v,))``, the same as ``spawn``)."""
+    ids = np.atleast_1d(np.asarray(vehicle_ids, dtype=np.int64))
+    return np.array(
+        [np.random.SeedSequence(seed, spawn_key=(int(v),)).generate_state(n_streams, np.uint64) for v in ids],
+        dtype=np.uint64,
+    ).reshape(ids.size, n_streams)
 
 
 def key_to_float(key: np.ndarray) -> np.ndarray:

@@ -100,9 +100,9 @@ def sensor_record(cfg: SensorConfig, timing: TimingConfig, keys: np.ndarray) -> 
     return out
 
 
-def sensor_keys(seed: int, n_lanes: int) -> np.ndarray:
-    """Stream keys of shape (n_lanes, N_STREAMS) for the sensors of n_lanes vehicles."""
-    return stream_keys(seed, n_lanes, N_STREAMS)
+def sensor_keys(seed: int, vehicle_ids) -> np.ndarray:
+    """Stream keys of shape (n_vehicles, N_STREAMS) for the sensors of the given vehicles."""
+    return stream_keys(seed, vehicle_ids, N_STREAMS)
 
 
 def sensor_timing(cfg: SensorConfig) -> tuple[int, int, int, int, int]:

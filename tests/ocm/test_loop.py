@@ -1,0 +1,126 @@
+"""The compiled closed-loop runner: SPEC reference values, determinism, chunking, batches."""
+
+import numpy as np
+import pytest
+
+from ocm import bench
+from ocm import loop as lp
+from sim.config import DriveConfig, PRBSProfile, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
+from tests.conftest import two_mass
+
+NOISY = SensorConfig(w2_delay_samples=7, w2_quantisation_rad_s=0.25, w1_noise_rad_s=0.05, w2_noise_rad_s=0.1,
+                     w2_jitter_samples=2, w2_frame_loss_probability=0.05, T_mot_lag_s=0.002)
+DRIVE = DriveConfig(duration_s=2.0, driver=StepsProfile(points=[(0.0, 0.0), (0.3, 80.0), (1.0, -40.0), (1.6, 30.0)],
+                    ramp_s=0.03), uneven=UnevenPedal(std_Nm=2.0), seed=3)
+
+
+def test_spec_reference_values_single_and_batch():
+    """The SPEC's check values at n = 20,000, built through configs and records: same bits."""
+    plant, sensors, timing, drive, ctrl = bench.spec_setup()
+    loop = lp.make_closed_loop(plant, sensors, timing, drive, ctrl)
+    res = lp.simulate(loop, n=20_000)
+    assert lp.plant_state(loop, res.state)[0, 0] == bench.REFERENCE["w1_end_20000"]
+    assert res.stats["max_abs_T_gear_Nm"][0] == bench.REFERENCE["max_abs_T_gear_20000"]
+    plants = bench.spec_batch_plants(plant, 1000)
+    bl = lp.make_closed_loop(plants, sensors, timing, drive, ctrl)
+    rb = lp.simulate(bl, n=20_000)
+    w1 = lp.plant_state(bl, rb.state)[:, 0]
+    assert w1[0] == bench.REFERENCE["w1_end_20000"]  # vehicle 0 is the nominal one
+    assert w1.sum() == pytest.approx(bench.REFERENCE["batch_sum_w1_end"], rel=1e-12)
+    assert rb.stats["max_abs_T_gear_Nm"].max() == bench.REFERENCE["batch_max_max_abs_T_gear"]
+
+
+def test_control_reduces_the_oscillation_as_the_spec_says():
+    from ocm.simulate import run_demo
+
+    import tempfile, pathlib
+
+    with tempfile.TemporaryDirectory() as d:
+        s = run_demo(pathlib.Path(d))
+    assert s["without_control"]["oscillation_rms_T_gear_Nm"] == pytest.approx(28.8, abs=0.05)
+    assert s["with_control"]["oscillation_rms_T_gear_Nm"] == pytest.approx(5.3, abs=0.05)
+    assert s["without_control"]["max_abs_T_gear_Nm"] == pytest.approx(160.7, abs=0.05)
+    assert s["with_control"]["max_abs_T_gear_Nm"] == pytest.approx(102.9, abs=0.05)
+
+
+def _run(loop, chunk, record=("T_gear_Nm", "w2_meas_rad_s", "T_ctrl_Nm"), decimation=1):
+    return lp.simulate(loop, record=record, chunk_ticks=chunk, decimation=decimation)
+
+
+@pytest.mark.parametrize("ctrl", [False, True])
+def test_chunked_runs_equal_one_straight_run(ctrl):
+    c = bench.spec_setup()[4] if ctrl else None
+    loop = lp.make_closed_loop(two_mass(9.0, backlash_half_width_rad=0.01), NOISY, TimingConfig(), DRIVE, c, seed=5)
+    whole = _run(loop, 1 << 20)
+    for chunk in (1, 7, 333):
+        part = _run(loop, chunk)
+        for k in whole.signals:
+            np.testing.assert_array_equal(whole.signals[k], part.signals[k])
+        np.testing.assert_array_equal(whole.state.S, part.state.S)
+    dec = _run(loop, 77, decimation=5)
+    np.testing.assert_array_equal(dec.signals["T_gear_Nm"], whole.signals["T_gear_Nm"][::5])
+    np.testing.assert_array_equal(dec.t_s, whole.t_s[::5])
+
+
+def test_same_seed_same_bits_other_seed_other_bits():
+    def go(seed):
+        loop = lp.make_closed_loop(two_mass(7.0), NOISY, TimingConfig(), DRIVE, seed=seed)
+        return _run(loop, 1000).signals["w2_meas_rad_s"]
+
+    np.testing.assert_array_equal(go(1), go(1))
+    assert not np.array_equal(go(1), go(2))
+
+
+def test_batch_equals_single_runs_and_threads_do_not_matter():
+    rng = np.random.default_rng(0)
+    plants = [two_mass(f, J1=0.08 + 0.05 * rng.random(), J2=0.2 + 0.3 * rng.random(),
+                       backlash_half_width_rad=0.03 * rng.random()) for f in np.linspace(3.0, 30.0, 11)]
+    c = bench.spec_setup()[4]
+    rec = ("T_gear_Nm", "w1_rad_s", "T_ctrl_Nm")
+    batch1 = lp.simulate(lp.make_closed_loop(plants, NOISY, TimingConfig(), DRIVE, c, seed=9, n_threads=1), record=rec)
+    batch2 = lp.simulate(lp.make_closed_loop(plants, NOISY, TimingConfig(), DRIVE, c, seed=9, n_threads=2), record=rec)
+    for k in rec:
+        np.testing.assert_array_equal(batch1.signals[k], batch2.signals[k])
+    for i, p in enumerate(plants):
+        single = lp.simulate(lp.make_closed_loop(p, NOISY, TimingConfig(), DRIVE, c, seed=9, vehicle_ids=[i]), record=rec)
+        for k in rec:
+            np.testing.assert_array_equal(single.signals[k][:, 0], batch1.signals[k][:, i])
+
+
+def test_substeps_converge_to_the_same_trajectory():
+    plant = two_mass(25.0, backlash_half_width_rad=0.005)
+    drive = DriveConfig(duration_s=0.5, driver=PRBSProfile(clock_period_samples=5))
+    sens = SensorConfig(w2_delay_samples=0, w2_quantisation_rad_s=0.0)
+    out = {}
+    for m in (1, 4, 16):
+        loop = lp.make_closed_loop(plant, sens, TimingConfig(rk4_substeps=m), drive)
+        out[m] = lp.simulate(loop, record=("T_gear_Nm",)).signals["T_gear_Nm"][:, 0]
+    e1 = np.max(np.abs(out[1] - out[16]))
+    e4 = np.max(np.abs(out[4] - out[16]))
+    assert e4 < e1 and e4 < 1e-3 * np.max(np.abs(out[16]))
+
+
+def test_advance_does_not_modify_its_input_state():
+    loop = lp.make_closed_loop(two_mass(7.0), NOISY, TimingConfig(), DRIVE, bench.spec_setup()[4])
+    s0 = lp.initial_state(loop)
+    copy = s0.copy()
+    s1, _ = lp.advance(loop, s0, 500)
+    for a in ("S", "SR", "CR"):
+        np.testing.assert_array_equal(getattr(s0, a), getattr(copy, a))
+    assert s0.k == 0 and s1.k == 500
+    assert not loop.P.flags.writeable
+
+
+def test_bad_arguments_are_named():
+    loop = lp.make_closed_loop(two_mass(7.0), NOISY, TimingConfig(), DRIVE)
+    with pytest.raises(ValueError, match="unknown signal"):
+        lp.advance(loop, lp.initial_state(loop), 10, record=("T_gearbox",))
+    with pytest.raises(ValueError, match="plant_state must have shape"):
+        lp.initial_state(loop, np.zeros(3))
+    with pytest.raises(ValueError, match="same plant model"):
+        from sim.config import PlantConfig, RoadLoadConfig
+
+        lp.make_closed_loop([two_mass(7.0), PlantConfig(model="extended", load=RoadLoadConfig())], NOISY,
+                            TimingConfig(), DRIVE)
+    with pytest.raises(ValueError, match="controller record must have shape"):
+        lp.make_closed_loop(two_mass(7.0), NOISY, TimingConfig(), DRIVE, np.zeros(3))
