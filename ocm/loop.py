@@ -50,6 +50,7 @@ from sim.sensors import (
     sensor_record,
     sensor_timing,
     sense,
+    can_transfer,
     next_counters,
     tick_counters,
 )
@@ -87,6 +88,7 @@ STATE_LAYOUT = Layout.of(
 # compile-time constants of the banks (kernels need constant section offsets to vectorise)
 NP = PARAM_LAYOUT.n_fields
 NS = STATE_LAYOUT.n_fields
+NW = NP + NS  # fields per lane of the workspace bank
 OP_PLANT, OP_SENS, OP_CTRL = (PARAM_LAYOUT[n].offset for n in ("plant", "sensors", "controller"))
 OS_PLANT, OS_SENS, OS_CTRL, OS_SIG, OS_STAT = (
     STATE_LAYOUT[n].offset for n in ("plant", "sensors", "controller", "signals", "stats")
@@ -96,11 +98,12 @@ OS_PLANT, OS_SENS, OS_CTRL, OS_SIG, OS_STAT = (
 # compile-time feature flags of a run
 F_JITTER = 1  # CAN latency jitter: each lane reads its own ring slot
 F_FULL_LOAD = 2  # quadratic, sign-dependent or brake load terms are present
+F_NOISE = 4  # some lane has sensor noise or CAN frame loss
 # structural integers shared by all lanes
 I_N, I_J, I_PF, I_L, I_TIMEOUT, I_NOBS, I_NSUB = range(7)
 
-#: lanes per tile for batches (AVX-512 holds 8 doubles)
-BATCH_TILE = 8
+#: lanes per tile for batches (measured: 16 vectorises the whole tick, 8 did not pay off)
+BATCH_TILE = 16
 
 
 # ---------------------------------------------------------------------------------------------
@@ -109,8 +112,13 @@ BATCH_TILE = 8
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _run_tiles(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, g0):
-    """Run every tile of the banks over ticks k0 .. k0+n-1 of the drive record D, in place."""
+def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, g0):
+    """Run every tile of the workspace bank WS (per tile: the parameter fields, then the state
+    fields) over ticks k0 .. k0+n-1 of the drive record D, in place.
+
+    Parameters and state share one array so that LLVM can prove their lanes independent from
+    constant offsets alone (separate arrays need run-time alias checks, too many to vectorise).
+    """
     # compile-time constants; not reassigned, so that numba prunes the dead branches
     literally(W)
     literally(model)
@@ -118,7 +126,10 @@ def _run_tiles(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, 
     literally(features)
     jitter = (features & F_JITTER) != 0
     full = (features & F_FULL_LOAD) != 0
-    NT = S.size // (NS * W)
+    noise = (features & F_NOISE) != 0
+    P = WS
+    S = WS
+    NT = WS.size // (NW * W)
     N = ints[I_N]
     J = ints[I_J]
     Pf = ints[I_PF]
@@ -141,16 +152,21 @@ def _run_tiles(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, 
         Td, Tb, Tdist = drive_at(D, kk)
         rec_now = rec_in == 0
         for t in range(NT):
-            pp = t * NP * W + OP_PLANT * W
-            ps = t * NP * W + OP_SENS * W
-            pc = t * NP * W + OP_CTRL * W
-            sp = t * NS * W + OS_PLANT * W
-            ss = t * NS * W + OS_SENS * W
-            sc = t * NS * W + OS_CTRL * W
-            sg = t * NS * W + OS_SIG * W
-            st = t * NS * W + OS_STAT * W
+            pp = t * NW * W + OP_PLANT * W
+            ps = t * NW * W + OP_SENS * W
+            pc = t * NW * W + OP_CTRL * W
+            sp = t * NW * W + (NP + OS_PLANT) * W
+            ss = t * NW * W + (NP + OS_SENS) * W
+            sc = t * NW * W + (NP + OS_CTRL) * W
+            sg = t * NW * W + (NP + OS_SIG) * W
+            st = t * NW * W + (NP + OS_STAT) * W
             rs = t * L * W
             rc = t * nrings * W
+            for i in range(W):
+                can_transfer(
+                    P, ps, S, ss, SR, rs, W, i, kk, S[at(sp, 1, W, i)], wslot, s_nj, rslot_nj, N, J, Pf, L,
+                    jitter, noise,
+                )  # fmt: skip
             for i in range(W):
                 Tl = P[at(pp, _C0, W, i)] + Tdist
                 if model == 0:
@@ -159,10 +175,7 @@ def _run_tiles(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, 
                     Tg, TL, Tm = extended_outputs(P, pp, S, sp, W, i, Tl, Tb)
                 w1 = S[at(sp, 0, W, i)]
                 w2 = S[at(sp, 1, W, i)]
-                w1m, w2m, w2v, tme, tlm, age = sense(
-                    P, ps, S, ss, SR, rs, W, i, kk, w1, w2, Tm, TL, wslot, s_nj, rslot_nj,
-                    N, J, Pf, L, timeout, jitter,
-                )  # fmt: skip
+                w1m, w2m, w2v, tme, tlm, age = sense(P, ps, S, ss, W, i, kk, w1, Tm, TL, timeout, noise)
                 if ctrl == 1:
                     Tref, Tc, Tgh = seed_step(P, pc, S, sc, CR, rc, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td)
                 else:
@@ -216,13 +229,13 @@ def _run_tiles(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, 
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _run_batch(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, n_chunks):
+def _run_batch(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, n_chunks):
     """The tiles split into ``n_chunks`` contiguous chunks, one per thread."""
     literally(W)
     literally(model)
     literally(ctrl)
     literally(features)
-    NT = S.size // (NS * W)
+    NT = WS.size // (NW * W)
     L = ints[I_L]
     nrings = max(ints[I_NOBS], 1)
     per = (NT + n_chunks - 1) // n_chunks
@@ -232,7 +245,7 @@ def _run_batch(W, model, ctrl, features, P, S, SR, CR, D, k0, n, ints, ts, REC, 
         if t1 > t0:
             _run_tiles(
                 W, model, ctrl, features,
-                P[t0 * NP * W : t1 * NP * W], S[t0 * NS * W : t1 * NS * W],
+                WS[t0 * NW * W : t1 * NW * W],
                 SR[t0 * L * W : t1 * L * W], CR[t0 * nrings * W : t1 * nrings * W],
                 D, k0, n, ints, ts, REC, sel, rec_every, rec_first, t0 * W,
             )  # fmt: skip
@@ -363,7 +376,13 @@ def make_closed_loop(
     drv = make_drive(drive, timing.sample_time_s)
     pl = PARAM_LAYOUT["plant"]
     nonlinear = rows[:, [pl.index("c2"), pl.index("cc2")]].any() or drive_has_brake(drv)
-    features = (F_JITTER if J > 0 else 0) | (F_FULL_LOAD if nonlinear or model != MODELS["two_mass"] else 0)
+    sl = PARAM_LAYOUT["sensors"]
+    noisy = rows[:, [sl.index(f) for f in ("sd_w1", "sd_w2", "sd_tl", "p_loss")]].any()
+    features = (
+        (F_JITTER if J > 0 else 0)
+        | (F_FULL_LOAD if nonlinear or model != MODELS["two_mass"] else 0)
+        | (F_NOISE if noisy else 0)
+    )
     return ClosedLoop(
         n_lanes=B,
         W=W,
@@ -431,27 +450,29 @@ def advance(
     # One workspace for parameters, state and delay lines: their relative offsets are then
     # fixed and small, so loads never alias stores modulo 4 KiB (which made the speed of a
     # run depend on where the allocator happened to put the arrays).
-    sizes = np.cumsum([0, loop.P.size, state.S.size, state.SR.size, state.CR.size])
+    T, W = n_tiles(loop.n_lanes, loop.W), loop.W
+    sizes = np.cumsum([0, T * NW * W, state.SR.size, state.CR.size])
     work = np.empty(sizes[-1])
-    P, S, SR, CR = (work[a:b] for a, b in zip(sizes[:-1], sizes[1:]))
-    P[:] = loop.P
-    S[:] = state.S
+    WS, SR, CR = (work[a:b] for a, b in zip(sizes[:-1], sizes[1:]))
+    tiles = WS.reshape(T, NW, W)
+    tiles[:, :NP, :] = loop.P.reshape(T, NP, W)
+    tiles[:, NP:, :] = state.S.reshape(T, NS, W)
     SR[:] = state.SR
     CR[:] = state.CR
-    new = LoopState(k0, S, SR, CR)
     first = -(-k0 // decimation) * decimation
     n_rec = max(0, -(-(k0 + n - first) // decimation)) if sel.size else 0
     REC = np.full((sel.size, n_rec, loop.n_lanes), np.nan)
     if n == 0:
-        return new, {name: REC[r] for r, name in enumerate(record)}
+        return state.copy(), {name: REC[r] for r, name in enumerate(record)}
     rec_every = decimation if sel.size else 0
-    args = (P, S, SR, CR, loop.drive.record, k0, n, loop.ints, loop.ts, REC, sel, rec_every, first)
+    args = (WS, SR, CR, loop.drive.record, k0, n, loop.ints, loop.ts, REC, sel, rec_every, first)
     literals = (loop.W, loop.model, loop.ctrl, loop.features)
     if loop.n_threads > 1:
         _call_specialised(_run_batch, literals, args + (loop.n_threads,))
     else:
         _call_specialised(_run_tiles, literals, args + (0,))
-    return replace(new, k=k0 + n), {name: REC[r] for r, name in enumerate(record)}
+    S = np.ascontiguousarray(tiles[:, NP:, :]).ravel()
+    return LoopState(k0 + n, S, SR, CR), {name: REC[r] for r, name in enumerate(record)}
 
 
 def lane_values(loop: ClosedLoop, state: LoopState, section: str) -> np.ndarray:

@@ -37,6 +37,7 @@ __all__ = [
     "sensor_timing",
     "initial_sensor_state",
     "sense",
+    "can_transfer",
 ]
 
 SENSOR_FIELDS = (
@@ -56,13 +57,13 @@ SENSOR_FIELDS = (
     "key_can",
     "key_tl",
 )
-SENSOR_STATE_FIELDS = ("tm_lag", "last_frame", "accept_tick", "held")
+SENSOR_STATE_FIELDS = ("tm_lag", "last_frame", "accept_tick", "held", "cand_frame", "cand_value")
 #: what `sense` returns, in order
 SENSOR_OUTPUTS = ("w1_meas", "w2_meas", "w2_valid", "T_mot_est", "T_load_meas", "w2_age")
 
 (SD_W1, Q_W1, IQ_W1, SD_W2, Q_W2, IQ_W2, W2_MIN, P_LOSS, TM_GAIN, TM_ALPHA, SD_TL,
  KEY_W1, KEY_W2, KEY_CAN, KEY_TL) = range(len(SENSOR_FIELDS))  # fmt: skip
-TM_LAG, LAST_FRAME, ACCEPT_TICK, HELD = range(len(SENSOR_STATE_FIELDS))
+TM_LAG, LAST_FRAME, ACCEPT_TICK, HELD, CAND_FRAME, CAND_VALUE = range(len(SENSOR_STATE_FIELDS))
 
 #: random streams per vehicle: w1 noise, w2 noise, CAN (jitter and loss), T_load noise
 N_STREAMS = 4
@@ -131,53 +132,72 @@ def _quantise(x, q, iq):
 
 
 @njit(inline="always")
-def sense(P, pb, S, sb, R, rb, W, i, k, w1, w2, Tm, TL, wslot, s_nj, rslot_nj, N, J, Pf, L, timeout, jitter):
-    """Sample lane i's sensors at tick k from the plant values (w1, w2, Tm, TL) of x_k.
+def can_transfer(P, pb, S, sb, R, rb, W, i, k, w2, wslot, s_nj, rslot_nj, N, J, Pf, L, jitter, noise):
+    """CAN at tick k for lane i: send the frame of w2(k), fetch the candidate frame to receive.
 
-    Updates the sensor state (section at ``sb`` of S) and the CAN ring (R, base ``rb``, L slots),
-    and returns SENSOR_OUTPUTS. The caller keeps the tick counters, so that no integer division
-    runs per lane: ``wslot = k mod L`` (slot written now), ``s_nj`` the newest frame tick at or
-    before ``k - N`` and ``rslot_nj = s_nj mod L``. ``jitter`` is a compile-time flag; when it is
-    False every lane reads slot ``rslot_nj``, else each lane adds its own random latency.
+    Writes the quantised (noisy) w2(k) into ring slot ``wslot`` (NaN below the minimum speed)
+    and stores the newest frame sent at or before ``k - N - d`` (d: random latency 0..J when
+    ``jitter``) as the candidate (its tick and value) in the sensor state; :func:`sense` decides
+    whether it is received. The caller keeps the tick counters, so that no integer division
+    runs per lane: ``wslot = k mod L``, ``s_nj`` the newest frame tick at or before ``k - N``,
+    ``rslot_nj = s_nj mod L``. This is the only kernel that touches the ring, which keeps the
+    lane loops simple enough to vectorise. ``jitter`` and ``noise`` are compile-time flags
+    (False: no lane has latency jitter, resp. any noise or frame loss).
     """
     kk = np.uint64(k)
-    # --- w1
-    w1m = _quantise(
-        w1 + _noise(P[at(pb, SD_W1, W, i)], P[at(pb, KEY_W1, W, i)], kk),
-        P[at(pb, Q_W1, W, i)],
-        P[at(pb, IQ_W1, W, i)],
-    )
-    # --- w2: sample and send (NaN marks a sample below the minimum speed)
-    w2n = w2 + _noise(P[at(pb, SD_W2, W, i)], P[at(pb, KEY_W2, W, i)], kk)
+    w2n = w2
+    if noise:
+        w2n += _noise(P[at(pb, SD_W2, W, i)], P[at(pb, KEY_W2, W, i)], kk)
     q = _quantise(w2n, P[at(pb, Q_W2, W, i)], P[at(pb, IQ_W2, W, i)])
     R[at(rb, wslot, W, i)] = q if abs(w2) >= P[at(pb, W2_MIN, W, i)] else np.nan
-    # --- receive: the newest frame sent at or before k - N - d
-    key_can = float_to_key(P[at(pb, KEY_CAN, W, i)])
     s = s_nj
     rslot = rslot_nj
     if jitter:
-        s = k - N - np.int64(uniform(key_can, kk) * (J + 1))
+        s = k - N - np.int64(uniform(float_to_key(P[at(pb, KEY_CAN, W, i)]), kk) * (J + 1))
         s = s - s % Pf
         rslot = s % L
+    S[at(sb, CAND_FRAME, W, i)] = s
+    S[at(sb, CAND_VALUE, W, i)] = R[at(rb, rslot, W, i)]
+
+
+@njit(inline="always")
+def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
+    """Sample lane i's sensors at tick k (after :func:`can_transfer`) from x_k's values.
+
+    Receives the candidate CAN frame unless it is lost, older than the last one, or from
+    before tick 0; updates the sensor state; returns SENSOR_OUTPUTS.
+    """
+    kk = np.uint64(k)
+    s = S[at(sb, CAND_FRAME, W, i)]
     last = S[at(sb, LAST_FRAME, W, i)]
-    p_loss = P[at(pb, P_LOSS, W, i)]
-    lost = p_loss > 0.0 and uniform(key_can ^ _LOSS_SALT, np.uint64(max(s, 0))) < p_loss
-    if s >= 0 and s > last and not lost:
-        S[at(sb, LAST_FRAME, W, i)] = s
-        S[at(sb, ACCEPT_TICK, W, i)] = k
-        S[at(sb, HELD, W, i)] = R[at(rb, rslot, W, i)]
+    lost = False
+    w1n = w1
+    tlm = TL
+    if noise:
+        w1n += _noise(P[at(pb, SD_W1, W, i)], P[at(pb, KEY_W1, W, i)], kk)
+        tlm += _noise(P[at(pb, SD_TL, W, i)], P[at(pb, KEY_TL, W, i)], kk)
+        p_loss = P[at(pb, P_LOSS, W, i)]
+        key_can = float_to_key(P[at(pb, KEY_CAN, W, i)])
+        lost = p_loss > 0.0 and uniform(key_can ^ _LOSS_SALT, np.uint64(max(s, 0.0))) < p_loss
+    w1m = _quantise(w1n, P[at(pb, Q_W1, W, i)], P[at(pb, IQ_W1, W, i)])
+    accept = s >= 0.0 and s > last and not lost
+    # loads first, then selects: no load under a condition (which would stop vectorisation)
+    cand = S[at(sb, CAND_VALUE, W, i)]
     held = S[at(sb, HELD, W, i)]
-    last = S[at(sb, LAST_FRAME, W, i)]
-    fresh = last >= 0.0 and (k - S[at(sb, ACCEPT_TICK, W, i)]) <= timeout
-    valid = fresh and held == held
+    acc_tick = S[at(sb, ACCEPT_TICK, W, i)]
+    last = s if accept else last
+    held = cand if accept else held
+    acc_tick = np.float64(k) if accept else acc_tick
+    S[at(sb, LAST_FRAME, W, i)] = last
+    S[at(sb, HELD, W, i)] = held
+    S[at(sb, ACCEPT_TICK, W, i)] = acc_tick
+    valid = last >= 0.0 and (k - acc_tick) <= timeout and held == held
     w2m = held if valid else 0.0
     # --- T_mot estimate
     a = P[at(pb, TM_ALPHA, W, i)]
     lag = a * S[at(sb, TM_LAG, W, i)] + (1.0 - a) * Tm
     S[at(sb, TM_LAG, W, i)] = lag
     tme = P[at(pb, TM_GAIN, W, i)] * lag
-    # --- T_load measurement
-    tlm = TL + _noise(P[at(pb, SD_TL, W, i)], P[at(pb, KEY_TL, W, i)], kk)
     return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last
 
 
