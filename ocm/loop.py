@@ -257,6 +257,8 @@ def _call_specialised(dispatcher, literals: tuple, args: tuple):
     numba's ``literally`` re-runs type inference on every call (about a second); once the
     specialisation exists, its compiled entry point is called directly instead.
     """
+    if numba.config.DISABLE_JIT:  # plain Python, for debugging: the same code, interpreted
+        return dispatcher(*literals, *args)
     sig = tuple(numba.types.literal(v) for v in literals) + tuple(numba.typeof(a) for a in args)
     cres = dispatcher.overloads.get(sig)
     if cres is None:

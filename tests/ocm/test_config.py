@@ -104,3 +104,18 @@ def test_console_script_help_and_bad_input_exit_code(tmp_path):
     bad.write_text("[sensors]\nw2_delay_samples = 2.5\n")
     out = subprocess.run([*exe, "validate", str(bad)], capture_output=True, text=True)
     assert out.returncode == 2 and "sensors.w2_delay_samples" in out.stderr
+
+
+def test_examples_and_readme_config_validate():
+    import pathlib
+    import re
+    import tomllib
+
+    root = pathlib.Path(__file__).resolve().parents[2]
+    for path in sorted((root / "examples").glob("*.toml")):
+        load_config(path)
+    readme = (root / "README.md").read_text()
+    blocks = re.findall(r"```toml\n(.*?)```", readme, re.S)
+    assert blocks
+    for b in blocks:
+        parse_config(tomllib.loads(b), "README")
