@@ -39,8 +39,8 @@ K_CONST, K_TIP, K_STEPS, K_PRBS = range(4)
 # header of the drive record
 (H_KIND, H_A, H_B, H_PERIOD, H_ON, H_RAMP, H_START, H_CLOCK, H_DRV_OFF, H_DRV_N, H_DRV_STEP,
  H_UNEVEN_OFF, H_UNEVEN_N, H_BRAKE_OFF, H_BRAKE_N, H_BRAKE_STEP, H_SIN_OFF, H_SIN_N,
- H_BUMP_OFF, H_BUMP_N, H_ROUGH_OFF, H_ROUGH_N, H_TS) = range(23)  # fmt: skip
-N_HEADER = 23
+ H_BUMP_OFF, H_BUMP_N, H_ROUGH_OFF, H_ROUGH_N, H_TS, H_BRAKE_ON) = range(24)  # fmt: skip
+N_HEADER = 24
 
 
 def n_ticks(duration_s: float, ts: float) -> int:
@@ -144,6 +144,7 @@ def make_drive(cfg: DriveConfig, ts: float) -> Drive:
         )
     hdr[H_BRAKE_OFF], hdr[H_BRAKE_N] = append(_steps_breakpoints(cfg.brake))
     hdr[H_BRAKE_STEP] = cfg.brake.ramp_s == 0.0
+    hdr[H_BRAKE_ON] = any(v != 0.0 for _, v in cfg.brake.points)
     sines = [
         (d.amplitude_Nm, 2.0 * math.pi * d.frequency_hz, d.phase_rad)
         for d in cfg.disturbances
@@ -241,7 +242,9 @@ def drive_at(D, k):
     nu = np.int64(D[H_UNEVEN_N])
     if nu > 0:
         Td += _multisine_eval(D, np.int64(D[H_UNEVEN_OFF]), nu, t)
-    Tb = _steps_eval(D, np.int64(D[H_BRAKE_OFF]), np.int64(D[H_BRAKE_N]), D[H_BRAKE_STEP] != 0.0, t)
+    Tb = 0.0
+    if D[H_BRAKE_ON] != 0.0:
+        Tb = _steps_eval(D, np.int64(D[H_BRAKE_OFF]), np.int64(D[H_BRAKE_N]), D[H_BRAKE_STEP] != 0.0, t)
     Tdist = 0.0
     ns = np.int64(D[H_SIN_N])
     if ns > 0:
@@ -277,4 +280,4 @@ def drive_block(drive: Drive, k0: int, n: int) -> np.ndarray:
 
 def drive_has_brake(drive: Drive) -> bool:
     """True if the brake torque is anywhere non-zero."""
-    return any(v != 0.0 for _, v in drive.cfg.brake.points)
+    return bool(drive.record[H_BRAKE_ON])
