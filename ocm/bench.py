@@ -42,6 +42,8 @@ REFERENCE = {
     "max_abs_T_gear_20000": 102.88353218658975,
     "batch_sum_w1_end": 12655.71732338639,
     "batch_max_max_abs_T_gear": 108.9766193752905,
+    "w1_end_1e7": 11.366798503391236,
+    "max_abs_T_gear_1e7": 103.32369437142178,
     "c_steps_per_s_spec": 3.0e7,
 }
 TOLERANCE = 1e-6
@@ -166,7 +168,12 @@ def run_benchmark(quick: bool = False, cold_compile: bool = True) -> dict:
     out["w1_end"] = w1
     out["max_abs_T_gear"] = mx
     # speed, single vehicle (best of 3)
-    best = min(_single(n_single)[2] for _ in range(3))
+    runs = [_single(n_single) for _ in range(3)]
+    best = min(r[2] for r in runs)
+    if n_single == 10**7:  # the SPEC also gives the values after 10^7 steps
+        _, res_long, _ = runs[0]
+        out["w1_end_1e7"] = float(lp.plant_state(loop, res_long.state)[0, 0])
+        out["max_abs_T_gear_1e7"] = float(res_long.stats["max_abs_T_gear_Nm"][0])
     out["steps"] = n_single
     out["steps_per_s"] = n_single / best
     out["real_time_factor"] = out["steps_per_s"] * loop.ts
@@ -194,6 +201,9 @@ def run_benchmark(quick: bool = False, cold_compile: bool = True) -> dict:
         "batch_sum_w1_end": _rel(out["batch_sum_w1_end"], REFERENCE["batch_sum_w1_end"]),
         "batch_max_max_abs_T_gear": _rel(out["batch_max_max_abs_T_gear"], REFERENCE["batch_max_max_abs_T_gear"]),
     }
+    if "w1_end_1e7" in out:
+        checks["w1_end_1e7"] = _rel(out["w1_end_1e7"], REFERENCE["w1_end_1e7"])
+        checks["max_abs_T_gear_1e7"] = _rel(out["max_abs_T_gear_1e7"], REFERENCE["max_abs_T_gear_1e7"])
     out["check_rel_diff"] = checks
     out["checks_pass"] = all(v <= TOLERANCE for v in checks.values())
     c = _c_reference(n_single)

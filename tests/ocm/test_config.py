@@ -119,3 +119,12 @@ def test_examples_and_readme_config_validate():
     assert blocks
     for b in blocks:
         parse_config(tomllib.loads(b), "README")
+
+
+def test_bench_quick_runs_and_reports_agreeing_check_values():
+    from ocm.bench import run_benchmark
+
+    res = run_benchmark(quick=True, cold_compile=False)
+    assert res["checks_pass"], res["check_rel_diff"]
+    for key in ("steps_per_s", "vehicle_steps_per_s", "w1_end", "max_abs_T_gear", "batch_sum_w1_end"):
+        assert res[key] > 0
