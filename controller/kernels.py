@@ -23,8 +23,10 @@ Order inside :func:`seed_step` at tick k (all values belong to tick k unless sta
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 __all__ = ["CTRL_FIELDS", "CTRL_STATE_FIELDS", "seed_record", "initial_controller_state", "seed_step"]
 
@@ -99,9 +101,24 @@ def initial_controller_state() -> np.ndarray:
     return np.zeros(len(CTRL_STATE_FIELDS))
 
 
-@njit("uint64(int64, int64, int64, int64)", cache=True)
-def _at(base, field, W, lane):
+def _at_py(base, field, W, lane):
     return np.uint64(base + field * W + lane)
+
+
+@intrinsic
+def _at_intrinsic(typingctx, base, field, W, lane):
+    # The lane addressing of sim.layout.at, emitted in place. A copy because the real-time
+    # layer imports no other layer (DESIGN.md); both index the same layout.
+    sig = types.uint64(types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        b, f, w, i = args
+        return builder.add(builder.add(b, builder.mul(f, w)), i)
+
+    return sig, codegen
+
+
+_at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
 
 
 @njit(cache=True)

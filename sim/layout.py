@@ -21,16 +21,35 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from numba import njit
+from numba import types
+from numba.extending import intrinsic
 
 __all__ = ["at", "Section", "Layout", "pack_lanes", "unpack_lanes"]
 
 
-@njit("uint64(int64, int64, int64, int64)", cache=True)
-def at(base, field, W, lane):
+def _at_py(base, field, W, lane):
     """Flat index of ``(field, lane)`` in the section starting at ``base`` (an unsigned int)."""
     return np.uint64(base + field * W + lane)
+
+
+@intrinsic
+def _at_intrinsic(typingctx, base, field, W, lane):
+    # emitted in place (three integer instructions): no call for the compiler to type, lower
+    # and inline at each of the hundreds of places a kernel addresses a field
+    sig = types.uint64(types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        b, f, w, i = args
+        return builder.add(builder.add(b, builder.mul(f, w)), i)
+
+    return sig, codegen
+
+
+#: flat index of ``(field, lane)`` in the section starting at ``base``, as an unsigned integer
+#: (numba then emits no negative-index wrap-around, and LLVM sees affine indices)
+at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
 
 
 @dataclass(frozen=True)
