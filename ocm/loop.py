@@ -28,6 +28,8 @@ import numpy as np
 from numba import literally, njit, prange
 
 from controller.kernels import CTRL_FIELDS, CTRL_STATE_FIELDS, initial_controller_state, seed_step
+from controller.params import RT_FIELDS, ParameterSet, rt_record
+from controller.rt import RT_SLOT_STATE, RT_XFADE_STATE, place_set, rt_step
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.layout import Layout, at, n_tiles, pack_lanes, unpack_lanes
 from sim.plant import (
@@ -65,6 +67,8 @@ __all__ = [
     "advance",
     "simulate",
     "SimResult",
+    "swap_parameters",
+    "rt_counters",
 ]
 
 #: recordable signals (column names of the time series)
@@ -74,14 +78,20 @@ SIGNALS = (
     "T_brake_Nm", "T_dist_Nm", "dphi_rad", "w1_meas_rad_s", "w2_age_samples", "w3_rad_s",
 )  # fmt: skip
 STATS = ("max_abs_T_gear_Nm", "max_abs_T_ctrl_Nm")
-#: real-time step in the loop: "none" (T_ref = T_driver) or the seed's observer + G_c(z)
-CONTROLLERS = {"none": 0, "seed": 1}
+#: real-time step in the loop: "none" (T_ref = T_driver), "seed" (the seed's observer and an
+#: expanded G_c(z), the SPEC workload) or "rt" (controller.rt: two parameter slots, envelope)
+CONTROLLERS = {"none": 0, "seed": 1, "rt": 2}
 
-PARAM_LAYOUT = Layout.of(plant=PLANT_FIELDS, sensors=SENSOR_FIELDS, controller=CTRL_FIELDS)
+PARAM_LAYOUT = Layout.of(
+    plant=PLANT_FIELDS, sensors=SENSOR_FIELDS, controller=CTRL_FIELDS, rt0=RT_FIELDS, rt1=RT_FIELDS
+)
 STATE_LAYOUT = Layout.of(
     plant=STATE_FIELDS["extended"],  # the widest model; two_mass leaves the last fields at 0
     sensors=SENSOR_STATE_FIELDS,
     controller=CTRL_STATE_FIELDS,
+    rt0=RT_SLOT_STATE,
+    rt1=RT_SLOT_STATE,
+    rtx=RT_XFADE_STATE,
     signals=SIGNALS,
     stats=STATS,
 )
@@ -89,9 +99,11 @@ STATE_LAYOUT = Layout.of(
 NP = PARAM_LAYOUT.n_fields
 NS = STATE_LAYOUT.n_fields
 NW = NP + NS  # fields per lane of the workspace bank
-OP_PLANT, OP_SENS, OP_CTRL = (PARAM_LAYOUT[n].offset for n in ("plant", "sensors", "controller"))
-OS_PLANT, OS_SENS, OS_CTRL, OS_SIG, OS_STAT = (
-    STATE_LAYOUT[n].offset for n in ("plant", "sensors", "controller", "signals", "stats")
+OP_PLANT, OP_SENS, OP_CTRL, OP_RT0, OP_RT1 = (
+    PARAM_LAYOUT[n].offset for n in ("plant", "sensors", "controller", "rt0", "rt1")
+)
+OS_PLANT, OS_SENS, OS_CTRL, OS_RT0, OS_RT1, OS_RTX, OS_SIG, OS_STAT = (
+    STATE_LAYOUT[n].offset for n in ("plant", "sensors", "controller", "rt0", "rt1", "rtx", "signals", "stats")
 )
 (G_TDRV, G_TREF, G_TMOT, G_TCTRL, G_TGEAR, G_TGH, G_TLOAD, G_W1, G_W2, G_W2M, G_W2V, G_TME, G_TLM,
  G_TB, G_TDIST, G_DPHI, G_W1M, G_AGE, G_W3) = range(len(SIGNALS))  # fmt: skip
@@ -161,7 +173,8 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
             sg = t * NW * W + (NP + OS_SIG) * W
             st = t * NW * W + (NP + OS_STAT) * W
             rs = t * L * W
-            rc = t * nrings * W
+            rc = t * 2 * nrings * W
+            rc1 = rc + nrings * W
             for i in range(W):
                 can_transfer(
                     P, ps, S, ss, SR, rs, W, i, kk, S[at(sp, 1, W, i)], wslot, s_nj, rslot_nj, N, J, Pf, L,
@@ -178,6 +191,12 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
                 w1m, w2m, w2v, tme, tlm, age = sense(P, ps, S, ss, W, i, kk, w1, Tm, TL, timeout, noise)
                 if ctrl == 1:
                     Tref, Tc, Tgh = seed_step(P, pc, S, sc, CR, rc, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td)
+                elif ctrl == 2:
+                    Tref, Tc, Tgh = rt_step(
+                        P, t * NW * W + OP_RT0 * W, t * NW * W + OP_RT1 * W,
+                        S, t * NW * W + (NP + OS_RT0) * W, t * NW * W + (NP + OS_RT1) * W,
+                        t * NW * W + (NP + OS_RTX) * W, CR, rc, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td,
+                    )  # fmt: skip
                 else:
                     Tref = Td
                     Tc = 0.0
@@ -246,7 +265,7 @@ def _run_batch(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
             _run_tiles(
                 W, model, ctrl, features,
                 WS[t0 * NW * W : t1 * NW * W],
-                SR[t0 * L * W : t1 * L * W], CR[t0 * nrings * W : t1 * nrings * W],
+                SR[t0 * L * W : t1 * L * W], CR[t0 * 2 * nrings * W : t1 * 2 * nrings * W],
                 D, k0, n, ints, ts, REC, sel, rec_every, rec_first, t0 * W,
             )  # fmt: skip
 
@@ -327,7 +346,7 @@ def make_closed_loop(
     sensors: SensorConfig,
     timing: TimingConfig,
     drive: DriveConfig,
-    controller: np.ndarray | Sequence[np.ndarray] | None = None,
+    controller: ParameterSet | np.ndarray | Sequence[ParameterSet | np.ndarray] | None = None,
     *,
     observer_delay_samples: int | None = None,
     seed: int = 0,
@@ -336,8 +355,10 @@ def make_closed_loop(
 ) -> ClosedLoop:
     """Compose plant(s), sensors, drive and a real-time step into a runnable closed loop.
 
-    ``controller`` is a parameter record of :func:`controller.kernels.seed_record` (one for all
-    vehicles, or one per vehicle), or None to run without control. ``observer_delay_samples``
+    ``controller`` is a :class:`controller.params.ParameterSet` (the real-time layer of
+    :mod:`controller.rt`), a record of :func:`controller.kernels.seed_record` (the seed's
+    structure without envelope, as in the SPEC workload), one for all vehicles or one per
+    vehicle, or None to run without control. ``observer_delay_samples``
     is the CAN delay the observer assumes (default: the sensors' delay). ``seed`` seeds the
     sensor noise: vehicle ``vehicle_ids[j]`` (default ``j``) gets that child of
     ``SeedSequence(seed)``, so a vehicle has the same noise alone and in any batch.
@@ -351,8 +372,26 @@ def make_closed_loop(
         raise ValueError(f"all vehicles of a batch must use the same plant model, got {sorted(models)}")
     model = MODELS[models.pop()]
     W = 1 if B == 1 else BATCH_TILE
-    ctrl = 0 if controller is None else CONTROLLERS["seed"]
     ctrl_recs = _as_list(controller, B, "controller") if controller is not None else [None] * B
+    kinds = {type(c) for c in ctrl_recs}
+    if controller is None:
+        ctrl = CONTROLLERS["none"]
+    elif kinds == {ParameterSet}:
+        ctrl = CONTROLLERS["rt"]
+        delays = {c.observer.delay_samples for c in ctrl_recs}
+        if len(delays) != 1:
+            raise ValueError(f"all parameter sets of a batch must assume the same CAN delay, got {sorted(delays)}")
+        if observer_delay_samples is None:
+            observer_delay_samples = delays.pop()
+        elif delays != {observer_delay_samples}:
+            raise ValueError(f"observer_delay_samples={observer_delay_samples} but the parameter sets assume {delays}")
+        bad_ts = {c.sample_time_s for c in ctrl_recs} - {timing.sample_time_s}
+        if bad_ts:
+            raise ValueError(f"parameter sets are for sample time {bad_ts}, the loop runs {timing.sample_time_s} s")
+    elif all(isinstance(c, np.ndarray) for c in ctrl_recs):
+        ctrl = CONTROLLERS["seed"]
+    else:
+        raise ValueError("controller must be None, seed records (arrays) or ParameterSet objects, not a mix")
     ids = list(range(B)) if vehicle_ids is None else [int(v) for v in vehicle_ids]
     if len(ids) != B or min(ids) < 0:
         raise ValueError(f"vehicle_ids must be {B} integers >= 0, got {vehicle_ids}")
@@ -361,7 +400,11 @@ def make_closed_loop(
     for i, (p, c) in enumerate(zip(plants, ctrl_recs)):
         rows[i, PARAM_LAYOUT["plant"].offset : OP_PLANT + len(PLANT_FIELDS)] = plant_record(p, timing)
         rows[i, OP_SENS : OP_SENS + len(SENSOR_FIELDS)] = sensor_record(sensors, timing, keys[i])
-        if c is not None:
+        if isinstance(c, ParameterSet):
+            rec = rt_record(c)
+            rows[i, OP_RT0 : OP_RT0 + len(RT_FIELDS)] = rec
+            rows[i, OP_RT1 : OP_RT1 + len(RT_FIELDS)] = rec
+        elif c is not None:
             c = np.asarray(c, dtype=np.float64)
             if c.shape != (len(CTRL_FIELDS),):
                 raise ValueError(f"controller record must have shape ({len(CTRL_FIELDS)},), got {c.shape}")
@@ -419,7 +462,7 @@ def initial_state(loop: ClosedLoop, plant_state: np.ndarray | None = None) -> Lo
     S = pack_lanes(rows, loop.W)
     T = n_tiles(B, loop.W)
     SR = np.zeros(T * int(loop.ints[I_L]) * loop.W)
-    CR = np.zeros(T * max(int(loop.ints[I_NOBS]), 1) * loop.W)
+    CR = np.zeros(T * 2 * max(int(loop.ints[I_NOBS]), 1) * loop.W)
     return LoopState(0, S, SR, CR)
 
 
@@ -475,6 +518,51 @@ def advance(
         _call_specialised(_run_tiles, literals, args + (0,))
     S = np.ascontiguousarray(tiles[:, NP:, :]).ravel()
     return LoopState(k0 + n, S, SR, CR), {name: REC[r] for r, name in enumerate(record)}
+
+
+def swap_parameters(
+    loop: ClosedLoop,
+    state: LoopState,
+    new: ParameterSet | Sequence[ParameterSet],
+    crossfade_s: float = 0.0,
+    vehicles: Sequence[int] | None = None,
+) -> tuple[ClosedLoop, LoopState]:
+    """Switch the real-time layer of some vehicles (default: all) to ``new`` at the current
+    tick boundary: atomically, or bumplessly with a cross-fade over ``crossfade_s`` (see
+    :func:`controller.rt.place_set`). Returns the new loop and state; the given ones are kept."""
+    if loop.ctrl != CONTROLLERS["rt"]:
+        raise ValueError("parameter sets can be swapped only in a loop built with ParameterSet controllers")
+    B, W = loop.n_lanes, loop.W
+    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
+    if any(not 0 <= v < B for v in lanes):
+        raise ValueError(f"vehicles must be in 0..{B - 1}, got {vehicles}")
+    news = _as_list(new, len(lanes), "new")
+    for ps in news:
+        if ps.sample_time_s != loop.ts:
+            raise ValueError(f"set {ps.id!r} is for a sample time of {ps.sample_time_s} s, the loop runs {loop.ts} s")
+    P = unpack_lanes(loop.P, NP, W, B)
+    S = unpack_lanes(state.S, NS, W, B)
+    T = n_tiles(B, W)
+    n = max(int(loop.ints[I_NOBS]), 1)
+    CR = state.CR.copy().reshape(T, 2, n, W)
+    for v, ps in zip(lanes, news):
+        rings = CR[v // W, :, :, v % W].copy()
+        place_set(P[v], S[v], rings, (OP_RT0, OP_RT1), (OS_RT0, OS_RT1), OS_RTX, ps, crossfade_s, int(loop.ints[I_NOBS]))
+        CR[v // W, :, :, v % W] = rings
+    Pb = pack_lanes(P, W)
+    Pb.flags.writeable = False
+    return replace(loop, P=Pb), LoopState(state.k, pack_lanes(S, W), state.SR.copy(), CR.ravel())
+
+
+def rt_counters(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:
+    """Envelope interventions per vehicle (summed over both slots), swaps and the active slot."""
+    from controller.rt import COUNTERS
+
+    s0, s1, sx = (lane_values(loop, state, n) for n in ("rt0", "rt1", "rtx"))
+    out = {c: s0[:, RT_SLOT_STATE.index(c)] + s1[:, RT_SLOT_STATE.index(c)] for c in COUNTERS}
+    out["n_swaps"] = sx[:, RT_XFADE_STATE.index("n_swaps")]
+    out["active_slot"] = sx[:, RT_XFADE_STATE.index("active")]
+    return out
 
 
 def lane_values(loop: ClosedLoop, state: LoopState, section: str) -> np.ndarray:

@@ -1,0 +1,335 @@
+"""The real-time layer: observer, damping controller, output envelope, two parameter slots with
+a bumpless cross-fade. Compiled lane kernels (layout of :mod:`sim.layout`, without importing it)
+and a per-tick Python API.
+
+Order at tick k inside :func:`slot_step` (one parameter set):
+
+1. Inputs: w1(k), the CAN value w2_meas(k) (= w2 sampled at k - N) with its validity, the
+   T_mot estimate T_mot(k), T_driver(k). A non-finite w1 or T_mot is a *bad input*: the
+   observer is held, the damping fades out. A non-finite or invalid w2 switches the w2
+   correction off.
+2. ``e1 = w1 - w1_hat(k)``; the ring gives ``w2_hat(k-N)`` and stores ``w2_hat(k)``;
+   ``e2 = w2_meas - w2_hat(k-N)``.
+3. ``T_gear_hat(k) = C*b(dphi_hat(k))``; ``d = T_gear_hat(k) - T_gear_hat(k-1)`` (the zero at
+   z = 1); DF2T of ``num/den`` on d: ``y = n0*d + z1; z1 = n1*d - a1*y + z2;
+   z2 = n2*d - a2*y + z3; z3 = -a3*y``.
+4. Observer update to k+1 (seed eq. 2 with the errata of DESIGN.md). If any internal value is
+   then non-finite, observer and controller restart from the measurement (counted).
+5. Envelope: fade gain g moves by ``fade_step`` towards 1 (enabled) or 0 (bad input, or w2
+   invalid when required); speed gain from |w1|; ``T = g*s*y``, saturated to +-T_max, then
+   rate limited to +-dT_max per tick from the last output. Every intervention is counted.
+
+:func:`rt_step` runs the active slot and, during a cross-fade, the other slot too, and blends
+``(1 - lam)*T_active + lam*T_other``; when lam reaches 1 the other slot becomes the active one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numba import njit, types
+from numba.extending import intrinsic
+
+from controller.params import RT_FIELDS, ParameterSet, rt_record
+
+__all__ = [
+    "RT_FIELDS",
+    "RT_SLOT_STATE",
+    "RT_XFADE_STATE",
+    "RT_INPUTS",
+    "RT_OUTPUTS",
+    "COUNTERS",
+    "RealTime",
+    "RealTimeState",
+    "make_realtime",
+    "initial_rt_state",
+    "step",
+    "swap",
+    "place_set",
+    "active_id",
+    "counters",
+    "slot_step",
+    "rt_step",
+]
+
+RT_SLOT_STATE = (
+    "w1h", "w2h", "dphih", "u_prev", "z1", "z2", "z3", "T_out", "g",
+    "n_saturated", "n_rate_limited", "n_faded", "n_bad_input", "n_bad_state",
+)  # fmt: skip
+RT_XFADE_STATE = ("active", "lam", "lam_step", "n_swaps")
+COUNTERS = ("n_saturated", "n_rate_limited", "n_faded", "n_bad_input", "n_bad_state")
+RT_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_Nm", "T_driver_Nm")
+RT_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
+
+(TS_J1, TS_J2, HALF_TS, C_, PHIB, L11, L12, L21, L22, L31, L32, N0, N1, N2, A1, A2, A3,
+ TMAX, DTMAX, FADE, WLO, WBAND, REQW2) = range(len(RT_FIELDS))  # fmt: skip
+(W1H, W2H, DPHIH, UPREV, Z1, Z2, Z3, TOUT, G, NSAT, NRATE, NFADE, NBADIN, NBADST) = range(len(RT_SLOT_STATE))
+ACTIVE, LAM, LAM_STEP, NSWAPS = range(len(RT_XFADE_STATE))
+NRT = len(RT_FIELDS)
+NRS = len(RT_SLOT_STATE)
+NRX = len(RT_XFADE_STATE)
+
+
+def _at_py(base, field, W, lane):
+    return np.uint64(base + field * W + lane)
+
+
+@intrinsic
+def _at_intrinsic(typingctx, base, field, W, lane):
+    # the lane addressing of sim.layout.at, emitted in place (a copy: this layer imports no other)
+    sig = types.uint64(types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        b, f, w, i = args
+        return builder.add(builder.add(b, builder.mul(f, w)), i)
+
+    return sig, codegen
+
+
+_at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
+
+
+@njit(inline="always")
+def _finite(x):
+    return x - x == 0.0  # False for NaN and +-inf
+
+
+@njit(inline="always")
+def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
+    """One tick of one parameter slot for lane i: returns (T_ctrl of this slot, T_gear_hat)."""
+    bad_in = not (_finite(w1) and _finite(Tmot))
+    w2ok = w2v != 0.0 and _finite(w2m) and not bad_in
+    w1h = S[_at(sb, W1H, W, i)]
+    w2h = S[_at(sb, W2H, W, i)]
+    dph = S[_at(sb, DPHIH, W, i)]
+    if n_delay > 0:
+        w2h_del = R[_at(rb, oslot, W, i)]
+        R[_at(rb, oslot, W, i)] = w2h
+    else:
+        w2h_del = w2h
+    e1 = 0.0 if bad_in else w1 - w1h
+    e2 = w2m - w2h_del if w2ok else 0.0
+    phiB = P[_at(pb, PHIB, W, i)]
+    u = P[_at(pb, C_, W, i)] * (dph - min(max(dph, -phiB), phiB))
+    d = u - S[_at(sb, UPREV, W, i)]
+    y = P[_at(pb, N0, W, i)] * d + S[_at(sb, Z1, W, i)]
+    z1 = P[_at(pb, N1, W, i)] * d - P[_at(pb, A1, W, i)] * y + S[_at(sb, Z2, W, i)]
+    z2 = P[_at(pb, N2, W, i)] * d - P[_at(pb, A2, W, i)] * y + S[_at(sb, Z3, W, i)]
+    z3 = -P[_at(pb, A3, W, i)] * y
+    if bad_in:
+        w1n, w2n, dphn = w1h, w2h, dph  # no prediction without T_mot: hold
+    else:
+        w1n = w1h + P[_at(pb, TS_J1, W, i)] * (Tmot - u) + P[_at(pb, L11, W, i)] * e1 + P[_at(pb, L12, W, i)] * e2
+        w2n = w2h + P[_at(pb, TS_J2, W, i)] * u + P[_at(pb, L21, W, i)] * e1 + P[_at(pb, L22, W, i)] * e2
+        dphn = (
+            dph
+            + P[_at(pb, HALF_TS, W, i)] * (w1n - w2n + w1h - w2h)
+            + P[_at(pb, L31, W, i)] * e1
+            + P[_at(pb, L32, W, i)] * e2
+        )
+    if not (_finite(w1n) and _finite(w2n) and _finite(dphn) and _finite(y) and _finite(z1) and _finite(z2)
+            and _finite(z3)):  # fmt: skip
+        # restart from the measurement, never carry a non-finite value
+        w1n = w1 if _finite(w1) else 0.0
+        w2n = w2m if w2ok else w1n
+        dphn = 0.0
+        u = 0.0
+        y = z1 = z2 = z3 = 0.0
+        S[_at(sb, NBADST, W, i)] += 1.0
+    S[_at(sb, W1H, W, i)] = w1n
+    S[_at(sb, W2H, W, i)] = w2n
+    S[_at(sb, DPHIH, W, i)] = dphn
+    S[_at(sb, UPREV, W, i)] = u
+    S[_at(sb, Z1, W, i)] = z1
+    S[_at(sb, Z2, W, i)] = z2
+    S[_at(sb, Z3, W, i)] = z3
+    # --- envelope
+    enabled = not bad_in and (w2ok or P[_at(pb, REQW2, W, i)] == 0.0)
+    fade = P[_at(pb, FADE, W, i)]
+    g = S[_at(sb, G, W, i)]
+    g = min(g + fade, 1.0) if enabled else max(g - fade, 0.0)
+    S[_at(sb, G, W, i)] = g
+    band = P[_at(pb, WBAND, W, i)]
+    sp = 1.0
+    if band != 0.0:
+        sp = min(max((abs(w1) - P[_at(pb, WLO, W, i)]) * band, 0.0), 1.0) if _finite(w1) else 0.0
+    T = g * sp * y
+    if g * sp < 1.0:
+        S[_at(sb, NFADE, W, i)] += 1.0
+    if bad_in:
+        S[_at(sb, NBADIN, W, i)] += 1.0
+    tmax = P[_at(pb, TMAX, W, i)]
+    if T > tmax or T < -tmax:
+        T = tmax if T > 0.0 else -tmax
+        S[_at(sb, NSAT, W, i)] += 1.0
+    last = S[_at(sb, TOUT, W, i)]
+    dmax = P[_at(pb, DTMAX, W, i)]
+    if T - last > dmax:
+        T = last + dmax
+        S[_at(sb, NRATE, W, i)] += 1.0
+    elif last - T > dmax:
+        T = last - dmax
+        S[_at(sb, NRATE, W, i)] += 1.0
+    S[_at(sb, TOUT, W, i)] = T
+    return T, u
+
+
+@njit(inline="always")
+def rt_step(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, w2v, Tmot, Tdrv):
+    """One tick of the real-time layer for lane i; returns (T_ref, T_ctrl, T_gear_hat).
+
+    Slot bases: parameters p0/p1, states s0/s1, rings r0/r1; ``sx`` the cross-fade state.
+    """
+    other_active = S[_at(sx, ACTIVE, W, i)] != 0.0
+    pa, sa, ra = (p1, s1, r1) if other_active else (p0, s0, r0)
+    po, so, ro = (p0, s0, r0) if other_active else (p1, s1, r1)
+    Ta, u = slot_step(P, pa, S, sa, R, ra, W, i, oslot, n_delay, w1, w2m, w2v, Tmot)
+    T = Ta
+    lam_step = S[_at(sx, LAM_STEP, W, i)]
+    if lam_step > 0.0:
+        To, uo = slot_step(P, po, S, so, R, ro, W, i, oslot, n_delay, w1, w2m, w2v, Tmot)
+        lam = min(S[_at(sx, LAM, W, i)] + lam_step, 1.0)
+        T = (1.0 - lam) * Ta + lam * To
+        u = (1.0 - lam) * u + lam * uo
+        if lam >= 1.0:
+            S[_at(sx, ACTIVE, W, i)] = 0.0 if other_active else 1.0
+            S[_at(sx, LAM, W, i)] = 0.0
+            S[_at(sx, LAM_STEP, W, i)] = 0.0
+            S[_at(sx, NSWAPS, W, i)] += 1.0
+        else:
+            S[_at(sx, LAM, W, i)] = lam
+    return Tdrv + T, T, u
+
+
+# ---------------------------------------------------------------------------------------------
+# per-tick API (one vehicle, W = 1)
+# ---------------------------------------------------------------------------------------------
+
+# layouts of the per-tick records: params [slot 0 | slot 1], state [slot 0 | slot 1 | xfade]
+_P1 = NRT
+_S1 = NRS
+_SX = 2 * NRS
+
+
+@njit(cache=True, error_model="numpy")
+def _tick(P, S, R, k, n_delay, u, y):
+    n = max(n_delay, 1)
+    a, b, c = rt_step(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, u[0], u[1], u[2], u[3], u[4])
+    y[0] = a
+    y[1] = b
+    y[2] = c
+
+
+@dataclass(frozen=True)
+class RealTime:
+    """Parameters of the real-time layer for one vehicle: the records of two slots (read only),
+    the CAN delay the observers assume, and the ids of the sets in the slots."""
+
+    P: np.ndarray
+    n_delay: int
+    ids: tuple[str, str]
+
+    def __post_init__(self):
+        self.P.flags.writeable = False
+
+
+@dataclass
+class RealTimeState:
+    """State of the real-time layer: the tick, the slot and cross-fade states, the rings."""
+
+    k: int
+    S: np.ndarray
+    R: np.ndarray
+
+    def copy(self) -> "RealTimeState":
+        return RealTimeState(self.k, self.S.copy(), self.R.copy())
+
+
+def make_realtime(active: ParameterSet, other: ParameterSet | None = None) -> RealTime:
+    """Real-time parameters with ``active`` in slot 0 (and a second set in slot 1)."""
+    other = other or active
+    if other.observer.delay_samples != active.observer.delay_samples:
+        raise ValueError(
+            f"both slots must assume the same CAN delay, got {active.observer.delay_samples} and "
+            f"{other.observer.delay_samples}"
+        )
+    if other.sample_time_s != active.sample_time_s:
+        raise ValueError("both slots must have the same sample time")
+    P = np.concatenate([rt_record(active), rt_record(other)])
+    return RealTime(P, active.observer.delay_samples, (active.id, other.id))
+
+
+def initial_rt_state(rt: RealTime) -> RealTimeState:
+    """Observer, controller and envelope at 0 (damping faded out), slot 0 active."""
+    return RealTimeState(0, np.zeros(2 * NRS + NRX), np.zeros(2 * max(rt.n_delay, 1)))
+
+
+def step(rt: RealTime, state: RealTimeState, u: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
+    """One tick: ``u`` = RT_INPUTS (float64, 5), returns RT_OUTPUTS (float64, 3).
+
+    The state is advanced in place (state in, state out); ``u`` is never modified; pass ``y``
+    to reuse an output array. No allocation when ``y`` is given.
+    """
+    if y is None:
+        y = np.empty(3)
+    _tick(rt.P, state.S, state.R, state.k, rt.n_delay, u, y)
+    state.k += 1
+    return y
+
+
+def place_set(P_row, S_row, R_slots, p_off, s_off, x_off, new: ParameterSet, crossfade_s: float, n_delay: int) -> None:
+    """Put ``new`` into one lane's copy of the slot records and state, in place.
+
+    ``P_row``/``S_row`` are the lane's parameter and state fields, ``p_off``/``s_off`` the
+    offsets of slots 0 and 1 in them, ``x_off`` the cross-fade state, ``R_slots`` the lane's two
+    observer rings (shape (2, n)). With ``crossfade_s <= 0`` the active slot's record is
+    replaced (an atomic swap; observer and controller carry on); else ``new`` goes into the
+    inactive slot, starts from the active slot's state and fades in over ``crossfade_s``.
+    """
+    if new.observer.delay_samples != n_delay:
+        raise ValueError(f"the new set {new.id!r} assumes a CAN delay of {new.observer.delay_samples}, the layer runs {n_delay}")
+    a = int(S_row[x_off + ACTIVE])
+    if crossfade_s <= 0.0:
+        P_row[p_off[a] : p_off[a] + NRT] = rt_record(new)
+        return
+    if S_row[x_off + LAM_STEP] > 0.0:
+        raise ValueError("a cross-fade is already running; wait until it has finished")
+    o = 1 - a
+    P_row[p_off[o] : p_off[o] + NRT] = rt_record(new)
+    S_row[s_off[o] : s_off[o] + NRS] = S_row[s_off[a] : s_off[a] + NRS]
+    R_slots[o] = R_slots[a]
+    S_row[x_off + LAM] = 0.0
+    S_row[x_off + LAM_STEP] = min(1.0, new.sample_time_s / crossfade_s)
+
+
+def swap(
+    rt: RealTime, state: RealTimeState, new: ParameterSet, crossfade_s: float = 0.0
+) -> tuple[RealTime, RealTimeState]:
+    """Switch to ``new`` at this tick boundary, atomically (``crossfade_s = 0``) or bumplessly
+    (the new set runs beside the active one and its output fades in over ``crossfade_s``).
+    Returns new parameters and state; the given ones are not modified."""
+    if new.sample_time_s != rt.P[HALF_TS] * 2.0:
+        raise ValueError(f"the new set is for a sample time of {new.sample_time_s} s")
+    P = rt.P.copy()
+    st = state.copy()
+    n = max(rt.n_delay, 1)
+    place_set(P, st.S, st.R.reshape(2, n), (0, _P1), (0, _S1), _SX, new, crossfade_s, rt.n_delay)
+    a = int(state.S[_SX + ACTIVE])
+    slot = a if crossfade_s <= 0.0 else 1 - a
+    ids = (new.id, rt.ids[1]) if slot == 0 else (rt.ids[0], new.id)
+    return RealTime(P, rt.n_delay, ids), st
+
+
+def counters(state: RealTimeState) -> dict[str, float]:
+    """Intervention counts of the envelope, summed over both slots, and the number of swaps."""
+    S = state.S
+    out = {name: float(S[RT_SLOT_STATE.index(name)] + S[NRS + RT_SLOT_STATE.index(name)]) for name in COUNTERS}
+    out["n_swaps"] = float(S[_SX + NSWAPS])
+    return out
+
+
+def active_id(rt: RealTime, state: RealTimeState) -> str:
+    """Id of the parameter set that acts now."""
+    return rt.ids[int(state.S[_SX + ACTIVE])]
