@@ -121,13 +121,13 @@ def _at_intrinsic(typingctx, base, field, W, lane):
 _at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
 
 
-@njit(cache=True)
+@njit()
 def dead_zone(x, phiB):
     """Backlash function b(x) of the observer model: x -+ phiB outside the dead zone, else 0."""
     return x - min(max(x, -phiB), phiB)
 
 
-@njit(inline="always")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def seed_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, Tmot, Tdrv):
     """One tick of observer and controller for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 

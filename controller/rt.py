@@ -176,11 +176,13 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     return T, u
 
 
-@njit(inline="always")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def rt_step(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, w2v, Tmot, Tdrv):
     """One tick of the real-time layer for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 
     Slot bases: parameters p0/p1, states s0/s1, rings r0/r1; ``sx`` the cross-fade state.
+    Compiled once as a function of its own (not inlined into every runner variant: it is
+    large, and the runners of the other controller kinds would compile it for nothing).
     """
     other_active = S[_at(sx, ACTIVE, W, i)] != 0.0
     pa, sa, ra = (p1, s1, r1) if other_active else (p0, s0, r0)

@@ -26,6 +26,7 @@ from typing import Sequence
 import numba
 import numpy as np
 from numba import literally, njit, prange
+from numba.extending import overload
 
 from controller.kernels import CTRL_FIELDS, CTRL_STATE_FIELDS, initial_controller_state, seed_step
 from controller.params import RT_FIELDS, ParameterSet, rt_record
@@ -123,6 +124,44 @@ BATCH_TILE = 16
 # ---------------------------------------------------------------------------------------------
 
 
+def realtime_step(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td):
+    """The real-time step of kind ``ctrl`` (CONTROLLERS) for lane i of the tile at ``tb``:
+    returns (T_ref, T_ctrl, T_gear_hat). Compiled, ``ctrl`` must be a compile-time constant:
+    only that kind is typed and compiled (numba ``overload``)."""
+    if ctrl == CONTROLLERS["seed"]:
+        return seed_step(P, tb + OP_CTRL * W, S, tb + (NP + OS_CTRL) * W, CR, rc0, W, i, oslot, nobs, w1m, w2m, w2v,
+                         tme, Td)  # fmt: skip
+    if ctrl == CONTROLLERS["rt"]:
+        return rt_step(P, tb + OP_RT0 * W, tb + OP_RT1 * W, S, tb + (NP + OS_RT0) * W, tb + (NP + OS_RT1) * W,
+                       tb + (NP + OS_RTX) * W, CR, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td)  # fmt: skip
+    return Td, 0.0, 0.0
+
+
+@overload(realtime_step, inline="always")
+def _ol_realtime_step(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td):
+    if not isinstance(ctrl, numba.types.IntegerLiteral):
+        raise numba.errors.TypingError(f"the controller kind must be a compile-time constant, got {ctrl}")
+    kind = ctrl.literal_value
+    if kind == CONTROLLERS["seed"]:
+
+        def impl(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td):
+            return seed_step(P, tb + OP_CTRL * W, S, tb + (NP + OS_CTRL) * W, CR, rc0, W, i, oslot, nobs, w1m, w2m,
+                             w2v, tme, Td)  # fmt: skip
+
+    elif kind == CONTROLLERS["rt"]:
+
+        def impl(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td):
+            return rt_step(P, tb + OP_RT0 * W, tb + OP_RT1 * W, S, tb + (NP + OS_RT0) * W, tb + (NP + OS_RT1) * W,
+                           tb + (NP + OS_RTX) * W, CR, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td)  # fmt: skip
+
+    else:
+
+        def impl(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td):
+            return Td, 0.0, 0.0
+
+    return impl
+
+
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, g0):
     """Run every tile of the workspace bank WS (per tile: the parameter fields, then the state
@@ -189,18 +228,9 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
                 w1 = S[at(sp, 0, W, i)]
                 w2 = S[at(sp, 1, W, i)]
                 w1m, w2m, w2v, tme, tlm, age = sense(P, ps, S, ss, W, i, kk, w1, Tm, TL, timeout, noise)
-                if ctrl == 1:
-                    Tref, Tc, Tgh = seed_step(P, pc, S, sc, CR, rc, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td)
-                elif ctrl == 2:
-                    Tref, Tc, Tgh = rt_step(
-                        P, t * NW * W + OP_RT0 * W, t * NW * W + OP_RT1 * W,
-                        S, t * NW * W + (NP + OS_RT0) * W, t * NW * W + (NP + OS_RT1) * W,
-                        t * NW * W + (NP + OS_RTX) * W, CR, rc, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td,
-                    )  # fmt: skip
-                else:
-                    Tref = Td
-                    Tc = 0.0
-                    Tgh = 0.0
+                Tref, Tc, Tgh = realtime_step(
+                    ctrl, P, S, CR, t * NW * W, rc, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td
+                )
                 S[at(sg, G_TREF, W, i)] = Tref
                 S[at(st, 0, W, i)] = max(S[at(st, 0, W, i)], abs(Tg))
                 S[at(st, 1, W, i)] = max(S[at(st, 1, W, i)], abs(Tc))

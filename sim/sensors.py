@@ -120,18 +120,18 @@ def initial_sensor_state() -> np.ndarray:
     return s
 
 
-@njit(cache=True)
+@njit()
 def _noise(sd, keyf, kk):
     """sd * noise, skipped (exactly 0) when sd == 0."""
     return sd * normal_approx(float_to_key(keyf), kk) if sd != 0.0 else 0.0
 
 
-@njit(cache=True)
+@njit()
 def _quantise(x, q, iq):
     return q * np.floor(x * iq + 0.5) if q != 0.0 else x
 
 
-@njit(inline="always")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def can_transfer(P, pb, S, sb, R, rb, W, i, k, w2, wslot, s_nj, rslot_nj, N, J, Pf, L, jitter, noise):
     """CAN at tick k for lane i: send the frame of w2(k), fetch the candidate frame to receive.
 
@@ -160,7 +160,7 @@ def can_transfer(P, pb, S, sb, R, rb, W, i, k, w2, wslot, s_nj, rslot_nj, N, J, 
     S[at(sb, CAND_VALUE, W, i)] = R[at(rb, rslot, W, i)]
 
 
-@njit(inline="always")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
     """Sample lane i's sensors at tick k (after :func:`can_transfer`) from x_k's values.
 
@@ -201,7 +201,7 @@ def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
     return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last
 
 
-@njit(cache=True)
+@njit()
 def tick_counters(k, N, Pf, L):
     """(wslot, s_nj, rslot_nj) of tick k for :func:`sense`, with divisions (once per chunk)."""
     s = k - N
@@ -209,7 +209,7 @@ def tick_counters(k, N, Pf, L):
     return k % L, s, s % L
 
 
-@njit(cache=True)
+@njit()
 def next_counters(wslot, s_nj, rslot_nj, fph, k, N, Pf, L):
     """Counters of tick k+1 from those of tick k, without division; ``fph = (k - N) mod Pf``."""
     wslot += 1
