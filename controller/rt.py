@@ -52,13 +52,14 @@ __all__ = [
     "counters",
     "slot_step",
     "rt_step",
+    "gc_step",
 ]
 
 RT_SLOT_STATE = (
     "w1h", "w2h", "dphih", "u_prev", "z1", "z2", "z3", "T_out", "g",
     "n_saturated", "n_rate_limited", "n_faded", "n_bad_input", "n_bad_state",
 )  # fmt: skip
-RT_XFADE_STATE = ("active", "lam", "lam_step", "n_swaps")
+RT_XFADE_STATE = ("active", "lam", "lam_step", "n_swaps", "T_last")
 COUNTERS = ("n_saturated", "n_rate_limited", "n_faded", "n_bad_input", "n_bad_state")
 RT_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_Nm", "T_driver_Nm")
 RT_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
@@ -66,7 +67,7 @@ RT_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
 (TS_J1, TS_J2, HALF_TS, C_, PHIB, L11, L12, L21, L22, L31, L32, N0, N1, N2, A1, A2, A3,
  TMAX, DTMAX, FADE, WLO, WBAND, REQW2) = range(len(RT_FIELDS))  # fmt: skip
 (W1H, W2H, DPHIH, UPREV, Z1, Z2, Z3, TOUT, G, NSAT, NRATE, NFADE, NBADIN, NBADST) = range(len(RT_SLOT_STATE))
-ACTIVE, LAM, LAM_STEP, NSWAPS = range(len(RT_XFADE_STATE))
+ACTIVE, LAM, LAM_STEP, NSWAPS, TLAST = range(len(RT_XFADE_STATE))
 NRT = len(RT_FIELDS)
 NRS = len(RT_SLOT_STATE)
 NRX = len(RT_XFADE_STATE)
@@ -96,6 +97,18 @@ def _finite(x):
     return x - x == 0.0  # False for NaN and +-inf
 
 
+@njit(cache=True)
+def gc_step(n0, n1, n2, a1, a2, a3, u_prev, z1, z2, z3, u):
+    """G_c(z) = (1 - z^-1) num/den on input u: difference first, then DF2T.
+
+    Returns (y, z1, z2, z3). A constant input makes the difference exactly 0, so the output
+    decays to exactly 0 whatever the coefficients: G_c(1) = 0 by structure.
+    """
+    d = u - u_prev
+    y = n0 * d + z1
+    return y, n1 * d - a1 * y + z2, n2 * d - a2 * y + z3, -a3 * y
+
+
 @njit(inline="always")
 def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     """One tick of one parameter slot for lane i: returns (T_ctrl of this slot, T_gear_hat)."""
@@ -113,11 +126,11 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     e2 = w2m - w2h_del if w2ok else 0.0
     phiB = P[_at(pb, PHIB, W, i)]
     u = P[_at(pb, C_, W, i)] * (dph - min(max(dph, -phiB), phiB))
-    d = u - S[_at(sb, UPREV, W, i)]
-    y = P[_at(pb, N0, W, i)] * d + S[_at(sb, Z1, W, i)]
-    z1 = P[_at(pb, N1, W, i)] * d - P[_at(pb, A1, W, i)] * y + S[_at(sb, Z2, W, i)]
-    z2 = P[_at(pb, N2, W, i)] * d - P[_at(pb, A2, W, i)] * y + S[_at(sb, Z3, W, i)]
-    z3 = -P[_at(pb, A3, W, i)] * y
+    y, z1, z2, z3 = gc_step(
+        P[_at(pb, N0, W, i)], P[_at(pb, N1, W, i)], P[_at(pb, N2, W, i)],
+        P[_at(pb, A1, W, i)], P[_at(pb, A2, W, i)], P[_at(pb, A3, W, i)],
+        S[_at(sb, UPREV, W, i)], S[_at(sb, Z1, W, i)], S[_at(sb, Z2, W, i)], S[_at(sb, Z3, W, i)], u,
+    )  # fmt: skip
     if bad_in:
         w1n, w2n, dphn = w1h, w2h, dph  # no prediction without T_mot: hold
     else:
@@ -195,13 +208,22 @@ def rt_step(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, 
         lam = min(S[_at(sx, LAM, W, i)] + lam_step, 1.0)
         T = (1.0 - lam) * Ta + lam * To
         u = (1.0 - lam) * u + lam * uo
+        # the blend of two rate-limited outputs can still move faster (lam moves too): limit
+        # it once more against the output actually given last tick, with the tighter limit
+        last = S[_at(sx, TLAST, W, i)]
+        dmax = min(P[_at(pa, DTMAX, W, i)], P[_at(po, DTMAX, W, i)])
+        if T - last > dmax or last - T > dmax:
+            T = last + dmax if T > last else last - dmax
+            S[_at(sa, NRATE, W, i)] += 1.0
         if lam >= 1.0:
             S[_at(sx, ACTIVE, W, i)] = 0.0 if other_active else 1.0
             S[_at(sx, LAM, W, i)] = 0.0
             S[_at(sx, LAM_STEP, W, i)] = 0.0
             S[_at(sx, NSWAPS, W, i)] += 1.0
+            S[_at(so, TOUT, W, i)] = T  # the new active set continues from what was given
         else:
             S[_at(sx, LAM, W, i)] = lam
+    S[_at(sx, TLAST, W, i)] = T
     return Tdrv + T, T, u
 
 

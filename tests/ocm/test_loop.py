@@ -124,3 +124,62 @@ def test_bad_arguments_are_named():
                             TimingConfig(), DRIVE)
     with pytest.raises(ValueError, match="controller record must have shape"):
         lp.make_closed_loop(two_mass(7.0), NOISY, TimingConfig(), DRIVE, np.zeros(3))
+
+
+def _rt_sets():
+    from controller.params import DampingController, ObserverParams, ParameterSet
+
+    def ps(id, num):
+        return ParameterSet(id=id, sample_time_s=0.001,
+                            observer=ObserverParams(J1_kgm2=0.1, J2_kgm2=0.35, stiffness_Nm_per_rad=150.45663598105114,
+                                                    backlash_half_width_rad=0.02, delay_samples=10,
+                                                    L=((0.32, -0.03), (0.013, 0.016), (-0.036, 0.01))),
+                            controller=DampingController(num=num, den=(1.0, -2.3, 1.74, -0.432)))
+
+    return ps("a", (-8.0, 11.2, -3.6)), ps("b", (-5.0, 7.0, -2.25))
+
+
+@pytest.mark.parametrize("crossfade_s", [0.0, 0.1])
+def test_per_tick_api_equals_the_compiled_loop_across_a_swap(crossfade_s):
+    from controller import rt
+
+    plant, sensors, timing, drive, _ = bench.spec_setup(6.0)
+    a, b = _rt_sets()
+    loop = lp.make_closed_loop(plant, NOISY, timing, drive, a, seed=4)
+    rec = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm", "T_ctrl_Nm", "T_ref_Nm", "T_gear_hat_Nm")
+    s0 = lp.initial_state(loop)
+    s1, r1 = lp.advance(loop, s0, 2500, record=rec)
+    loop2, s1b = lp.swap_parameters(loop, s1, b, crossfade_s=crossfade_s)
+    s2, r2 = lp.advance(loop2, s1b, 3500, record=rec)
+    sig = {k: np.r_[r1[k][:, 0], r2[k][:, 0]] for k in rec}
+    R = rt.make_realtime(a)
+    S = rt.initial_rt_state(R)
+    U = np.column_stack([sig[k] for k in rec[:5]])
+    out = []
+    for k in range(U.shape[0]):
+        if k == 2500:
+            R, S = rt.swap(R, S, b, crossfade_s=crossfade_s)
+        out.append(rt.step(R, S, U[k]).copy())
+    out = np.array(out)
+    np.testing.assert_array_equal(out[:, 1], sig["T_ctrl_Nm"])
+    np.testing.assert_array_equal(out[:, 0], sig["T_ref_Nm"])
+    np.testing.assert_array_equal(out[:, 2], sig["T_gear_hat_Nm"])
+    c = lp.rt_counters(loop2, s2)
+    assert c["n_swaps"][0] == (1.0 if crossfade_s else 0.0)
+    assert c["active_slot"][0] == (1.0 if crossfade_s else 0.0)
+
+
+def test_swap_selected_vehicles_of_a_batch():
+    plant, sensors, timing, drive, _ = bench.spec_setup(1.0)
+    a, b = _rt_sets()
+    plants = bench.spec_batch_plants(plant, 20)
+    loop = lp.make_closed_loop(plants, sensors, timing, drive, a)
+    s, _ = lp.advance(loop, lp.initial_state(loop), 300)
+    loop2, s2 = lp.swap_parameters(loop, s, b, crossfade_s=0.05, vehicles=[3, 17])
+    s3, _ = lp.advance(loop2, s2, 300)
+    c = lp.rt_counters(loop2, s3)
+    assert list(np.flatnonzero(c["n_swaps"])) == [3, 17]
+    with pytest.raises(ValueError, match="vehicles must be"):
+        lp.swap_parameters(loop, s, b, vehicles=[20])
+    with pytest.raises(ValueError, match="ParameterSet"):
+        lp.swap_parameters(lp.make_closed_loop(plant, sensors, timing, drive, None), s, b)

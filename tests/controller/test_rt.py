@@ -1,0 +1,185 @@
+"""The real-time layer: structure (G_c(1) = 0), envelope, non-finite safety, swaps, per-tick API."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.signal import lfilter
+
+from controller import rt
+from controller.params import DampingController, Envelope, ObserverParams, ParameterSet, controller_from_zpk, controller_tf
+
+L_SPEC = ((0.32, -0.03), (0.013, 0.016), (-0.036, 0.01))
+
+
+def pset(id="a", L=L_SPEC, num=(-8.0, 11.2, -3.6), den=(1.0, -2.3, 1.74, -0.432), N=10, **env):
+    return ParameterSet(
+        id=id,
+        sample_time_s=0.001,
+        observer=ObserverParams(J1_kgm2=0.1, J2_kgm2=0.35, stiffness_Nm_per_rad=150.0, backlash_half_width_rad=0.02,
+                                delay_samples=N, L=L),
+        controller=DampingController(num=num, den=den),
+        envelope=Envelope(**env),
+    )
+
+
+OPEN = dict(T_ctrl_max_Nm=1e4, rate_limit_Nm_per_s=1e9, fade_time_s=0.0, require_w2_valid=False)
+
+
+def run(r, s, U):
+    return np.array([rt.step(r, s, u).copy() for u in U])
+
+
+def test_zero_at_one_by_structure_constant_input_gives_exactly_zero():
+    ps = pset()
+    b, a = controller_tf(ps.controller)
+    assert abs(np.sum(b)) < 1e-12  # G_c(1) = 0
+    rng = np.random.default_rng(3)
+    u = np.r_[rng.normal(0, 50, 200), np.full(12000, 37.5)]
+    y = np.empty_like(u)
+    z = (0.0, 0.0, 0.0)
+    prev = 0.0
+    for k, uk in enumerate(u):
+        y[k], *z = rt.gc_step(*ps.controller.num, *ps.controller.den[1:], prev, *z, uk)
+        prev = uk
+    np.testing.assert_allclose(y, lfilter(b, a, u), rtol=1e-9, atol=1e-9)  # DF2T of (1 - z^-1) num / den
+    # stationary response zero: the differenced input is exactly 0, and the states decay
+    # (slowest pole 0.9) down to the underflow range
+    assert np.max(np.abs(y[-100:])) < 1e-300
+    # the multiplied-out coefficients in one DF2T leave a rounding residue that does not decay
+    res = lfilter(b, a, np.full(12000, 37.5))
+    assert np.min(np.abs(res[-2000:])) > 1e-15
+
+
+def test_controller_from_zpk_keeps_the_zero_at_one():
+    c = controller_from_zpk([0.5, 0.2], [0.6, 0.7 + 0.1j, 0.7 - 0.1j], -3.0)
+    b, a = controller_tf(c)
+    z = np.roots(b)
+    assert np.min(np.abs(z - 1.0)) < 1e-12
+    assert np.allclose(sorted(np.abs(np.roots(a))), sorted(np.abs([0.6, 0.7 + 0.1j, 0.7 - 0.1j])))
+    with pytest.raises(ValueError, match="inside the unit circle"):
+        controller_from_zpk([0.5, 0.2], [1.1, 0.5, 0.4], 1.0)
+
+
+def drive_inputs(n, seed=0, nan_every=0):
+    rng = np.random.default_rng(seed)
+    w1 = 50 + np.cumsum(rng.normal(0, 0.3, n))
+    U = np.column_stack([w1, w1 + rng.normal(0, 0.5, n), np.ones(n), 40 * np.sin(np.arange(n) * 0.05), np.full(n, 30.0)])
+    if nan_every:
+        U[::nan_every, 0] = np.nan
+        U[3::nan_every, 3] = np.inf
+    return U
+
+
+def test_envelope_saturation_and_rate_limit():
+    env = dict(T_ctrl_max_Nm=2.0, rate_limit_Nm_per_s=500.0, fade_time_s=0.0, require_w2_valid=False)
+    r = rt.make_realtime(pset(**env))
+    s = rt.initial_rt_state(r)
+    Y = run(r, s, drive_inputs(3000))
+    assert np.max(np.abs(Y[:, 1])) <= 2.0
+    assert np.max(np.abs(np.diff(np.r_[0.0, Y[:, 1]]))) <= 500.0 * 0.001 + 1e-12
+    c = rt.counters(s)
+    assert c["n_saturated"] > 0 and c["n_rate_limited"] > 0
+    np.testing.assert_allclose(Y[:, 0], 30.0 + Y[:, 1])  # T_ref = T_driver + T_ctrl
+
+
+def test_fade_out_when_w2_invalid_and_with_speed():
+    r = rt.make_realtime(pset(T_ctrl_max_Nm=1e3, rate_limit_Nm_per_s=1e9, fade_time_s=0.02, require_w2_valid=True))
+    s = rt.initial_rt_state(r)
+    U = drive_inputs(2000)
+    U[1000:, 2] = 0.0  # w2 lost
+    Y = run(r, s, U)
+    assert np.all(Y[1020:, 1] == 0.0)  # faded out within fade_time
+    assert np.any(Y[900:1000, 1] != 0.0)
+    r2 = rt.make_realtime(pset(speed_fade_rad_s=(60.0, 80.0), fade_time_s=0.0, require_w2_valid=False,
+                               T_ctrl_max_Nm=1e3, rate_limit_Nm_per_s=1e9))
+    s2 = rt.initial_rt_state(r2)
+    U2 = drive_inputs(1000)
+    U2[:, 0] = 40.0  # below the band: no damping at all
+    assert np.all(run(r2, s2, U2)[:, 1] == 0.0)
+    assert rt.counters(s2)["n_faded"] == 1000
+
+
+def test_non_finite_inputs_never_reach_the_output_or_the_state():
+    r = rt.make_realtime(pset(T_ctrl_max_Nm=5.0, fade_time_s=0.01))
+    s = rt.initial_rt_state(r)
+    U = drive_inputs(3000, nan_every=7)
+    U[100, 1] = np.nan
+    U[200:210, :] = np.nan
+    Y = run(r, s, U)
+    assert np.all(np.isfinite(Y[:, 1])) and np.all(np.abs(Y[:, 1]) <= 5.0)
+    assert np.all(np.isfinite(s.S)) and np.all(np.isfinite(s.R))
+    assert rt.counters(s)["n_bad_input"] > 0
+
+
+def test_same_inputs_same_bits_and_inputs_not_mutated():
+    r = rt.make_realtime(pset())
+    U = drive_inputs(500)
+    U0 = U.copy()
+    P0 = r.P.copy()
+    a = run(r, rt.initial_rt_state(r), U)
+    b = run(r, rt.initial_rt_state(r), U)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(U, U0)
+    np.testing.assert_array_equal(r.P, P0)
+    assert not r.P.flags.writeable
+    with pytest.raises(Exception):
+        r.n_delay = 3  # frozen
+
+
+def test_crossfade_is_bumpless_and_switches_the_active_set():
+    a = pset("a", T_ctrl_max_Nm=20.0, rate_limit_Nm_per_s=2e4, fade_time_s=0.0)
+    b = pset("b", num=(-4.0, 5.6, -1.8), T_ctrl_max_Nm=20.0, rate_limit_Nm_per_s=2e4, fade_time_s=0.0)
+    r = rt.make_realtime(a)
+    s = rt.initial_rt_state(r)
+    U = drive_inputs(3000)
+    Y1 = run(r, s, U[:1000])
+    r2, s2 = rt.swap(r, s, b, crossfade_s=0.2)
+    assert rt.active_id(r2, s2) == "a"
+    Y2 = run(r2, s2, U[1000:])
+    assert rt.active_id(r2, s2) == "b" and rt.counters(s2)["n_swaps"] == 1
+    T = np.r_[Y1[:, 1], Y2[:, 1]]
+    assert np.max(np.abs(np.diff(T))) <= 2e4 * 0.001 + 1e-9
+    # an atomic swap keeps the observer state: the estimate does not jump
+    r3, s3 = rt.swap(r2, s2, a)
+    y_before = run(r2, s2.copy(), U[:1])[0, 2]
+    y_after = run(r3, s3, U[:1])[0, 2]
+    assert y_before == y_after  # T_gear_hat is the observer's, the same in both sets
+    with pytest.raises(ValueError, match="delay"):
+        rt.swap(r, s, pset(N=3))
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+anyf = st.one_of(finite, st.just(math.nan), st.just(math.inf), st.just(-math.inf), st.floats(-1e9, 1e9))
+inputs = st.tuples(anyf, anyf, st.sampled_from([0.0, 1.0]), anyf, finite)
+gains = st.tuples(*[st.tuples(st.floats(-2, 2), st.floats(-2, 2))] * 3)
+sets = st.builds(
+    lambda i, L, k, tmax, rate, fade: pset(
+        f"s{i}", L=L, num=(k, -0.8 * k, 0.1 * k), T_ctrl_max_Nm=tmax, rate_limit_Nm_per_s=rate, fade_time_s=fade
+    ),
+    st.integers(0, 99), gains, st.floats(-50, 50), st.floats(0.1, 100), st.floats(1.0, 1e6), st.floats(0.0, 0.1),
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(first=sets, ops=st.lists(st.one_of(st.tuples(st.just("tick"), inputs),
+                                          st.tuples(st.just("swap"), sets, st.floats(0.0, 0.05))), max_size=120))
+def test_property_output_finite_inside_envelope_state_finite(first, ops):
+    r = rt.make_realtime(first)
+    s = rt.initial_rt_state(r)
+    tmax = first.envelope.T_ctrl_max_Nm
+    for op in ops:
+        if op[0] == "swap":
+            if s.S[2 * rt.NRS + 2] > 0.0:  # a cross-fade is running: a new one must be refused
+                with pytest.raises(ValueError):
+                    rt.swap(r, s, op[1], crossfade_s=max(op[2], 0.002))
+                continue
+            r, s = rt.swap(r, s, op[1], crossfade_s=op[2])
+            tmax = max(tmax, op[1].envelope.T_ctrl_max_Nm)
+            continue
+        y = rt.step(r, s, np.array(op[1], dtype=float))
+        assert np.isfinite(y[1]) and abs(y[1]) <= tmax + 1e-9
+        assert np.isfinite(y[2])
+        assert np.all(np.isfinite(s.S)) and np.all(np.isfinite(s.R))
