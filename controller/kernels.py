@@ -127,7 +127,7 @@ def dead_zone(x, phiB):
     return x - min(max(x, -phiB), phiB)
 
 
-@njit(cache=True, error_model="numpy", _nrt=False)
+@njit(inline="always")
 def seed_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, Tmot, Tdrv):
     """One tick of observer and controller for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 

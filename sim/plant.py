@@ -234,7 +234,7 @@ def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, T
     )
 
 
-@njit(cache=True, error_model="numpy", _nrt=False)
+@njit(inline="always")
 def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h, full=True):
     """One RK4 step of length h of the two-mass model for lane i, in place on X.
 
@@ -281,7 +281,7 @@ def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h, full=True):
     X[at(xb, DTM, W, i)] = x4 + h6 * (a4 + 2.0 * b4 + 2.0 * e4 + f4)
 
 
-@njit(cache=True, error_model="numpy", _nrt=False)
+@njit(inline="always")
 def two_mass_outputs(P, pb, X, xb, W, i, Tl, Tb, full=True):
     """(T_gear, T_load, T_mot) of lane i at the current state; T_load = everything resisting w2."""
     w1 = X[at(xb, W1, W, i)]
