@@ -1,0 +1,46 @@
+"""Design helpers: observer gains for the structure actually run, G_c with its zero at z = 1."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cognitive import design as ds
+from cognitive import linear as lin
+
+
+def plant(f0, J1=0.1, J2=0.35):
+    C = (2 * math.pi * f0) ** 2 * J1 * J2 / (J1 + J2)
+    return ds.NominalPlant(J1, J2, C, 0.05, 0.02, 40.0, 0.7, 0.5)
+
+
+def test_kalman_gains_with_delay_and_the_check_of_the_gains_used():
+    L, rho = ds.kalman_observer_gains(plant(7.0), 0.001, 10)
+    assert L.shape == (3, 2) and np.all(np.isfinite(L))
+    # the check is of the gains actually used (delay-line rows dropped): recomputed independently
+    ps = ds._with(ds._dummy_set(plant(7.0), 0.001, 10), L=L)
+    assert rho == pytest.approx(lin.observer_spectral_radius(ps))
+    # and dropping those rows can indeed destabilise a Kalman design (larger process noise)
+    _, rho_big = ds.kalman_observer_gains(plant(7.0), 0.001, 10, torque_noise_Nm=50.0)
+    assert rho_big > 1.0
+
+
+@pytest.mark.parametrize("f0, N", [(2.0, 10), (7.0, 10), (20.0, 5)])
+def test_designed_observer_is_stable_and_beats_kalman(f0, N):
+    L, rho = ds.design_observer_gains(plant(f0), 0.001, N)
+    _, rho_k = ds.kalman_observer_gains(plant(f0), 0.001, N)
+    assert rho < 0.95 and rho <= rho_k + 1e-9
+
+
+def test_designed_controller_is_stable_keeps_the_zero_and_the_margin():
+    p = plant(7.0)
+    L, _ = ds.design_observer_gains(p, 0.001, 10)
+    c, _ = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1)
+    b = np.convolve([1.0, -1.0], c.num)
+    assert abs(np.sum(b)) < 1e-9  # G_c(1) = 0
+    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    rep = ds.design_report(ps, {"nominal": p})
+    assert rep.max_abs_pole[0] < 1.0
+    assert rep.modulus_margin[0] >= 0.45
+    open_zeta = lin.damping_ratio(lin.drive_train_mode(p.linear(0.001), ds._dummy_set(p, 0.001, 10, L=L)), 0.001)
+    assert rep.drive_train_damping[0] > 10 * open_zeta  # the mode is damped

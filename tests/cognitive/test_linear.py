@@ -1,0 +1,87 @@
+"""The linear analysis agrees with the compiled loop and with the facts the SPEC states."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cognitive import linear as lin
+from controller.params import DampingController, ObserverParams, ParameterSet
+from ocm import loop as lp
+from sim.config import CoefficientLoadConfig, DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig
+
+C_SPEC = 150.45663598105114
+
+
+def spec_set(num=(-8.0, 11.2, -3.6)):
+    return ParameterSet(
+        id="spec", sample_time_s=0.001,
+        observer=ObserverParams(J1_kgm2=0.1, J2_kgm2=0.35, stiffness_Nm_per_rad=C_SPEC, backlash_half_width_rad=0.0,
+                                delay_samples=10, L=((0.32, -0.03), (0.013, 0.016), (-0.036, 0.01))),
+        controller=DampingController(num=num, den=(1.0, -2.3, 1.74, -0.432)),
+    )  # fmt: skip
+
+
+def spec_plant(d=0.05, c1=0.5):
+    return lin.plant_linear(0.1, 0.35, C_SPEC, d, 40.0, 0.7, c1, 0.001)
+
+
+@pytest.mark.parametrize("f0", [2.0, 7.0, 25.0, 40.0])
+def test_discrete_plant_has_the_in_contact_mode(f0):
+    J1, J2 = 0.1, 0.35
+    C = (2 * math.pi * f0) ** 2 * J1 * J2 / (J1 + J2)
+    pl = lin.plant_linear(J1, J2, C, 0.0, 40.0, 0.7, 0.0, 0.001)
+    z = np.linalg.eigvals(pl.A)
+    f = lin.mode_frequency_hz(z[z.imag > 0], 0.001)
+    assert np.min(np.abs(f - f0)) < 1e-9 * f0 + 1e-9
+    assert pl.f0_hz == pytest.approx(f0)
+
+
+def test_spec_facts_observer_radius_margin_and_27hz_mode():
+    ps = spec_set()
+    assert lin.observer_spectral_radius(ps) == pytest.approx(0.870, abs=0.001)  # SPEC: 0.870 in contact
+    model = lin.loop_model(spec_plant(), ps)
+    assert lin.modulus_margin(model) == pytest.approx(0.04, abs=0.006)  # SPEC: about 0.04
+    z = lin.closed_loop_poles(model)
+    z = z[z.imag > 0]
+    f, zeta = lin.mode_frequency_hz(z, 0.001), lin.damping_ratio(z, 0.001)
+    light = (f > 25) & (f < 29)
+    assert np.any(light) and np.min(zeta[light]) < 0.05  # SPEC: a lightly damped 27 Hz loop mode
+    assert np.max(np.abs(lin.closed_loop_poles(model))) < 1.0
+
+
+def test_no_controller_means_margin_one_and_the_open_plant_mode():
+    ps = spec_set(num=(0.0, 0.0, 0.0))
+    pl = spec_plant()
+    model = lin.loop_model(pl, ps)
+    assert lin.modulus_margin(model) == pytest.approx(1.0)
+    z = lin.drive_train_mode(pl, ps)
+    assert lin.mode_frequency_hz(z, 0.001) == pytest.approx(7.0, rel=2e-3)
+    assert lin.damping_ratio(z, 0.001) < 0.02
+
+
+def test_linear_loop_equals_the_compiled_loop_in_contact():
+    """Backlash closed, no quantisation, no load offset: the compiled nonlinear loop is linear,
+    and its T_gear_hat follows the matrices (RK4 with 8 substeps versus the exact ZOH)."""
+    ps = spec_set()
+    plant = PlantConfig(J1_kgm2=0.1, J2_kgm2=0.35, stiffness_Nm_per_rad=C_SPEC, damping_Nms_per_rad=0.05,
+                        backlash_half_width_rad=0.0, load=CoefficientLoadConfig(linear_Nms_per_rad=0.5))
+    drive = DriveConfig(duration_s=1.0, driver=StepsProfile(points=[(0.0, 0.0), (0.1, 30.0), (0.5, -10.0)], ramp_s=0.02))
+    sens = SensorConfig(w2_delay_samples=10, w2_quantisation_rad_s=0.0)
+    env = ps.envelope.model_copy(update=dict(T_ctrl_max_Nm=1e4, rate_limit_Nm_per_s=1e9, fade_time_s=0.0,
+                                             require_w2_valid=False))
+    ps = ps.model_copy(update={"envelope": env})
+    # RK4 with substeps, so that its truncation error on the 40 Hz motor loop is negligible
+    loop = lp.make_closed_loop(plant, sens, TimingConfig(rk4_substeps=8), drive, ps)
+    res = lp.simulate(loop, record=("T_driver_Nm", "T_gear_hat_Nm", "T_ctrl_Nm", "w1_rad_s"))
+    model = lin.loop_model(spec_plant(), ps)
+    xi = np.zeros(model.A.shape[0])
+    tgh = []
+    Td = res.signals["T_driver_Nm"][:, 0]
+    for k in range(Td.size):
+        # outputs of tick k are functions of the state at k (T_gear_hat = C*dphi_hat)
+        tgh.append(C_SPEC * xi[5 + 10 + 2])
+        xi = model.A @ xi + model.B * Td[k]
+    tgh = np.array(tgh)
+    scale = np.max(np.abs(tgh))
+    assert np.max(np.abs(tgh - res.signals["T_gear_hat_Nm"][:, 0])) < 1e-5 * scale
