@@ -25,6 +25,7 @@ __all__ = [
     "design_report",
     "design_controller",
     "uncertainty_corners",
+    "design_parameter_set",
 ]
 
 
@@ -272,3 +273,36 @@ def design_controller(
     bounds = [(-gmax, gmax)] * 3 + [(-0.9, 0.95), (0.0, 0.95), (0.0, math.pi)]
     res = differential_evolution(cost, bounds, seed=seed, maxiter=maxiter, popsize=20, tol=1e-6, polish=False)
     return _controller_from_params(res.x), float(res.fun)
+
+
+def design_parameter_set(
+    nominal: NominalPlant,
+    ts: float,
+    delay_samples: int,
+    *,
+    envelope: Envelope | None = None,
+    robust: bool = False,
+    seed: int = 0,
+    maxiter: int = 150,
+) -> tuple[ParameterSet, DesignReport]:
+    """A complete parameter set for ``nominal``: observer gains (:func:`design_observer_gains`),
+    G_c (:func:`design_controller`, over the uncertainty corners when ``robust``), envelope,
+    an id derived from the content and a provenance string; with its design report."""
+    import hashlib
+    import json
+
+    L, rho = design_observer_gains(nominal, ts, delay_samples, seed=seed)
+    corners = uncertainty_corners(nominal) if robust else None
+    c, obj = design_controller(nominal, ts, L, delay_samples, corners=corners, seed=seed, maxiter=maxiter)
+    ps = _with(_dummy_set(nominal, ts, delay_samples, L=L), controller=c)
+    if envelope is not None:
+        ps = ps.model_copy(update={"envelope": envelope})
+    body = json.dumps(ps.model_dump(exclude={"id", "provenance"}), sort_keys=True)
+    pid = "ps-" + hashlib.sha256(body.encode()).hexdigest()[:12]
+    prov = (f"cognitive.design.design_parameter_set: nominal {nominal}, ts {ts}, delay {delay_samples}, "
+            f"robust={robust}, seed={seed}, maxiter={maxiter}; observer radius {rho:.4f}; objective {obj:.4f}")
+    ps = ps.model_copy(update={"id": pid, "provenance": prov})
+    plants = {"nominal": nominal}
+    if robust:
+        plants.update({f"corner{i}": p for i, p in enumerate(uncertainty_corners(nominal))})
+    return ps, design_report(ps, plants)

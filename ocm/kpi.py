@@ -1,0 +1,149 @@
+"""KPIs of active damping, computed by one function used by tests, runs and reports.
+
+:func:`damping_kpis` compares two recordings of the same drive, without and with control:
+
+- ``peak_reduction_db``: the largest spectral peak of T_gear in the band around the first
+  mode (f0/sqrt(2) .. f0*sqrt(2)), without over with control (Welch PSD, 10 log10 of power);
+- ``peak_reduction_at_f0_db``: the same at the frequency of the uncontrolled peak;
+- ``out_of_band_excess_db``: the largest rise of the controlled spectrum over the uncontrolled
+  one from 1 to 40 Hz outside the band (negative: no rise anywhere);
+- ``settling_time_s``: after each tip-in/out (a ramp of the demand faster than
+  RAMP_RATE_NM_PER_S), until the oscillation envelope of T_gear stays below 5 % of its first
+  peak (the worst over the steps);
+- ``stationary_torque_change``: |mean T_ctrl| over the second half of steady windows (no
+  tip-in/out), relative to |mean T_driver| there;
+- ``max_abs_T_ctrl_Nm``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.signal import welch
+
+from sim.analysis import oscillation
+
+__all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "stationary_torque_change"]
+
+
+def spectrum(x: np.ndarray, ts: float, resolution_hz: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSD of x (mean removed), Hann windows of 1/resolution seconds, half overlap."""
+    x = np.asarray(x, dtype=float)
+    nper = min(x.size, int(round(1.0 / (resolution_hz * ts))))
+    f, P = welch(x - x.mean(), fs=1.0 / ts, nperseg=nper, noverlap=nper // 2, detrend="constant")
+    return f, P
+
+
+def band_of(f0_hz: float) -> tuple[float, float]:
+    return f0_hz / math.sqrt(2.0), f0_hz * math.sqrt(2.0)
+
+
+def _db(a, b) -> float:
+    return float(10.0 * np.log10(np.maximum(a, 1e-300) / np.maximum(b, 1e-300)))
+
+
+#: the driver torque changes faster than this in a tip-in/out (slower: uneven pedal, steady)
+RAMP_RATE_NM_PER_S = 200.0
+
+
+def _moving(Td: np.ndarray, ts: float) -> np.ndarray:
+    return np.abs(np.diff(Td)) > RAMP_RATE_NM_PER_S * ts
+
+
+def _steps(Td: np.ndarray, ts: float, min_step_Nm: float) -> np.ndarray:
+    """Ticks where the driver torque starts a ramp of at least min_step_Nm (tip-in/out)."""
+    moving = _moving(Td, ts)
+    starts = np.flatnonzero(moving & ~np.r_[False, moving[:-1]])
+    out = []
+    for s in starts:
+        e = s
+        while e < moving.size and moving[e]:
+            e += 1
+        if abs(Td[min(e, Td.size - 1)] - Td[s]) >= min_step_Nm:
+            out.append(s)
+    return np.asarray(out, dtype=int)
+
+
+def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: float, level: float = 0.05,
+                   min_step_Nm: float = 5.0) -> np.ndarray:
+    """For each driver step: time from its start until the oscillation envelope of T_gear stays
+    below ``level`` times its first peak (up to the next step). The first peak is taken from
+    one period after the ramp on, where the one-period moving mean no longer sees the step."""
+    osc = np.abs(oscillation(T_gear, ts, f0_hz))
+    period = max(1, int(round(1.0 / (f0_hz * ts))))
+    env = np.array([osc[max(0, i - period // 2) : i + period // 2 + 1].max() for i in range(osc.size)])
+    Td = np.asarray(T_driver, dtype=float)
+    steps = _steps(Td, ts, min_step_Nm)
+    moving = _moving(Td, ts)
+    out = []
+    for j, s in enumerate(steps):
+        end = steps[j + 1] if j + 1 < steps.size else osc.size
+        seg = env[s:end]
+        ramp = 0
+        while s + ramp < moving.size and moving[s + ramp]:
+            ramp += 1
+        # the moving mean smears the step over half a period, and the envelope looks half a
+        # period ahead: the first peak is taken one period after the ramp
+        a = ramp + period + 1
+        if seg.size < a + 3 * period:
+            continue
+        first = seg[a : a + 3 * period].max()
+        if first <= 0.0:
+            out.append(0.0)
+            continue
+        above = np.flatnonzero(seg > level * first)
+        out.append((above[-1] + 1) * ts if above.size else 0.0)
+    return np.asarray(out)
+
+
+def stationary_torque_change(T_ctrl: np.ndarray, T_driver: np.ndarray, ts: float, min_window_s: float = 1.0) -> float:
+    """|mean T_ctrl| over the second half of every steady window (no tip-in/out for at least
+    ``min_window_s``, |demand| > 1 Nm), relative to |mean demand| there; NaN without such a window."""
+    Td = np.asarray(T_driver, dtype=float)
+    const = np.r_[False, ~_moving(Td, ts)]
+    num = den = 0.0
+    i = 0
+    n = Td.size
+    while i < n:
+        if not const[i]:
+            i += 1
+            continue
+        j = i
+        while j < n and const[j]:
+            j += 1
+        if (j - i) * ts >= min_window_s and abs(Td[i]) > 1.0:
+            h = i + (j - i) // 2
+            num += abs(np.mean(T_ctrl[h:j])) * (j - h)
+            den += abs(np.mean(Td[h:j])) * (j - h)
+        i = j
+    return num / den if den > 0 else math.nan
+
+
+def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float) -> dict:
+    """KPIs of a run with control (``on``) against the same drive without (``off``).
+
+    ``off``/``on`` map signal names (``T_gear_Nm``, ``T_driver_Nm``, ``T_ctrl_Nm``) to 1-D arrays.
+    """
+    f, P_off = spectrum(off["T_gear_Nm"], ts)
+    _, P_on = spectrum(on["T_gear_Nm"], ts)
+    lo, hi = band_of(f0_hz)
+    band = (f >= lo) & (f <= hi)
+    if not band.any():
+        raise ValueError(f"no spectral line in the band {lo:.2f}..{hi:.2f} Hz; record longer")
+    i_peak = np.flatnonzero(band)[np.argmax(P_off[band])]
+    outside = (f >= 1.0) & (f <= 40.0) & ~band
+    rise = 10.0 * np.log10(np.maximum(P_on[outside], 1e-300) / np.maximum(P_off[outside], 1e-300))
+    st_off = settling_times(off["T_gear_Nm"], off["T_driver_Nm"], ts, f0_hz)
+    st_on = settling_times(on["T_gear_Nm"], on["T_driver_Nm"], ts, f0_hz)
+    return {
+        "f0_hz": f0_hz,
+        "uncontrolled_peak_hz": float(f[i_peak]),
+        "peak_reduction_db": _db(P_off[band].max(), P_on[band].max()),
+        "peak_reduction_at_f0_db": _db(P_off[i_peak], P_on[i_peak]),
+        "out_of_band_excess_db": float(rise.max()) if rise.size else -math.inf,
+        "settling_time_s": float(st_on.max()) if st_on.size else math.nan,
+        "settling_time_uncontrolled_s": float(st_off.max()) if st_off.size else math.nan,
+        "stationary_torque_change": stationary_torque_change(on["T_ctrl_Nm"], on["T_driver_Nm"], ts),
+        "max_abs_T_ctrl_Nm": float(np.max(np.abs(on["T_ctrl_Nm"]))),
+    }

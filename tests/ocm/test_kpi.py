@@ -1,0 +1,48 @@
+"""The KPI function on signals whose answers are known."""
+
+import math
+
+import numpy as np
+import pytest
+
+from ocm.kpi import damping_kpis, settling_times, stationary_torque_change
+
+TS = 0.001
+
+
+def test_peak_reduction_of_a_scaled_oscillation_is_its_scale_in_db():
+    t = np.arange(40000) * TS
+    rng = np.random.default_rng(0)
+    base = 0.1 * rng.normal(size=t.size)
+    off = {"T_gear_Nm": 50 * np.sin(2 * np.pi * 7.0 * t) + base, "T_driver_Nm": np.zeros_like(t), "T_ctrl_Nm": 0 * t}
+    on = {"T_gear_Nm": 5 * np.sin(2 * np.pi * 7.0 * t) + base, "T_driver_Nm": np.zeros_like(t), "T_ctrl_Nm": 0 * t}
+    k = damping_kpis(off, on, TS, 7.0)
+    assert k["peak_reduction_db"] == pytest.approx(20.0, abs=0.2)
+    assert k["peak_reduction_at_f0_db"] == pytest.approx(20.0, abs=0.2)
+    assert k["uncontrolled_peak_hz"] == pytest.approx(7.0, abs=0.25)
+    assert k["out_of_band_excess_db"] < 1.0
+    # a new resonance outside the band is reported as an excess
+    on2 = dict(on, T_gear_Nm=on["T_gear_Nm"] + 3 * np.sin(2 * np.pi * 27.0 * t))
+    assert damping_kpis(off, on2, TS, 7.0)["out_of_band_excess_db"] > 20.0
+
+
+def test_settling_time_of_a_decaying_oscillation_after_a_tip_in():
+    n = 6000
+    t = np.arange(n) * TS
+    Td = np.where(t >= 1.0, 100.0, 0.0)
+    zeta, f0 = 0.1, 7.0
+    wn = 2 * np.pi * f0
+    tau = np.clip(t - 1.0, 0.0, None)
+    osc = np.where(t >= 1.0, 30 * np.exp(-zeta * wn * tau) * np.sin(wn * math.sqrt(1 - zeta**2) * tau), 0.0)
+    st = settling_times(100.0 * (t >= 1.0) + osc, Td, TS, f0)
+    # the first peak is taken one period in; from there the envelope e^{-zeta wn t} reaches 5 %
+    expected = 1.0 / f0 + math.log(1 / 0.05) / (zeta * wn)
+    assert st.size == 1 and st[0] == pytest.approx(expected, rel=0.1)
+
+
+def test_stationary_torque_change():
+    n = 5000
+    Td = np.r_[np.zeros(1000), np.full(4000, 80.0)]
+    assert stationary_torque_change(np.full(n, 0.8), Td, TS) == pytest.approx(0.01)
+    assert stationary_torque_change(np.zeros(n), Td, TS) == 0.0
+    assert math.isnan(stationary_torque_change(np.zeros(500), np.zeros(500), TS))
