@@ -27,11 +27,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
+from controller.kernels import _at
 from controller.params import RT_FIELDS, ParameterSet, rt_record
 
 __all__ = [
@@ -71,25 +70,6 @@ ACTIVE, LAM, LAM_STEP, NSWAPS, TLAST = range(len(RT_XFADE_STATE))
 NRT = len(RT_FIELDS)
 NRS = len(RT_SLOT_STATE)
 NRX = len(RT_XFADE_STATE)
-
-
-def _at_py(base, field, W, lane):
-    return np.uint64(base + field * W + lane)
-
-
-@intrinsic
-def _at_intrinsic(typingctx, base, field, W, lane):
-    # the lane addressing of sim.layout.at, emitted in place (a copy: this layer imports no other)
-    sig = types.uint64(types.int64, types.int64, types.int64, types.int64)
-
-    def codegen(context, builder, signature, args):
-        b, f, w, i = args
-        return builder.add(builder.add(b, builder.mul(f, w)), i)
-
-    return sig, codegen
-
-
-_at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
 
 
 @njit(inline="always")

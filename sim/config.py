@@ -223,6 +223,13 @@ DriverProfile = Annotated[
 ]
 
 
+def _check_band(model):
+    lo, hi = model.band_hz
+    if not 0.0 < lo < hi:
+        raise ValueError(f"band_hz: need 0 < low < high, got {model.band_hz}")
+    return model
+
+
 class UnevenPedal(Model):
     """Band-limited random unevenness added to the driver torque (a multisine with random phases)."""
 
@@ -230,12 +237,7 @@ class UnevenPedal(Model):
     band_hz: tuple[float, float] = (0.2, 3.0)
     components: int = _int(24, ge=1, le=512, description="number of sine components")
 
-    @model_validator(mode="after")
-    def _band(self) -> "UnevenPedal":
-        lo, hi = self.band_hz
-        if not 0.0 < lo < hi:
-            raise ValueError(f"band_hz: need 0 < low < high, got {self.band_hz}")
-        return self
+    _band = model_validator(mode="after")(lambda self: _check_band(self))
 
 
 class SinusoidDisturbance(Model):
@@ -262,12 +264,7 @@ class RoughnessDisturbance(Model):
     band_hz: tuple[float, float] = (0.5, 30.0)
     components: int = _int(48, ge=1, le=1024, description="number of sine components")
 
-    @model_validator(mode="after")
-    def _band(self) -> "RoughnessDisturbance":
-        lo, hi = self.band_hz
-        if not 0.0 < lo < hi:
-            raise ValueError(f"band_hz: need 0 < low < high, got {self.band_hz}")
-        return self
+    _band = model_validator(mode="after")(lambda self: _check_band(self))
 
 
 Disturbance = Annotated[
