@@ -1,7 +1,8 @@
 """Benchmark of the SPEC closed-loop workload (shared/bench/SPEC.md) through the public API.
 
 Prints one JSON object: steps_per_s (single vehicle, 10^7 steps, best of 3), compile_s (first
-call with an empty JIT cache, in a fresh process), vehicle_steps_per_s (B = 1000, 10^4 steps),
+call with an empty JIT cache, in a fresh process) and first_call_s_cached (the same once the
+cache is filled), vehicle_steps_per_s (B = 1000, 10^4 steps),
 the check values at n = 20,000 and their relative difference from the SPEC's reference values,
 and the speed of the C reference (gcc -O2) measured here. Same as `ocm bench --json`.
 Usage: python benchmarks/closed_loop.py [--quick]

@@ -115,15 +115,17 @@ def _single(n: int):
     return loop, res, dt
 
 
-def _cold_compile_s() -> float | None:
-    """First-call time of the single-vehicle workload with an empty JIT cache, in a fresh process."""
+def _first_call_s() -> tuple[float | None, float | None]:
+    """First-call time of the single-vehicle workload in a fresh process: with an empty JIT
+    cache (the compile), then again in another fresh process (loaded from the cache)."""
+    code = "import time, ocm.bench as b; t=time.perf_counter(); b._single(10); print(time.perf_counter()-t)"
+    times: list[float | None] = []
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-        code = "import time, ocm.bench as b; t=time.perf_counter(); b._single(10); print(time.perf_counter()-t)"
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
-    if out.returncode != 0:
-        return None
-    return float(out.stdout.strip().splitlines()[-1])
+        for _ in range(2):
+            out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+            times.append(float(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else None)
+    return times[0], times[1]
 
 
 def _c_reference(n: int) -> dict | None:
@@ -157,10 +159,8 @@ def run_benchmark(quick: bool = False, cold_compile: bool = True) -> dict:
     B, n_batch = (200, 10**4) if quick else (1000, 10**4)
     out: dict = {"workload": "shared/bench/SPEC.md closed loop, ts = 1 ms", "quick": quick}
     if cold_compile:
-        out["compile_s"] = _cold_compile_s()
-    t0 = time.perf_counter()
+        out["compile_s"], out["first_call_s_cached"] = _first_call_s()
     loop, res, _ = _single(10)
-    out["first_call_s_cached"] = time.perf_counter() - t0
     # check values at n = 20,000
     _, res, _ = _single(20_000)
     w1 = float(lp.plant_state(loop, res.state)[0, 0])
