@@ -51,21 +51,58 @@ def run_open_loop(cfg: ExperimentConfig, out: Path | None = None, decimation: in
 
 
 def run_demo(out: Path) -> dict:
-    """The SPEC drive train, 24 s, without and with the SPEC's observer and controller."""
+    """The SPEC drive train, 24 s, without and with the SPEC's observer and controller: CSV time
+    series, KPIs in summary.json, and figures (time series, spectrum, root locus)."""
+    import json
+
+    from cognitive import linear as lin
+    from controller.params import DampingController, ObserverParams, ParameterSet
     from ocm.bench import spec_setup
+    from ocm.figures import plot_root_locus, plot_spectrum, plot_time_series
+    from ocm.kpi import damping_kpis
 
     out.mkdir(parents=True, exist_ok=True)
+    (out / "figures").mkdir(exist_ok=True)
     plant, sensors, timing, drive, ctrl = spec_setup(duration_s=24.0)
     f0 = first_mode_hz(plant)
+    ts = timing.sample_time_s
     summary: dict = {"first_mode_hz": f0}
+    runs = {}
     for name, c in (("without_control", None), ("with_control", ctrl)):
         loop = lp.make_closed_loop(plant, sensors, timing, drive, c)
         res = lp.simulate(loop, record=RECORD)
-        summary[name] = _summary(res, timing.sample_time_s, f0, 4.0)
+        summary[name] = _summary(res, ts, f0, 4.0)
         write_csv(out / f"{name}.csv", res.t_s, res.signals)
+        runs[name] = {k: v[:, 0] for k, v in res.signals.items()} | {"t_s": res.t_s}
     a, b = summary["without_control"], summary["with_control"]
     summary["oscillation_reduction_db"] = float(
         20.0 * np.log10(a["oscillation_rms_T_gear_Nm"] / b["oscillation_rms_T_gear_Nm"])
     )
-    (out / "summary.json").write_text(__import__("json").dumps(summary, indent=2))
+    summary["kpis"] = damping_kpis(runs["without_control"], runs["with_control"], ts, f0)
+    # the SPEC's G_c in the structural form, for the linear analysis
+    ps = ParameterSet(
+        id="spec", sample_time_s=ts, provenance="shared/bench/SPEC.md (a speed workload, not a design)",
+        observer=ObserverParams(J1_kgm2=plant.J1_kgm2, J2_kgm2=plant.J2_kgm2,
+                                stiffness_Nm_per_rad=plant.stiffness_Nm_per_rad,
+                                backlash_half_width_rad=plant.backlash_half_width_rad, delay_samples=10,
+                                L=((0.32, -0.03), (0.013, 0.016), (-0.036, 0.01))),
+        controller=DampingController(num=(-8.0, 11.2, -3.6), den=(1.0, -2.3000000000000003, 1.7400000000000002,
+                                                                     -0.43200000000000005)),
+    )  # fmt: skip
+    pl = lin.plant_linear(plant.J1_kgm2, plant.J2_kgm2, plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
+                          plant.motor.bandwidth_hz, plant.motor.damping_ratio, 0.5, ts)  # fmt: skip
+    model = lin.loop_model(pl, ps)
+    zd = lin.drive_train_mode(pl, ps)
+    summary["linear"] = {
+        "drive_train_damping": float(lin.damping_ratio(zd, ts)),
+        "drive_train_frequency_hz": float(lin.mode_frequency_hz(zd, ts)),
+        "modulus_margin": lin.modulus_margin(model),
+        "observer_spectral_radius": lin.observer_spectral_radius(ps),
+    }
+    fig = out / "figures"
+    plot_time_series(runs["without_control"], runs["with_control"], fig / "time_series.png",
+                     "SPEC drive train, 7 Hz, backlash, 10-tick CAN delay")  # fmt: skip
+    plot_spectrum(runs["without_control"], runs["with_control"], ts, f0, fig / "spectrum.png")
+    plot_root_locus(pl, ps, fig / "root_locus.png")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

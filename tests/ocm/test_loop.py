@@ -37,6 +37,11 @@ def test_control_reduces_the_oscillation_as_the_spec_says():
 
     with tempfile.TemporaryDirectory() as d:
         s = run_demo(pathlib.Path(d))
+        for name in ("time_series", "spectrum", "root_locus"):
+            png = pathlib.Path(d) / "figures" / f"{name}.png"
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert s["linear"]["modulus_margin"] == pytest.approx(0.04, abs=0.006)  # SPEC: about 0.04
+    assert s["kpis"]["peak_reduction_db"] > 10.0
     assert s["without_control"]["oscillation_rms_T_gear_Nm"] == pytest.approx(28.8, abs=0.05)
     assert s["with_control"]["oscillation_rms_T_gear_Nm"] == pytest.approx(5.3, abs=0.05)
     assert s["without_control"]["max_abs_T_gear_Nm"] == pytest.approx(160.7, abs=0.05)

@@ -1,0 +1,102 @@
+"""Figures of a run: time series (like the seed's Fig. 6/7), spectrum of the shaft torque
+(Fig. 8), root locus of the damping loop (Fig. 5). PNG files, no display needed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ocm.kpi import band_of, spectrum  # noqa: E402
+
+__all__ = ["plot_time_series", "plot_spectrum", "plot_root_locus"]
+
+
+def plot_time_series(off: dict, on: dict, path: Path, title: str = "") -> Path:
+    """Speeds and torques over time, without (top) and with (bottom) control."""
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
+    for row, (name, s) in enumerate((("without control", off), ("with control", on))):
+        t = s["t_s"]
+        ax = axes[row, 0]
+        ax.plot(t, s["w1_rad_s"], lw=0.8, label="w1 (motor)")
+        ax.plot(t, s["w2_rad_s"], lw=0.8, label="w2 (wheel side)")
+        ax.plot(t, s["w2_meas_rad_s"], lw=0.6, alpha=0.7, label="w2 over CAN")
+        ax.set_ylabel("speed [rad/s]")
+        ax.set_title(f"speeds, {name}")
+        ax.legend(loc="upper left", fontsize=8)
+        ax = axes[row, 1]
+        ax.plot(t, s["T_driver_Nm"], lw=0.8, label="T_driver")
+        ax.plot(t, s["T_mot_Nm"], lw=0.8, label="T_mot")
+        ax.plot(t, s["T_gear_Nm"], lw=0.8, label="T_gear")
+        ax.plot(t, s["T_load_Nm"], lw=0.6, alpha=0.7, label="T_load")
+        if np.any(s["T_ctrl_Nm"] != 0.0):
+            ax.plot(t, s["T_ctrl_Nm"], lw=0.8, label="T_ctrl")
+        ax.set_ylabel("torque [Nm]")
+        ax.set_title(f"torques, {name}")
+        ax.legend(loc="upper left", fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_spectrum(off: dict, on: dict, ts: float, f0_hz: float, path: Path) -> Path:
+    """Amplitude spectrum of T_gear without and with control, the band around the first mode."""
+    f, P_off = spectrum(off["T_gear_Nm"], ts)
+    _, P_on = spectrum(on["T_gear_Nm"], ts)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    sel = (f > 0.3) & (f <= 60.0)
+    ax.semilogy(f[sel], np.sqrt(P_off[sel]), label="without control")
+    ax.semilogy(f[sel], np.sqrt(P_on[sel]), label="with control")
+    lo, hi = band_of(f0_hz)
+    ax.axvspan(lo, hi, color="0.9", zorder=0, label="band around the first mode")
+    ax.set_xlabel("f [Hz]")
+    ax.set_ylabel("T_gear amplitude density [Nm/sqrt(Hz)]")
+    ax.set_title("spectrum of the shaft torque")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_root_locus(plant_linear, ps, path: Path, gains=None) -> Path:
+    """Closed-loop poles of the linearised loop as the gain of G_c goes from 0 to 1.5, in the
+    s-plane (s = ln(z)/ts) like the seed's Fig. 5; crosses: open loop, dots: the design."""
+    from cognitive import linear as lin
+
+    gains = np.linspace(0.0, 1.5, 61) if gains is None else gains
+    ts = plant_linear.ts
+    fig, ax = plt.subplots(figsize=(7, 6))
+    for g in gains:
+        z = lin.closed_loop_poles(lin.loop_model(plant_linear, ps, g))
+        z = z[np.abs(z) > 1e-9]
+        s = np.log(z.astype(complex)) / ts / (2 * np.pi)
+        ax.plot(s.real, s.imag, ".", ms=2, color=plt.cm.viridis(g / gains[-1]))
+    for g, m, lab in ((0.0, "x", "open loop"), (1.0, "o", "design")):
+        z = lin.closed_loop_poles(lin.loop_model(plant_linear, ps, g))
+        z = z[np.abs(z) > 1e-9]
+        s = np.log(z.astype(complex)) / ts / (2 * np.pi)
+        ax.plot(s.real, s.imag, m, ms=7, mfc="none" if m == "o" else None, color="k", label=lab)
+    for zeta in (0.1, 0.3, 0.5, 0.7):
+        r = np.linspace(0, 60, 2)
+        ax.plot(-r * zeta, r * np.sqrt(1 - zeta**2), ":", color="0.6", lw=0.8)
+        ax.text(-60 * zeta, 60 * np.sqrt(1 - zeta**2), f"zeta {zeta}", fontsize=7, color="0.4")
+    ax.set_xlim(-80, 10)
+    ax.set_ylim(-5, 70)
+    ax.set_xlabel("Re s / 2pi [Hz]")
+    ax.set_ylabel("Im s / 2pi [Hz]")
+    ax.set_title("root locus of the damping loop (gain of G_c 0 .. 1.5)")
+    ax.legend(loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
