@@ -224,6 +224,7 @@ def design_controller(
     *,
     corners: list[NominalPlant] | None = None,
     min_modulus_margin: float = 0.5,
+    max_out_of_band_sensitivity: float | None = None,
     seed: int = 0,
     maxiter: int = 60,
 ) -> tuple[DampingController, float]:
@@ -233,7 +234,10 @@ def design_controller(
 
     Differential evolution (deterministic from ``seed``) on the linearised loop. The loop
     transfer seen by G_c does not depend on G_c, so it is computed once per plant and the
-    margin of a candidate costs one frequency response of G_c. Returns (G_c, objective).
+    margin of a candidate costs one frequency response of G_c. With
+    ``max_out_of_band_sensitivity`` the sensitivity |1/(1 - L)| is also held below that value
+    from 1 to 40 Hz outside the band around the first mode (so that damping the mode does not
+    raise the spectrum elsewhere). Returns (G_c, objective).
     """
     plants = [nominal] + list(corners or [])
     base = _dummy_set(nominal, ts, delay_samples, L=L)
@@ -248,6 +252,10 @@ def design_controller(
         H.append(np.array([m.Co @ np.linalg.solve(z * np.eye(n) - m.Ao, m.Bo) for z in zs]))
         models0.append(pl)
 
+    f_hz = w / (2 * math.pi)
+    lo, hi = nominal.f0_hz / math.sqrt(2.0), nominal.f0_hz * math.sqrt(2.0)
+    outside = (f_hz >= 1.0) & (f_hz <= 40.0) & ((f_hz < lo) | (f_hz > hi))
+
     def cost(x):
         try:
             c = _controller_from_params(x)
@@ -258,8 +266,11 @@ def design_controller(
         worst = 1.0
         pen = 0.0
         for pl, h in zip(models0, H):
-            mmarg = float(np.min(np.abs(1.0 - Gc * h)))
+            rd = np.abs(1.0 - Gc * h)
+            mmarg = float(np.min(rd))
             pen += max(0.0, min_modulus_margin + 0.01 - mmarg)
+            if max_out_of_band_sensitivity is not None:
+                pen += max(0.0, float(np.max(1.0 / rd[outside])) - max_out_of_band_sensitivity)
             z = np.linalg.eigvals(lin.loop_model(pl, ps).A)
             if np.max(np.abs(z)) >= 1.0:
                 return 5.0 + np.max(np.abs(z))
