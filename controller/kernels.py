@@ -121,7 +121,7 @@ def _at_intrinsic(typingctx, base, field, W, lane):
 _at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
 
 
-@njit()
+@njit(no_cpython_wrapper=True)
 def dead_zone(x, phiB):
     """Backlash function b(x) of the observer model: x -+ phiB outside the dead zone, else 0."""
     return x - min(max(x, -phiB), phiB)

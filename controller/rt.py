@@ -77,7 +77,7 @@ def _finite(x):
     return x - x == 0.0  # False for NaN and +-inf
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def gc_step(n0, n1, n2, a1, a2, a3, u_prev, z1, z2, z3, u):
     """G_c(z) = (1 - z^-1) num/den on input u: difference first, then DF2T.
 
@@ -169,7 +169,7 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     return T, u
 
 
-@njit(cache=True, error_model="numpy", _nrt=False)
+@njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)
 def rt_step(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, w2v, Tmot, Tdrv):
     """One tick of the real-time layer for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 

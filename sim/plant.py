@@ -184,12 +184,12 @@ def spring_energy(cfg: PlantConfig, dphi: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def gear_torque(dphi, dw, C, d, phiB, W=8):
     """Shaft torque with a dead zone of half width phiB: C*(dphi -+ phiB) + d*dw in contact, else 0.
 
@@ -207,19 +207,19 @@ def gear_torque(dphi, dw, C, d, phiB, W=8):
     return C * e + (d * dw if e != 0.0 else 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _wheel_load(c1, c2, cc, slope, w):
     """Speed-dependent load on an inertia: viscous, quadratic and regularised sign-dependent."""
     return c1 * w + c2 * w * abs(w) + _clip(w * slope, -cc, cc)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _nonlinear_load(c2, cc, slope, w):
     """The quadratic and regularised sign-dependent part of the wheel-side load."""
     return c2 * w * abs(w) + _clip(w * slope, -cc, cc)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, Tm, dTm, Tref, Tl, W, full):
     T = gear_torque(phi, w1 - w2, C, d, phiB, W)
     dw2 = T - Tl - c1 * w2
@@ -298,18 +298,18 @@ def two_mass_outputs(P, pb, X, xb, W, i, Tl, Tb, full=True):
 # --- extended validation model ---------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _shaft_torque_ext(dphi, dw, C, C3, d, dHC, phiB):
     e = dphi - min(max(dphi, -phiB), phiB)
     return C * e + C3 * e * e * e + ((d + dHC * abs(e)) * dw if e != 0.0 else 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _tyre_torque(slip_torque, tyre_max, z):
     return _clip(slip_torque * z, -tyre_max, tyre_max)
 
 
-@njit
+@njit(no_cpython_wrapper=True)
 def _ext_deriv(p, x, Tref, Tl, Tb):
     (C, C3, d, dHC, phiB, wm2, zw2, ij1, ij2, ij3, c1, c2, cc2, s2, s1, Tc1,
      s3, c0_3, c2_3, cc3, rate, slipT, tmax, ripA, ripN) = p  # fmt: skip
@@ -324,7 +324,7 @@ def _ext_deriv(p, x, Tref, Tl, Tb):
     return (dw1, dw2, w1 - w2, dTm, wm2 * (Tref - Tm) - zw2 * dTm, dw3, dz, w1)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _axpy8(x, a, k):
     return (
         x[0] + a * k[0], x[1] + a * k[1], x[2] + a * k[2], x[3] + a * k[3],

@@ -172,7 +172,7 @@ def make_drive(cfg: DriveConfig, ts: float) -> Drive:
     return Drive(cfg, ts, record)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _steps_eval(D, off, n, stepwise, t):
     """Piecewise-linear (or, stepwise, last-at-or-before) value of breakpoints (t_i, v_i) at t."""
     if t <= D[off]:
@@ -196,7 +196,7 @@ def _steps_eval(D, off, n, stepwise, t):
     return v0 + (v1 - v0) * (t - t0) / (t1 - t0) if t1 > t0 else v1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def _multisine_eval(D, off, n, t):
     s = 0.0
     for j in range(n):
@@ -204,7 +204,7 @@ def _multisine_eval(D, off, n, t):
     return s
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
 def drive_at(D, k):
     """(T_driver, T_brake, T_dist) at tick k of the drive record D."""
     ts = D[H_TS]

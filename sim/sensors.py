@@ -120,13 +120,13 @@ def initial_sensor_state() -> np.ndarray:
     return s
 
 
-@njit()
+@njit(no_cpython_wrapper=True)
 def _noise(sd, keyf, kk):
     """sd * noise, skipped (exactly 0) when sd == 0."""
     return sd * normal_approx(float_to_key(keyf), kk) if sd != 0.0 else 0.0
 
 
-@njit()
+@njit(no_cpython_wrapper=True)
 def _quantise(x, q, iq):
     return q * np.floor(x * iq + 0.5) if q != 0.0 else x
 
@@ -201,7 +201,7 @@ def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
     return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last
 
 
-@njit()
+@njit(no_cpython_wrapper=True)
 def tick_counters(k, N, Pf, L):
     """(wslot, s_nj, rslot_nj) of tick k for :func:`sense`, with divisions (once per chunk)."""
     s = k - N
@@ -209,7 +209,7 @@ def tick_counters(k, N, Pf, L):
     return k % L, s, s % L
 
 
-@njit()
+@njit(no_cpython_wrapper=True)
 def next_counters(wslot, s_nj, rslot_nj, fph, k, N, Pf, L):
     """Counters of tick k+1 from those of tick k, without division; ``fph = (k - N) mod Pf``."""
     wslot += 1

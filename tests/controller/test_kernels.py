@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from controller.kernels import CTRL_FIELDS, dead_zone, initial_controller_state, seed_record, seed_step
+from controller.kernels import CTRL_FIELDS, initial_controller_state, seed_record, seed_step
 
 L = np.array([[0.32, -0.03], [0.013, 0.016], [-0.036, 0.01]])
 B = np.array([-8.0, 19.2, -14.8, 3.6])
@@ -40,7 +40,7 @@ def reference(P, inputs, N, ts=0.001, J1=0.1, J2=0.35, C=150.0, phiB=0.02):
         e2 = (w2m - delayed) if valid else 0.0
         if N:
             hist = hist[1:] + [w2h]
-        Tgh = C * dead_zone(dph, phiB)
+        Tgh = C * (dph - min(max(dph, -phiB), phiB))
         w1n = w1h + ts / J1 * (tm - Tgh) + L[0, 0] * e1 + L[0, 1] * e2
         w2n = w2h + ts / J2 * Tgh + L[1, 0] * e1 + L[1, 1] * e2
         dph = dph + ts / 2 * (w1n - w2n + w1h - w2h) + L[2, 0] * e1 + L[2, 1] * e2

@@ -8,7 +8,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.signal import lfilter
 
+from numba import njit
+
 from controller import rt
+
+
+@njit
+def _gc(n0, n1, n2, a1, a2, a3, prev, z1, z2, z3, u):
+    return rt.gc_step(n0, n1, n2, a1, a2, a3, prev, z1, z2, z3, u)
 from controller.params import DampingController, Envelope, ObserverParams, ParameterSet, controller_from_zpk, controller_tf
 
 L_SPEC = ((0.32, -0.03), (0.013, 0.016), (-0.036, 0.01))
@@ -42,7 +49,7 @@ def test_zero_at_one_by_structure_constant_input_gives_exactly_zero():
     z = (0.0, 0.0, 0.0)
     prev = 0.0
     for k, uk in enumerate(u):
-        y[k], *z = rt.gc_step(*ps.controller.num, *ps.controller.den[1:], prev, *z, uk)
+        y[k], *z = _gc(*ps.controller.num, *ps.controller.den[1:], prev, *z, uk)
         prev = uk
     np.testing.assert_allclose(y, lfilter(b, a, u), rtol=1e-9, atol=1e-9)  # DF2T of (1 - z^-1) num / den
     # stationary response zero: the differenced input is exactly 0, and the states decay

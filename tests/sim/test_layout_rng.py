@@ -2,7 +2,19 @@ import numpy as np
 import pytest
 
 from sim.layout import Layout, pack_lanes, unpack_lanes
+from numba import njit
+
 from sim.rng import normal_approx, stream_keys, uniform
+
+
+@njit
+def _draws(key, n):
+    u = np.empty(n)
+    z = np.empty(n)
+    for k in range(n):
+        u[k] = uniform(key, np.uint64(k))
+        z[k] = normal_approx(key, np.uint64(k))
+    return u, z
 
 
 @pytest.mark.parametrize("B, W", [(1, 1), (5, 8), (16, 8), (17, 4)])
@@ -26,10 +38,9 @@ def test_layout_sections():
 
 def test_counter_rng_is_uniform_and_normal():
     key = stream_keys(7, [0], 1)[0, 0]
-    u = np.array([uniform(key, np.uint64(k)) for k in range(20000)])
+    u, z = _draws(key, 20000)
     assert 0.0 <= u.min() and u.max() < 1.0
     assert abs(u.mean() - 0.5) < 0.01 and abs(u.var() - 1 / 12) < 0.003
-    z = np.array([normal_approx(key, np.uint64(k)) for k in range(20000)])
     assert abs(z.mean()) < 0.03 and abs(z.std() - 1.0) < 0.02
     assert np.max(np.abs(z)) <= 2 * np.sqrt(3)
     # keys: vehicle v's streams are the same whatever else is in the batch

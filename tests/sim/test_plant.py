@@ -18,7 +18,25 @@ from sim.config import (
     StepsProfile,
     TimingConfig,
 )
-from sim.plant import effective_J2, first_mode_hz, gear_torque, plant_record, spring_energy
+from numba import njit
+
+from sim.plant import effective_J2, first_mode_hz, plant_record, spring_energy
+from sim.plant import gear_torque as _gear_torque
+
+
+@njit
+def _gt1(x, dw, C, d, phiB):
+    return _gear_torque(x, dw, C, d, phiB, 1)
+
+
+@njit
+def _gt8(x, dw, C, d, phiB):
+    return _gear_torque(x, dw, C, d, phiB, 8)
+
+
+def gear_torque(x, dw, C, d, phiB, W):
+    """The compiled kernel, both code paths (single lane with branches, tiles with min/max)."""
+    return (_gt1 if W == 1 else _gt8)(x, dw, C, d, phiB)
 from tests.conftest import two_mass
 
 NO_DRIVE = DriveConfig(duration_s=1.0, driver=ConstantProfile(torque_Nm=0.0))
