@@ -121,14 +121,13 @@ def _at_intrinsic(typingctx, base, field, W, lane):
 _at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
 
 
-@njit(no_cpython_wrapper=True)
+@njit
 def dead_zone(x, phiB):
     """Backlash function b(x) of the observer model: x -+ phiB outside the dead zone, else 0."""
     return x - min(max(x, -phiB), phiB)
 
 
-@njit(inline="always")
-def seed_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, Tmot, Tdrv):
+def _seed_step_py(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, Tmot, Tdrv):
     """One tick of observer and controller for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 
     ``oslot`` is the ring slot of this tick (k mod n_delay); with ``n_delay = 0`` the w2
@@ -164,3 +163,11 @@ def seed_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, Tmot
     S[_at(sb, W1H, W, i)] = w1n
     S[_at(sb, W2H, W, i)] = w2n
     return Tdrv + Tc, Tc, Tgh
+
+
+#: for Python callers (tests, debugging; not cached, so it never shares a cache entry with the
+#: variant below); compiled code calls the variant below
+seed_step = njit(error_model="numpy")(_seed_step_py)
+#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
+_seed_step = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_seed_step_py)
+

@@ -77,7 +77,7 @@ def _finite(x):
     return x - x == 0.0  # False for NaN and +-inf
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True)
 def gc_step(n0, n1, n2, a1, a2, a3, u_prev, z1, z2, z3, u):
     """G_c(z) = (1 - z^-1) num/den on input u: difference first, then DF2T.
 
@@ -169,8 +169,7 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     return T, u
 
 
-@njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)
-def rt_step(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, w2v, Tmot, Tdrv):
+def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, w2v, Tmot, Tdrv):
     """One tick of the real-time layer for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 
     Slot bases: parameters p0/p1, states s0/s1, rings r0/r1; ``sx`` the cross-fade state.
@@ -207,6 +206,13 @@ def rt_step(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, 
     return Tdrv + T, T, u
 
 
+#: for Python callers (tests, debugging; not cached, so it never shares a cache entry with the
+#: variant below); compiled code calls the variant below
+rt_step = njit(error_model="numpy")(_rt_step_py)
+#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
+_rt_step = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_rt_step_py)
+
+
 # ---------------------------------------------------------------------------------------------
 # per-tick API (one vehicle, W = 1)
 # ---------------------------------------------------------------------------------------------
@@ -220,7 +226,7 @@ _SX = 2 * NRS
 @njit(cache=True, error_model="numpy")
 def _tick(P, S, R, k, n_delay, u, y):
     n = max(n_delay, 1)
-    a, b, c = rt_step(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, u[0], u[1], u[2], u[3], u[4])
+    a, b, c = _rt_step(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, u[0], u[1], u[2], u[3], u[4])
     y[0] = a
     y[1] = b
     y[2] = c

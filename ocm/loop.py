@@ -28,23 +28,23 @@ import numpy as np
 from numba import literally, njit, prange
 from numba.extending import overload
 
-from controller.kernels import CTRL_FIELDS, CTRL_STATE_FIELDS, initial_controller_state, seed_step
+from controller.kernels import CTRL_FIELDS, CTRL_STATE_FIELDS, _seed_step, initial_controller_state, seed_step
 from controller.params import RT_FIELDS, ParameterSet, rt_record
-from controller.rt import RT_SLOT_STATE, RT_XFADE_STATE, place_set, rt_step
+from controller.rt import RT_SLOT_STATE, RT_XFADE_STATE, _rt_step, place_set, rt_step
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.layout import Layout, at, n_tiles, pack_lanes, unpack_lanes
 from sim.plant import (
     MODELS,
     PLANT_FIELDS,
     STATE_FIELDS,
-    extended_outputs,
-    extended_step,
+    _extended_outputs,
+    _extended_step,
     plant_record,
     two_mass_outputs,
     two_mass_step,
 )
 from sim.plant import C0 as _C0
-from sim.profiles import Drive, drive_at, drive_has_brake, make_drive
+from sim.profiles import Drive, _drive_at, drive_has_brake, make_drive
 from sim.sensors import (
     SENSOR_FIELDS,
     SENSOR_STATE_FIELDS,
@@ -145,13 +145,13 @@ def _ol_realtime_step(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m,
     if kind == CONTROLLERS["seed"]:
 
         def impl(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td):
-            return seed_step(P, tb + OP_CTRL * W, S, tb + (NP + OS_CTRL) * W, CR, rc0, W, i, oslot, nobs, w1m, w2m,
+            return _seed_step(P, tb + OP_CTRL * W, S, tb + (NP + OS_CTRL) * W, CR, rc0, W, i, oslot, nobs, w1m, w2m,
                              w2v, tme, Td)  # fmt: skip
 
     elif kind == CONTROLLERS["rt"]:
 
         def impl(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td):
-            return rt_step(P, tb + OP_RT0 * W, tb + OP_RT1 * W, S, tb + (NP + OS_RT0) * W, tb + (NP + OS_RT1) * W,
+            return _rt_step(P, tb + OP_RT0 * W, tb + OP_RT1 * W, S, tb + (NP + OS_RT0) * W, tb + (NP + OS_RT1) * W,
                            tb + (NP + OS_RTX) * W, CR, rc0, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td)  # fmt: skip
 
     else:
@@ -200,7 +200,7 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
     j_rec = 0
     for k in range(n):
         kk = k0 + k
-        Td, Tb, Tdist = drive_at(D, kk)
+        Td, Tb, Tdist = _drive_at(D, kk)
         rec_now = rec_in == 0
         for t in range(NT):
             pp = t * NW * W + OP_PLANT * W
@@ -224,7 +224,7 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
                 if model == 0:
                     Tg, TL, Tm = two_mass_outputs(P, pp, S, sp, W, i, Tl, Tb, full)
                 else:
-                    Tg, TL, Tm = extended_outputs(P, pp, S, sp, W, i, Tl, Tb)
+                    Tg, TL, Tm = _extended_outputs(P, pp, S, sp, W, i, Tl, Tb)
                 w1 = S[at(sp, 0, W, i)]
                 w2 = S[at(sp, 1, W, i)]
                 w1m, w2m, w2v, tme, tlm, age = sense(P, ps, S, ss, W, i, kk, w1, Tm, TL, timeout, noise)
@@ -260,7 +260,7 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
                     if model == 0:
                         two_mass_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h, full)
                     else:
-                        extended_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h)
+                        _extended_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h)
             if rec_now:
                 for i in range(W):
                     g = g0 + t * W + i

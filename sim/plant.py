@@ -189,7 +189,7 @@ def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True)
 def gear_torque(dphi, dw, C, d, phiB, W=8):
     """Shaft torque with a dead zone of half width phiB: C*(dphi -+ phiB) + d*dw in contact, else 0.
 
@@ -345,8 +345,7 @@ def _ext_params(P, pb, W, i):
     )  # fmt: skip
 
 
-@njit(inline="always")
-def extended_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
+def _extended_step_py(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
     """One RK4 step of the extended validation model for lane i (same conventions as two_mass)."""
     p = _ext_params(P, pb, W, i)
     x = (
@@ -365,8 +364,14 @@ def extended_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
     X[at(xb, THETA, W, i)] = th - 2.0 * math.pi * math.floor(th / (2.0 * math.pi))
 
 
-@njit(inline="always")
-def extended_outputs(P, pb, X, xb, W, i, Tl, Tb):
+#: for Python callers (tests, debugging; not cached, so it never shares a cache entry with the
+#: variant below); compiled code calls the variant below
+extended_step = njit(error_model="numpy")(_extended_step_py)
+#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
+_extended_step = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_extended_step_py)
+
+
+def _extended_outputs_py(P, pb, X, xb, W, i, Tl, Tb):
     """(T_gear, T_load, T_mot) of lane i; T_load is everything resisting w2 (tyre torque included)."""
     w1 = X[at(xb, W1, W, i)]
     w2 = X[at(xb, W2, W, i)]
@@ -379,3 +384,11 @@ def extended_outputs(P, pb, X, xb, W, i, Tl, Tb):
         P[at(pb, C1, W, i)], P[at(pb, C2, W, i)], P[at(pb, CC2, W, i)] + Tb, P[at(pb, SLOPE2, W, i)], w2
     )
     return Tg, TL, X[at(xb, TM, W, i)]
+
+
+#: for Python callers (tests, debugging; not cached, so it never shares a cache entry with the
+#: variant below); compiled code calls the variant below
+extended_outputs = njit(error_model="numpy")(_extended_outputs_py)
+#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
+_extended_outputs = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_extended_outputs_py)
+

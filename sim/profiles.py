@@ -204,8 +204,7 @@ def _multisine_eval(D, off, n, t):
     return s
 
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
-def drive_at(D, k):
+def _drive_at_py(D, k):
     """(T_driver, T_brake, T_dist) at tick k of the drive record D."""
     ts = D[H_TS]
     t = k * ts
@@ -262,10 +261,17 @@ def drive_at(D, k):
     return Td, Tb, Tdist
 
 
+#: for Python callers (tests, debugging; not cached, so it never shares a cache entry with the
+#: variant below); compiled code calls the variant below
+drive_at = njit(error_model="numpy")(_drive_at_py)
+#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
+_drive_at = njit(cache=True, error_model="numpy", no_cpython_wrapper=True)(_drive_at_py)
+
+
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _drive_block(D, k0, out):
     for j in range(out.shape[1]):
-        Td, Tb, Tdist = drive_at(D, k0 + j)
+        Td, Tb, Tdist = _drive_at(D, k0 + j)
         out[0, j] = Td
         out[1, j] = Tb
         out[2, j] = Tdist

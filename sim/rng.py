@@ -27,7 +27,7 @@ _INV32 = 1.0 / 4294967296.0  # 2**-32
 _SQRT3 = 1.7320508075688772
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True)
 def mix64(key, counter):
     """splitmix64 of ``key + (counter+1) * golden``; both are uint64."""
     z = key + (counter + np.uint64(1)) * _GOLDEN
@@ -36,13 +36,13 @@ def mix64(key, counter):
     return z ^ (z >> _S31)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True)
 def uniform(key, counter):
     """Uniform in [0, 1) with 53 random bits."""
     return np.float64(mix64(key, counter) >> _S11) * _INV53
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True)
 def normal_approx(key, counter):
     """Zero-mean, unit-variance noise: Irwin-Hall sum of four 32-bit uniforms, scaled.
 
@@ -74,6 +74,6 @@ def key_to_float(key: np.ndarray) -> np.ndarray:
     return (np.asarray(key, dtype=np.uint64) >> np.uint64(12)).astype(np.float64)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+@njit(cache=True)
 def float_to_key(x):
     return np.uint64(x)

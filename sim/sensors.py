@@ -201,7 +201,7 @@ def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
     return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last
 
 
-@njit(no_cpython_wrapper=True)
+@njit
 def tick_counters(k, N, Pf, L):
     """(wslot, s_nj, rslot_nj) of tick k for :func:`sense`, with divisions (once per chunk)."""
     s = k - N
@@ -209,7 +209,7 @@ def tick_counters(k, N, Pf, L):
     return k % L, s, s % L
 
 
-@njit(no_cpython_wrapper=True)
+@njit
 def next_counters(wslot, s_nj, rslot_nj, fph, k, N, Pf, L):
     """Counters of tick k+1 from those of tick k, without division; ``fph = (k - N) mod Pf``."""
     wslot += 1
