@@ -190,7 +190,7 @@ def _band_poles(z: np.ndarray, ts: float, lo: float = 1.0, hi: float = 40.0) -> 
     return z[(f >= lo) & (f <= hi)]
 
 
-def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], motor=None) -> DesignReport:
+def design_report(ps: ParameterSet, plants: dict[str, NominalPlant]) -> DesignReport:
     """Closed-loop poles, drive-train damping, band damping and modulus margin on each plant."""
     ts = ps.sample_time_s
     dd, df, bd, mm, mp = [], [], [], [], []
