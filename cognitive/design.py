@@ -26,6 +26,8 @@ __all__ = [
     "design_controller",
     "uncertainty_corners",
     "design_parameter_set",
+    "controller_matched",
+    "design_root_locus",
 ]
 
 
@@ -317,3 +319,66 @@ def design_parameter_set(
     if robust:
         plants.update({f"corner{i}": p for i, p in enumerate(uncertainty_corners(nominal))})
     return ps, design_report(ps, plants)
+
+
+def controller_matched(zeros_s, poles_s, gain: float, ts: float) -> DampingController:
+    """G_c from s-plane zeros and poles by the matched pole-zero mapping z = exp(s ts). The
+    zero at s = 0 is the structural one (z = 1 exactly); give the two others and three poles."""
+    zs = np.exp(np.asarray(zeros_s, dtype=complex) * ts)
+    ps_ = np.exp(np.asarray(poles_s, dtype=complex) * ts)
+    from controller.params import controller_from_zpk
+
+    return controller_from_zpk(zs, ps_, gain)
+
+
+def design_root_locus(
+    nominal: NominalPlant,
+    ts: float,
+    L: np.ndarray,
+    delay_samples: int,
+    *,
+    min_modulus_margin: float = 0.5,
+    zeros_rel=(-0.2, -0.5),
+    poles_rel=(-5.0, -6.0, -8.0),
+    gains: np.ndarray | None = None,
+) -> tuple[DampingController, list[tuple[float, float, float]]]:
+    """The seed's literal root-locus structure: besides the zero at the origin (z = 1), two
+    real zeros close to the origin and three real poles far left in the s-plane (``*_rel`` in
+    units of the first mode's omega_0, poles kept below 0.6/ts), mapped to z by matched
+    pole-zero; the gain is picked along the locus as the one with the best drive-train damping
+    whose modulus margin is at least ``min_modulus_margin``.
+
+    Returns the controller and the scan [(gain, damping, margin), ...] (the trade-off of the
+    seed: high gain, good damping, less robustness).
+    """
+    w0 = 2.0 * math.pi * nominal.f0_hz
+    zs = [r * w0 for r in zeros_rel]
+    ps_ = [max(r * w0, -0.6 / ts * (1.0 + 0.1 * j)) for j, r in enumerate(poles_rel)]
+    base = _dummy_set(nominal, ts, delay_samples, L=L)
+    pl = nominal.linear(ts)
+    unit = controller_matched(zs, ps_, 1.0, ts)
+    # normalise so that |G_c| = 1 at the first mode for gain 1
+    mag = abs(lin.controller_response(_with(base, controller=unit), np.array([w0]))[0])
+    gains = np.concatenate([-np.geomspace(0.05, 50, 40), np.geomspace(0.05, 50, 40)]) / mag if gains is None else gains
+    # the loop seen by G_c does not depend on G_c: its frequency response once, on the grid of
+    # lin.modulus_margin, so that the margins here are the same numbers
+    m0 = lin.loop_model(pl, base, gain=0.0)
+    w = np.linspace(1e-3, math.pi / ts, 2000)
+    n = m0.Ao.shape[0]
+    H = np.array([m0.Co @ np.linalg.solve(np.exp(1j * x * ts) * np.eye(n) - m0.Ao, m0.Bo) for x in w])
+    scan = []
+    best = None
+    for g in gains:
+        c = controller_matched(zs, ps_, float(g), ts)
+        ps = _with(base, controller=c)
+        model = lin.loop_model(pl, ps)
+        if np.max(np.abs(lin.closed_loop_poles(model))) >= 1.0:
+            continue
+        zeta = float(lin.damping_ratio(lin.drive_train_mode(pl, ps, steps=20), ts))
+        mm = float(np.min(np.abs(1.0 - lin.controller_response(ps, w) * H)))
+        scan.append((float(g), zeta, mm))
+        if mm >= min_modulus_margin and (best is None or zeta > best[1]):
+            best = (float(g), zeta, mm, c)
+    if best is None:
+        raise ValueError(f"no gain of the literal structure reaches a modulus margin of {min_modulus_margin}")
+    return best[3], scan

@@ -44,3 +44,24 @@ def test_designed_controller_is_stable_keeps_the_zero_and_the_margin():
     assert rep.modulus_margin[0] >= 0.45
     open_zeta = lin.damping_ratio(lin.drive_train_mode(p.linear(0.001), ds._dummy_set(p, 0.001, 10, L=L)), 0.001)
     assert rep.drive_train_damping[0] > 10 * open_zeta  # the mode is damped
+
+
+def test_literal_root_locus_structure_and_its_tradeoff():
+    p = plant(7.0)
+    L, _ = ds.design_observer_gains(p, 0.001, 10)
+    c, scan = ds.design_root_locus(p, 0.001, L, 10)
+    b = np.convolve([1.0, -1.0], c.num)
+    assert abs(np.sum(b)) < 1e-9
+    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    model = lin.loop_model(p.linear(0.001), ps)
+    assert np.max(np.abs(lin.closed_loop_poles(model))) < 1.0
+    assert lin.modulus_margin(model) >= 0.5
+    # along the locus, more gain of either sign costs margin: the seed's trade-off
+    pos = sorted((g, m) for g, z, m in scan if g > 0)
+    assert pos[0][1] > pos[-1][1]
+    # the reshaped fixed-order design damps far better at the same margin
+    c2, _ = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1)
+    rep_lit = ds.design_report(ps, {"n": p})
+    rep_new = ds.design_report(ds._with(ps, controller=c2), {"n": p})
+    assert rep_new.drive_train_damping[0] > 3 * rep_lit.drive_train_damping[0]
+    assert rep_new.modulus_margin[0] >= 0.45
