@@ -93,7 +93,7 @@ def demo(
     out: Path = typer.Option(Path("results/demo"), "--out", help="results folder"),
     overwrite: bool = typer.Option(False, "--overwrite", help="allow writing into an existing folder"),
 ) -> None:
-    """The SPEC drive train without and with the seed's observer and controller, plus the bench."""
+    """The SPEC drive train without and with the seed's observer and controller: time series, KPIs, figures."""
     from ocm.simulate import run_demo
 
     if out.exists() and any(out.iterdir()) and not overwrite:
