@@ -11,7 +11,7 @@ from ocm.kpi import damping_kpis
 from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
 from sim.plant import first_mode_hz
 
-__all__ = ["paper_drive", "with_and_without", "RECORD"]
+__all__ = ["paper_drive", "tip_in_drive", "with_and_without", "damping_report", "RECORD"]
 
 RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm",
           "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid")  # fmt: skip
@@ -58,3 +58,18 @@ def with_and_without(
         out.append(sig)
     kpis = damping_kpis(out[0], out[1], timing.sample_time_s, first_mode_hz(plant))
     return out[0], out[1], kpis
+
+
+def tip_in_drive(level_Nm: float = 60.0, ramp_s: float = 0.04, duration_s: float = 4.0) -> DriveConfig:
+    """One clean tip-in at 0.5 s (no uneven pedal, no brake): the drive for the settling time."""
+    return DriveConfig(duration_s=duration_s, driver=StepsProfile(points=[(0.0, 0.0), (0.5, level_Nm)], ramp_s=ramp_s))
+
+
+def damping_report(plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, ps: ParameterSet,
+                   seed: int = 0) -> dict:
+    """The KPIs of ``ps`` on the seed's drive, with the settling times from a clean tip-in."""
+    _, _, k = with_and_without(plant, sensors, timing, paper_drive(seed=seed), ps, seed=seed)
+    _, _, kt = with_and_without(plant, sensors, timing, tip_in_drive(), ps, seed=seed)
+    k["settling_time_s"] = kt["settling_time_s"]
+    k["settling_time_uncontrolled_s"] = kt["settling_time_uncontrolled_s"]
+    return k

@@ -30,3 +30,10 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
         assert a_on <= a_off, (i, a_on, a_off)
     assert k["peak_reduction_db"] > 15.0
     assert k["stationary_torque_change"] < 0.01
+    from ocm.paper import damping_report
+
+    rep = damping_report(plant, sensors, timing, ps)
+    assert rep["settling_time_uncontrolled_s"] > 1.0  # the undamped mode rings for seconds
+    assert np.isfinite(rep["settling_time_s"])
+    # (this controller never settles below 5 % either: its lightly damped 27 Hz loop mode and
+    # the w2 quantisation keep T_gear moving; a real design must)
