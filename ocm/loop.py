@@ -205,10 +205,8 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
         for t in range(NT):
             pp = t * NW * W + OP_PLANT * W
             ps = t * NW * W + OP_SENS * W
-            pc = t * NW * W + OP_CTRL * W
             sp = t * NW * W + (NP + OS_PLANT) * W
             ss = t * NW * W + (NP + OS_SENS) * W
-            sc = t * NW * W + (NP + OS_CTRL) * W
             sg = t * NW * W + (NP + OS_SIG) * W
             st = t * NW * W + (NP + OS_STAT) * W
             rs = t * L * W

@@ -3,7 +3,6 @@ braking phase, run without and with control on identical driver input, and its K
 
 from __future__ import annotations
 
-import numpy as np
 
 from controller.params import ParameterSet
 from ocm import loop as lp

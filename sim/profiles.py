@@ -22,7 +22,6 @@ from sim.config import (
     BumpsDisturbance,
     ConstantProfile,
     DriveConfig,
-    PRBSProfile,
     RoughnessDisturbance,
     SinusoidDisturbance,
     StepsProfile,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sim.config import CoefficientLoadConfig, DriveConfig, PlantConfig, SensorConfig, TimingConfig
+from sim.config import CoefficientLoadConfig, PlantConfig, SensorConfig, TimingConfig
 
 
 def two_mass(f0_hz=7.0, J1=0.1, J2=0.35, **kw):

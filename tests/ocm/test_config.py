@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from ocm.cli import app
 from ocm.config import ConfigError, ExperimentConfig, load_config, parse_config
-from sim.config import PlantConfig, SensorConfig
+from sim.config import PlantConfig
 
 runner = CliRunner()
 

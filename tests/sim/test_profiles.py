@@ -1,6 +1,5 @@
 """Driver and excitation profiles: PRBS properties, ramps, steps, bumps, chunk invariance."""
 
-import math
 
 import numpy as np
 import pytest

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ocm import loop as lp
-from sim.config import ConstantProfile, DriveConfig, SensorConfig, StepsProfile, TimingConfig
+from sim.config import ConstantProfile, DriveConfig, SensorConfig, TimingConfig
 from tests.conftest import two_mass
 
 REC = ("w2_rad_s", "w2_meas_rad_s", "w2_valid", "w2_age_samples", "w1_rad_s", "w1_meas_rad_s",
