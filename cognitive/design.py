@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
+from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 from scipy.optimize import differential_evolution, minimize
 
 from cognitive import linear as lin
@@ -20,6 +20,7 @@ __all__ = [
     "NominalPlant",
     "observer_model",
     "kalman_observer_gains",
+    "observer_noise_Nm",
     "design_observer_gains",
     "DesignReport",
     "design_report",
@@ -114,9 +115,32 @@ def kalman_observer_gains(
     return L, lin.observer_spectral_radius(ps)
 
 
-def design_observer_gains(p: NominalPlant, ts: float, delay_samples: int, seed: int = 0) -> tuple[np.ndarray, float]:
+def observer_noise_Nm(ps: ParameterSet, w2_noise_rad_s: float) -> float:
+    """Standard deviation of the T_gear_hat error caused by white noise of the given std on the
+    delayed w2 measurement (e.g. its quantisation, Q/sqrt(12)), from the error dynamics actually
+    run (a discrete Lyapunov equation); inf if those dynamics are unstable."""
+    A = lin.observer_error_matrix(ps)
+    if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
+        return math.inf
+    L = np.asarray(ps.observer.L)
+    Bv = np.zeros(A.shape[0])
+    Bv[:3] = -L[:, 1]
+    X = solve_discrete_lyapunov(A, np.outer(Bv, Bv))
+    return math.sqrt(max(X[2, 2], 0.0)) * ps.observer.stiffness_Nm_per_rad * w2_noise_rad_s
+
+
+def design_observer_gains(
+    p: NominalPlant,
+    ts: float,
+    delay_samples: int,
+    seed: int = 0,
+    noise_weight_per_Nm: float = 0.0,
+    w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
+) -> tuple[np.ndarray, float]:
     """Observer gains that minimise the spectral radius of the error dynamics actually run
-    (ring of past estimates included), with a small penalty on the gains' size.
+    (ring of past estimates included), with a small penalty on the gains' size, plus
+    ``noise_weight_per_Nm`` times the T_gear_hat noise of :func:`observer_noise_Nm` (a faster
+    observer passes more of the w2 quantisation on; this weight trades the two).
 
     Differential evolution over gains scaled to the plant (the dphi rows by 1/omega_0), seeded
     with the Kalman gains of :func:`kalman_observer_gains`, then Nelder-Mead. Returns the 3x2
@@ -126,13 +150,19 @@ def design_observer_gains(p: NominalPlant, ts: float, delay_samples: int, seed: 
     w0 = 2.0 * math.pi * p.f0_hz
     scale = np.array([1.0, 1.0, 1.0, 1.0, 1.0 / w0, 1.0 / w0])
 
-    def rho(y):
+    def with_gains(y):
         x = y * scale
         L = ((x[0], x[1]), (x[2], x[3]), (x[4], x[5]))
-        return lin.observer_spectral_radius(base.model_copy(update={"observer": base.observer.model_copy(update={"L": L})}))
+        return base.model_copy(update={"observer": base.observer.model_copy(update={"L": L})})
+
+    def rho(y):
+        return lin.observer_spectral_radius(with_gains(y))
 
     def cost(y):
-        return rho(y) + 1e-4 * float(np.sum(y * y))
+        r = rho(y) + 1e-4 * float(np.sum(y * y))
+        if noise_weight_per_Nm > 0.0 and r < 1.0:
+            r += noise_weight_per_Nm * observer_noise_Nm(with_gains(y), w2_noise_rad_s)
+        return r
 
     bounds = [(-2.0, 2.0)] * 4 + [(-5.0, 5.0)] * 2
     rng = np.random.default_rng(seed)

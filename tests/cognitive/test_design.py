@@ -65,3 +65,24 @@ def test_literal_root_locus_structure_and_its_tradeoff():
     rep_new = ds.design_report(ds._with(ps, controller=c2), {"n": p})
     assert rep_new.drive_train_damping[0] > 3 * rep_lit.drive_train_damping[0]
     assert rep_new.modulus_margin[0] >= 0.45
+
+
+def test_noise_weight_gives_less_noise_and_the_lyapunov_figure_is_right():
+    p = plant(7.0)
+    L0, rho0 = ds.design_observer_gains(p, 0.001, 10)
+    L1, rho1 = ds.design_observer_gains(p, 0.001, 10, noise_weight_per_Nm=0.05)
+    n0 = ds.observer_noise_Nm(ds._with(ds._dummy_set(p, 0.001, 10), L=L0), 0.5 / math.sqrt(12))
+    n1 = ds.observer_noise_Nm(ds._with(ds._dummy_set(p, 0.001, 10), L=L1), 0.5 / math.sqrt(12))
+    assert n1 < 0.75 * n0 and rho1 < 1.0  # (the radius need not get worse: the search is global)
+    # the Lyapunov noise figure agrees with a simulation of the error dynamics driven by noise
+    ps = ds._with(ds._dummy_set(p, 0.001, 10), L=L0)
+    A = lin.observer_error_matrix(ps)
+    B = np.zeros(A.shape[0])
+    B[:3] = -np.asarray(ps.observer.L)[:, 1]
+    rng = np.random.default_rng(0)
+    e = np.zeros(A.shape[0])
+    out = []
+    for v in rng.normal(0, 0.5 / math.sqrt(12), 60000):
+        e = A @ e + B * v
+        out.append(e[2])
+    assert np.std(out[1000:]) * ps.observer.stiffness_Nm_per_rad == pytest.approx(n0, rel=0.05)
