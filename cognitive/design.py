@@ -14,6 +14,7 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 from scipy.optimize import differential_evolution, minimize
 
 from cognitive import linear as lin
+from controller.ekf import make_ekf
 from controller.params import DampingController, Envelope, ObserverParams, ParameterSet
 
 __all__ = [
@@ -102,12 +103,10 @@ def kalman_observer_gains(
     H = np.zeros((2, n))
     H[0, 0] = 1.0
     H[1, 2 + N if N else 1] = 1.0
-    Gw = np.zeros((n, 2))
-    Gw[0, 0] = ts / p.J1_kgm2
-    Gw[1, 1] = ts / p.J2_kgm2
-    Gw[2] = ts / 2 * Gw[0] - ts / 2 * Gw[1]
-    Q = Gw @ Gw.T * torque_noise_Nm**2 + 1e-12 * np.eye(n)
-    R = np.diag([w1_noise_rad_s**2, w2_noise_rad_s**2])
+    # the same noise model as the EKF variant of the observer
+    noise = make_ekf(p.J1_kgm2, p.J2_kgm2, p.stiffness_Nm_per_rad, p.backlash_half_width_rad, ts, N,
+                     torque_noise_Nm, w1_noise_rad_s, w2_noise_rad_s)  # fmt: skip
+    Q, R = noise.Q, noise.R
     P = solve_discrete_are(F.T, H.T, Q, R)
     K = F @ P @ H.T @ np.linalg.inv(H @ P @ H.T + R)  # predictor form: x' = F x + G u + K (y - H x)
     L = K[:3]
@@ -278,10 +277,7 @@ def design_controller(
     models0 = []
     for p in plants:
         pl = p.linear(ts)
-        m = lin.loop_model(pl, base, gain=0.0)
-        n = m.Ao.shape[0]
-        zs = np.exp(1j * w * ts)
-        H.append(np.array([m.Co @ np.linalg.solve(z * np.eye(n) - m.Ao, m.Bo) for z in zs]))
+        H.append(lin.open_loop_response(lin.loop_model(pl, base, gain=0.0), w))
         models0.append(pl)
 
     f_hz = w / (2 * math.pi)
@@ -392,10 +388,8 @@ def design_root_locus(
     gains = np.concatenate([-np.geomspace(0.05, 50, 40), np.geomspace(0.05, 50, 40)]) / mag if gains is None else gains
     # the loop seen by G_c does not depend on G_c: its frequency response once, on the grid of
     # lin.modulus_margin, so that the margins here are the same numbers
-    m0 = lin.loop_model(pl, base, gain=0.0)
     w = np.linspace(1e-3, math.pi / ts, 2000)
-    n = m0.Ao.shape[0]
-    H = np.array([m0.Co @ np.linalg.solve(np.exp(1j * x * ts) * np.eye(n) - m0.Ao, m0.Bo) for x in w])
+    H = lin.open_loop_response(lin.loop_model(pl, base, gain=0.0), w)
     scan = []
     best = None
     for g in gains:

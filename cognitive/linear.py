@@ -28,6 +28,7 @@ __all__ = [
     "closed_loop_poles",
     "drive_train_mode",
     "modulus_margin",
+    "open_loop_response",
     "observer_error_matrix",
     "observer_spectral_radius",
 ]
@@ -178,12 +179,17 @@ def controller_response(ps: ParameterSet, w: np.ndarray) -> np.ndarray:
     return num / den
 
 
+def open_loop_response(model: LoopModel, w: np.ndarray) -> np.ndarray:
+    """H(e^{jw ts}): T_ctrl -> T_gear_hat with the loop opened at T_ctrl. It does not depend on
+    G_c, so a design computes it once per plant and scores candidates with G_c alone."""
+    n = model.Ao.shape[0]
+    I = np.eye(n)
+    return np.array([model.Co @ np.linalg.solve(z * I - model.Ao, model.Bo) for z in np.exp(1j * w * model.ts)])
+
+
 def loop_transfer(model: LoopModel, w: np.ndarray) -> np.ndarray:
     """L(e^{jw ts}) = G_c * H with H: T_ctrl -> T_gear_hat (loop opened at T_ctrl)."""
-    n = model.Ao.shape[0]
-    zs = np.exp(1j * w * model.ts)
-    H = np.array([model.Co @ np.linalg.solve(z * np.eye(n) - model.Ao, model.Bo) for z in zs])
-    return controller_response(model.ps, w) * H
+    return controller_response(model.ps, w) * open_loop_response(model, w)
 
 
 def modulus_margin(model: LoopModel, n_freq: int = 2000) -> float:

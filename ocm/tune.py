@@ -78,9 +78,7 @@ def tune_controller(
            for name, d in drives.items()}  # fmt: skip
     pl = nominal.linear(ts)
     w = np.linspace(1e-3, math.pi / ts, 800)
-    m0 = lin.loop_model(pl, base, gain=0.0)
-    n = m0.Ao.shape[0]
-    H = np.array([m0.Co @ np.linalg.solve(np.exp(1j * x * ts) * np.eye(n) - m0.Ao, m0.Bo) for x in w])
+    H = lin.open_loop_response(lin.loop_model(pl, base, gain=0.0), w)
 
     def candidates(X):
         sets, ok = [], []
