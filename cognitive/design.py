@@ -26,6 +26,10 @@ __all__ = [
     "DesignReport",
     "design_report",
     "design_controller",
+    "DesignTargets",
+    "controller_from_vector",
+    "controller_bounds",
+    "kalman_observer_candidates",
     "uncertainty_corners",
     "design_parameter_set",
     "controller_matched",
@@ -241,77 +245,183 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant]) -> DesignRe
                         lin.observer_spectral_radius(ps), float(np.sum(b) / np.sum(ps.controller.den)))
 
 
-def _controller_from_params(x: np.ndarray) -> DampingController:
-    n0, n1, n2, p1, r, th = x
-    den = np.convolve([1.0, -p1], [1.0, -2.0 * r * math.cos(th), r * r])
-    return DampingController(num=(float(n0), float(n1), float(n2)), den=tuple(float(v) for v in den))
+def controller_from_vector(x) -> DampingController:
+    """G_c(z) = (1 - z^-1) g (1 + b1 z^-1 + b2 z^-2) / ((1 - p1 z^-1)(1 + k1 (1 + k2) z^-1 + k2 z^-2))
+    from x = (g, b1, b2, p1, k1, k2): the second-order factor of the denominator in reflection
+    coefficients, so |k1|, |k2| < 1 covers every stable pair, real or complex."""
+    g, b1, b2, p1, k1, k2 = (float(v) for v in x[:6])
+    den = np.convolve([1.0, -p1], [1.0, k1 * (1.0 + k2), k2])
+    return DampingController(num=(g, g * b1, g * b2), den=tuple(float(v) for v in den))
+
+
+def controller_bounds(nominal: NominalPlant, ts: float) -> list[tuple[float, float]]:
+    """Search box of :func:`controller_from_vector` scaled to the plant: a damper K (w1 - w2)
+    with damping ratio zeta needs K = 2 zeta J1 w0, i.e. a gain of about
+    2 zeta (1 + J1/J2) / (w0 ts) on the differenced T_gear_hat; g spans 4 times that."""
+    w0 = 2.0 * math.pi * nominal.f0_hz
+    g_ref = (1.0 + nominal.J1_kgm2 / nominal.J2_kgm2) / (w0 * ts)
+    return [(-4.0 * g_ref, 4.0 * g_ref), (-2.5, 2.5), (-1.5, 1.5), (-0.9, 0.97), (-0.95, 0.95), (-0.95, 0.95)]
+
+
+@dataclass(frozen=True)
+class DesignTargets:
+    """What :func:`design_controller` holds as constraints while it maximises the damping.
+
+    ``max_out_of_band_sensitivity`` bounds |S| = |1/(1 - L)| on the nominal plant from 1 to
+    40 Hz outside the band around the first mode (f0/sqrt 2 .. f0 sqrt 2): S is the ratio of the
+    shaft-torque spectra with and without control, so 1.35 keeps the rise below 3 dB with room.
+    ``effort_weight`` prices the T_ctrl noise caused by the w2 quantisation and
+    ``comfort_weight`` the shaft-torque noise it causes (both on the nominal plant, as white
+    noise of std Q/sqrt(12)), in units of J1 w0 Q/sqrt(12) (the torque that moves w1 by one
+    quantisation noise std per 1/w0)."""
+
+    min_modulus_margin: float = 0.5
+    corner_modulus_margin: float = 0.45
+    max_out_of_band_sensitivity: float | None = 1.35
+    effort_weight: float = 0.01
+    comfort_weight: float = 0.1
+    damping_cap: float = 0.8
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """One observer for the design: its gains and, per plant, the open loop and its responses."""
+
+    L: np.ndarray
+    loops: tuple
+    H: tuple
+    Nv: tuple
+    P: np.ndarray  # T_ctrl -> T_gear on the nominal plant
+
+
+def _plant_torque_response(p: NominalPlant, ts: float, w: np.ndarray) -> np.ndarray:
+    pl = p.linear(ts)
+    c = np.array([p.damping_Nms_per_rad, -p.damping_Nms_per_rad, p.stiffness_Nm_per_rad, 0.0, 0.0])
+    return lin._resolvent(pl.A, pl.B, c, np.exp(1j * w * ts))
+
+
+def _candidate(L, plants, ts, delay_samples, w, P) -> _Candidate:
+    base = _dummy_set(plants[0], ts, delay_samples, L=L)
+    loops, Hs, Ns = [], [], []
+    for p in plants:
+        ol = lin.open_loop(p.linear(ts), base)
+        H, Nv = lin.frequency_responses(ol, w)
+        loops.append(ol)
+        Hs.append(H)
+        Ns.append(Nv)
+    return _Candidate(np.asarray(L, dtype=float), tuple(loops), tuple(Hs), tuple(Ns), P)
+
+
+def kalman_observer_candidates(p: NominalPlant, ts: float, delay_samples: int,
+                               w1_noise_rad_s: float = 0.05, w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
+                               decades: tuple[float, ...] = (-0.5, 0.0, 0.5, 1.0, 1.5, 2.0),
+                               w2_distrust: tuple[float, ...] = (1.0, 4.0, 16.0)) -> list[np.ndarray]:
+    """Steady-state Kalman gains over a grid of process-noise torques (scaled to the plant:
+    J1 w0 times the w1 noise, times 10**decades) and of the w2 noise std (times
+    ``w2_distrust``), those whose error dynamics as run (delay rows dropped) are stable.
+
+    A slower observer passes less of the model's high-frequency mismatch (the T_mot sample is
+    held over a tick the motor torque moves in) on to T_gear_hat; one that trusts w2 less passes
+    less of its quantisation (not white when the speed moves slowly: every change of the
+    quantised value is a step); a faster one tracks plant changes better. The controller
+    design picks among them."""
+    w0 = 2.0 * math.pi * p.f0_hz
+    scale = p.J1_kgm2 * w0 * max(w1_noise_rad_s, 1e-6)
+    out = []
+    for m in w2_distrust:
+        for d in decades:
+            L, rho = kalman_observer_gains(p, ts, delay_samples, scale * 10.0**d, w1_noise_rad_s,
+                                           max(w2_noise_rad_s, 1e-6) * m)
+            if rho < 0.999:
+                out.append(L)
+    return out
 
 
 def design_controller(
     nominal: NominalPlant,
     ts: float,
-    L: np.ndarray,
+    L,
     delay_samples: int,
     *,
     corners: list[NominalPlant] | None = None,
-    min_modulus_margin: float = 0.5,
-    max_out_of_band_sensitivity: float | None = None,
+    targets: DesignTargets = DesignTargets(),
+    w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
     seed: int = 0,
     maxiter: int = 60,
-) -> tuple[DampingController, float]:
-    """Fixed-order G_c(z) = (1 - z^-1)(n0 + n1 z^-1 + n2 z^-2)/((1 - p1 z^-1)(1 - 2 r cos(th) z^-1 + r^2 z^-2))
-    that maximises the smallest damping ratio of the closed-loop modes from 1 to 40 Hz over the
-    nominal plant and ``corners``, with the modulus margin held above ``min_modulus_margin``.
+    popsize: int = 20,
+) -> tuple[DampingController, float, int]:
+    """Fixed-order G_c(z) of :func:`controller_from_vector` (the zero at z = 1 by structure) that
+    maximises the smallest damping ratio of the closed-loop modes from 1 to 40 Hz (observer
+    included) over the nominal plant and ``corners``, subject to ``targets``: the modulus
+    margin on the nominal plant and on the corners, the out-of-band sensitivity on the nominal
+    plant, and a price on the T_ctrl noise from the w2 quantisation.
 
-    Differential evolution (deterministic from ``seed``) on the linearised loop. The loop
-    transfer seen by G_c does not depend on G_c, so it is computed once per plant and the
-    margin of a candidate costs one frequency response of G_c. With
-    ``max_out_of_band_sensitivity`` the sensitivity |1/(1 - L)| is also held below that value
-    from 1 to 40 Hz outside the band around the first mode (so that damping the mode does not
-    raise the spectrum elsewhere). Returns (G_c, objective).
+    ``L`` is one 3x2 observer gain matrix or a list of them; with a list the observer is a
+    design variable too (an integer of the same differential evolution). The loop opened at
+    T_ctrl does not depend on G_c, so it is built once per observer and plant, and each
+    candidate costs one closed-loop eigenvalue problem per plant and frequency responses of
+    G_c alone. Differential evolution (deterministic from ``seed``), then Nelder-Mead.
+    Returns (G_c, objective, index of the observer chosen).
     """
+    Ls = [np.asarray(L, dtype=float)] if np.ndim(L) == 2 else [np.asarray(x, dtype=float) for x in L]
+    if not Ls:
+        raise ValueError("no observer gains to design with")
     plants = [nominal] + list(corners or [])
-    base = _dummy_set(nominal, ts, delay_samples, L=L)
     w = np.linspace(1e-3, math.pi / ts, 600)
-    H = []
-    models0 = []
-    for p in plants:
-        pl = p.linear(ts)
-        H.append(lin.open_loop_response(lin.loop_model(pl, base, gain=0.0), w))
-        models0.append(pl)
-
+    P = _plant_torque_response(nominal, ts, w)
+    cands = [_candidate(x, plants, ts, delay_samples, w, P) for x in Ls]
     f_hz = w / (2 * math.pi)
     lo, hi = nominal.f0_hz / math.sqrt(2.0), nominal.f0_hz * math.sqrt(2.0)
     outside = (f_hz >= 1.0) & (f_hz <= 40.0) & ((f_hz < lo) | (f_hz > hi))
+    q = np.exp(-1j * w * ts)
+    sigma_ref = nominal.J1_kgm2 * 2.0 * math.pi * nominal.f0_hz * max(w2_noise_rad_s, 1e-9)
+    t = targets
 
-    def cost(x):
-        try:
-            c = _controller_from_params(x)
-        except ValueError:
-            return 10.0
-        ps = _with(base, controller=c)
-        Gc = lin.controller_response(ps, w)
+    def cost_of(c: DampingController, cand: _Candidate) -> float:
+        n0, n1, n2 = c.num
+        Gc = (1.0 - q) * (n0 + n1 * q + n2 * q * q) / (1.0 + c.den[1] * q + c.den[2] * q**2 + c.den[3] * q**3)
         worst = 1.0
         pen = 0.0
-        for pl, h in zip(models0, H):
-            rd = np.abs(1.0 - Gc * h)
-            mmarg = float(np.min(rd))
-            pen += max(0.0, min_modulus_margin + 0.01 - mmarg)
-            if max_out_of_band_sensitivity is not None:
-                pen += max(0.0, float(np.max(1.0 / rd[outside])) - max_out_of_band_sensitivity)
-            z = np.linalg.eigvals(lin.loop_model(pl, ps).A)
-            if np.max(np.abs(z)) >= 1.0:
-                return 5.0 + np.max(np.abs(z))
+        for j, (ol, H) in enumerate(zip(cand.loops, cand.H)):
+            z = np.linalg.eigvals(lin.closed_loop_matrix(ol, c))
+            r = float(np.max(np.abs(z)))
+            if r >= 1.0:
+                return 5.0 + r
             band = _band_poles(z, ts)
             if band.size:
                 worst = min(worst, float(np.min(lin.damping_ratio(band, ts))))
-        return -min(worst, 0.8) + 20.0 * pen
+            rd = np.abs(1.0 - Gc * H)
+            need = t.min_modulus_margin if j == 0 else t.corner_modulus_margin
+            pen += max(0.0, need + 0.01 - float(np.min(rd)))
+            if j == 0 and t.max_out_of_band_sensitivity is not None:
+                pen += max(0.0, float(np.max(1.0 / rd[outside])) - t.max_out_of_band_sensitivity)
+        out = -min(worst, t.damping_cap) + 20.0 * pen
+        if t.effort_weight > 0.0 or t.comfort_weight > 0.0:
+            T = Gc * cand.Nv[0] / (1.0 - Gc * cand.H[0])
+            if t.effort_weight > 0.0:
+                out += t.effort_weight * math.sqrt(float(np.mean(np.abs(T) ** 2))) * w2_noise_rad_s / sigma_ref
+            if t.comfort_weight > 0.0:
+                out += t.comfort_weight * math.sqrt(float(np.mean(np.abs(T * cand.P) ** 2))) * w2_noise_rad_s / sigma_ref
+        return out
 
-    f0 = nominal.f0_hz
-    gmax = 40.0 * nominal.J1_kgm2 / 0.1 * max(1.0, 7.0 / f0)
-    bounds = [(-gmax, gmax)] * 3 + [(-0.9, 0.95), (0.0, 0.95), (0.0, math.pi)]
-    res = differential_evolution(cost, bounds, seed=seed, maxiter=maxiter, popsize=20, tol=1e-6, polish=False)
-    return _controller_from_params(res.x), float(res.fun)
+    multi = len(cands) > 1
+
+    def cost(x):
+        try:
+            c = controller_from_vector(x)
+        except ValueError:
+            return 10.0
+        return cost_of(c, cands[int(round(x[6])) if multi else 0])
+
+    bounds = controller_bounds(nominal, ts) + ([(0, len(cands) - 1)] if multi else [])
+    integrality = [False] * 6 + [True] if multi else None
+    res = differential_evolution(cost, bounds, seed=seed, maxiter=maxiter, popsize=popsize, tol=1e-7,
+                                 polish=False, integrality=integrality)
+    i = int(round(res.x[6])) if multi else 0
+    fixed = lambda y: cost(np.r_[y, i] if multi else y)  # noqa: E731
+    pol = minimize(fixed, res.x[:6], method="Nelder-Mead", options=dict(maxfev=600, xatol=1e-6, fatol=1e-6))
+    x = pol.x if pol.fun < res.fun else res.x[:6]
+    return controller_from_vector(x), float(min(pol.fun, res.fun)), i
 
 
 def design_parameter_set(
@@ -320,26 +430,34 @@ def design_parameter_set(
     delay_samples: int,
     *,
     envelope: Envelope | None = None,
-    robust: bool = False,
+    robust: bool = True,
+    targets: DesignTargets = DesignTargets(),
+    w1_noise_rad_s: float = 0.05,
+    w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
     seed: int = 0,
-    maxiter: int = 150,
+    maxiter: int = 60,
 ) -> tuple[ParameterSet, DesignReport]:
-    """A complete parameter set for ``nominal``: observer gains (:func:`design_observer_gains`),
-    G_c (:func:`design_controller`, over the uncertainty corners when ``robust``), envelope,
-    an id derived from the content and a provenance string; with its design report."""
+    """A complete parameter set for ``nominal``: the observer chosen among the Kalman gains of
+    :func:`kalman_observer_candidates` and G_c (:func:`design_controller`) in one search,
+    over the uncertainty corners when ``robust``; envelope, an id derived from the content and a
+    provenance string; with its design report."""
     import hashlib
     import json
 
-    L, rho = design_observer_gains(nominal, ts, delay_samples, seed=seed)
+    Ls = kalman_observer_candidates(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s)
+    if not Ls:
+        raise ValueError(f"no stable observer for {nominal} with a delay of {delay_samples} ticks")
     corners = uncertainty_corners(nominal) if robust else None
-    c, obj = design_controller(nominal, ts, L, delay_samples, corners=corners, seed=seed, maxiter=maxiter)
-    ps = _with(_dummy_set(nominal, ts, delay_samples, L=L), controller=c)
+    c, obj, i = design_controller(nominal, ts, Ls, delay_samples, corners=corners, targets=targets,
+                                  w2_noise_rad_s=w2_noise_rad_s, seed=seed, maxiter=maxiter)
+    ps = _with(_dummy_set(nominal, ts, delay_samples, L=Ls[i]), controller=c)
     if envelope is not None:
         ps = ps.model_copy(update={"envelope": envelope})
     body = json.dumps(ps.model_dump(exclude={"id", "provenance"}), sort_keys=True)
     pid = "ps-" + hashlib.sha256(body.encode()).hexdigest()[:12]
     prov = (f"cognitive.design.design_parameter_set: nominal {nominal}, ts {ts}, delay {delay_samples}, "
-            f"robust={robust}, seed={seed}, maxiter={maxiter}; observer radius {rho:.4f}; objective {obj:.4f}")
+            f"robust={robust}, {targets}, seed={seed}, maxiter={maxiter}; Kalman observer {i} of {len(Ls)}, "
+            f"radius {lin.observer_spectral_radius(ps):.4f}; objective {obj:.4f}")
     ps = ps.model_copy(update={"id": pid, "provenance": prov})
     plants = {"nominal": nominal}
     if robust:

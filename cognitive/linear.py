@@ -30,6 +30,12 @@ __all__ = [
     "modulus_margin",
     "open_loop_response",
     "observer_error_matrix",
+    "observer_load_bias",
+    "OpenLoop",
+    "open_loop",
+    "controller_state_space",
+    "closed_loop_matrix",
+    "frequency_responses",
     "observer_spectral_radius",
 ]
 
@@ -102,10 +108,23 @@ def _sizes(N: int):
     return nx, nd, no, nr, nc
 
 
-def _tick(plant: PlantLinear, ps: ParameterSet, xi: np.ndarray, Tdrv: float, v: float | None, gain: float = 1.0):
+def _gc_tick(c, u: float, s: np.ndarray, gain: float = 1.0):
+    """One tick of G_c as the kernels run it (differencer, then DF2T): input u = T_gear_hat(k),
+    state s = [u_prev, z1, z2, z3]; returns (T_ctrl(k), next state)."""
+    n0, n1, n2 = (gain * q for q in c.num)
+    a1, a2, a3 = c.den[1:]
+    u_prev, z1, z2, z3 = s
+    d = u - u_prev
+    y = n0 * d + z1
+    return y, np.array([u, n1 * d - a1 * y + z2, n2 * d - a2 * y + z3, -a3 * y])
+
+
+def _tick(plant: PlantLinear, ps: ParameterSet, xi: np.ndarray, Tdrv: float, v: float | None, gain: float = 1.0,
+          w2_noise: float = 0.0):
     """One tick of the linearised loop (the kernels' order); with ``v`` given, T_ctrl = v
-    (loop opened at the controller output) and the controller part is left untouched."""
-    o, c = ps.observer, ps.controller
+    (loop opened at the controller output) and the controller part is left untouched;
+    ``w2_noise`` is added to the delayed w2 measurement."""
+    o = ps.observer
     ts = ps.sample_time_s
     N = o.delay_samples
     nx, nd, no, nr, nc = _sizes(N)
@@ -113,29 +132,24 @@ def _tick(plant: PlantLinear, ps: ParameterSet, xi: np.ndarray, Tdrv: float, v: 
     dl = xi[nx : nx + nd]
     w1h, w2h, dph = xi[nx + nd : nx + nd + no]
     ring = xi[nx + nd + no : nx + nd + no + nr]
-    u_prev, z1, z2, z3 = xi[nx + nd + no + nr :]
     L = np.asarray(o.L)
     # sensors at tick k: w1, T_mot exact; w2 through the delay line
     w1, Tm = x[0], x[3]
-    w2m = dl[-1] if N > 0 else x[1]
+    w2m = (dl[-1] if N > 0 else x[1]) + w2_noise
     # observer error and ring (w2_hat(k-N) is the oldest ring entry)
     e1 = w1 - w1h
     e2 = w2m - (ring[-1] if N > 0 else w2h)
     u = o.stiffness_Nm_per_rad * dph  # in contact, as a deviation (the backlash offset is a constant)
-    n0, n1, n2 = (gain * q for q in c.num)
-    a1, a2, a3 = c.den[1:]
-    d = u - u_prev
-    y = n0 * d + z1
-    cz = np.array([u, n1 * d - a1 * y + z2, n2 * d - a2 * y + z3, -a3 * y])
-    Tc = y if v is None else v
+    if v is None:
+        Tc, cz = _gc_tick(ps.controller, u, xi[nx + nd + no + nr :], gain)
+    else:
+        Tc, cz = v, xi[nx + nd + no + nr :]
     w1n = w1h + ts / o.J1_kgm2 * (Tm - u) + L[0, 0] * e1 + L[0, 1] * e2
     w2n = w2h + ts / o.J2_kgm2 * u + L[1, 0] * e1 + L[1, 1] * e2
     dphn = dph + ts / 2.0 * (w1n - w2n + w1h - w2h) + L[2, 0] * e1 + L[2, 1] * e2
     ring_n = np.r_[w2h, ring[:-1]] if N > 0 else ring
     dl_n = np.r_[x[1], dl[:-1]] if N > 0 else dl
     x_n = plant.A @ x + plant.B * (Tdrv + Tc)
-    if v is not None:
-        cz = xi[nx + nd + no + nr :]
     return np.r_[x_n, dl_n, w1n, w2n, dphn, ring_n, cz], u
 
 
@@ -150,6 +164,69 @@ def loop_model(plant: PlantLinear, ps: ParameterSet, gain: float = 1.0) -> LoopM
     Bo = _tick(plant, ps, np.zeros(n), 0.0, 1.0)[0]
     Co = np.array([_tick(plant, ps, I[:, j], 0.0, 0.0)[1] for j in range(n)])
     return LoopModel(A, B, Ao, Bo, Co, ps.sample_time_s, plant.f0_hz, 5, ps)
+
+
+@dataclass(frozen=True)
+class OpenLoop:
+    """Plant, CAN delay line and observer with the loop opened at T_ctrl and without G_c:
+    ξ' = A ξ + B T_ctrl + E v, T_gear_hat = C ξ, where v is noise on the delayed w2
+    measurement. None of it depends on G_c, so a design builds it once per plant and observer
+    and assembles the closed loop of each candidate G_c with :func:`closed_loop_matrix`."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    E: np.ndarray
+    ts: float
+    f0_hz: float
+
+
+def open_loop(plant: PlantLinear, ps: ParameterSet) -> OpenLoop:
+    """The :class:`OpenLoop` of ``plant`` with the observer of ``ps`` (its G_c is ignored)."""
+    N = ps.observer.delay_samples
+    n = sum(_sizes(N)) - _sizes(N)[-1]
+    nc = _sizes(N)[-1]
+    I = np.eye(n + nc)
+    cols = [_tick(plant, ps, I[:, j], 0.0, 0.0) for j in range(n)]
+    A = np.column_stack([c[0][:n] for c in cols])
+    C = np.array([c[1] for c in cols])
+    z = np.zeros(n + nc)
+    B = _tick(plant, ps, z, 0.0, 1.0)[0][:n]
+    E = _tick(plant, ps, z, 0.0, 0.0, w2_noise=1.0)[0][:n]
+    return OpenLoop(A, B, C, E, ps.sample_time_s, plant.f0_hz)
+
+
+def controller_state_space(c, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(Ac, Bc, Cc, Dc) of G_c as the kernels run it (state [u_prev, z1, z2, z3]), built from
+    the same tick map: s' = Ac s + Bc u, T_ctrl = Cc s + Dc u."""
+    I = np.eye(4)
+    y0, b = _gc_tick(c, 1.0, np.zeros(4), gain)
+    cols = [_gc_tick(c, 0.0, I[:, j], gain) for j in range(4)]
+    return np.column_stack([s for _, s in cols]), b, np.array([y for y, _ in cols]), float(y0)
+
+
+def closed_loop_matrix(ol: OpenLoop, c, gain: float = 1.0) -> np.ndarray:
+    """The closed-loop tick matrix of ``ol`` with G_c = ``c`` (equal to ``loop_model(...).A``)."""
+    Ac, Bc, Cc, Dc = controller_state_space(c, gain)
+    top = np.hstack([ol.A + Dc * np.outer(ol.B, ol.C), np.outer(ol.B, Cc)])
+    bottom = np.hstack([np.outer(Bc, ol.C), Ac])
+    return np.vstack([top, bottom])
+
+
+def frequency_responses(ol: OpenLoop, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, Nv) at e^{jw ts}: H from T_ctrl and Nv from the w2 measurement noise to T_gear_hat,
+    with the loop open. Closed by G_c, the noise reaches T_ctrl as G_c Nv / (1 - G_c H)."""
+    out = _resolvent(ol.A, np.column_stack([ol.B, ol.E]), ol.C, np.exp(1j * np.asarray(w) * ol.ts))
+    return out[:, 0], out[:, 1]
+
+
+def _resolvent(A: np.ndarray, B: np.ndarray, C: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """C (z I - A)^-1 B for every z (one batched solve); B is (n,) or (n, m)."""
+    Z = z[:, None, None] * np.eye(A.shape[0]) - A
+    rhs = np.broadcast_to(B.reshape(A.shape[0], -1).astype(complex), (z.size, A.shape[0], B.reshape(A.shape[0], -1).shape[1]))
+    X = np.linalg.solve(Z, rhs)
+    out = np.einsum("n,znm->zm", C, X)
+    return out[:, 0] if B.ndim == 1 else out
 
 
 def closed_loop_poles(model: LoopModel) -> np.ndarray:
@@ -182,9 +259,7 @@ def controller_response(ps: ParameterSet, w: np.ndarray) -> np.ndarray:
 def open_loop_response(model: LoopModel, w: np.ndarray) -> np.ndarray:
     """H(e^{jw ts}): T_ctrl -> T_gear_hat with the loop opened at T_ctrl. It does not depend on
     G_c, so a design computes it once per plant and scores candidates with G_c alone."""
-    n = model.Ao.shape[0]
-    I = np.eye(n)
-    return np.array([model.Co @ np.linalg.solve(z * I - model.Ao, model.Bo) for z in np.exp(1j * w * model.ts)])
+    return _resolvent(model.Ao, model.Bo, model.Co, np.exp(1j * np.asarray(w) * model.ts))
 
 
 def loop_transfer(model: LoopModel, w: np.ndarray) -> np.ndarray:
@@ -223,6 +298,22 @@ def observer_error_matrix(ps: ParameterSet) -> np.ndarray:
         ring = np.r_[e[1], e[3 : 2 + N]] if N > 0 else np.zeros(0)
         A[:, j] = np.r_[w1n, w2n, dpn, ring]
     return A
+
+
+def observer_load_bias(ps: ParameterSet) -> float:
+    """Steady-state error of T_gear_hat per Nm of a constant load torque on J2, which the
+    observer's model does not have (seed eq. 2 has no T_load): |C e_dphi| for the error
+    dynamics of :func:`observer_error_matrix` driven by the load; inf if they are unstable."""
+    o = ps.observer
+    ts, N = ps.sample_time_s, o.delay_samples
+    A = observer_error_matrix(ps)
+    if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
+        return math.inf
+    b = np.zeros(3 + N)
+    b[1] = -ts / o.J2_kgm2  # the true w2 slows by ts/J2 per Nm of load, its estimate does not
+    b[2] = -ts / 2.0 * b[1]  # and the trapezoid of dphi sees it
+    e = np.linalg.solve(np.eye(3 + N) - A, b)
+    return float(abs(o.stiffness_Nm_per_rad * e[2]))
 
 
 def observer_spectral_radius(ps: ParameterSet) -> float:

@@ -8,8 +8,8 @@
 - ``out_of_band_excess_db``: the largest rise of the controlled spectrum over the uncontrolled
   one from 1 to 40 Hz outside the band (negative: no rise anywhere);
 - ``settling_time_s``: after each tip-in/out (a ramp of the demand faster than
-  RAMP_RATE_NM_PER_S), until the oscillation envelope of T_gear stays below 5 % of its first
-  peak (the worst over the steps);
+  RAMP_RATE_NM_PER_S), until the envelope of T_gear's oscillation around the first mode
+  (band-passed f0/2 .. 2 f0) stays below 5 % of its first peak (the worst over the steps);
 - ``stationary_torque_change``: |mean T_ctrl| over the second half of steady windows (no
   tip-in/out), relative to |mean T_driver| there;
 - ``max_abs_T_ctrl_Nm``.
@@ -22,7 +22,7 @@ import math
 import numpy as np
 from scipy.signal import welch
 
-from sim.analysis import oscillation
+from sim.analysis import mode_envelope
 
 __all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "stationary_torque_change"]
 
@@ -67,24 +67,23 @@ def _steps(Td: np.ndarray, ts: float, min_step_Nm: float) -> np.ndarray:
 
 def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: float, level: float = 0.05,
                    min_step_Nm: float = 5.0) -> np.ndarray:
-    """For each driver step: time from its start until the oscillation envelope of T_gear stays
-    below ``level`` times its first peak (up to the next step). The first peak is taken from
-    one period after the ramp on, where the one-period moving mean no longer sees the step."""
-    osc = np.abs(oscillation(T_gear, ts, f0_hz))
+    """For each driver step: time from its start until the envelope of the first mode's
+    oscillation in T_gear (:func:`sim.analysis.mode_envelope`) stays below ``level`` times its
+    first peak, up to one period before the next step (the zero-phase filter sees a step half a
+    period early). The first peak is taken from one period after the ramp on, where the
+    one-period moving mean no longer sees the step."""
+    env = mode_envelope(T_gear, ts, f0_hz)
     period = max(1, int(round(1.0 / (f0_hz * ts))))
-    env = np.array([osc[max(0, i - period // 2) : i + period // 2 + 1].max() for i in range(osc.size)])
     Td = np.asarray(T_driver, dtype=float)
     steps = _steps(Td, ts, min_step_Nm)
     moving = _moving(Td, ts)
     out = []
     for j, s in enumerate(steps):
-        end = steps[j + 1] if j + 1 < steps.size else osc.size
+        end = steps[j + 1] - period if j + 1 < steps.size else env.size
         seg = env[s:end]
         ramp = 0
         while s + ramp < moving.size and moving[s + ramp]:
             ramp += 1
-        # the moving mean smears the step over half a period, and the envelope looks half a
-        # period ahead: the first peak is taken one period after the ramp
         a = ramp + period + 1
         if seg.size < a + 3 * period:
             continue

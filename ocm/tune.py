@@ -12,7 +12,7 @@ import numpy as np
 from scipy.optimize import differential_evolution
 
 from cognitive import linear as lin
-from cognitive.design import NominalPlant, _controller_from_params, _dummy_set, _with
+from cognitive.design import NominalPlant, _dummy_set, _with, controller_bounds, controller_from_vector
 from controller.params import Envelope, ParameterSet
 from ocm import loop as lp
 from ocm.kpi import damping_kpis
@@ -84,7 +84,7 @@ def tune_controller(
         sets, ok = [], []
         for x in X:
             try:
-                c = _controller_from_params(x)
+                c = controller_from_vector(x)
                 ps = _with(base, controller=c)
                 if np.max(np.abs(lin.closed_loop_poles(lin.loop_model(pl, ps)))) >= 1.0:
                     raise ValueError("unstable")
@@ -112,8 +112,7 @@ def tune_controller(
             out[j] = score(k, margin)
         return out
 
-    gmax = 60.0
-    bounds = [(-gmax, gmax)] * 3 + [(-0.9, 0.95), (0.0, 0.95), (0.0, math.pi)]
+    bounds = controller_bounds(nominal, ts)
     init = "latinhypercube"
     if x0 is not None:
         rng = np.random.default_rng(seed)
@@ -123,7 +122,7 @@ def tune_controller(
         init[0] = np.clip(x0, lo, hi)
     res = differential_evolution(lambda x: evaluate(x), bounds, popsize=popsize, maxiter=generations, seed=seed,
                                  vectorized=True, updating="deferred", polish=False, tol=0.0, init=init)  # fmt: skip
-    best = _with(base, controller=_controller_from_params(res.x))
+    best = _with(base, controller=controller_from_vector(res.x))
     k = damping_kpis(off["paper"], _signals(lp.simulate(lp.make_closed_loop(plant, sensors, timing, drives["paper"], best),
                                                         record=_REC), 0), ts, f0)  # fmt: skip
     kt = damping_kpis(off["tip"], _signals(lp.simulate(lp.make_closed_loop(plant, sensors, timing, drives["tip"], best),

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.ndimage import uniform_filter1d
+from scipy.signal import butter, hilbert, sosfiltfilt
 
-__all__ = ["oscillation", "oscillation_rms", "dominant_frequency_hz"]
+__all__ = ["oscillation", "oscillation_rms", "mode_envelope", "dominant_frequency_hz"]
 
 
 def oscillation(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
@@ -17,6 +18,20 @@ def oscillation(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
         raise ValueError(f"need f0_hz > 0 and ts > 0, got f0_hz={f0_hz}, ts={ts}")
     width = max(1, int(round(1.0 / (f0_hz * ts))))
     return x - uniform_filter1d(x, size=width, mode="nearest")
+
+
+def mode_envelope(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
+    """Envelope of the oscillation of the mode at ``f0_hz`` in x: :func:`oscillation` (x less
+    its moving mean over one period, which takes out steps and ramps) band-passed from f0/2 to
+    2 f0 (2nd-order Butterworth, zero phase), and the magnitude of its analytic signal. It
+    leaves out sensor noise and loop modes far from the first mode."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"x must be 1-D, got shape {x.shape}")
+    if not (f0_hz > 0.0 and ts > 0.0 and 2.0 * f0_hz < 0.5 / ts):
+        raise ValueError(f"need 0 < 2 f0_hz < the Nyquist frequency, got f0_hz={f0_hz}, ts={ts}")
+    sos = butter(2, [0.5 * f0_hz, 2.0 * f0_hz], btype="band", fs=1.0 / ts, output="sos")
+    return np.abs(hilbert(sosfiltfilt(sos, oscillation(x, ts, f0_hz))))
 
 
 def oscillation_rms(x: np.ndarray, ts: float, f0_hz: float, t0_s: float = 0.0, t1_s: float | None = None) -> float:

@@ -35,7 +35,7 @@ def test_designed_observer_is_stable_and_beats_kalman(f0, N):
 def test_designed_controller_is_stable_keeps_the_zero_and_the_margin():
     p = plant(7.0)
     L, _ = ds.design_observer_gains(p, 0.001, 10)
-    c, _ = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1)
+    c, _, _ = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1)
     b = np.convolve([1.0, -1.0], c.num)
     assert abs(np.sum(b)) < 1e-9  # G_c(1) = 0
     ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
@@ -60,7 +60,7 @@ def test_literal_root_locus_structure_and_its_tradeoff():
     pos = sorted((g, m) for g, z, m in scan if g > 0)
     assert pos[0][1] > pos[-1][1]
     # the reshaped fixed-order design damps far better at the same margin
-    c2, _ = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1)
+    c2, _, _ = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1)
     rep_lit = ds.design_report(ps, {"n": p})
     rep_new = ds.design_report(ds._with(ps, controller=c2), {"n": p})
     assert rep_new.drive_train_damping[0] > 3 * rep_lit.drive_train_damping[0]
@@ -86,3 +86,57 @@ def test_noise_weight_gives_less_noise_and_the_lyapunov_figure_is_right():
         e = A @ e + B * v
         out.append(e[2])
     assert np.std(out[1000:]) * ps.observer.stiffness_Nm_per_rad == pytest.approx(n0, rel=0.05)
+
+
+def test_fast_closed_loop_assembly_equals_the_tick_map():
+    p = plant(7.0)
+    L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0)
+    c = ds.controller_from_vector([-30.0, 0.5, -0.3, 0.4, -0.6, 0.3])
+    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    pl = p.linear(0.001)
+    ol = lin.open_loop(pl, ps)
+    np.testing.assert_allclose(lin.closed_loop_matrix(ol, c), lin.loop_model(pl, ps).A, atol=1e-12)
+    w = np.linspace(1e-3, math.pi / 0.001, 50)
+    H, _ = lin.frequency_responses(ol, w)
+    np.testing.assert_allclose(H, lin.open_loop_response(lin.loop_model(pl, ps, gain=0.0), w), atol=1e-10)
+    # every stable second-order factor is reachable: the reflection-coefficient box is stable
+    for k1 in (-0.94, 0.0, 0.94):
+        for k2 in (-0.94, 0.0, 0.94):
+            den = ds.controller_from_vector([1.0, 0.0, 0.0, 0.9, k1, k2]).den
+            assert np.max(np.abs(np.roots(den))) < 1.0
+
+
+def test_load_bias_of_the_observer_is_what_a_simulation_of_its_error_shows():
+    p = plant(7.0)
+    L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0)
+    ps = ds._with(ds._dummy_set(p, 0.001, 10), L=L)
+    A = lin.observer_error_matrix(ps)
+    b = np.zeros(A.shape[0])
+    b[1] = -0.001 / p.J2_kgm2
+    b[2] = 0.0005 * 0.001 / p.J2_kgm2
+    e = np.zeros(A.shape[0])
+    for _ in range(20000):
+        e = A @ e + b * 10.0  # a load of 10 Nm
+    assert abs(p.stiffness_Nm_per_rad * e[2]) / 10.0 == pytest.approx(lin.observer_load_bias(ps), rel=1e-6)
+
+
+@pytest.mark.parametrize("f0, J1, J2, N, zeta_min", [(7.0, 0.1, 0.35, 10, 0.5), (15.0, 0.3, 0.2, 5, 0.4),
+                                                     (3.0, 0.2, 1.0, 20, 0.5)])
+def test_default_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min):
+    """The real-time issue's nominal and corner targets on the paper's plant (7 Hz, a 40 Hz torque
+    loop, 10 ticks of CAN delay); on other plants the margins hold and the mode is well damped
+    (a 15 Hz mode behind a 40 Hz torque loop cannot reach 0.5 at a margin of 0.5)."""
+    p = plant(f0, J1, J2)
+    ps, rep = ds.design_parameter_set(p, 0.001, N)
+    assert rep.plants == ("nominal", "corner0", "corner1", "corner2", "corner3")
+    assert abs(rep.Gc_at_1) < 1e-12 and rep.observer_spectral_radius < 1.0
+    assert rep.drive_train_damping[0] >= zeta_min and rep.min_damping_1_40_hz[0] >= 0.4
+    assert rep.modulus_margin[0] >= 0.5
+    assert min(rep.drive_train_damping[1:]) >= zeta_min - 0.05 and min(rep.modulus_margin[1:]) >= 0.45
+    # no new oscillation outside the band: |S| <= 3 dB there on the nominal plant
+    pl = p.linear(0.001)
+    w = 2 * math.pi * np.linspace(1.0, 40.0, 400)
+    lo, hi = p.f0_hz / math.sqrt(2), p.f0_hz * math.sqrt(2)
+    w = w[(w / (2 * math.pi) < lo) | (w / (2 * math.pi) > hi)]
+    S = 1.0 / np.abs(1.0 - lin.loop_transfer(lin.loop_model(pl, ps), w))
+    assert 20 * np.log10(S.max()) <= 3.0

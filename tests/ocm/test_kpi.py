@@ -37,7 +37,14 @@ def test_settling_time_of_a_decaying_oscillation_after_a_tip_in():
     st = settling_times(100.0 * (t >= 1.0) + osc, Td, TS, f0)
     # the first peak is taken one period in; from there the envelope e^{-zeta wn t} reaches 5 %
     expected = 1.0 / f0 + math.log(1 / 0.05) / (zeta * wn)
-    assert st.size == 1 and st[0] == pytest.approx(expected, rel=0.1)
+    assert st.size == 1 and st[0] == pytest.approx(expected, rel=0.05)
+    # broadband noise far from the mode (sensor noise, a fast loop mode) is not the mode's
+    # oscillation and does not hold the settling time up
+    noisy = 100.0 * (t >= 1.0) + osc + 0.5 * np.sin(2 * np.pi * 60.0 * t)
+    assert settling_times(noisy, Td, TS, f0)[0] == pytest.approx(expected, rel=0.05)
+    # but a slower decay does
+    slow = 100.0 * (t >= 1.0) + np.where(t >= 1.0, 30 * np.exp(-0.05 * wn * tau) * np.sin(wn * tau), 0.0)
+    assert settling_times(slow, Td, TS, f0)[0] == pytest.approx(1.0 / f0 + 2 * math.log(20) / (zeta * wn), rel=0.05)
 
 
 def test_stationary_torque_change():
