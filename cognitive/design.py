@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
@@ -86,34 +87,50 @@ def kalman_observer_gains(
     torque_noise_Nm: float = 1.0,
     w1_noise_rad_s: float = 0.05,
     w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
+    load_noise_Nm: float | None = None,
+    load_walk_Nm: float = 0.0,
 ) -> tuple[np.ndarray, float]:
     """Steady-state Kalman gains for the observer with the CAN delay line appended to the state.
 
-    The process noise is a torque on each inertia (std ``torque_noise_Nm``, per tick), the
+    The process noise is a torque on each inertia (std ``torque_noise_Nm`` on J1 and
+    ``load_noise_Nm``, default the same, on J2, where the load the model omits acts; per tick), the
     measurement noise that of w1 and of w2 (default: the quantisation of 0.5 rad/s as uniform
-    noise). The Riccati equation is solved by scipy; the gains of the delay-line rows are then
-    dropped (the kernel keeps a ring of past *estimates*), so the error dynamics of the gains
-    actually used are checked, and their spectral radius is returned beside the 3x2 gains.
+    noise). With ``load_walk_Nm > 0`` the observer has a load estimate, a random walk of that
+    std per tick acting on J2, and the gains have a 4th row (``L_load``). The Riccati equation
+    is solved by scipy; the gains of the delay-line rows are then dropped (the kernel keeps a
+    ring of past *estimates*), so the error dynamics of the gains actually used are checked, and
+    their spectral radius is returned beside the 3x2 (or 4x2) gains.
     """
     F3, _ = observer_model(p, ts)
     N = delay_samples
-    n = 3 + N
+    m = 4 if load_walk_Nm > 0.0 else 3
+    n = m + N
     F = np.zeros((n, n))
     F[:3, :3] = F3
+    if m == 4:
+        a2 = ts / p.J2_kgm2
+        F[1, 3] = -a2  # w2' = w2 + ts/J2 (T_gear - T_load)
+        F[2, 3] = ts / 2.0 * a2  # and dphi's trapezoid sees it
+        F[3, 3] = 1.0
     if N:
-        F[3, 1] = 1.0
+        F[m, 1] = 1.0
         for j in range(1, N):
-            F[3 + j, 2 + j] = 1.0
+            F[m + j, m - 1 + j] = 1.0
     H = np.zeros((2, n))
     H[0, 0] = 1.0
-    H[1, 2 + N if N else 1] = 1.0
+    H[1, m - 1 + N if N else 1] = 1.0
     # the same noise model as the EKF variant of the observer
     noise = make_ekf(p.J1_kgm2, p.J2_kgm2, p.stiffness_Nm_per_rad, p.backlash_half_width_rad, ts, N,
-                     torque_noise_Nm, w1_noise_rad_s, w2_noise_rad_s)  # fmt: skip
-    Q, R = noise.Q, noise.R
+                     torque_noise_Nm, w1_noise_rad_s, w2_noise_rad_s, load_noise_Nm)  # fmt: skip
+    R = noise.R
+    Q = np.zeros((n, n))
+    keep = [0, 1, 2] + list(range(m, n))
+    Q[np.ix_(keep, keep)] = noise.Q
+    if m == 4:
+        Q[3, 3] = load_walk_Nm**2
     P = solve_discrete_are(F.T, H.T, Q, R)
     K = F @ P @ H.T @ np.linalg.inv(H @ P @ H.T + R)  # predictor form: x' = F x + G u + K (y - H x)
-    L = K[:3]
+    L = K[:m]
     ps = _with(_dummy_set(p, ts, N), L=L)
     return L, lin.observer_spectral_radius(ps)
 
@@ -128,6 +145,8 @@ def observer_noise_Nm(ps: ParameterSet, w2_noise_rad_s: float) -> float:
     L = np.asarray(ps.observer.L)
     Bv = np.zeros(A.shape[0])
     Bv[:3] = -L[:, 1]
+    if lin.has_load_estimate(ps):
+        Bv[3] = -ps.observer.L_load[1]
     X = solve_discrete_lyapunov(A, np.outer(Bv, Bv))
     return math.sqrt(max(X[2, 2], 0.0)) * ps.observer.stiffness_Nm_per_rad * w2_noise_rad_s
 
@@ -178,21 +197,29 @@ def design_observer_gains(
     return L, rho(res.x)
 
 
+def _gains(L) -> dict:
+    """ObserverParams fields from 3x2 gains (the seed's observer) or 4x2 (with a load estimate)."""
+    L = np.asarray(L, dtype=float)
+    if L.shape not in ((3, 2), (4, 2)):
+        raise ValueError(f"observer gains must be 3x2 or 4x2, got shape {L.shape}")
+    out = {"L": tuple(tuple(float(v) for v in r) for r in L[:3])}
+    out["L_load"] = (float(L[3, 0]), float(L[3, 1])) if L.shape[0] == 4 else (0.0, 0.0)
+    return out
+
+
 def _dummy_set(p: NominalPlant, ts: float, N: int, L=((0, 0), (0, 0), (0, 0)), num=(0.0, 0.0, 0.0),
                den=(1.0, 0.0, 0.0, 0.0)) -> ParameterSet:
     return ParameterSet(
         id="design",
         sample_time_s=ts,
         observer=ObserverParams(J1_kgm2=p.J1_kgm2, J2_kgm2=p.J2_kgm2, stiffness_Nm_per_rad=p.stiffness_Nm_per_rad,
-                                backlash_half_width_rad=p.backlash_half_width_rad, delay_samples=N,
-                                L=tuple(tuple(float(v) for v in r) for r in np.asarray(L))),
+                                backlash_half_width_rad=p.backlash_half_width_rad, delay_samples=N, **_gains(L)),
         controller=DampingController(num=tuple(float(v) for v in num), den=tuple(float(v) for v in den)),
     )
 
 
 def _with(ps: ParameterSet, L=None, controller: DampingController | None = None) -> ParameterSet:
-    obs = ps.observer if L is None else ps.observer.model_copy(
-        update={"L": tuple(tuple(float(v) for v in r) for r in np.asarray(L))})
+    obs = ps.observer if L is None else ps.observer.model_copy(update=_gains(L))
     return ps.model_copy(update={"observer": obs, "controller": controller or ps.controller})
 
 
@@ -269,18 +296,35 @@ class DesignTargets:
 
     ``max_out_of_band_sensitivity`` bounds |S| = |1/(1 - L)| on the nominal plant from 1 to
     40 Hz outside the band around the first mode (f0/sqrt 2 .. f0 sqrt 2): S is the ratio of the
-    shaft-torque spectra with and without control, so 1.35 keeps the rise below 3 dB with room.
+    shaft-torque spectra with and without control, so 1.41 keeps the rise below 3 dB.
     ``effort_weight`` prices the T_ctrl noise caused by the w2 quantisation and
     ``comfort_weight`` the shaft-torque noise it causes (both on the nominal plant, as white
     noise of std Q/sqrt(12)), in units of J1 w0 Q/sqrt(12) (the torque that moves w1 by one
-    quantisation noise std per 1/w0)."""
+    quantisation noise std per 1/w0).
+
+    ``max_settling_s`` bounds the settling time after a tip-in with a ramp of
+    ``settling_ramp_s`` on the linear nominal loop, measured as :func:`ocm.kpi.settling_times`
+    measures it (the envelope of T_gear less its quasi-static value, band-passed around the
+    mode, until it stays below 5 % of its first peak); see :func:`linear_settling_time`.
+
+    ``observers`` restricts the observer to the seed's (no load estimate) or to one with a load
+    estimate; ``observer_backlash = "model"`` puts the nominal backlash into the observer's model
+    as the seed does, ``"none"`` leaves it out: on the nonlinear loop the switch of T_gear_hat
+    at the edge of the gap, differenced by G_c, raised the shaft-torque spectrum out of band
+    (see benchmarks/damping.py), and the linear design does not see the backlash either way."""
 
     min_modulus_margin: float = 0.5
     corner_modulus_margin: float = 0.45
-    max_out_of_band_sensitivity: float | None = 1.35
+    max_out_of_band_sensitivity: float | None = 1.41
     effort_weight: float = 0.01
     comfort_weight: float = 0.1
     damping_cap: float = 0.8
+    max_drift_gain_s: float | None = None
+    max_observer_load_bias: float | None = None
+    observers: Literal["both", "seed", "load"] = "both"
+    observer_backlash: Literal["none", "model"] = "none"
+    max_settling_s: float | None = None
+    settling_ramp_s: float = 0.04
 
 
 @dataclass(frozen=True)
@@ -300,6 +344,48 @@ def _plant_torque_response(p: NominalPlant, ts: float, w: np.ndarray) -> np.ndar
     return lin._resolvent(pl.A, pl.B, c, np.exp(1j * w * ts))
 
 
+class _SettlingProbe:
+    """The linear nominal loop's tip-in response, computed on an FFT grid: a pulse of the
+    driver torque (ramp up at tick 100, down at tick n/2 + 100), the shaft torque less its
+    quasi-static value (J2 T_mot + J1 T_load)/(J1 + J2), band-passed f0/2 .. 2 f0 with zero
+    phase, and the magnitude of its analytic signal, as :func:`ocm.kpi.settling_times` does
+    on a record; the settling time is read off the up-ramp half."""
+
+    def __init__(self, p: NominalPlant, ts: float, ramp_s: float, n: int = 2048):
+        from scipy.signal import butter, sosfreqz
+
+        self.n, self.ts = n, ts
+        self.z = np.exp(2j * np.pi * np.arange(n) / n)
+        pl = p.linear(ts)
+        J1, J2, c1 = p.J1_kgm2, p.J2_kgm2, p.viscous_load_Nms_per_rad
+        out = np.zeros((3, 5))
+        out[0] = [p.damping_Nms_per_rad, -p.damping_Nms_per_rad, p.stiffness_Nm_per_rad, 0.0, 0.0]  # T_gear
+        out[1, 3] = 1.0  # T_mot
+        out[2, 1] = c1  # T_load (viscous)
+        Z = self.z[:, None, None] * np.eye(5) - pl.A
+        X = np.linalg.solve(Z, np.broadcast_to(pl.B.astype(complex), (n, 5))[..., None])[..., 0]
+        Tg, Tm, Tl = (X @ out.T).T
+        dev = Tg - (J2 * Tm + J1 * Tl) / (J1 + J2)
+        r = max(1, int(round(ramp_s / ts)))
+        u = np.zeros(n)
+        k = np.arange(n)
+        u += np.clip((k - 100) / r, 0.0, 1.0) - np.clip((k - 100 - n // 2) / r, 0.0, 1.0)
+        f0 = p.f0_hz
+        sos = butter(2, [0.5 * f0, 2.0 * f0], btype="band", fs=1.0 / ts, output="sos")
+        _, Bf = sosfreqz(sos, worN=2.0 * np.pi * np.arange(n) / n, whole=True)
+        analytic = np.zeros(n)
+        analytic[1 : n // 2] = 2.0
+        self.base = dev * np.fft.fft(u) * np.abs(Bf) ** 2 * analytic
+        self.start, self.ramp = 100, r
+        self.period = max(1, int(round(1.0 / (f0 * ts))))
+
+    def settling_s(self, S: np.ndarray) -> float:
+        env = np.abs(np.fft.ifft(self.base * S))[self.start : self.start + self.n // 2 - self.period]
+        first = env[: self.ramp + 2 * self.period].max()
+        above = np.flatnonzero(env > 0.05 * first)
+        return (above[-1] + 1) * self.ts if above.size else 0.0
+
+
 def _candidate(L, plants, ts, delay_samples, w, P) -> _Candidate:
     base = _dummy_set(plants[0], ts, delay_samples, L=L)
     loops, Hs, Ns = [], [], []
@@ -315,10 +401,19 @@ def _candidate(L, plants, ts, delay_samples, w, P) -> _Candidate:
 def kalman_observer_candidates(p: NominalPlant, ts: float, delay_samples: int,
                                w1_noise_rad_s: float = 0.05, w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
                                decades: tuple[float, ...] = (-0.5, 0.0, 0.5, 1.0, 1.5, 2.0),
-                               w2_distrust: tuple[float, ...] = (1.0, 4.0, 16.0)) -> list[np.ndarray]:
-    """Steady-state Kalman gains over a grid of process-noise torques (scaled to the plant:
-    J1 w0 times the w1 noise, times 10**decades) and of the w2 noise std (times
-    ``w2_distrust``), those whose error dynamics as run (delay rows dropped) are stable.
+                               load_ratio: tuple[float, ...] = (1.0, 10.0, 100.0),
+                               w2_distrust: tuple[float, ...] = (1.0, 4.0, 16.0),
+                               load_walk: tuple[float, ...] = (0.01, 0.1, 1.0),
+                               max_load_bias: float | None = None) -> list[np.ndarray]:
+    """Steady-state Kalman gains over a grid: the process-noise torque on J1 (scaled to the
+    plant: J1 w0 times the w1 noise, times 10**decades), that on J2 (times ``load_ratio``: the
+    load the observer's model omits acts there) and the w2 noise std (times ``w2_distrust``);
+    and, for observers with a load estimate (4x2 gains), the std of its random walk per tick
+    (the same scale times ``load_walk``, with the J2 torque noise equal to J1's);
+    those whose error dynamics as run (delay rows dropped) are stable and whose steady-state
+    T_gear_hat error under a constant load (:func:`cognitive.linear.observer_load_bias`) is at
+    most ``max_load_bias`` per Nm (a biased estimate puts the observer's backlash model on the
+    wrong side of the gap at a zero crossing).
 
     A slower observer passes less of the model's high-frequency mismatch (the T_mot sample is
     held over a tick the motor torque moves in) on to T_gear_hat; one that trusts w2 less passes
@@ -328,11 +423,18 @@ def kalman_observer_candidates(p: NominalPlant, ts: float, delay_samples: int,
     w0 = 2.0 * math.pi * p.f0_hz
     scale = p.J1_kgm2 * w0 * max(w1_noise_rad_s, 1e-6)
     out = []
+    options = [(r, 0.0) for r in load_ratio] + [(1.0, q) for q in load_walk]
     for m in w2_distrust:
-        for d in decades:
-            L, rho = kalman_observer_gains(p, ts, delay_samples, scale * 10.0**d, w1_noise_rad_s,
-                                           max(w2_noise_rad_s, 1e-6) * m)
-            if rho < 0.999:
+        for r, q in options:
+            for d in decades:
+                tn = scale * 10.0**d
+                L, rho = kalman_observer_gains(p, ts, delay_samples, tn, w1_noise_rad_s,
+                                               max(w2_noise_rad_s, 1e-6) * m, tn * r, scale * q)
+                if rho >= 0.999:
+                    continue
+                if max_load_bias is not None:
+                    if lin.observer_load_bias(_with(_dummy_set(p, ts, delay_samples), L=L)) > max_load_bias:
+                        continue
                 out.append(L)
     return out
 
@@ -349,6 +451,8 @@ def design_controller(
     seed: int = 0,
     maxiter: int = 60,
     popsize: int = 20,
+    n_screen: int = 16,
+    n_starts: int = 3,
 ) -> tuple[DampingController, float, int]:
     """Fixed-order G_c(z) of :func:`controller_from_vector` (the zero at z = 1 by structure) that
     maximises the smallest damping ratio of the closed-loop modes from 1 to 40 Hz (observer
@@ -356,14 +460,18 @@ def design_controller(
     margin on the nominal plant and on the corners, the out-of-band sensitivity on the nominal
     plant, and a price on the T_ctrl noise from the w2 quantisation.
 
-    ``L`` is one 3x2 observer gain matrix or a list of them; with a list the observer is a
-    design variable too (an integer of the same differential evolution). The loop opened at
+    ``L`` is one 3x2 (or 4x2, with a load estimate) observer gain matrix or a list of them;
+    with a list the observer is a design variable too: a short search of G_c for each of the
+    ``n_screen`` observers whose own error modes are damped best, a full one for the
+    ``n_starts`` best of those. The loop opened at
     T_ctrl does not depend on G_c, so it is built once per observer and plant, and each
     candidate costs one closed-loop eigenvalue problem per plant and frequency responses of
     G_c alone. Differential evolution (deterministic from ``seed``), then Nelder-Mead.
     Returns (G_c, objective, index of the observer chosen).
     """
-    Ls = [np.asarray(L, dtype=float)] if np.ndim(L) == 2 else [np.asarray(x, dtype=float) for x in L]
+    # one 3x2 or 4x2 gain matrix, or a list of them (of either shape)
+    single = isinstance(L, np.ndarray) and L.ndim == 2 or (len(L) in (3, 4) and np.ndim(L[0]) == 1)
+    Ls = [np.asarray(L, dtype=float)] if single else [np.asarray(x, dtype=float) for x in L]
     if not Ls:
         raise ValueError("no observer gains to design with")
     plants = [nominal] + list(corners or [])
@@ -377,12 +485,27 @@ def design_controller(
     sigma_ref = nominal.J1_kgm2 * 2.0 * math.pi * nominal.f0_hz * max(w2_noise_rad_s, 1e-9)
     t = targets
 
-    def cost_of(c: DampingController, cand: _Candidate) -> float:
+    probe = _SettlingProbe(nominal, ts, t.settling_ramp_s) if t.max_settling_s is not None else None
+    h_cache: dict[int, np.ndarray] = {}
+
+    def H_probe(cand: _Candidate) -> np.ndarray:
+        """H of the nominal loop on the probe's FFT grid (computed once per observer)."""
+        key = id(cand)
+        if key not in h_cache:
+            ol = cand.loops[0]
+            h_cache[key] = lin._resolvent(ol.A, ol.B, ol.C, probe.z)
+        return h_cache[key]
+
+    def cost_of(c: DampingController, cand: _Candidate, n_plants: int | None = None) -> float:
         n0, n1, n2 = c.num
         Gc = (1.0 - q) * (n0 + n1 * q + n2 * q * q) / (1.0 + c.den[1] * q + c.den[2] * q**2 + c.den[3] * q**3)
         worst = 1.0
         pen = 0.0
-        for j, (ol, H) in enumerate(zip(cand.loops, cand.H)):
+        if t.max_drift_gain_s is not None:
+            # T_ctrl per (dT_gear_hat/dt) of a slow drift: G_c(z)/(1 - z^-1) at z = 1, times ts
+            drift = abs(sum(c.num) / sum(c.den)) * ts
+            pen += max(0.0, drift / t.max_drift_gain_s - 1.0)
+        for j, (ol, H) in enumerate(zip(cand.loops[:n_plants], cand.H[:n_plants])):
             z = np.linalg.eigvals(lin.closed_loop_matrix(ol, c))
             r = float(np.max(np.abs(z)))
             if r >= 1.0:
@@ -395,6 +518,12 @@ def design_controller(
             pen += max(0.0, need + 0.01 - float(np.min(rd)))
             if j == 0 and t.max_out_of_band_sensitivity is not None:
                 pen += max(0.0, float(np.max(1.0 / rd[outside])) - t.max_out_of_band_sensitivity)
+        if t.max_settling_s is not None:
+            Hz = H_probe(cand)
+            qz = 1.0 / probe.z
+            Gz = (1.0 - qz) * (n0 + n1 * qz + n2 * qz * qz) / (1.0 + c.den[1] * qz + c.den[2] * qz**2 + c.den[3] * qz**3)
+            st = probe.settling_s(1.0 / (1.0 - Gz * Hz))
+            pen += 0.2 * max(0.0, st / t.max_settling_s - 1.0)
         out = -min(worst, t.damping_cap) + 20.0 * pen
         if t.effort_weight > 0.0 or t.comfort_weight > 0.0:
             T = Gc * cand.Nv[0] / (1.0 - Gc * cand.H[0])
@@ -404,24 +533,52 @@ def design_controller(
                 out += t.comfort_weight * math.sqrt(float(np.mean(np.abs(T * cand.P) ** 2))) * w2_noise_rad_s / sigma_ref
         return out
 
-    multi = len(cands) > 1
+    cbounds = controller_bounds(nominal, ts)
 
-    def cost(x):
+    def cost(x, i, n_plants=None):
         try:
             c = controller_from_vector(x)
         except ValueError:
             return 10.0
-        return cost_of(c, cands[int(round(x[6])) if multi else 0])
+        return cost_of(c, cands[i], n_plants)
 
-    bounds = controller_bounds(nominal, ts) + ([(0, len(cands) - 1)] if multi else [])
-    integrality = [False] * 6 + [True] if multi else None
-    res = differential_evolution(cost, bounds, seed=seed, maxiter=maxiter, popsize=popsize, tol=1e-7,
-                                 polish=False, integrality=integrality)
-    i = int(round(res.x[6])) if multi else 0
-    fixed = lambda y: cost(np.r_[y, i] if multi else y)  # noqa: E731
-    pol = minimize(fixed, res.x[:6], method="Nelder-Mead", options=dict(maxfev=600, xatol=1e-6, fatol=1e-6))
-    x = pol.x if pol.fun < res.fun else res.x[:6]
-    return controller_from_vector(x), float(min(pol.fun, res.fun)), i
+    def search(i, x0=None, maxiter=maxiter, n_plants=None):
+        """DE over G_c for observer i (around x0 if given), then Nelder-Mead; on the first
+        ``n_plants`` plants only if given (the nominal first)."""
+        init = "latinhypercube"
+        if x0 is not None:
+            lo, hi = np.array(cbounds).T
+            rng = np.random.default_rng(seed)
+            init = np.clip(x0 + rng.normal(0.0, 0.05, (popsize * 6, 6)) * (hi - lo), lo, hi)
+            init[0] = x0
+        res = differential_evolution(cost, cbounds, args=(i, n_plants), seed=seed, maxiter=maxiter, popsize=popsize,
+                                     tol=1e-7, polish=False, init=init)
+        if n_plants is not None:
+            return res.x, float(res.fun)
+        pol = minimize(cost, res.x, args=(i,), method="Nelder-Mead",
+                       options=dict(maxfev=600, xatol=1e-6, fatol=1e-6))
+        return (pol.x, float(pol.fun)) if pol.fun < res.fun else (res.x, float(res.fun))
+
+    if len(cands) == 1:
+        x, f = search(0)
+        return controller_from_vector(x), f, 0
+    # observer and G_c together. A search over G_c for one observer is reliable, a joint one
+    # with the observer's index as an integer is not (the best G_c differs between observers).
+    # The observer's own error modes are closed-loop modes G_c cannot move, so the smallest
+    # damping among those from 1 to 40 Hz bounds what an observer can reach: the ``n_screen``
+    # observers with the best bound get a short search each on the nominal plant, the
+    # ``n_starts`` best of those a full one over every plant, warm-started.
+    bound = []
+    for x in Ls:
+        z = np.linalg.eigvals(lin.observer_error_matrix(_with(_dummy_set(nominal, ts, delay_samples), L=x)))
+        band = _band_poles(z, ts)
+        bound.append(float(np.min(lin.damping_ratio(band, ts))) if band.size else 1.0)
+    order = [int(j) for j in np.argsort(-np.minimum(bound, t.damping_cap), kind="stable")]
+    short = {j: search(j, maxiter=max(6, maxiter // 4), n_plants=1) for j in order[:n_screen]}
+    best = sorted(short, key=lambda j: short[j][1])[:n_starts]
+    found = {j: search(j, short[j][0]) for j in best}
+    i, (x, f) = min(found.items(), key=lambda kv: kv[1][1])
+    return controller_from_vector(x), f, i
 
 
 def design_parameter_set(
@@ -444,13 +601,19 @@ def design_parameter_set(
     import hashlib
     import json
 
-    Ls = kalman_observer_candidates(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s)
+    Ls = kalman_observer_candidates(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s,
+                                    max_load_bias=targets.max_observer_load_bias)
+    if targets.observers != "both":
+        Ls = [x for x in Ls if (x.shape[0] == 4) == (targets.observers == "load")]
     if not Ls:
-        raise ValueError(f"no stable observer for {nominal} with a delay of {delay_samples} ticks")
+        raise ValueError(f"no stable {targets.observers!r} observer for {nominal} with a delay of {delay_samples}"
+                         f" ticks and a load bias of at most {targets.max_observer_load_bias}")
     corners = uncertainty_corners(nominal) if robust else None
     c, obj, i = design_controller(nominal, ts, Ls, delay_samples, corners=corners, targets=targets,
                                   w2_noise_rad_s=w2_noise_rad_s, seed=seed, maxiter=maxiter)
     ps = _with(_dummy_set(nominal, ts, delay_samples, L=Ls[i]), controller=c)
+    if targets.observer_backlash == "none":
+        ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
     if envelope is not None:
         ps = ps.model_copy(update={"envelope": envelope})
     body = json.dumps(ps.model_dump(exclude={"id", "provenance"}), sort_keys=True)

@@ -101,9 +101,9 @@ class LoopModel:
     ps: ParameterSet
 
 
-def _sizes(N: int):
+def _sizes(N: int, load: bool = False):
     nx, nd = 5, N  # plant, plant-side CAN delay line of w2
-    no, nr = 3, N  # observer, its ring of past w2_hat
+    no, nr = (4 if load else 3), N  # observer (w1, w2, dphi[, T_load]), its ring of past w2_hat
     nc = 4  # controller: u_prev, z1, z2, z3
     return nx, nd, no, nr, nc
 
@@ -127,12 +127,15 @@ def _tick(plant: PlantLinear, ps: ParameterSet, xi: np.ndarray, Tdrv: float, v: 
     o = ps.observer
     ts = ps.sample_time_s
     N = o.delay_samples
-    nx, nd, no, nr, nc = _sizes(N)
+    load = has_load_estimate(ps)
+    nx, nd, no, nr, nc = _sizes(N, load)
     x = xi[:nx]
     dl = xi[nx : nx + nd]
-    w1h, w2h, dph = xi[nx + nd : nx + nd + no]
+    w1h, w2h, dph = xi[nx + nd : nx + nd + 3]
+    tlh = xi[nx + nd + 3] if load else 0.0
     ring = xi[nx + nd + no : nx + nd + no + nr]
     L = np.asarray(o.L)
+    Ll = o.L_load
     # sensors at tick k: w1, T_mot exact; w2 through the delay line
     w1, Tm = x[0], x[3]
     w2m = (dl[-1] if N > 0 else x[1]) + w2_noise
@@ -145,18 +148,20 @@ def _tick(plant: PlantLinear, ps: ParameterSet, xi: np.ndarray, Tdrv: float, v: 
     else:
         Tc, cz = v, xi[nx + nd + no + nr :]
     w1n = w1h + ts / o.J1_kgm2 * (Tm - u) + L[0, 0] * e1 + L[0, 1] * e2
-    w2n = w2h + ts / o.J2_kgm2 * u + L[1, 0] * e1 + L[1, 1] * e2
+    w2n = w2h + ts / o.J2_kgm2 * (u - tlh) + L[1, 0] * e1 + L[1, 1] * e2
     dphn = dph + ts / 2.0 * (w1n - w2n + w1h - w2h) + L[2, 0] * e1 + L[2, 1] * e2
+    tln = tlh + Ll[0] * e1 + Ll[1] * e2
     ring_n = np.r_[w2h, ring[:-1]] if N > 0 else ring
     dl_n = np.r_[x[1], dl[:-1]] if N > 0 else dl
     x_n = plant.A @ x + plant.B * (Tdrv + Tc)
-    return np.r_[x_n, dl_n, w1n, w2n, dphn, ring_n, cz], u
+    obs_n = [w1n, w2n, dphn, tln] if load else [w1n, w2n, dphn]
+    return np.r_[x_n, dl_n, obs_n, ring_n, cz], u
 
 
 def loop_model(plant: PlantLinear, ps: ParameterSet, gain: float = 1.0) -> LoopModel:
     """The loop as matrices, built from the tick map; ``gain`` scales G_c (0: no control)."""
     N = ps.observer.delay_samples
-    n = sum(_sizes(N))
+    n = sum(_sizes(N, has_load_estimate(ps)))
     I = np.eye(n)
     A = np.column_stack([_tick(plant, ps, I[:, j], 0.0, None, gain)[0] for j in range(n)])
     B = _tick(plant, ps, np.zeros(n), 1.0, None, gain)[0]
@@ -184,8 +189,9 @@ class OpenLoop:
 def open_loop(plant: PlantLinear, ps: ParameterSet) -> OpenLoop:
     """The :class:`OpenLoop` of ``plant`` with the observer of ``ps`` (its G_c is ignored)."""
     N = ps.observer.delay_samples
-    n = sum(_sizes(N)) - _sizes(N)[-1]
-    nc = _sizes(N)[-1]
+    sizes = _sizes(N, has_load_estimate(ps))
+    n = sum(sizes) - sizes[-1]
+    nc = sizes[-1]
     I = np.eye(n + nc)
     cols = [_tick(plant, ps, I[:, j], 0.0, 0.0) for j in range(n)]
     A = np.column_stack([c[0][:n] for c in cols])
@@ -277,26 +283,36 @@ def modulus_margin(model: LoopModel, n_freq: int = 2000) -> float:
 # --- observer error dynamics -----------------------------------------------------------------
 
 
+def has_load_estimate(ps: ParameterSet) -> bool:
+    return any(g != 0.0 for g in ps.observer.L_load)
+
+
 def observer_error_matrix(ps: ParameterSet) -> np.ndarray:
     """Error dynamics of the observer as implemented, on the nominal model in contact:
-    [e_w1, e_w2, e_dphi, e_w2(k-1), .., e_w2(k-N)] — the ring holds past *estimates*, so the
-    delayed error is that of the estimate made N ticks ago, never corrected afterwards."""
+    [e_w1, e_w2, e_dphi, (e_T_load,) e_w2(k-1), .., e_w2(k-N)] — the ring holds past *estimates*,
+    so the delayed error is that of the estimate made N ticks ago, never corrected afterwards.
+    The load error is a state only when the set has a load estimate (else it is not corrected,
+    and :func:`observer_load_bias` gives its effect)."""
     o = ps.observer
     ts, N = ps.sample_time_s, o.delay_samples
     C = o.stiffness_Nm_per_rad
     L = np.asarray(o.L)
-    n = 3 + N
+    Ll = o.L_load
+    m = 4 if has_load_estimate(ps) else 3
+    n = m + N
     A = np.zeros((n, n))
     for j in range(n):
         e = np.zeros(n)
         e[j] = 1.0
         e1 = e[0]
-        e2 = e[2 + N] if N > 0 else e[1]
+        e2 = e[m - 1 + N] if N > 0 else e[1]
+        eL = e[3] if m == 4 else 0.0
         w1n = e[0] - ts / o.J1_kgm2 * C * e[2] - L[0, 0] * e1 - L[0, 1] * e2
-        w2n = e[1] + ts / o.J2_kgm2 * C * e[2] - L[1, 0] * e1 - L[1, 1] * e2
+        w2n = e[1] + ts / o.J2_kgm2 * (C * e[2] - eL) - L[1, 0] * e1 - L[1, 1] * e2
         dpn = e[2] + ts / 2.0 * (w1n - w2n + e[0] - e[1]) - L[2, 0] * e1 - L[2, 1] * e2
-        ring = np.r_[e[1], e[3 : 2 + N]] if N > 0 else np.zeros(0)
-        A[:, j] = np.r_[w1n, w2n, dpn, ring]
+        head = [w1n, w2n, dpn] + ([eL - Ll[0] * e1 - Ll[1] * e2] if m == 4 else [])
+        ring = np.r_[e[1], e[m : m - 1 + N]] if N > 0 else np.zeros(0)
+        A[:, j] = np.r_[head, ring]
     return A
 
 
@@ -309,10 +325,10 @@ def observer_load_bias(ps: ParameterSet) -> float:
     A = observer_error_matrix(ps)
     if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
         return math.inf
-    b = np.zeros(3 + N)
+    b = np.zeros(A.shape[0])
     b[1] = -ts / o.J2_kgm2  # the true w2 slows by ts/J2 per Nm of load, its estimate does not
     b[2] = -ts / 2.0 * b[1]  # and the trapezoid of dphi sees it
-    e = np.linalg.solve(np.eye(3 + N) - A, b)
+    e = np.linalg.solve(np.eye(A.shape[0]) - A, b)
     return float(abs(o.stiffness_Nm_per_rad * e[2]))
 
 

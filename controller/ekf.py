@@ -54,16 +54,19 @@ class EKFState:
 
 
 def make_ekf(J1_kgm2, J2_kgm2, stiffness_Nm_per_rad, backlash_half_width_rad, sample_time_s, delay_samples,
-             torque_noise_Nm=1.0, w1_noise_rad_s=0.05, w2_noise_rad_s=0.5 / np.sqrt(12.0)) -> EKFParams:
-    """EKF parameters; process noise is a torque on each inertia (std per tick), as in
-    :func:`cognitive.design.kalman_observer_gains`."""
+             torque_noise_Nm=1.0, w1_noise_rad_s=0.05, w2_noise_rad_s=0.5 / np.sqrt(12.0),
+             load_noise_Nm=None) -> EKFParams:
+    """EKF parameters; process noise is a torque on each inertia (std per tick): ``torque_noise_Nm``
+    on J1 and ``load_noise_Nm`` (default: the same) on J2, where the load the model omits
+    acts; as in :func:`cognitive.design.kalman_observer_gains`."""
     n = 3 + delay_samples
     ts = sample_time_s
     G = np.zeros((n, 2))
     G[0, 0] = ts / J1_kgm2
     G[1, 1] = ts / J2_kgm2
     G[2] = ts / 2.0 * (G[0] - G[1])
-    Q = G @ G.T * torque_noise_Nm**2 + 1e-12 * np.eye(n)
+    tl = torque_noise_Nm if load_noise_Nm is None else load_noise_Nm
+    Q = G @ np.diag([torque_noise_Nm**2, tl**2]) @ G.T + 1e-12 * np.eye(n)
     R = np.diag([w1_noise_rad_s**2, w2_noise_rad_s**2])
     Q.flags.writeable = False
     R.flags.writeable = False

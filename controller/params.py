@@ -45,6 +45,11 @@ class ObserverParams(_Model):
     L: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = Field(
         description="gains, rows w1_hat, w2_hat, dphi_hat; columns w1 error, delayed w2 error"
     )
+    L_load: tuple[float, float] = Field(
+        (0.0, 0.0),
+        description="gains of a load-torque estimate T_load_hat (a random walk acting on J2), columns as L; "
+        "(0, 0): the seed's observer, which has no load and leaves it to the feedback of the errors",
+    )
 
 
 class DampingController(_Model):
@@ -102,7 +107,7 @@ class ParameterSet(_Model):
 #: fields of the real-time record (one slot)
 RT_FIELDS = (
     "ts_J1", "ts_J2", "half_ts", "C", "phiB",
-    "L11", "L12", "L21", "L22", "L31", "L32",
+    "L11", "L12", "L21", "L22", "L31", "L32", "L41", "L42",
     "n0", "n1", "n2", "a1", "a2", "a3",
     "T_max", "dT_max", "fade_step", "w_lo", "w_band_inv", "require_w2",
 )  # fmt: skip
@@ -115,7 +120,7 @@ def rt_record(ps: ParameterSet) -> np.ndarray:
     lo, hi = e.speed_fade_rad_s
     rec = np.array(
         [ts / o.J1_kgm2, ts / o.J2_kgm2, ts / 2.0, o.stiffness_Nm_per_rad, o.backlash_half_width_rad,
-         *np.asarray(o.L).ravel(), *c.num, *c.den[1:],
+         *np.asarray(o.L).ravel(), *o.L_load, *c.num, *c.den[1:],
          e.T_ctrl_max_Nm, e.rate_limit_Nm_per_s * ts,
          1.0 if e.fade_time_s <= ts else ts / e.fade_time_s,
          lo, (1.0 / (hi - lo)) if hi > lo else (math.inf if hi > 0.0 else 0.0),

@@ -13,8 +13,11 @@ Order at tick k inside :func:`slot_step` (one parameter set):
 3. ``T_gear_hat(k) = C*b(dphi_hat(k))``; ``d = T_gear_hat(k) - T_gear_hat(k-1)`` (the zero at
    z = 1); DF2T of ``num/den`` on d: ``y = n0*d + z1; z1 = n1*d - a1*y + z2;
    z2 = n2*d - a2*y + z3; z3 = -a3*y``.
-4. Observer update to k+1 (seed eq. 2 with the errata of DESIGN.md). If any internal value is
-   then non-finite, observer and controller restart from the measurement (counted).
+4. Observer update to k+1 (seed eq. 2 with the errata of DESIGN.md), with an optional load
+   estimate: ``w2_hat`` is driven by ``T_gear_hat - T_load_hat`` and ``T_load_hat`` integrates
+   the errors with the gains ``L_load`` (zero gains: the seed's observer exactly, T_load_hat
+   stays 0). If any internal value is then non-finite, observer and controller restart from
+   the measurement (counted).
 5. Envelope: fade gain g moves by ``fade_step`` towards 1 (enabled) or 0 (bad input, or w2
    invalid when required); speed gain from |w1|; ``T = g*s*y``, saturated to +-T_max, then
    rate limited to +-dT_max per tick from the last output. Every intervention is counted.
@@ -55,7 +58,7 @@ __all__ = [
 ]
 
 RT_SLOT_STATE = (
-    "w1h", "w2h", "dphih", "u_prev", "z1", "z2", "z3", "T_out", "g",
+    "w1h", "w2h", "dphih", "tlh", "u_prev", "z1", "z2", "z3", "T_out", "g",
     "n_saturated", "n_rate_limited", "n_faded", "n_bad_input", "n_bad_state",
 )  # fmt: skip
 RT_XFADE_STATE = ("active", "lam", "lam_step", "n_swaps", "T_last")
@@ -63,9 +66,9 @@ COUNTERS = ("n_saturated", "n_rate_limited", "n_faded", "n_bad_input", "n_bad_st
 RT_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_Nm", "T_driver_Nm")
 RT_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
 
-(TS_J1, TS_J2, HALF_TS, C_, PHIB, L11, L12, L21, L22, L31, L32, N0, N1, N2, A1, A2, A3,
+(TS_J1, TS_J2, HALF_TS, C_, PHIB, L11, L12, L21, L22, L31, L32, L41, L42, N0, N1, N2, A1, A2, A3,
  TMAX, DTMAX, FADE, WLO, WBAND, REQW2) = range(len(RT_FIELDS))  # fmt: skip
-(W1H, W2H, DPHIH, UPREV, Z1, Z2, Z3, TOUT, G, NSAT, NRATE, NFADE, NBADIN, NBADST) = range(len(RT_SLOT_STATE))
+(W1H, W2H, DPHIH, TLH, UPREV, Z1, Z2, Z3, TOUT, G, NSAT, NRATE, NFADE, NBADIN, NBADST) = range(len(RT_SLOT_STATE))
 ACTIVE, LAM, LAM_STEP, NSWAPS, TLAST = range(len(RT_XFADE_STATE))
 NRT = len(RT_FIELDS)
 NRS = len(RT_SLOT_STATE)
@@ -97,6 +100,7 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     w1h = S[_at(sb, W1H, W, i)]
     w2h = S[_at(sb, W2H, W, i)]
     dph = S[_at(sb, DPHIH, W, i)]
+    tlh = S[_at(sb, TLH, W, i)]
     if n_delay > 0:
         w2h_del = R[_at(rb, oslot, W, i)]
         R[_at(rb, oslot, W, i)] = w2h
@@ -112,28 +116,31 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
         S[_at(sb, UPREV, W, i)], S[_at(sb, Z1, W, i)], S[_at(sb, Z2, W, i)], S[_at(sb, Z3, W, i)], u,
     )  # fmt: skip
     if bad_in:
-        w1n, w2n, dphn = w1h, w2h, dph  # no prediction without T_mot: hold
+        w1n, w2n, dphn, tln = w1h, w2h, dph, tlh  # no prediction without T_mot: hold
     else:
         w1n = w1h + P[_at(pb, TS_J1, W, i)] * (Tmot - u) + P[_at(pb, L11, W, i)] * e1 + P[_at(pb, L12, W, i)] * e2
-        w2n = w2h + P[_at(pb, TS_J2, W, i)] * u + P[_at(pb, L21, W, i)] * e1 + P[_at(pb, L22, W, i)] * e2
+        w2n = w2h + P[_at(pb, TS_J2, W, i)] * (u - tlh) + P[_at(pb, L21, W, i)] * e1 + P[_at(pb, L22, W, i)] * e2
         dphn = (
             dph
             + P[_at(pb, HALF_TS, W, i)] * (w1n - w2n + w1h - w2h)
             + P[_at(pb, L31, W, i)] * e1
             + P[_at(pb, L32, W, i)] * e2
         )
-    if not (_finite(w1n) and _finite(w2n) and _finite(dphn) and _finite(y) and _finite(z1) and _finite(z2)
-            and _finite(z3)):  # fmt: skip
+        tln = tlh + P[_at(pb, L41, W, i)] * e1 + P[_at(pb, L42, W, i)] * e2
+    if not (_finite(w1n) and _finite(w2n) and _finite(dphn) and _finite(tln) and _finite(y) and _finite(z1)
+            and _finite(z2) and _finite(z3)):  # fmt: skip
         # restart from the measurement, never carry a non-finite value
         w1n = w1 if _finite(w1) else 0.0
         w2n = w2m if w2ok else w1n
         dphn = 0.0
+        tln = 0.0
         u = 0.0
         y = z1 = z2 = z3 = 0.0
         S[_at(sb, NBADST, W, i)] += 1.0
     S[_at(sb, W1H, W, i)] = w1n
     S[_at(sb, W2H, W, i)] = w2n
     S[_at(sb, DPHIH, W, i)] = dphn
+    S[_at(sb, TLH, W, i)] = tln
     S[_at(sb, UPREV, W, i)] = u
     S[_at(sb, Z1, W, i)] = z1
     S[_at(sb, Z2, W, i)] = z2

@@ -9,7 +9,8 @@
   one from 1 to 40 Hz outside the band (negative: no rise anywhere);
 - ``settling_time_s``: after each tip-in/out (a ramp of the demand faster than
   RAMP_RATE_NM_PER_S), until the envelope of T_gear's oscillation around the first mode
-  (band-passed f0/2 .. 2 f0) stays below 5 % of its first peak (the worst over the steps);
+  (T_gear less the quasi-static shaft torque of the rigid drive train when the inertias are
+  given, band-passed f0/2 .. 2 f0) stays below 5 % of its first peak (the worst over the steps);
 - ``stationary_torque_change``: |mean T_ctrl| over the second half of steady windows (no
   tip-in/out), relative to |mean T_driver| there;
 - ``max_abs_T_ctrl_Nm``.
@@ -22,9 +23,9 @@ import math
 import numpy as np
 from scipy.signal import welch
 
-from sim.analysis import mode_envelope
+from sim.analysis import band_envelope, mode_envelope
 
-__all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "stationary_torque_change"]
+__all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "stationary_torque_change", "quasi_static_gear_torque"]
 
 
 def spectrum(x: np.ndarray, ts: float, resolution_hz: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
@@ -65,15 +66,31 @@ def _steps(Td: np.ndarray, ts: float, min_step_Nm: float) -> np.ndarray:
     return np.asarray(out, dtype=int)
 
 
+def quasi_static_gear_torque(T_mot: np.ndarray, T_load: np.ndarray, J1_kgm2: float, J2_kgm2: float) -> np.ndarray:
+    """The shaft torque of the rigid drive train, (J2 T_mot + J1 T_load) / (J1 + J2): what
+    T_gear would be without the elastic mode. T_gear minus it is the mode's oscillation, with
+    no smearing of a tip-in (which a moving mean has)."""
+    return (J2_kgm2 * np.asarray(T_mot, dtype=float) + J1_kgm2 * np.asarray(T_load, dtype=float)) / (J1_kgm2 + J2_kgm2)
+
+
 def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: float, level: float = 0.05,
-                   min_step_Nm: float = 5.0) -> np.ndarray:
+                   min_step_Nm: float = 5.0, reference: np.ndarray | None = None) -> np.ndarray:
     """For each driver step: time from its start until the envelope of the first mode's
-    oscillation in T_gear (:func:`sim.analysis.mode_envelope`) stays below ``level`` times its
-    first peak, up to one period before the next step (the zero-phase filter sees a step half a
-    period early). The first peak is taken from one period after the ramp on, where the
-    one-period moving mean no longer sees the step."""
-    env = mode_envelope(T_gear, ts, f0_hz)
+    oscillation in T_gear stays below ``level`` times its first peak, up to one period before
+    the next step (the zero-phase filter sees a step half a period early).
+
+    With ``reference`` (the quasi-static shaft torque, :func:`quasi_static_gear_torque`) the
+    oscillation is T_gear - reference, band-passed from f0/2 to 2 f0, and the first peak is the
+    largest envelope value up to two periods after the ramp. Without it, the oscillation is
+    :func:`sim.analysis.mode_envelope`'s (T_gear less its one-period moving mean, which smears the
+    step over a period), and the first peak is taken from one period after the ramp on."""
     period = max(1, int(round(1.0 / (f0_hz * ts))))
+    if reference is None:
+        env = mode_envelope(T_gear, ts, f0_hz)
+        skip = period + 1
+    else:
+        env = band_envelope(np.asarray(T_gear, dtype=float) - np.asarray(reference, dtype=float), ts, f0_hz)
+        skip = 0
     Td = np.asarray(T_driver, dtype=float)
     steps = _steps(Td, ts, min_step_Nm)
     moving = _moving(Td, ts)
@@ -84,10 +101,10 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
         ramp = 0
         while s + ramp < moving.size and moving[s + ramp]:
             ramp += 1
-        a = ramp + period + 1
+        a = ramp + skip
         if seg.size < a + 3 * period:
             continue
-        first = seg[a : a + 3 * period].max()
+        first = seg[: a + 2 * period].max() if reference is not None else seg[a : a + 3 * period].max()
         if first <= 0.0:
             out.append(0.0)
             continue
@@ -119,10 +136,13 @@ def stationary_torque_change(T_ctrl: np.ndarray, T_driver: np.ndarray, ts: float
     return num / den if den > 0 else math.nan
 
 
-def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float) -> dict:
+def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float,
+                 inertias_kgm2: tuple[float, float] | None = None) -> dict:
     """KPIs of a run with control (``on``) against the same drive without (``off``).
 
-    ``off``/``on`` map signal names (``T_gear_Nm``, ``T_driver_Nm``, ``T_ctrl_Nm``) to 1-D arrays.
+    ``off``/``on`` map signal names (``T_gear_Nm``, ``T_driver_Nm``, ``T_ctrl_Nm``; with
+    ``inertias_kgm2`` = (J1, J2) also ``T_mot_Nm`` and ``T_load_Nm``, for the quasi-static
+    reference of the settling time) to 1-D arrays.
     """
     f, P_off = spectrum(off["T_gear_Nm"], ts)
     _, P_on = spectrum(on["T_gear_Nm"], ts)
@@ -133,8 +153,13 @@ def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float) -> dict:
     i_peak = np.flatnonzero(band)[np.argmax(P_off[band])]
     outside = (f >= 1.0) & (f <= 40.0) & ~band
     rise = 10.0 * np.log10(np.maximum(P_on[outside], 1e-300) / np.maximum(P_off[outside], 1e-300))
-    st_off = settling_times(off["T_gear_Nm"], off["T_driver_Nm"], ts, f0_hz)
-    st_on = settling_times(on["T_gear_Nm"], on["T_driver_Nm"], ts, f0_hz)
+    def ref(s):
+        if inertias_kgm2 is None:
+            return None
+        return quasi_static_gear_torque(s["T_mot_Nm"], s["T_load_Nm"], *inertias_kgm2)
+
+    st_off = settling_times(off["T_gear_Nm"], off["T_driver_Nm"], ts, f0_hz, reference=ref(off))
+    st_on = settling_times(on["T_gear_Nm"], on["T_driver_Nm"], ts, f0_hz, reference=ref(on))
     return {
         "f0_hz": f0_hz,
         "uncontrolled_peak_hz": float(f[i_peak]),

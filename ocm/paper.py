@@ -4,13 +4,39 @@ braking phase, run without and with control on identical driver input, and its K
 from __future__ import annotations
 
 
+import math
+
+import numpy as np
+
 from controller.params import ParameterSet
 from ocm import loop as lp
 from ocm.kpi import damping_kpis
-from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
-from sim.plant import first_mode_hz
+from sim.config import (DriveConfig, MotorConfig, PlantConfig, RoadLoadConfig, SensorConfig, StepsProfile,
+                        TimingConfig, UnevenPedal)  # fmt: skip
+from sim.plant import effective_J2, first_mode_hz
 
-__all__ = ["paper_drive", "tip_in_drive", "with_and_without", "damping_report", "RECORD"]
+__all__ = ["paper_plant", "paper_setup", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "with_and_without", "damping_report", "RECORD"]
+
+
+def paper_plant(first_mode_hz_: float = 7.0, J1_kgm2: float = 0.1, J2_wheel_side_kgm2: float = 0.1,
+                backlash_half_width_rad: float = 0.02) -> PlantConfig:
+    """The design plant of the paper scenario: the two-mass model with a 1500 kg vehicle on the
+    road (rolling resistance and drag, lumped into J2 through r/i = 0.3 m / 9), the stiffness
+    chosen for the given first mode, a 40 Hz torque loop. The vehicle's inertia makes the
+    speed, and with it the load, change slowly, as on the seed's test track."""
+    load = RoadLoadConfig()
+    ri = load.wheel_radius_m / load.gear_ratio
+    J2 = J2_wheel_side_kgm2 + load.vehicle_mass_kg * ri * ri
+    C = (2.0 * math.pi * first_mode_hz_) ** 2 * J1_kgm2 * J2 / (J1_kgm2 + J2)
+    return PlantConfig(model="two_mass", J1_kgm2=J1_kgm2, J2_kgm2=J2_wheel_side_kgm2, stiffness_Nm_per_rad=C,
+                       damping_Nms_per_rad=0.05, backlash_half_width_rad=backlash_half_width_rad,
+                       motor=MotorConfig(bandwidth_hz=40.0, damping_ratio=0.7), load=load)  # fmt: skip
+
+
+def paper_setup() -> tuple[PlantConfig, SensorConfig, TimingConfig]:
+    """(plant, sensors, timing) of the paper scenario: :func:`paper_plant`, a CAN delay of 10
+    ticks and a w2 resolution of 0.5 rad/s (motor-referred) at 1 kHz."""
+    return paper_plant(), SensorConfig(w2_delay_samples=10, w2_quantisation_rad_s=0.5), TimingConfig(sample_time_s=0.001)
 
 RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm",
           "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid")  # fmt: skip
@@ -40,8 +66,10 @@ def with_and_without(
     ps: ParameterSet,
     seed: int = 0,
     speed_rad_s: float = 0.0,
+    f0_hz: float | None = None,
 ) -> tuple[dict, dict, dict]:
-    """(signals without control, signals with control, KPIs) on the same drive and noise."""
+    """(signals without control, signals with control, KPIs) on the same drive and noise; the
+    KPIs around ``f0_hz`` (default :func:`mode_hz`)."""
     out = []
     for c in (None, ps):
         loop = lp.make_closed_loop(plant, sensors, timing, drive, c, seed=seed,
@@ -55,8 +83,43 @@ def with_and_without(
         sig = {k: v[:, 0] for k, v in res.signals.items()}
         sig["t_s"] = res.t_s
         out.append(sig)
-    kpis = damping_kpis(out[0], out[1], timing.sample_time_s, first_mode_hz(plant))
+    f0 = f0_hz or mode_hz(plant, out[0]["T_gear_Nm"], timing.sample_time_s)
+    kpis = damping_kpis(out[0], out[1], timing.sample_time_s, f0,
+                        inertias_kgm2=(plant.J1_kgm2, effective_J2(plant)))
     return out[0], out[1], kpis
+
+
+def crossing_growth(off: dict, on: dict, ts: float, f0_hz: float, window_s: float = 0.4) -> np.ndarray:
+    """At every zero crossing of a tip-in or tip-out (not the pedal's jitter around zero): the
+    largest oscillation of T_gear (:func:`sim.analysis.oscillation`) in ``window_s`` after it,
+    with control over without (> 1: control made the crossing worse)."""
+    from sim.analysis import oscillation
+
+    Td = np.asarray(off["T_driver_Nm"])
+    n = int(round(0.06 / ts))
+    zc = np.flatnonzero(np.sign(Td[1:]) != np.sign(Td[:-1]))
+    zc = [i for i in zc if abs(Td[min(i + n, Td.size - 1)] - Td[max(i - n, 0)]) > 20.0]
+    w = int(round(window_s / ts))
+    a_off = np.abs(oscillation(off["T_gear_Nm"], ts, f0_hz))
+    a_on = np.abs(oscillation(on["T_gear_Nm"], ts, f0_hz))
+    return np.array([a_on[i : i + w].max() / a_off[i : i + w].max() for i in zc])
+
+
+def mode_hz(plant: PlantConfig, T_gear_uncontrolled=None, ts: float = 0.001) -> float:
+    """The first mode the KPIs look at: the two-mass model's eigenfrequency, or for the
+    extended model (tyre, vehicle, progressive stiffness) the dominant frequency of the
+    uncontrolled shaft torque within an octave of the lumped two-mass model's (vehicle in J2)."""
+    if plant.model == "two_mass" or T_gear_uncontrolled is None:
+        return first_mode_hz(plant)
+    from sim.analysis import dominant_frequency_hz
+
+    J2 = plant.J2_kgm2
+    if plant.load.kind == "road":
+        ri = plant.load.wheel_radius_m / plant.load.gear_ratio
+        J2 += plant.load.vehicle_mass_kg * ri * ri
+    f = math.sqrt(plant.stiffness_Nm_per_rad * (1.0 / plant.J1_kgm2 + 1.0 / J2)) / (2.0 * math.pi)
+    x = np.asarray(T_gear_uncontrolled, dtype=float)
+    return dominant_frequency_hz(x - np.convolve(x, np.ones(51) / 51, mode="same"), ts, 0.5 * f, 2.0 * f)
 
 
 def tip_in_drive(level_Nm: float = 60.0, ramp_s: float = 0.04, duration_s: float = 4.0) -> DriveConfig:
@@ -68,7 +131,7 @@ def damping_report(plant: PlantConfig, sensors: SensorConfig, timing: TimingConf
                    seed: int = 0) -> dict:
     """The KPIs of ``ps`` on the seed's drive, with the settling times from a clean tip-in."""
     _, _, k = with_and_without(plant, sensors, timing, paper_drive(seed=seed), ps, seed=seed)
-    _, _, kt = with_and_without(plant, sensors, timing, tip_in_drive(), ps, seed=seed)
+    _, _, kt = with_and_without(plant, sensors, timing, tip_in_drive(), ps, seed=seed, f0_hz=k["f0_hz"])
     k["settling_time_s"] = kt["settling_time_s"]
     k["settling_time_uncontrolled_s"] = kt["settling_time_uncontrolled_s"]
     return k

@@ -6,7 +6,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.signal import butter, hilbert, sosfiltfilt
 
-__all__ = ["oscillation", "oscillation_rms", "mode_envelope", "dominant_frequency_hz"]
+__all__ = ["oscillation", "oscillation_rms", "mode_envelope", "band_envelope", "dominant_frequency_hz"]
 
 
 def oscillation(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
@@ -30,8 +30,18 @@ def mode_envelope(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
         raise ValueError(f"x must be 1-D, got shape {x.shape}")
     if not (f0_hz > 0.0 and ts > 0.0 and 2.0 * f0_hz < 0.5 / ts):
         raise ValueError(f"need 0 < 2 f0_hz < the Nyquist frequency, got f0_hz={f0_hz}, ts={ts}")
+    return band_envelope(oscillation(x, ts, f0_hz), ts, f0_hz)
+
+
+def band_envelope(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
+    """|analytic signal| of x band-passed from f0/2 to 2 f0 (2nd-order Butterworth, zero phase)."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"x must be 1-D, got shape {x.shape}")
+    if not (f0_hz > 0.0 and ts > 0.0 and 2.0 * f0_hz < 0.5 / ts):
+        raise ValueError(f"need 0 < 2 f0_hz < the Nyquist frequency, got f0_hz={f0_hz}, ts={ts}")
     sos = butter(2, [0.5 * f0_hz, 2.0 * f0_hz], btype="band", fs=1.0 / ts, output="sos")
-    return np.abs(hilbert(sosfiltfilt(sos, oscillation(x, ts, f0_hz))))
+    return np.abs(hilbert(sosfiltfilt(sos, x - x.mean())))
 
 
 def oscillation_rms(x: np.ndarray, ts: float, f0_hz: float, t0_s: float = 0.0, t1_s: float | None = None) -> float:

@@ -127,7 +127,7 @@ def test_default_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min)
     loop, 10 ticks of CAN delay); on other plants the margins hold and the mode is well damped
     (a 15 Hz mode behind a 40 Hz torque loop cannot reach 0.5 at a margin of 0.5)."""
     p = plant(f0, J1, J2)
-    ps, rep = ds.design_parameter_set(p, 0.001, N)
+    ps, rep = ds.design_parameter_set(p, 0.001, N, maxiter=30)
     assert rep.plants == ("nominal", "corner0", "corner1", "corner2", "corner3")
     assert abs(rep.Gc_at_1) < 1e-12 and rep.observer_spectral_radius < 1.0
     assert rep.drive_train_damping[0] >= zeta_min and rep.min_damping_1_40_hz[0] >= 0.4
@@ -140,3 +140,27 @@ def test_default_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min)
     w = w[(w / (2 * math.pi) < lo) | (w / (2 * math.pi) > hi)]
     S = 1.0 / np.abs(1.0 - lin.loop_transfer(lin.loop_model(pl, ps), w))
     assert 20 * np.log10(S.max()) <= 3.0
+
+
+def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
+    """The design's frequency-domain settling time is the KPI's on the simulated loop (no
+    backlash, no quantisation: the linear case it models)."""
+    from ocm.paper import paper_setup, tip_in_drive, with_and_without
+    from sim.plant import effective_J2
+
+    plant, sensors, timing = paper_setup()
+    plant = plant.model_copy(update={"backlash_half_width_rad": 0.0})
+    sensors = sensors.model_copy(update={"w2_quantisation_rad_s": 0.0})
+    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, 0.05, 0.0, 40.0, 0.7)
+    L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0, load_walk_Nm=0.02)
+    c = ds.controller_from_vector([-20.0, 1.3, -0.65, 0.2, -0.25, 0.2])
+    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    probe = ds._SettlingProbe(p, 0.001, 0.04)
+    ol = lin.open_loop(p.linear(0.001), ps)
+    H = lin._resolvent(ol.A, ol.B, ol.C, probe.z)
+    G = lin.controller_response(ps, np.angle(probe.z) / 0.001)
+    st = probe.settling_s(1.0 / (1.0 - G * H))
+    _, _, k = with_and_without(plant, sensors, timing, tip_in_drive(), ps.model_copy(
+        update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})}))
+    assert 0.05 < st < 1.0
+    assert st == pytest.approx(k["settling_time_s"], abs=0.003)

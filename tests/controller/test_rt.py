@@ -190,3 +190,34 @@ def test_property_output_finite_inside_envelope_state_finite(first, ops):
         assert np.isfinite(y[1]) and abs(y[1]) <= tmax + 1e-9
         assert np.isfinite(y[2])
         assert np.all(np.isfinite(s.S)) and np.all(np.isfinite(s.R))
+
+
+def test_load_estimate_removes_the_bias_and_zero_gains_are_the_seeds_observer():
+    """A drive train at constant speed under a constant load: the seed's observer (no load in its
+    model) carries a T_gear_hat bias of observer_load_bias per Nm; with a load estimate the bias
+    goes to zero. Zero load gains give the seed's observer bit for bit."""
+    from cognitive import design as ds
+    from cognitive import linear as lin
+
+    p = ds.NominalPlant(0.1, 0.35, 150.0, 0.0, 0.0)
+    L3, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0)
+    L4, rho4 = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0, load_walk_Nm=0.05)
+    assert L4.shape == (4, 2) and rho4 < 1.0
+    T = 40.0  # motor torque = load = gear torque, constant speed
+    w = 100.0
+    U = np.tile([w, w, 1.0, T, 0.0], (6000, 1))
+    out = {}
+    for name, L in (("seed", L3), ("load", L4)):
+        ps = ds._with(ds._dummy_set(p, 0.001, 10), L=L).model_copy(update={"envelope": Envelope(**OPEN)})
+        r = rt.make_realtime(ps)
+        s = rt.initial_rt_state(r)
+        out[name] = run(r, s, U)[:, 2]
+        if name == "seed":
+            bias = lin.observer_load_bias(ps)
+            assert bias > 0.05
+            assert abs(out[name][-1] - T) == pytest.approx(bias * T, rel=1e-3)
+    assert abs(out["load"][-1] - T) < 1e-3 * T
+    # zero load gains: exactly the observer without a load estimate
+    ps0 = ds._with(ds._dummy_set(p, 0.001, 10), L=np.vstack([L3, [0.0, 0.0]]))
+    r0, r3 = rt.make_realtime(ps0), rt.make_realtime(ds._with(ds._dummy_set(p, 0.001, 10), L=L3))
+    np.testing.assert_array_equal(run(r0, rt.initial_rt_state(r0), U[:500]), run(r3, rt.initial_rt_state(r3), U[:500]))

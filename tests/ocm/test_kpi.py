@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from ocm.kpi import damping_kpis, settling_times, stationary_torque_change
+from ocm.kpi import damping_kpis, quasi_static_gear_torque, settling_times, stationary_torque_change
 
 TS = 0.001
 
@@ -45,6 +45,21 @@ def test_settling_time_of_a_decaying_oscillation_after_a_tip_in():
     # but a slower decay does
     slow = 100.0 * (t >= 1.0) + np.where(t >= 1.0, 30 * np.exp(-0.05 * wn * tau) * np.sin(wn * tau), 0.0)
     assert settling_times(slow, Td, TS, f0)[0] == pytest.approx(1.0 / f0 + 2 * math.log(20) / (zeta * wn), rel=0.05)
+    # with the quasi-static reference the step leaves nothing behind: the envelope is measured
+    # from its first peak, right after the step (the band-pass smooths this synthetic
+    # oscillation's abrupt start, which lowers that peak by about a fifth: 10 % longer)
+    ref = 100.0 * (t >= 1.0)
+    st = settling_times(noisy, Td, TS, f0, reference=ref)
+    assert st[0] == pytest.approx(math.log(1 / 0.05) / (zeta * wn), rel=0.15)
+    slow = ref + np.where(t >= 1.0, 30 * np.exp(-0.05 * wn * tau) * np.sin(wn * tau), 0.0)
+    assert settling_times(slow, Td, TS, f0, reference=ref)[0] / st[0] == pytest.approx(2.0, rel=0.1)
+
+
+def test_quasi_static_gear_torque_of_a_rigid_train():
+    # rigid: J1 a = T_mot - T_g, J2 a = T_g - T_load  =>  T_g = (J2 T_mot + J1 T_load) / (J1 + J2)
+    J1, J2, Tm, Tl = 0.1, 0.4, 50.0, 10.0
+    a = (Tm - Tl) / (J1 + J2)
+    assert quasi_static_gear_torque(np.array([Tm]), np.array([Tl]), J1, J2)[0] == pytest.approx(Tm - J1 * a)
 
 
 def test_stationary_torque_change():

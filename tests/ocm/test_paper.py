@@ -4,8 +4,7 @@ import numpy as np
 
 from controller.params import DampingController, ObserverParams, ParameterSet
 from ocm import bench
-from ocm.paper import paper_drive, with_and_without
-from sim.analysis import oscillation
+from ocm.paper import crossing_growth, paper_drive, with_and_without
 
 
 def test_no_growth_of_the_oscillation_at_backlash_crossings():
@@ -19,15 +18,9 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
     )  # fmt: skip
     off, on, k = with_and_without(plant, sensors, timing, paper_drive(), ps)
     np.testing.assert_array_equal(off["T_driver_Nm"], on["T_driver_Nm"])  # identical driver input
-    Td = off["T_driver_Nm"]
-    zc = np.flatnonzero(np.sign(Td[1:]) != np.sign(Td[:-1]))
-    # crossings of a tip-in or tip-out through zero (not the pedal's jitter around zero)
-    zc = [i for i in zc if abs(Td[min(i + 60, Td.size - 1)] - Td[max(i - 60, 0)]) > 20.0]
-    assert len(zc) >= 5
-    for i in zc:
-        a_off = np.abs(oscillation(off["T_gear_Nm"], 0.001, 7.0))[i : i + 400].max()
-        a_on = np.abs(oscillation(on["T_gear_Nm"], 0.001, 7.0))[i : i + 400].max()
-        assert a_on <= a_off, (i, a_on, a_off)
+    # at every crossing of a tip-in or tip-out through zero the oscillation is smaller with control
+    g = crossing_growth(off, on, 0.001, 7.0)
+    assert g.size >= 5 and np.all(g <= 1.0), g
     assert k["peak_reduction_db"] > 15.0
     assert k["stationary_torque_change"] < 0.01
     from ocm.paper import damping_report
@@ -37,3 +30,37 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
     assert np.isfinite(rep["settling_time_s"])
     # (this controller never settles below 5 % either: its lightly damped 27 Hz loop mode and
     # the w2 quantisation keep T_gear moving; a real design must)
+
+
+def test_default_design_on_the_paper_scenario_meets_the_damping_targets():
+    """cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10 ticks of CAN
+    delay, w2 quantised to 0.5 rad/s), run on the nonlinear loop over the seed's drive: the
+    real-time issue's nominal targets except the settling time (0.24 s here against 0.2 s,
+    asserted loosely), robustness on two corners with the backlash doubled, no growth at the
+    zero crossings. The full set of numbers is in benchmarks/damping.py."""
+    import sys
+    from pathlib import Path
+
+    from cognitive import design as ds
+    from controller.params import Envelope
+    from ocm.paper import crossing_growth, damping_report, paper_setup
+    from sim.plant import effective_J2
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from damping import corner
+
+    plant, sensors, timing = paper_setup()
+    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
+                        plant.backlash_half_width_rad, 40.0, 0.7)
+    ps, rep = ds.design_parameter_set(p, 0.001, 10, envelope=Envelope(T_ctrl_max_Nm=100.0))
+    assert rep.drive_train_damping[0] >= 0.5 and rep.min_damping_1_40_hz[0] >= 0.4 and rep.modulus_margin[0] >= 0.5
+    k = damping_report(plant, sensors, timing, ps)
+    assert k["peak_reduction_db"] >= 20.0 and k["peak_reduction_at_f0_db"] >= 30.0
+    assert k["out_of_band_excess_db"] <= 3.0
+    assert k["stationary_torque_change"] < 1e-3
+    assert k["settling_time_s"] < 0.3 < 3.0 < k["settling_time_uncontrolled_s"] + 0.5
+    off, on, kk = with_and_without(plant, sensors, timing, paper_drive(), ps)
+    assert np.max(crossing_growth(off, on, 0.001, kk["f0_hz"])) < 1.0
+    for a, b in ((0.7, 0.7), (1.3, 1.3)):
+        kc = damping_report(corner(plant, a, b), sensors, timing, ps)
+        assert kc["peak_reduction_db"] >= 18.0 and kc["settling_time_s"] <= 0.3

@@ -1,0 +1,79 @@
+"""The real-time issue's damping targets, measured: the default design of cognitive.design on
+the paper scenario's plant, run on the nonlinear loop (backlash, CAN delay, w2 quantisation,
+the envelope) over the seed's drive, without and with control.
+
+Reports, as one JSON object per observer variant (the observer's backlash model as the seed has
+it, and without one): the linear design report, the KPIs on the nominal plant, on the four
+corners J2 x (0.7 | 1.3), C x (0.7 | 1.3) with the backlash doubled (the design unchanged), on
+the extended validation model (tyre with relaxation, progressive stiffness, contact damping,
+friction, ripple), and the growth of the oscillation at the drive's zero crossings.
+
+Usage: python benchmarks/damping.py [--quick]   (quick: fewer design iterations)
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+from cognitive import design as ds
+from controller.params import Envelope
+from ocm.paper import crossing_growth, damping_report, paper_drive, paper_setup, with_and_without
+from sim.config import ExtendedConfig
+from sim.plant import effective_J2
+
+KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db",
+        "settling_time_s", "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm")  # fmt: skip
+
+
+def corner(plant, j2: float, c: float, backlash: float = 2.0):
+    load = plant.load.model_copy(update={"vehicle_mass_kg": plant.load.vehicle_mass_kg * j2})
+    return plant.model_copy(update={"J2_kgm2": plant.J2_kgm2 * j2, "stiffness_Nm_per_rad": plant.stiffness_Nm_per_rad * c,
+                                    "backlash_half_width_rad": plant.backlash_half_width_rad * backlash, "load": load})
+
+
+def extended(plant, twist_rad: float = 0.5):
+    """The extended validation model of the paper plant: one lumped tyre for two driven wheels
+    (2 x 1e5 N per unit slip, 0.3 m relaxation), a shaft 20 % stiffer at ``twist_rad`` (about
+    100 Nm here), a little contact damping, Coulomb friction and a 6th-order torque ripple."""
+    ext = ExtendedConfig(tyre_slip_stiffness_N=2.0e5, tyre_relaxation_length_m=0.3,
+                         progressive_stiffness_Nm_per_rad3=0.2 * plant.stiffness_Nm_per_rad / twist_rad**2,
+                         impact_damping_Nms_per_rad2=1.0, motor_coulomb_Nm=0.5, wheel_coulomb_Nm=2.0,
+                         ripple_amplitude_Nm=0.5)  # fmt: skip
+    return plant.model_copy(update={"model": "extended", "extended": ext})
+
+
+def measure(quick: bool) -> list[dict]:
+    plant, sensors, timing = paper_setup()
+    N = sensors.w2_delay_samples
+    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
+                        plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)
+    out = []
+    for variant in ("none", "model"):
+        t0 = time.perf_counter()
+        ps, rep = ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=25 if quick else 60,
+                                          targets=ds.DesignTargets(observer_backlash=variant),
+                                          envelope=Envelope(T_ctrl_max_Nm=100.0))
+        design_s = time.perf_counter() - t0
+        res = {"observer_backlash": variant, "design_s": round(design_s, 2), "provenance": ps.provenance,
+               "linear": {k: v for k, v in rep.as_dict().items() if k != "notes"}}
+        k = damping_report(plant, sensors, timing, ps)
+        res["nominal"] = {key: float(k[key]) for key in KEYS}
+        off, on, _ = with_and_without(plant, sensors, timing, paper_drive(), ps)
+        res["nominal"]["crossing_growth_max"] = float(np.max(crossing_growth(off, on, timing.sample_time_s, k["f0_hz"])))
+        res["corners"] = {}
+        for name, (a, b) in {"J2x0.7_Cx0.7": (0.7, 0.7), "J2x0.7_Cx1.3": (0.7, 1.3), "J2x1.3_Cx0.7": (1.3, 0.7),
+                             "J2x1.3_Cx1.3": (1.3, 1.3)}.items():  # fmt: skip
+            kc = damping_report(corner(plant, a, b), sensors, timing, ps)
+            res["corners"][name] = {key: float(kc[key]) for key in KEYS}
+        ke = damping_report(extended(plant), sensors, timing, ps)
+        res["extended"] = {key: float(ke[key]) for key in KEYS}
+        out.append(res)
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(measure("--quick" in sys.argv), indent=1))
