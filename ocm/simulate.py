@@ -50,7 +50,56 @@ def run_open_loop(cfg: ExperimentConfig, out: Path | None = None, decimation: in
     return result
 
 
-def run_demo(out: Path) -> dict:
+def run_demo(out: Path, maxiter: int = 60) -> dict:
+    """The paper scenario: the default design (cognitive.design) for the paper plant, then the
+    seed's drive without and with it on the nonlinear loop. Writes summary.json (KPIs against
+    the targets, the design report), paramsets/<id>.json, CSV time series and figures (time
+    series like the seed's Fig. 6/7, spectrum like Fig. 8, root locus like Fig. 5)."""
+    import json
+
+    from cognitive import design as ds
+    from cognitive.linear import plant_linear
+    from controller.params import Envelope
+    from ocm.figures import plot_root_locus, plot_spectrum, plot_time_series
+    from ocm.paper import crossing_growth, paper_drive, paper_setup, tip_in_drive, with_and_without
+    from ocm.tune import TARGETS
+    from sim.plant import effective_J2
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "figures").mkdir(exist_ok=True)
+    (out / "paramsets").mkdir(exist_ok=True)
+    plant, sensors, timing = paper_setup()
+    ts, N = timing.sample_time_s, sensors.w2_delay_samples
+    nominal = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad,
+                              plant.damping_Nms_per_rad, plant.backlash_half_width_rad,
+                              plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
+    ps, rep = ds.design_parameter_set(nominal, ts, N, envelope=Envelope(T_ctrl_max_Nm=100.0), maxiter=maxiter)
+    (out / "paramsets" / f"{ps.id}.json").write_text(ps.model_dump_json(indent=2))
+    off, on, k = with_and_without(plant, sensors, timing, paper_drive(), ps)
+    _, _, kt = with_and_without(plant, sensors, timing, tip_in_drive(), ps, f0_hz=k["f0_hz"])
+    k["settling_time_s"] = kt["settling_time_s"]
+    k["settling_time_uncontrolled_s"] = kt["settling_time_uncontrolled_s"]
+    k["crossing_growth_max"] = float(np.max(crossing_growth(off, on, ts, k["f0_hz"])))
+    for name, sig in (("without_control", off), ("with_control", on)):
+        write_csv(out / f"{name}.csv", sig["t_s"], {a: b[:, None] for a, b in sig.items() if a != "t_s"})
+    summary = {
+        "scenario": "paper: 7 Hz first mode, 40 Hz torque loop, 10-tick CAN delay, w2 quantised to 0.5 rad/s",
+        "parameter_set": ps.id,
+        "kpis": k,
+        "targets": TARGETS,
+        "design_report": rep.as_dict(),
+    }
+    fig = out / "figures"
+    plot_time_series(off, on, fig / "time_series.png", "paper scenario: uneven tip-ins, zero crossings, braking")
+    plot_spectrum(off, on, ts, k["f0_hz"], fig / "spectrum.png")
+    pl = plant_linear(nominal.J1_kgm2, nominal.J2_kgm2, nominal.stiffness_Nm_per_rad, nominal.damping_Nms_per_rad,
+                      nominal.motor_bandwidth_hz, nominal.motor_damping_ratio, 0.0, ts)  # fmt: skip
+    plot_root_locus(pl, ps, fig / "root_locus.png")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
+
+
+def run_spec_demo(out: Path) -> dict:
     """The SPEC drive train, 24 s, without and with the SPEC's observer and controller: CSV time
     series, KPIs in summary.json, and figures (time series, spectrum, root locus)."""
     import json

@@ -31,12 +31,12 @@ def test_spec_reference_values_single_and_batch():
 
 
 def test_control_reduces_the_oscillation_as_the_spec_says():
-    from ocm.simulate import run_demo
+    from ocm.simulate import run_spec_demo
 
     import tempfile, pathlib
 
     with tempfile.TemporaryDirectory() as d:
-        s = run_demo(pathlib.Path(d))
+        s = run_spec_demo(pathlib.Path(d))
         for name in ("time_series", "spectrum", "root_locus"):
             png = pathlib.Path(d) / "figures" / f"{name}.png"
             assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000

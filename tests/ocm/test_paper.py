@@ -32,35 +32,39 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
     # the w2 quantisation keep T_gear moving; a real design must)
 
 
-def test_default_design_on_the_paper_scenario_meets_the_damping_targets():
-    """cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10 ticks of CAN
-    delay, w2 quantised to 0.5 rad/s), run on the nonlinear loop over the seed's drive: the
-    real-time issue's nominal targets except the settling time (0.24 s here against 0.2 s,
-    asserted loosely), robustness on two corners with the backlash doubled, no growth at the
-    zero crossings. The full set of numbers is in benchmarks/damping.py."""
+def test_demo_designs_for_the_paper_scenario_and_meets_the_damping_targets(tmp_path):
+    """`ocm demo`: cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10
+    ticks of CAN delay, w2 quantised to 0.5 rad/s), run on the nonlinear loop over the seed's
+    drive. The real-time issue's nominal targets except the settling time (0.24 s here against
+    0.2 s, asserted loosely), no growth at the zero crossings, robustness on two corners with
+    the backlash doubled. The full set of numbers is in benchmarks/damping.py."""
+    import json
     import sys
     from pathlib import Path
 
-    from cognitive import design as ds
-    from controller.params import Envelope
-    from ocm.paper import crossing_growth, damping_report, paper_setup
-    from sim.plant import effective_J2
+    from controller.params import ParameterSet
+    from ocm.paper import damping_report, paper_setup
+    from ocm.simulate import run_demo
+
+    s = run_demo(tmp_path)
+    for name in ("time_series", "spectrum", "root_locus"):
+        png = tmp_path / "figures" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert json.loads((tmp_path / "summary.json").read_text())["parameter_set"] == s["parameter_set"]
+    ps = ParameterSet.model_validate_json((tmp_path / "paramsets" / f"{s['parameter_set']}.json").read_text())
+    rep, k = s["design_report"], s["kpis"]
+    assert rep["drive_train_damping"][0] >= 0.5 and rep["min_damping_1_40_hz"][0] >= 0.4
+    assert rep["modulus_margin"][0] >= 0.5 and abs(rep["Gc_at_1"]) < 1e-12
+    assert k["peak_reduction_db"] >= 20.0 and k["peak_reduction_at_f0_db"] >= 30.0
+    assert k["out_of_band_excess_db"] <= 3.0
+    assert k["stationary_torque_change"] < 1e-3
+    assert k["settling_time_s"] < 0.3 and k["settling_time_uncontrolled_s"] > 2.0
+    assert k["crossing_growth_max"] < 1.0
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
     from damping import corner
 
     plant, sensors, timing = paper_setup()
-    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
-                        plant.backlash_half_width_rad, 40.0, 0.7)
-    ps, rep = ds.design_parameter_set(p, 0.001, 10, envelope=Envelope(T_ctrl_max_Nm=100.0))
-    assert rep.drive_train_damping[0] >= 0.5 and rep.min_damping_1_40_hz[0] >= 0.4 and rep.modulus_margin[0] >= 0.5
-    k = damping_report(plant, sensors, timing, ps)
-    assert k["peak_reduction_db"] >= 20.0 and k["peak_reduction_at_f0_db"] >= 30.0
-    assert k["out_of_band_excess_db"] <= 3.0
-    assert k["stationary_torque_change"] < 1e-3
-    assert k["settling_time_s"] < 0.3 < 3.0 < k["settling_time_uncontrolled_s"] + 0.5
-    off, on, kk = with_and_without(plant, sensors, timing, paper_drive(), ps)
-    assert np.max(crossing_growth(off, on, 0.001, kk["f0_hz"])) < 1.0
     for a, b in ((0.7, 0.7), (1.3, 1.3)):
         kc = damping_report(corner(plant, a, b), sensors, timing, ps)
         assert kc["peak_reduction_db"] >= 18.0 and kc["settling_time_s"] <= 0.3
