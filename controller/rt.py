@@ -315,7 +315,9 @@ def place_set(P_row, S_row, R_slots, p_off, s_off, x_off, new: ParameterSet, cro
         raise ValueError("a cross-fade is already running; wait until it has finished")
     o = 1 - a
     P_row[p_off[o] : p_off[o] + NRT] = rt_record(new)
-    S_row[s_off[o] : s_off[o] + NRS] = S_row[s_off[a] : s_off[a] + NRS]
+    # the dynamic state only (observer, controller, output, fade); the slot keeps its own
+    # counters, which counters() sums over both slots
+    S_row[s_off[o] : s_off[o] + NSAT] = S_row[s_off[a] : s_off[a] + NSAT]
     R_slots[o] = R_slots[a]
     S_row[x_off + LAM] = 0.0
     S_row[x_off + LAM_STEP] = min(1.0, new.sample_time_s / crossfade_s)

@@ -93,12 +93,44 @@ def demo(
     out: Path = typer.Option(Path("results/demo"), "--out", help="results folder"),
     overwrite: bool = typer.Option(False, "--overwrite", help="allow writing into an existing folder"),
 ) -> None:
-    """The SPEC drive train without and with the seed's observer and controller: time series, KPIs, figures."""
+    """The paper scenario: design for its plant, the seed's drive without and with control; KPIs, figures."""
     from ocm.simulate import run_demo
 
     if out.exists() and any(out.iterdir()) and not overwrite:
         _fail_input(f"{out} exists and is not empty; pass --overwrite to write into it")
     typer.echo(json.dumps(run_demo(out), indent=2))
+
+
+@app.command("export-c")
+def export_c(
+    params: Path = typer.Option(..., "--params", help="parameter set (JSON, as written to paramsets/<id>.json)"),
+    out: Path = typer.Option(..., "--out", help="folder for ocm_rt.h, ocm_rt.c and export_report.json"),
+    real: str = typer.Option("double", "--real", help="double or float"),
+    no_report: bool = typer.Option(False, "--no-report", help="skip compiling and timing the module"),
+) -> None:
+    """Export the real-time layer with a parameter set as a C99 module (one .c, one .h)."""
+    from pydantic import ValidationError
+
+    from controller import export_c as ex
+    from controller.params import ParameterSet
+
+    if real not in ("double", "float"):
+        _fail_input(f"--real must be 'double' or 'float', got {real!r}")
+    if not params.is_file():
+        _fail_input(f"{params}: no such parameter-set file")
+    try:
+        ps = ParameterSet.model_validate_json(params.read_text())
+    except ValidationError as e:
+        errs = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in e.errors()[:5])
+        _fail_input(f"{params} is not a valid parameter set: {errs}")
+    except UnicodeDecodeError:
+        _fail_input(f"{params} is not a text (JSON) file")
+    h, c = ex.export_c(ps, out, real)
+    rep = {"parameter_set": ps.id, "header": str(h), "source": str(c)}
+    if not no_report:
+        rep |= ex.report(out)
+    (out / "export_report.json").write_text(json.dumps(rep, indent=2))
+    typer.echo(json.dumps(rep, indent=2))
 
 
 def main() -> None:

@@ -221,3 +221,16 @@ def test_load_estimate_removes_the_bias_and_zero_gains_are_the_seeds_observer():
     ps0 = ds._with(ds._dummy_set(p, 0.001, 10), L=np.vstack([L3, [0.0, 0.0]]))
     r0, r3 = rt.make_realtime(ps0), rt.make_realtime(ds._with(ds._dummy_set(p, 0.001, 10), L=L3))
     np.testing.assert_array_equal(run(r0, rt.initial_rt_state(r0), U[:500]), run(r3, rt.initial_rt_state(r3), U[:500]))
+
+
+def test_a_crossfade_does_not_count_the_active_slots_interventions_twice():
+    a = pset("a", T_ctrl_max_Nm=0.5)  # saturates on every tick of a transient
+    r = rt.make_realtime(a)
+    s = rt.initial_rt_state(r)
+    U = np.tile([50.0, 50.0, 1.0, 20.0, 30.0], (200, 1))
+    U[:, 3] += 40.0 * np.sin(np.arange(200) * 0.3)
+    run(r, s, U)
+    before = rt.counters(s)
+    assert before["n_saturated"] > 10
+    r2, s2 = rt.swap(r, s, pset("b", T_ctrl_max_Nm=0.5), crossfade_s=0.05)
+    assert rt.counters(s2) == before  # placing the new set changes no count
