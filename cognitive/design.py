@@ -237,7 +237,7 @@ class DesignReport:
     drive_train_frequency_hz: tuple[float, ...]
     min_damping_1_40_hz: tuple[float, ...]
     modulus_margin: tuple[float, ...]
-    max_abs_pole: tuple[float, ...]
+    max_abs_pole: tuple[float, ...]  # without the free-rolling mode at z = 1
     observer_spectral_radius: float
     Gc_at_1: float
     notes: tuple[str, ...] = field(default_factory=tuple)
@@ -266,7 +266,7 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant]) -> DesignRe
         df.append(float(lin.mode_frequency_hz(zd, ts)))
         bd.append(float(np.min(lin.damping_ratio(band, ts))) if band.size else 1.0)
         mm.append(lin.modulus_margin(model))
-        mp.append(float(np.max(np.abs(z))))
+        mp.append(lin.stability_radius(z))
     b = np.convolve([1.0, -1.0], ps.controller.num)
     return DesignReport(tuple(plants), tuple(dd), tuple(df), tuple(bd), tuple(mm), tuple(mp),
                         lin.observer_spectral_radius(ps), float(np.sum(b) / np.sum(ps.controller.den)))
@@ -507,7 +507,7 @@ def design_controller(
             pen += max(0.0, drift / t.max_drift_gain_s - 1.0)
         for j, (ol, H) in enumerate(zip(cand.loops[:n_plants], cand.H[:n_plants])):
             z = np.linalg.eigvals(lin.closed_loop_matrix(ol, c))
-            r = float(np.max(np.abs(z)))
+            r = lin.stability_radius(z)
             if r >= 1.0:
                 return 5.0 + r
             band = _band_poles(z, ts)
@@ -664,20 +664,21 @@ def design_root_locus(
     base = _dummy_set(nominal, ts, delay_samples, L=L)
     pl = nominal.linear(ts)
     unit = controller_matched(zs, ps_, 1.0, ts)
-    # normalise so that |G_c| = 1 at the first mode for gain 1
-    mag = abs(lin.controller_response(_with(base, controller=unit), np.array([w0]))[0])
-    gains = np.concatenate([-np.geomspace(0.05, 50, 40), np.geomspace(0.05, 50, 40)]) / mag if gains is None else gains
     # the loop seen by G_c does not depend on G_c: its frequency response once, on the grid of
     # lin.modulus_margin, so that the margins here are the same numbers
     w = np.linspace(1e-3, math.pi / ts, 2000)
     H = lin.open_loop_response(lin.loop_model(pl, base, gain=0.0), w)
+    # gains relative to the one whose loop gain peaks at 1 (a lightly damped mode makes that
+    # peak, and so the useful gains, span decades between plants)
+    mag = float(np.max(np.abs(lin.controller_response(_with(base, controller=unit), w) * H)))
+    gains = np.concatenate([-np.geomspace(1e-3, 10.0, 50), np.geomspace(1e-3, 10.0, 50)]) / mag if gains is None else gains
     scan = []
     best = None
     for g in gains:
         c = controller_matched(zs, ps_, float(g), ts)
         ps = _with(base, controller=c)
         model = lin.loop_model(pl, ps)
-        if np.max(np.abs(lin.closed_loop_poles(model))) >= 1.0:
+        if lin.stability_radius(lin.closed_loop_poles(model)) >= 1.0:
             continue
         zeta = float(lin.damping_ratio(lin.drive_train_mode(pl, ps, steps=20), ts))
         mm = float(np.min(np.abs(1.0 - lin.controller_response(ps, w) * H)))

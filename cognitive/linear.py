@@ -26,6 +26,7 @@ __all__ = [
     "damping_ratio",
     "mode_frequency_hz",
     "closed_loop_poles",
+    "stability_radius",
     "drive_train_mode",
     "modulus_margin",
     "open_loop_response",
@@ -233,6 +234,19 @@ def _resolvent(A: np.ndarray, B: np.ndarray, C: np.ndarray, z: np.ndarray) -> np
     X = np.linalg.solve(Z, rhs)
     out = np.einsum("n,znm->zm", C, X)
     return out[:, 0] if B.ndim == 1 else out
+
+
+#: a closed-loop pole this close to z = 1 is the drive train rolling freely (w1 = w2, no load
+#: loss in the model): G_c's zero at z = 1 leaves it where it is, as it must
+RIGID_BODY_TOL = 1e-7
+
+
+def stability_radius(z: np.ndarray) -> float:
+    """Largest |pole| without the free-rolling mode at z = 1 (see RIGID_BODY_TOL): < 1 means
+    every oscillation and every estimation error decays."""
+    z = np.asarray(z)
+    z = z[np.abs(z - 1.0) > RIGID_BODY_TOL]
+    return float(np.max(np.abs(z))) if z.size else 0.0
 
 
 def closed_loop_poles(model: LoopModel) -> np.ndarray:

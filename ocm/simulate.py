@@ -95,6 +95,16 @@ def run_demo(out: Path, maxiter: int = 60) -> dict:
     pl = plant_linear(nominal.J1_kgm2, nominal.J2_kgm2, nominal.stiffness_Nm_per_rad, nominal.damping_Nms_per_rad,
                       nominal.motor_bandwidth_hz, nominal.motor_damping_ratio, 0.0, ts)  # fmt: skip
     plot_root_locus(pl, ps, fig / "root_locus.png")
+    # the seed's literal structure (real zeros near the origin, three fast real poles) with the
+    # same observer: its best gain at a modulus margin of 0.5, and its root locus
+    L = np.vstack([np.asarray(ps.observer.L), [ps.observer.L_load]])
+    c_lit, scan = ds.design_root_locus(nominal, ts, L, N)
+    lit = ps.model_copy(update={"id": ps.id + "-seed-literal", "controller": c_lit})
+    rep_lit = ds.design_report(lit, {"nominal": nominal})
+    summary["seed_literal_structure"] = {"drive_train_damping": rep_lit.drive_train_damping[0],
+                                         "modulus_margin": rep_lit.modulus_margin[0],
+                                         "controller": c_lit.model_dump()}  # fmt: skip
+    plot_root_locus(pl, lit, fig / "root_locus_seed_literal.png")
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary
 

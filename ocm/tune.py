@@ -86,7 +86,7 @@ def tune_controller(
             try:
                 c = controller_from_vector(x)
                 ps = _with(base, controller=c)
-                if np.max(np.abs(lin.closed_loop_poles(lin.loop_model(pl, ps)))) >= 1.0:
+                if lin.stability_radius(lin.closed_loop_poles(lin.loop_model(pl, ps))) >= 1.0:
                     raise ValueError("unstable")
                 sets.append(ps)
                 ok.append(True)

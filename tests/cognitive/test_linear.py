@@ -85,3 +85,11 @@ def test_linear_loop_equals_the_compiled_loop_in_contact():
     tgh = np.array(tgh)
     scale = np.max(np.abs(tgh))
     assert np.max(np.abs(tgh - res.signals["T_gear_hat_Nm"][:, 0])) < 1e-5 * scale
+
+
+def test_the_free_rolling_mode_is_not_counted_as_instability():
+    from cognitive import linear as lin
+
+    z = np.array([1.0 + 1e-12, 0.5 + 0.3j, 0.5 - 0.3j])
+    assert lin.stability_radius(z) == pytest.approx(abs(0.5 + 0.3j))
+    assert lin.stability_radius(np.array([1.001, 0.2])) == pytest.approx(1.001)

@@ -47,7 +47,7 @@ def test_demo_designs_for_the_paper_scenario_and_meets_the_damping_targets(tmp_p
     from ocm.simulate import run_demo
 
     s = run_demo(tmp_path)
-    for name in ("time_series", "spectrum", "root_locus"):
+    for name in ("time_series", "spectrum", "root_locus", "root_locus_seed_literal"):
         png = tmp_path / "figures" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
     assert json.loads((tmp_path / "summary.json").read_text())["parameter_set"] == s["parameter_set"]
@@ -60,6 +60,9 @@ def test_demo_designs_for_the_paper_scenario_and_meets_the_damping_targets(tmp_p
     assert k["stationary_torque_change"] < 1e-3
     assert k["settling_time_s"] < 0.3 and k["settling_time_uncontrolled_s"] > 2.0
     assert k["crossing_growth_max"] < 1.0
+    # the seed's literal root-locus structure damps far less at the same margin
+    lit = s["seed_literal_structure"]
+    assert lit["modulus_margin"] >= 0.5 and lit["drive_train_damping"] < 0.5 * rep["drive_train_damping"][0]
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
     from damping import corner
