@@ -10,9 +10,13 @@ from __future__ import annotations
 
 import ctypes
 import math
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller import export_c as ex
 from controller import rt
@@ -266,3 +270,56 @@ def test_cli_export_c_writes_the_module_and_names_bad_input(tmp_path):
     bad.write_text(json.dumps(unstable))
     r = runner.invoke(app, ["export-c", "--params", str(bad), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "unit circle" in r.output
+
+
+_LIB: dict = {}
+
+
+def _double_lib(N: int):
+    """One compiled double module per delay for the property test (built on first use)."""
+    if N not in _LIB:
+        d = Path(tempfile.mkdtemp(prefix="ocm_c_"))
+        ex.export_c(pset(N=N), d, "double")
+        _LIB[N] = ex.build_shared(d, d / "libocm_rt.so")
+    return _LIB[N]
+
+
+@st.composite
+def random_set(draw, N):
+    g = st.floats(-2.0, 2.0)
+    L = tuple((draw(g), draw(g) * 0.1) for _ in range(3))
+    Ll = (draw(g) * 0.1, draw(g) * 0.1)
+    r = draw(st.lists(st.floats(-0.9, 0.9), min_size=3, max_size=3))
+    den = tuple(float(v) for v in np.poly(r))
+    num = tuple(draw(st.floats(-50.0, 50.0)) for _ in range(3))
+    env = dict(T_ctrl_max_Nm=draw(st.floats(1.0, 200.0)), rate_limit_Nm_per_s=draw(st.floats(1e2, 1e6)),
+               fade_time_s=draw(st.sampled_from([0.0, 0.01, 0.1])), require_w2_valid=draw(st.booleans()),
+               speed_fade_rad_s=draw(st.sampled_from([(0.0, 0.0), (5.0, 20.0), (10.0, 10.0)])))  # fmt: skip
+    return pset(draw(st.text("abc", min_size=1, max_size=4)), N=N, L=L, L_load=Ll, phiB=draw(st.sampled_from([0.0, 0.02])),
+                num=num, den=den, **env)  # fmt: skip
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_property_random_sets_inputs_and_swaps_give_the_same_bits(data):
+    N = data.draw(st.sampled_from([0, 10]))
+    first = data.draw(random_set(N))
+    n = 300
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+    scale = data.draw(st.sampled_from([1.0, 100.0, 1e4]))
+    U = np.column_stack([rng.normal(50.0, scale, n), rng.normal(50.0, scale, n), rng.random(n) < 0.8,
+                         rng.normal(0.0, 3.0 * scale, n), rng.normal(0.0, scale, n)])  # fmt: skip
+    p_bad = data.draw(st.sampled_from([0.0, 0.02, 0.2]))
+    for col in (0, 1, 3):
+        bad = rng.random(n) < p_bad
+        U[bad, col] = rng.choice([math.nan, math.inf, -math.inf], bad.sum())
+    events = {}
+    for _ in range(data.draw(st.integers(0, 3))):
+        k = data.draw(st.integers(0, n - 1))
+        events.setdefault(k, []).append((data.draw(random_set(N)), data.draw(st.sampled_from([0.0, 0.005, 0.05]))))
+    Yp, Cp, rp = run_python(first, U, events)
+    Yc, Cc, rc = run_c(CLayer(_double_lib(N), "double"), first, U, events)
+    np.testing.assert_array_equal(Yc, Yp)
+    np.testing.assert_array_equal(Cc, Cp)
+    assert rc == rp
+    assert np.all(np.isfinite(Yc[:, 1])) and np.all(np.abs(Yc[:, 1]) <= 200.0)
