@@ -54,7 +54,7 @@ def measure(quick: bool) -> list[dict]:
     out = []
     for variant in ("none", "model"):
         t0 = time.perf_counter()
-        ps, rep = ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=25 if quick else 60,
+        ps, rep = ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40,
                                           targets=ds.DesignTargets(observer_backlash=variant),
                                           envelope=Envelope(T_ctrl_max_Nm=100.0))
         design_s = time.perf_counter() - t0

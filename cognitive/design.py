@@ -552,7 +552,7 @@ def design_controller(
             init = np.clip(x0 + rng.normal(0.0, 0.05, (popsize * 6, 6)) * (hi - lo), lo, hi)
             init[0] = x0
         res = differential_evolution(cost, cbounds, args=(i, n_plants), seed=seed, maxiter=maxiter, popsize=popsize,
-                                     tol=1e-7, polish=False, init=init)
+                                     tol=1e-3, polish=False, init=init)
         if n_plants is not None:
             return res.x, float(res.fun)
         pol = minimize(cost, res.x, args=(i,), method="Nelder-Mead",
@@ -592,7 +592,7 @@ def design_parameter_set(
     w1_noise_rad_s: float = 0.05,
     w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
     seed: int = 0,
-    maxiter: int = 60,
+    maxiter: int = 40,
 ) -> tuple[ParameterSet, DesignReport]:
     """A complete parameter set for ``nominal``: the observer chosen among the Kalman gains of
     :func:`kalman_observer_candidates` and G_c (:func:`design_controller`) in one search,
@@ -672,19 +672,30 @@ def design_root_locus(
     # peak, and so the useful gains, span decades between plants)
     mag = float(np.max(np.abs(lin.controller_response(_with(base, controller=unit), w) * H)))
     gains = np.concatenate([-np.geomspace(1e-3, 10.0, 50), np.geomspace(1e-3, 10.0, 50)]) / mag if gains is None else gains
+    ol = lin.open_loop(pl, base)
+    z_open = lin.drive_train_mode(pl, base, steps=1)  # the open plant's mode (gain 0)
     scan = []
     best = None
-    for g in gains:
-        c = controller_matched(zs, ps_, float(g), ts)
-        ps = _with(base, controller=c)
-        model = lin.loop_model(pl, ps)
-        if lin.stability_radius(lin.closed_loop_poles(model)) >= 1.0:
+    # the drive-train pole followed along the locus, for each sign from small gains up
+    # (gains are visited in order of size, the pole taken nearest the previous one)
+    order = sorted(range(len(gains)), key=lambda j: (np.sign(gains[j]), abs(gains[j])))
+    tracked = {}
+    for j in order:
+        g = float(gains[j])
+        c = controller_matched(zs, ps_, g, ts)
+        z = np.linalg.eigvals(lin.closed_loop_matrix(ol, c))
+        prev = tracked.get(np.sign(g), z_open)
+        zu = z[(z.imag >= 0) & (np.abs(z) > 1e-12)]
+        zd = zu[np.argmin(np.abs(np.log(zu + 0j) - np.log(prev + 0j)))]
+        tracked[np.sign(g)] = zd
+        if lin.stability_radius(z) >= 1.0:
             continue
-        zeta = float(lin.damping_ratio(lin.drive_train_mode(pl, ps, steps=20), ts))
-        mm = float(np.min(np.abs(1.0 - lin.controller_response(ps, w) * H)))
-        scan.append((float(g), zeta, mm))
+        zeta = float(lin.damping_ratio(zd, ts))
+        mm = float(np.min(np.abs(1.0 - lin.controller_response(_with(base, controller=c), w) * H)))
+        scan.append((g, zeta, mm))
         if mm >= min_modulus_margin and (best is None or zeta > best[1]):
-            best = (float(g), zeta, mm, c)
+            best = (g, zeta, mm, c)
+    scan.sort()
     if best is None:
         raise ValueError(f"no gain of the literal structure reaches a modulus margin of {min_modulus_margin}")
     return best[3], scan

@@ -206,10 +206,19 @@ def open_loop(plant: PlantLinear, ps: ParameterSet) -> OpenLoop:
 def controller_state_space(c, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """(Ac, Bc, Cc, Dc) of G_c as the kernels run it (state [u_prev, z1, z2, z3]), built from
     the same tick map: s' = Ac s + Bc u, T_ctrl = Cc s + Dc u."""
-    I = np.eye(4)
-    y0, b = _gc_tick(c, 1.0, np.zeros(4), gain)
-    cols = [_gc_tick(c, 0.0, I[:, j], gain) for j in range(4)]
-    return np.column_stack([s for _, s in cols]), b, np.array([y for y, _ in cols]), float(y0)
+    # what _gc_tick does, written out: d = u - u_prev, y = n0 d + z1, s' = [u, n1 d - a1 y + z2,
+    # n2 d - a2 y + z3, -a3 y] (a test checks it against _gc_tick on unit vectors)
+    n0, n1, n2 = (gain * q for q in c.num)
+    a1, a2, a3 = c.den[1:]
+    Cc = np.array([-n0, 1.0, 0.0, 0.0])
+    Ac = np.array([
+        [0.0, 0.0, 0.0, 0.0],
+        [-n1 + a1 * n0, -a1, 1.0, 0.0],
+        [-n2 + a2 * n0, -a2, 0.0, 1.0],
+        [a3 * n0, -a3, 0.0, 0.0],
+    ])  # fmt: skip
+    Bc = np.array([1.0, n1 - a1 * n0, n2 - a2 * n0, -a3 * n0])
+    return Ac, Bc, Cc, float(n0)
 
 
 def closed_loop_matrix(ol: OpenLoop, c, gain: float = 1.0) -> np.ndarray:

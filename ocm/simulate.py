@@ -50,7 +50,7 @@ def run_open_loop(cfg: ExperimentConfig, out: Path | None = None, decimation: in
     return result
 
 
-def run_demo(out: Path, maxiter: int = 60) -> dict:
+def run_demo(out: Path, maxiter: int = 40) -> dict:
     """The paper scenario: the default design (cognitive.design) for the paper plant, then the
     seed's drive without and with it on the nonlinear loop. Writes summary.json (KPIs against
     the targets, the design report), paramsets/<id>.json, CSV time series and figures (time

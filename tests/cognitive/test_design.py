@@ -96,6 +96,16 @@ def test_fast_closed_loop_assembly_equals_the_tick_map():
     pl = p.linear(0.001)
     ol = lin.open_loop(pl, ps)
     np.testing.assert_allclose(lin.closed_loop_matrix(ol, c), lin.loop_model(pl, ps).A, atol=1e-12)
+    # G_c's state space written out equals its tick map applied to unit vectors
+    Ac, Bc, Cc, Dc = lin.controller_state_space(c, 0.7)
+    for j in range(4):
+        e = np.eye(4)[j]
+        y, s = lin._gc_tick(c, 0.0, e, 0.7)
+        np.testing.assert_allclose(s, Ac @ e, atol=1e-12)
+        assert y == pytest.approx(Cc @ e)
+    y, s = lin._gc_tick(c, 1.0, np.zeros(4), 0.7)
+    np.testing.assert_allclose(s, Bc, atol=1e-12)
+    assert y == pytest.approx(Dc)
     w = np.linspace(1e-3, math.pi / 0.001, 50)
     H, _ = lin.frequency_responses(ol, w)
     np.testing.assert_allclose(H, lin.open_loop_response(lin.loop_model(pl, ps, gain=0.0), w), atol=1e-10)
