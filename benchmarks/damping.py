@@ -21,29 +21,11 @@ import numpy as np
 
 from cognitive import design as ds
 from controller.params import Envelope
-from ocm.paper import crossing_growth, damping_report, paper_drive, paper_setup, with_and_without
-from sim.config import ExtendedConfig
+from ocm.paper import corner_plant, crossing_growth, damping_report, extended_plant, paper_drive, paper_setup, with_and_without
 from sim.plant import effective_J2
 
 KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db",
         "settling_time_s", "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm")  # fmt: skip
-
-
-def corner(plant, j2: float, c: float, backlash: float = 2.0):
-    load = plant.load.model_copy(update={"vehicle_mass_kg": plant.load.vehicle_mass_kg * j2})
-    return plant.model_copy(update={"J2_kgm2": plant.J2_kgm2 * j2, "stiffness_Nm_per_rad": plant.stiffness_Nm_per_rad * c,
-                                    "backlash_half_width_rad": plant.backlash_half_width_rad * backlash, "load": load})
-
-
-def extended(plant, twist_rad: float = 0.5):
-    """The extended validation model of the paper plant: one lumped tyre for two driven wheels
-    (2 x 1e5 N per unit slip, 0.3 m relaxation), a shaft 20 % stiffer at ``twist_rad`` (about
-    100 Nm here), a little contact damping, Coulomb friction and a 6th-order torque ripple."""
-    ext = ExtendedConfig(tyre_slip_stiffness_N=2.0e5, tyre_relaxation_length_m=0.3,
-                         progressive_stiffness_Nm_per_rad3=0.2 * plant.stiffness_Nm_per_rad / twist_rad**2,
-                         impact_damping_Nms_per_rad2=1.0, motor_coulomb_Nm=0.5, wheel_coulomb_Nm=2.0,
-                         ripple_amplitude_Nm=0.5)  # fmt: skip
-    return plant.model_copy(update={"model": "extended", "extended": ext})
 
 
 def measure(quick: bool) -> list[dict]:
@@ -67,9 +49,9 @@ def measure(quick: bool) -> list[dict]:
         res["corners"] = {}
         for name, (a, b) in {"J2x0.7_Cx0.7": (0.7, 0.7), "J2x0.7_Cx1.3": (0.7, 1.3), "J2x1.3_Cx0.7": (1.3, 0.7),
                              "J2x1.3_Cx1.3": (1.3, 1.3)}.items():  # fmt: skip
-            kc = damping_report(corner(plant, a, b), sensors, timing, ps)
+            kc = damping_report(corner_plant(plant, a, b), sensors, timing, ps)
             res["corners"][name] = {key: float(kc[key]) for key in KEYS}
-        ke = damping_report(extended(plant), sensors, timing, ps)
+        ke = damping_report(extended_plant(plant), sensors, timing, ps)
         res["extended"] = {key: float(ke[key]) for key in KEYS}
         out.append(res)
     return out

@@ -11,11 +11,11 @@ import numpy as np
 from controller.params import ParameterSet
 from ocm import loop as lp
 from ocm.kpi import damping_kpis
-from sim.config import (DriveConfig, MotorConfig, PlantConfig, RoadLoadConfig, SensorConfig, StepsProfile,
+from sim.config import (DriveConfig, ExtendedConfig, MotorConfig, PlantConfig, RoadLoadConfig, SensorConfig, StepsProfile,
                         TimingConfig, UnevenPedal)  # fmt: skip
 from sim.plant import effective_J2, first_mode_hz
 
-__all__ = ["paper_plant", "paper_setup", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "with_and_without", "damping_report", "RECORD"]
+__all__ = ["paper_plant", "paper_setup", "corner_plant", "extended_plant", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "with_and_without", "damping_report", "RECORD"]
 
 
 def paper_plant(first_mode_hz_: float = 7.0, J1_kgm2: float = 0.1, J2_wheel_side_kgm2: float = 0.1,
@@ -31,6 +31,27 @@ def paper_plant(first_mode_hz_: float = 7.0, J1_kgm2: float = 0.1, J2_wheel_side
     return PlantConfig(model="two_mass", J1_kgm2=J1_kgm2, J2_kgm2=J2_wheel_side_kgm2, stiffness_Nm_per_rad=C,
                        damping_Nms_per_rad=0.05, backlash_half_width_rad=backlash_half_width_rad,
                        motor=MotorConfig(bandwidth_hz=40.0, damping_ratio=0.7), load=load)  # fmt: skip
+
+
+def corner_plant(plant: PlantConfig, j2: float, c: float, backlash: float = 2.0) -> PlantConfig:
+    """An uncertainty corner of a plant: J2 (with the vehicle of a road load) times ``j2``, the
+    stiffness times ``c``, the backlash times ``backlash``."""
+    load = plant.load
+    if load.kind == "road":
+        load = load.model_copy(update={"vehicle_mass_kg": load.vehicle_mass_kg * j2})
+    return plant.model_copy(update={"J2_kgm2": plant.J2_kgm2 * j2, "stiffness_Nm_per_rad": plant.stiffness_Nm_per_rad * c,
+                                    "backlash_half_width_rad": plant.backlash_half_width_rad * backlash, "load": load})
+
+
+def extended_plant(plant: PlantConfig, twist_rad: float = 0.5) -> PlantConfig:
+    """The extended validation model of the paper plant: one lumped tyre for two driven wheels
+    (2 x 1e5 N per unit slip, 0.3 m relaxation), a shaft 20 % stiffer at ``twist_rad`` (about
+    100 Nm here), a little contact damping, Coulomb friction and a 6th-order torque ripple."""
+    ext = ExtendedConfig(tyre_slip_stiffness_N=2.0e5, tyre_relaxation_length_m=0.3,
+                         progressive_stiffness_Nm_per_rad3=0.2 * plant.stiffness_Nm_per_rad / twist_rad**2,
+                         impact_damping_Nms_per_rad2=1.0, motor_coulomb_Nm=0.5, wheel_coulomb_Nm=2.0,
+                         ripple_amplitude_Nm=0.5)  # fmt: skip
+    return plant.model_copy(update={"model": "extended", "extended": ext})
 
 
 def paper_setup() -> tuple[PlantConfig, SensorConfig, TimingConfig]:

@@ -1,6 +1,7 @@
 """The seed's drive with and without a damping controller: backlash crossings and KPIs."""
 
 import numpy as np
+import pytest
 
 from controller.params import DampingController, ObserverParams, ParameterSet
 from ocm import bench
@@ -39,11 +40,9 @@ def test_demo_designs_for_the_paper_scenario_and_meets_the_damping_targets(tmp_p
     0.2 s, asserted loosely), no growth at the zero crossings, robustness on two corners with
     the backlash doubled. The full set of numbers is in benchmarks/damping.py."""
     import json
-    import sys
-    from pathlib import Path
 
     from controller.params import ParameterSet
-    from ocm.paper import damping_report, paper_setup
+    from ocm.paper import corner_plant, damping_report, paper_setup
     from ocm.simulate import run_demo
 
     s = run_demo(tmp_path)
@@ -64,10 +63,23 @@ def test_demo_designs_for_the_paper_scenario_and_meets_the_damping_targets(tmp_p
     lit = s["seed_literal_structure"]
     assert lit["modulus_margin"] >= 0.5 and lit["drive_train_damping"] < 0.5 * rep["drive_train_damping"][0]
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
-    from damping import corner
-
     plant, sensors, timing = paper_setup()
     for a, b in ((0.7, 0.7), (1.3, 1.3)):
-        kc = damping_report(corner(plant, a, b), sensors, timing, ps)
+        kc = damping_report(corner_plant(plant, a, b), sensors, timing, ps)
         assert kc["peak_reduction_db"] >= 18.0 and kc["settling_time_s"] <= 0.3
+
+
+def test_corner_plants_scale_the_first_mode_as_the_two_mass_formula_says():
+    from ocm.paper import corner_plant, paper_plant
+    from sim.plant import effective_J2, first_mode_hz
+
+    p = paper_plant()
+    for a, b in ((0.7, 0.7), (1.3, 1.3), (0.7, 1.3)):
+        q = corner_plant(p, a, b)
+        assert effective_J2(q) == pytest.approx(a * effective_J2(p))
+        assert q.backlash_half_width_rad == pytest.approx(2 * p.backlash_half_width_rad)
+        J1, J2 = p.J1_kgm2, effective_J2(p)
+        f = first_mode_hz(p) * np.sqrt(b * (1 / J1 + 1 / (a * J2)) / (1 / J1 + 1 / J2))
+        assert first_mode_hz(q) == pytest.approx(f)
+    spec = bench.spec_setup()[0]  # a plant with a coefficient load scales its J2 alone
+    assert corner_plant(spec, 1.3, 1.0).J2_kgm2 == pytest.approx(1.3 * spec.J2_kgm2)
