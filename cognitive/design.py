@@ -31,6 +31,7 @@ __all__ = [
     "controller_from_vector",
     "controller_bounds",
     "kalman_observer_candidates",
+    "parameter_set_id",
     "uncertainty_corners",
     "design_parameter_set",
     "controller_matched",
@@ -581,6 +582,15 @@ def design_controller(
     return controller_from_vector(x), f, i
 
 
+def parameter_set_id(ps: ParameterSet) -> str:
+    """``ps-`` and 12 hex digits of the SHA-256 of the set's content (id and provenance left out)."""
+    import hashlib
+    import json
+
+    body = json.dumps(ps.model_dump(exclude={"id", "provenance"}), sort_keys=True)
+    return "ps-" + hashlib.sha256(body.encode()).hexdigest()[:12]
+
+
 def design_parameter_set(
     nominal: NominalPlant,
     ts: float,
@@ -598,9 +608,6 @@ def design_parameter_set(
     :func:`kalman_observer_candidates` and G_c (:func:`design_controller`) in one search,
     over the uncertainty corners when ``robust``; envelope, an id derived from the content and a
     provenance string; with its design report."""
-    import hashlib
-    import json
-
     Ls = kalman_observer_candidates(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s,
                                     max_load_bias=targets.max_observer_load_bias)
     if targets.observers != "both":
@@ -616,8 +623,7 @@ def design_parameter_set(
         ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
     if envelope is not None:
         ps = ps.model_copy(update={"envelope": envelope})
-    body = json.dumps(ps.model_dump(exclude={"id", "provenance"}), sort_keys=True)
-    pid = "ps-" + hashlib.sha256(body.encode()).hexdigest()[:12]
+    pid = parameter_set_id(ps)
     prov = (f"cognitive.design.design_parameter_set: nominal {nominal}, ts {ts}, delay {delay_samples}, "
             f"robust={robust}, {targets}, seed={seed}, maxiter={maxiter}; Kalman observer {i} of {len(Ls)}, "
             f"radius {lin.observer_spectral_radius(ps):.4f}; objective {obj:.4f}")

@@ -344,7 +344,7 @@ def observer_load_bias(ps: ParameterSet) -> float:
     observer's model does not have (seed eq. 2 has no T_load): |C e_dphi| for the error
     dynamics of :func:`observer_error_matrix` driven by the load; inf if they are unstable."""
     o = ps.observer
-    ts, N = ps.sample_time_s, o.delay_samples
+    ts = ps.sample_time_s
     A = observer_error_matrix(ps)
     if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
         return math.inf

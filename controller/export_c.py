@@ -26,7 +26,6 @@ import tempfile
 from pathlib import Path
 
 from controller.params import RT_FIELDS, ParameterSet, rt_record
-from controller.rt import COUNTERS
 
 __all__ = ["export_c", "c_compiler", "build_shared", "report", "C_INPUTS", "C_OUTPUTS"]
 

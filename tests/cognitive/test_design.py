@@ -174,3 +174,13 @@ def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
         update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})}))
     assert 0.05 < st < 1.0
     assert st == pytest.approx(k["settling_time_s"], abs=0.003)
+
+
+def test_design_is_deterministic_and_its_id_names_its_content():
+    p = plant(7.0)
+    a, ra = ds.design_parameter_set(p, 0.001, 10, maxiter=8)
+    b, rb = ds.design_parameter_set(p, 0.001, 10, maxiter=8)
+    assert a == b and ra == rb and a.id.startswith("ps-")
+    # the id is a hash of the content: another content, another id
+    other = a.model_copy(update={"envelope": a.envelope.model_copy(update={"T_ctrl_max_Nm": 12.0})})
+    assert ds.parameter_set_id(other) != a.id == ds.parameter_set_id(a)
