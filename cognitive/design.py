@@ -336,13 +336,16 @@ class _Candidate:
     loops: tuple
     H: tuple
     Nv: tuple
-    P: np.ndarray  # T_ctrl -> T_gear on the nominal plant
+
+
+def _gear_torque_row(p: NominalPlant) -> np.ndarray:
+    """T_gear = C dphi + d (w1 - w2) on the state of :func:`cognitive.linear.plant_linear`."""
+    return np.array([p.damping_Nms_per_rad, -p.damping_Nms_per_rad, p.stiffness_Nm_per_rad, 0.0, 0.0])
 
 
 def _plant_torque_response(p: NominalPlant, ts: float, w: np.ndarray) -> np.ndarray:
     pl = p.linear(ts)
-    c = np.array([p.damping_Nms_per_rad, -p.damping_Nms_per_rad, p.stiffness_Nm_per_rad, 0.0, 0.0])
-    return lin._resolvent(pl.A, pl.B, c, np.exp(1j * w * ts))
+    return lin._resolvent(pl.A, pl.B, _gear_torque_row(p), np.exp(1j * w * ts))
 
 
 class _SettlingProbe:
@@ -358,15 +361,10 @@ class _SettlingProbe:
         self.n, self.ts = n, ts
         self.z = np.exp(2j * np.pi * np.arange(n) / n)
         pl = p.linear(ts)
-        J1, J2, c1 = p.J1_kgm2, p.J2_kgm2, p.viscous_load_Nms_per_rad
-        out = np.zeros((3, 5))
-        out[0] = [p.damping_Nms_per_rad, -p.damping_Nms_per_rad, p.stiffness_Nm_per_rad, 0.0, 0.0]  # T_gear
-        out[1, 3] = 1.0  # T_mot
-        out[2, 1] = c1  # T_load (viscous)
-        Z = self.z[:, None, None] * np.eye(5) - pl.A
-        X = np.linalg.solve(Z, np.broadcast_to(pl.B.astype(complex), (n, 5))[..., None])[..., 0]
-        Tg, Tm, Tl = (X @ out.T).T
-        dev = Tg - (J2 * Tm + J1 * Tl) / (J1 + J2)
+        J1, J2 = p.J1_kgm2, p.J2_kgm2
+        Tm = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
+        Tl = np.array([0.0, p.viscous_load_Nms_per_rad, 0.0, 0.0, 0.0])  # the viscous load
+        dev = lin._resolvent(pl.A, pl.B, _gear_torque_row(p) - (J2 * Tm + J1 * Tl) / (J1 + J2), self.z)
         r = max(1, int(round(ramp_s / ts)))
         u = np.zeros(n)
         k = np.arange(n)
@@ -387,7 +385,7 @@ class _SettlingProbe:
         return (above[-1] + 1) * self.ts if above.size else 0.0
 
 
-def _candidate(L, plants, ts, delay_samples, w, P) -> _Candidate:
+def _candidate(L, plants, ts, delay_samples, w) -> _Candidate:
     base = _dummy_set(plants[0], ts, delay_samples, L=L)
     loops, Hs, Ns = [], [], []
     for p in plants:
@@ -396,7 +394,7 @@ def _candidate(L, plants, ts, delay_samples, w, P) -> _Candidate:
         loops.append(ol)
         Hs.append(H)
         Ns.append(Nv)
-    return _Candidate(np.asarray(L, dtype=float), tuple(loops), tuple(Hs), tuple(Ns), P)
+    return _Candidate(np.asarray(L, dtype=float), tuple(loops), tuple(Hs), tuple(Ns))
 
 
 def kalman_observer_candidates(p: NominalPlant, ts: float, delay_samples: int,
@@ -477,8 +475,8 @@ def design_controller(
         raise ValueError("no observer gains to design with")
     plants = [nominal] + list(corners or [])
     w = np.linspace(1e-3, math.pi / ts, 600)
-    P = _plant_torque_response(nominal, ts, w)
-    cands = [_candidate(x, plants, ts, delay_samples, w, P) for x in Ls]
+    P = _plant_torque_response(nominal, ts, w)  # T_ctrl -> T_gear on the nominal plant
+    cands = [_candidate(x, plants, ts, delay_samples, w) for x in Ls]
     f_hz = w / (2 * math.pi)
     lo, hi = nominal.f0_hz / math.sqrt(2.0), nominal.f0_hz * math.sqrt(2.0)
     outside = (f_hz >= 1.0) & (f_hz <= 40.0) & ((f_hz < lo) | (f_hz > hi))
@@ -498,8 +496,7 @@ def design_controller(
         return h_cache[key]
 
     def cost_of(c: DampingController, cand: _Candidate, n_plants: int | None = None) -> float:
-        n0, n1, n2 = c.num
-        Gc = (1.0 - q) * (n0 + n1 * q + n2 * q * q) / (1.0 + c.den[1] * q + c.den[2] * q**2 + c.den[3] * q**3)
+        Gc = lin.gc_at(c, q)
         worst = 1.0
         pen = 0.0
         if t.max_drift_gain_s is not None:
@@ -521,9 +518,7 @@ def design_controller(
                 pen += max(0.0, float(np.max(1.0 / rd[outside])) - t.max_out_of_band_sensitivity)
         if t.max_settling_s is not None:
             Hz = H_probe(cand)
-            qz = 1.0 / probe.z
-            Gz = (1.0 - qz) * (n0 + n1 * qz + n2 * qz * qz) / (1.0 + c.den[1] * qz + c.den[2] * qz**2 + c.den[3] * qz**3)
-            st = probe.settling_s(1.0 / (1.0 - Gz * Hz))
+            st = probe.settling_s(1.0 / (1.0 - lin.gc_at(c, 1.0 / probe.z) * Hz))
             pen += 0.2 * max(0.0, st / t.max_settling_s - 1.0)
         out = -min(worst, t.damping_cap) + 20.0 * pen
         if t.effort_weight > 0.0 or t.comfort_weight > 0.0:
@@ -531,7 +526,7 @@ def design_controller(
             if t.effort_weight > 0.0:
                 out += t.effort_weight * math.sqrt(float(np.mean(np.abs(T) ** 2))) * w2_noise_rad_s / sigma_ref
             if t.comfort_weight > 0.0:
-                out += t.comfort_weight * math.sqrt(float(np.mean(np.abs(T * cand.P) ** 2))) * w2_noise_rad_s / sigma_ref
+                out += t.comfort_weight * math.sqrt(float(np.mean(np.abs(T * P) ** 2))) * w2_noise_rad_s / sigma_ref
         return out
 
     cbounds = controller_bounds(nominal, ts)

@@ -35,6 +35,7 @@ __all__ = [
     "OpenLoop",
     "open_loop",
     "controller_state_space",
+    "gc_at",
     "closed_loop_matrix",
     "frequency_responses",
     "observer_spectral_radius",
@@ -279,9 +280,13 @@ def drive_train_mode(plant: PlantLinear, ps: ParameterSet, steps: int = 60) -> c
 
 def controller_response(ps: ParameterSet, w: np.ndarray) -> np.ndarray:
     """G_c(e^{jw ts})."""
-    q = np.exp(-1j * w * ps.sample_time_s)
-    num = (1.0 - q) * (ps.controller.num[0] + ps.controller.num[1] * q + ps.controller.num[2] * q * q)
-    den = 1.0 + ps.controller.den[1] * q + ps.controller.den[2] * q**2 + ps.controller.den[3] * q**3
+    return gc_at(ps.controller, np.exp(-1j * np.asarray(w) * ps.sample_time_s))
+
+
+def gc_at(c, q: np.ndarray) -> np.ndarray:
+    """G_c at q = z^-1: (1 - q)(n0 + n1 q + n2 q^2) / (1 + a1 q + a2 q^2 + a3 q^3)."""
+    num = (1.0 - q) * (c.num[0] + c.num[1] * q + c.num[2] * q * q)
+    den = 1.0 + c.den[1] * q + c.den[2] * q**2 + c.den[3] * q**3
     return num / den
 
 
