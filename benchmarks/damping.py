@@ -17,11 +17,9 @@ import json
 import sys
 import time
 
-import numpy as np
-
 from cognitive import design as ds
 from controller.params import Envelope
-from ocm.paper import corner_plant, crossing_growth, damping_report, extended_plant, paper_drive, paper_setup, with_and_without
+from ocm.paper import corner_plant, damping_report, extended_plant, paper_setup
 from sim.plant import effective_J2
 
 KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db",
@@ -43,9 +41,7 @@ def measure(quick: bool) -> list[dict]:
         res = {"observer_backlash": variant, "design_s": round(design_s, 2), "provenance": ps.provenance,
                "linear": {k: v for k, v in rep.as_dict().items() if k != "notes"}}
         k = damping_report(plant, sensors, timing, ps)
-        res["nominal"] = {key: float(k[key]) for key in KEYS}
-        off, on, _ = with_and_without(plant, sensors, timing, paper_drive(), ps)
-        res["nominal"]["crossing_growth_max"] = float(np.max(crossing_growth(off, on, timing.sample_time_s, k["f0_hz"])))
+        res["nominal"] = {key: float(k[key]) for key in KEYS + ("crossing_growth_max",)}
         res["corners"] = {}
         for name, (a, b) in {"J2x0.7_Cx0.7": (0.7, 0.7), "J2x0.7_Cx1.3": (0.7, 1.3), "J2x1.3_Cx0.7": (1.3, 0.7),
                              "J2x1.3_Cx1.3": (1.3, 1.3)}.items():  # fmt: skip

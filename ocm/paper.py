@@ -15,7 +15,7 @@ from sim.config import (DriveConfig, ExtendedConfig, MotorConfig, PlantConfig, R
                         TimingConfig, UnevenPedal)  # fmt: skip
 from sim.plant import effective_J2, first_mode_hz
 
-__all__ = ["paper_plant", "paper_setup", "corner_plant", "extended_plant", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "with_and_without", "damping_report", "RECORD"]
+__all__ = ["paper_plant", "paper_setup", "paper_runs", "corner_plant", "extended_plant", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "with_and_without", "damping_report", "RECORD"]
 
 
 def paper_plant(first_mode_hz_: float = 7.0, J1_kgm2: float = 0.1, J2_wheel_side_kgm2: float = 0.1,
@@ -148,11 +148,21 @@ def tip_in_drive(level_Nm: float = 60.0, ramp_s: float = 0.04, duration_s: float
     return DriveConfig(duration_s=duration_s, driver=StepsProfile(points=[(0.0, 0.0), (0.5, level_Nm)], ramp_s=ramp_s))
 
 
-def damping_report(plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, ps: ParameterSet,
-                   seed: int = 0) -> dict:
-    """The KPIs of ``ps`` on the seed's drive, with the settling times from a clean tip-in."""
-    _, _, k = with_and_without(plant, sensors, timing, paper_drive(seed=seed), ps, seed=seed)
+def paper_runs(plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, ps: ParameterSet,
+               seed: int = 0) -> tuple[dict, dict, dict]:
+    """The seed's drive without and with ``ps``: (signals without, signals with, KPIs), the
+    settling times taken from a clean tip-in and the largest growth at a zero crossing
+    (:func:`crossing_growth`) added."""
+    off, on, k = with_and_without(plant, sensors, timing, paper_drive(seed=seed), ps, seed=seed)
     _, _, kt = with_and_without(plant, sensors, timing, tip_in_drive(), ps, seed=seed, f0_hz=k["f0_hz"])
     k["settling_time_s"] = kt["settling_time_s"]
     k["settling_time_uncontrolled_s"] = kt["settling_time_uncontrolled_s"]
-    return k
+    g = crossing_growth(off, on, timing.sample_time_s, k["f0_hz"])
+    k["crossing_growth_max"] = float(g.max()) if g.size else math.nan  # NaN: no zero crossing
+    return off, on, k
+
+
+def damping_report(plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, ps: ParameterSet,
+                   seed: int = 0) -> dict:
+    """The KPIs of :func:`paper_runs`."""
+    return paper_runs(plant, sensors, timing, ps, seed)[2]

@@ -61,7 +61,7 @@ def run_demo(out: Path, maxiter: int = 40) -> dict:
     from cognitive.linear import plant_linear
     from controller.params import Envelope
     from ocm.figures import plot_root_locus, plot_spectrum, plot_time_series
-    from ocm.paper import crossing_growth, paper_drive, paper_setup, tip_in_drive, with_and_without
+    from ocm.paper import paper_runs, paper_setup
     from ocm.tune import TARGETS
     from sim.plant import effective_J2
 
@@ -75,11 +75,7 @@ def run_demo(out: Path, maxiter: int = 40) -> dict:
                               plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
     ps, rep = ds.design_parameter_set(nominal, ts, N, envelope=Envelope(T_ctrl_max_Nm=100.0), maxiter=maxiter)
     (out / "paramsets" / f"{ps.id}.json").write_text(ps.model_dump_json(indent=2))
-    off, on, k = with_and_without(plant, sensors, timing, paper_drive(), ps)
-    _, _, kt = with_and_without(plant, sensors, timing, tip_in_drive(), ps, f0_hz=k["f0_hz"])
-    k["settling_time_s"] = kt["settling_time_s"]
-    k["settling_time_uncontrolled_s"] = kt["settling_time_uncontrolled_s"]
-    k["crossing_growth_max"] = float(np.max(crossing_growth(off, on, ts, k["f0_hz"])))
+    off, on, k = paper_runs(plant, sensors, timing, ps)
     for name, sig in (("without_control", off), ("with_control", on)):
         write_csv(out / f"{name}.csv", sig["t_s"], {a: b[:, None] for a, b in sig.items() if a != "t_s"})
     summary = {
