@@ -13,7 +13,7 @@ from ocm import loop as lp
 from ocm.kpi import damping_kpis
 from sim.config import (DriveConfig, ExtendedConfig, MotorConfig, PlantConfig, RoadLoadConfig, SensorConfig, StepsProfile,
                         TimingConfig, UnevenPedal)  # fmt: skip
-from sim.plant import effective_J2, first_mode_hz
+from sim.plant import effective_J2, first_mode_hz, vehicle_inertia_kgm2
 
 __all__ = ["paper_plant", "paper_setup", "paper_runs", "corner_plant", "extended_plant", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "with_and_without", "damping_report", "RECORD"]
 
@@ -25,8 +25,7 @@ def paper_plant(first_mode_hz_: float = 7.0, J1_kgm2: float = 0.1, J2_wheel_side
     chosen for the given first mode, a 40 Hz torque loop. The vehicle's inertia makes the
     speed, and with it the load, change slowly, as on the seed's test track."""
     load = RoadLoadConfig()
-    ri = load.wheel_radius_m / load.gear_ratio
-    J2 = J2_wheel_side_kgm2 + load.vehicle_mass_kg * ri * ri
+    J2 = J2_wheel_side_kgm2 + vehicle_inertia_kgm2(load)
     C = (2.0 * math.pi * first_mode_hz_) ** 2 * J1_kgm2 * J2 / (J1_kgm2 + J2)
     return PlantConfig(model="two_mass", J1_kgm2=J1_kgm2, J2_kgm2=J2_wheel_side_kgm2, stiffness_Nm_per_rad=C,
                        damping_Nms_per_rad=0.05, backlash_half_width_rad=backlash_half_width_rad,
@@ -134,10 +133,7 @@ def mode_hz(plant: PlantConfig, T_gear_uncontrolled=None, ts: float = 0.001) -> 
         return first_mode_hz(plant)
     from sim.analysis import dominant_frequency_hz
 
-    J2 = plant.J2_kgm2
-    if plant.load.kind == "road":
-        ri = plant.load.wheel_radius_m / plant.load.gear_ratio
-        J2 += plant.load.vehicle_mass_kg * ri * ri
+    J2 = plant.J2_kgm2 + vehicle_inertia_kgm2(plant.load)
     f = math.sqrt(plant.stiffness_Nm_per_rad * (1.0 / plant.J1_kgm2 + 1.0 / J2)) / (2.0 * math.pi)
     x = np.asarray(T_gear_uncontrolled, dtype=float)
     return dominant_frequency_hz(x - np.convolve(x, np.ones(51) / 51, mode="same"), ts, 0.5 * f, 2.0 * f)

@@ -33,6 +33,7 @@ __all__ = [
     "MODELS",
     "plant_record",
     "effective_J2",
+    "vehicle_inertia_kgm2",
     "first_mode_hz",
     "initial_plant_state",
     "gear_torque",
@@ -94,12 +95,20 @@ iJ1X, SLOPE1, TC1, iJ3, SLOPE3, C0_3, C2_3, CC3, TYRE_RATE, SLIP_T, TYRE_MAX, C3
 W1, W2, DPHI, TM, DTM, W3, Z, THETA = range(8)
 
 
+def vehicle_inertia_kgm2(load) -> float:
+    """The vehicle's inertia referred to the motor, m (r/i)^2, of a road load; 0 for a
+    coefficient load (which has no vehicle)."""
+    if load.kind != "road":
+        return 0.0
+    ri = load.wheel_radius_m / load.gear_ratio
+    return load.vehicle_mass_kg * ri * ri
+
+
 def effective_J2(cfg: PlantConfig) -> float:
     """Wheel-side inertia the two-mass model uses: J2 plus the lumped vehicle if so configured."""
     load = cfg.load
     if cfg.model == "two_mass" and load.kind == "road" and load.lump_vehicle_into_J2:
-        ri = load.wheel_radius_m / load.gear_ratio
-        return cfg.J2_kgm2 + load.vehicle_mass_kg * ri * ri
+        return cfg.J2_kgm2 + vehicle_inertia_kgm2(load)
     return cfg.J2_kgm2
 
 
@@ -139,7 +148,7 @@ def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:
             rec.update(c0=grade, c2=aero, cc2=rolling)
         else:
             ext = cfg.extended
-            J3 = load.vehicle_mass_kg * ri * ri
+            J3 = vehicle_inertia_kgm2(load)
             rec.update(
                 cc2=ext.wheel_coulomb_Nm,
                 iJ1x=1.0 / cfg.J1_kgm2,
