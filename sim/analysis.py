@@ -24,12 +24,8 @@ def mode_envelope(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
     """Envelope of the oscillation of the mode at ``f0_hz`` in x: :func:`oscillation` (x less
     its moving mean over one period, which takes out steps and ramps) band-passed from f0/2 to
     2 f0 (2nd-order Butterworth, zero phase), and the magnitude of its analytic signal. It
-    leaves out sensor noise and loop modes far from the first mode."""
-    x = np.asarray(x, dtype=np.float64)
-    if x.ndim != 1:
-        raise ValueError(f"x must be 1-D, got shape {x.shape}")
-    if not (f0_hz > 0.0 and ts > 0.0 and 2.0 * f0_hz < 0.5 / ts):
-        raise ValueError(f"need 0 < 2 f0_hz < the Nyquist frequency, got f0_hz={f0_hz}, ts={ts}")
+    leaves out sensor noise and loop modes far from the first mode. (Both steps check their
+    inputs.)"""
     return band_envelope(oscillation(x, ts, f0_hz), ts, f0_hz)
 
 

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import ctypes
 import math
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -272,18 +270,6 @@ def test_cli_export_c_writes_the_module_and_names_bad_input(tmp_path):
     assert r.exit_code == 2 and "unit circle" in r.output
 
 
-_LIB: dict = {}
-
-
-def _double_lib(N: int):
-    """One compiled double module per delay for the property test (built on first use)."""
-    if N not in _LIB:
-        d = Path(tempfile.mkdtemp(prefix="ocm_c_"))
-        ex.export_c(pset(N=N), d, "double")
-        _LIB[N] = ex.build_shared(d, d / "libocm_rt.so")
-    return _LIB[N]
-
-
 @st.composite
 def random_set(draw, N):
     g = st.floats(-2.0, 2.0)
@@ -301,7 +287,7 @@ def random_set(draw, N):
 
 @settings(max_examples=200, deadline=None)
 @given(data=st.data())
-def test_property_random_sets_inputs_and_swaps_give_the_same_bits(data):
+def test_property_random_sets_inputs_and_swaps_give_the_same_bits(compiled, data):
     N = data.draw(st.sampled_from([0, 10]))
     first = data.draw(random_set(N))
     n = 300
@@ -318,7 +304,7 @@ def test_property_random_sets_inputs_and_swaps_give_the_same_bits(data):
         k = data.draw(st.integers(0, n - 1))
         events.setdefault(k, []).append((data.draw(random_set(N)), data.draw(st.sampled_from([0.0, 0.005, 0.05]))))
     Yp, Cp, rp = run_python(first, U, events)
-    Yc, Cc, rc = run_c(CLayer(_double_lib(N), "double"), first, U, events)
+    Yc, Cc, rc = run_c(CLayer(compiled[N, "double"], "double"), first, U, events)
     np.testing.assert_array_equal(Yc, Yp)
     np.testing.assert_array_equal(Cc, Cp)
     assert rc == rp
