@@ -92,13 +92,18 @@ class Record:
     T_load: np.ndarray | None = None
 
     @classmethod
-    def from_columns(cls, cols: dict[str, np.ndarray], ts: float | None = None) -> "Record":
-        """A record from named columns (``t_s``, ``T_ref_Nm`` or ``T_mot_Nm``, ``w1_rad_s``,
-        ``w2_rad_s`` as recorded, optional ``T_load_Nm`` and ``w2_valid``); checks the time axis
-        against ``ts`` (if given)."""
-        missing = [c for c in ("t_s", "w1_rad_s", "w2_rad_s") if c not in cols]
-        if "T_ref_Nm" not in cols and "T_mot_Nm" not in cols:
-            missing.append("T_ref_Nm or T_mot_Nm")
+    def from_columns(cls, cols: dict[str, np.ndarray], ts: float | None = None,
+                     input_kind: Literal["auto", "T_ref", "T_mot"] = "auto") -> "Record":
+        """A record from named columns: ``t_s``, ``T_ref_Nm`` or ``T_mot_Nm`` (``auto``: T_ref
+        when there is one), ``w1_rad_s``, ``w2_rad_s`` as received over CAN, optional
+        ``T_load_Nm`` and ``w2_valid``. A simulator's time series, which has the true speeds
+        beside the measured ones, is read through ``w2_meas_rad_s`` (and ``w1_meas_rad_s``)
+        when present. Checks the time axis (against ``ts``, if given)."""
+        w1c = "w1_meas_rad_s" if "w1_meas_rad_s" in cols else "w1_rad_s"
+        w2c = "w2_meas_rad_s" if "w2_meas_rad_s" in cols else "w2_rad_s"
+        if input_kind == "auto":
+            input_kind = "T_ref" if "T_ref_Nm" in cols else "T_mot"
+        missing = [c for c in ("t_s", w1c, w2c, f"{input_kind}_Nm") if c not in cols]
         if missing:
             raise IdentificationError(f"the record lacks the column(s) {missing}; it has {sorted(cols)}")
         arr = {k: np.asarray(v, dtype=np.float64).ravel() for k, v in cols.items()}
@@ -125,9 +130,8 @@ class Record:
                 f"t_s is not uniformly sampled at {ts:g} s: steps of {dt[off[:5]].tolist()} s at rows "
                 f"{(off[:5] + 1).tolist()}; resample the record or split it"
             )
-        kind = "T_ref" if "T_ref_Nm" in arr else "T_mot"
         valid = arr["w2_valid"] > 0.5 if "w2_valid" in arr else np.ones(n, dtype=bool)
-        return cls(ts, arr[f"{kind}_Nm"], kind, arr["w1_rad_s"], arr["w2_rad_s"], valid, arr.get("T_load_Nm"))
+        return cls(ts, arr[f"{input_kind}_Nm"], input_kind, arr[w1c], arr[w2c], valid, arr.get("T_load_Nm"))
 
     @property
     def n(self) -> int:
@@ -344,7 +348,7 @@ def _solve(prob: _Problem, x0: np.ndarray, max_nfev: int):
     ub[: prob.n_theta] = math.log(_BOUND_FACTOR)
     x0 = np.clip(x0, lb + 1e-9, ub - 1e-9)
     return least_squares(prob.residuals, x0, jac_sparsity=prob.sparsity(), bounds=(lb, ub), method="trf",
-                         x_scale="jac", tr_solver="lsmr", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev)
+                         x_scale="jac", tr_solver="lsmr", ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=max_nfev)
 
 
 def _cluster_std(prob: _Problem, jac, r: np.ndarray) -> np.ndarray:
@@ -534,13 +538,14 @@ def design_prbs(nominal: PlantConfig, ts: float, duration_s: float = 20.0, level
     mode (a PRBS of clock f_c is flat to within 3 dB up to about 0.44 f_c), the register long enough
     that the sequence does not repeat within the drive, and the level crosses zero torque (the
     offset is a quarter of the level) so that the backlash is traversed in both directions.
-    ``level_Nm`` defaults to the torque that twists the shaft by ten backlash widths."""
+    ``level_Nm`` defaults to the torque that twists the shaft by five backlash widths (near the
+    lightly damped mode a PRBS is amplified many times: keep it small)."""
     f_max = frequency_margin * first_mode_hz(nominal)
     clock = max(1, int(0.44 / (f_max * ts)))
     n_clocks = duration_s / (clock * ts)
     reg = min(20, max(3, math.ceil(math.log2(n_clocks + 1))))
     if level_Nm is None:
-        level_Nm = max(1.0, 10.0 * 2.0 * nominal.backlash_half_width_rad * nominal.stiffness_Nm_per_rad)
+        level_Nm = max(1.0, 5.0 * 2.0 * nominal.backlash_half_width_rad * nominal.stiffness_Nm_per_rad)
     if offset_Nm is None:
         offset_Nm = 0.25 * level_Nm
     return DriveConfig(

@@ -101,6 +101,35 @@ def demo(
     typer.echo(json.dumps(run_demo(out), indent=2))
 
 
+@app.command()
+def identify(
+    data: Path = typer.Argument(..., help="recorded data, Parquet or CSV: t_s, T_ref_Nm or T_mot_Nm, w1_rad_s, w2_rad_s (as received over CAN), optional T_load_Nm, w2_valid"),
+    config: Path = typer.Option(..., "--config", help="experiment config: [nominal] gives the guesses, [sensors] the CAN delay and quantisation"),
+    out: Path = typer.Option(..., "--out", help="folder for identification.json and figures/identification_fit.png"),
+    estimate: str = typer.Option("J2_kgm2,stiffness_Nm_per_rad,backlash_half_width_rad", "--estimate",
+                                 help="comma-separated parameters to estimate (also damping_Nms_per_rad, motor_bandwidth_hz)"),
+    horizon_s: float = typer.Option(0.2, "--horizon-s", min=0.005, help="prediction horizon of the fit"),
+) -> None:
+    """Grey-box identification of the drive train from a recorded drive (seed Fig. 3)."""
+    from cognitive.identify import ESTIMABLE, IdentificationError
+    from ocm.config import ConfigError, load_config
+    from ocm.identification import identify_file
+    from ocm.records import RecordFileError
+
+    names = tuple(e.strip() for e in estimate.split(",") if e.strip())
+    bad = [e for e in names if e not in ESTIMABLE]
+    if bad or not names:
+        _fail_input(f"--estimate: unknown parameter(s) {bad or names}; choose from {list(ESTIMABLE)}")
+    try:
+        cfg = load_config(config)
+        doc = identify_file(data, cfg, out, estimate=names, horizon_s=horizon_s)
+    except (ConfigError, RecordFileError, IdentificationError) as e:
+        _fail_input(str(e))
+    typer.echo(json.dumps(doc, indent=2))
+    if not doc["identifiable"]["value"]:
+        typer.echo(f"not identifiable: {doc['identifiable']['reason']}", err=True)
+
+
 @app.command("export-c")
 def export_c(
     params: Path = typer.Option(..., "--params", help="parameter set (JSON, as written to paramsets/<id>.json)"),

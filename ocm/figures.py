@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 
 from ocm.kpi import band_of, spectrum  # noqa: E402
 
-__all__ = ["plot_time_series", "plot_spectrum", "plot_root_locus"]
+__all__ = ["plot_time_series", "plot_spectrum", "plot_root_locus", "plot_identification"]
 
 
 def plot_time_series(off: dict, on: dict, path: Path, title: str = "") -> Path:
@@ -96,6 +96,41 @@ def plot_root_locus(plant_linear, ps, path: Path, gains=None) -> Path:
     ax.set_ylabel("Im s / 2pi [Hz]")
     ax.set_title("root locus of the damping loop (gain of G_c 0 .. 1.5)")
     ax.legend(loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_identification(result, ts: float, path: Path, window_s: float = 2.0) -> Path:
+    """Measured against identified model, like the seed's Fig. 3: w1 and the CAN w2 over a
+    window of the record, with the prediction over the horizon (each segment from its own
+    state, solid) and the free run over the whole record (dashed)."""
+    p = result.prediction
+    tick, k0 = p["tick"], int(p["free_first_tick"][0])
+    # the window with the most movement of w1 - w2 (the oscillation), from the segment data
+    n_seg = tick.shape[0]
+    per = max(1, int(round(window_s / ts / tick.shape[1])))
+    score = [np.std(p["w1_meas"][i : i + per] - np.nan_to_num(p["w2_meas"][i : i + per])) for i in range(max(1, n_seg - per))]
+    first = int(np.argmax(score)) if score else 0
+    segs = range(first, min(n_seg, first + per))
+    fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
+    for ax, out, free, name in ((axes[0], "w1", "free_w1", "w1 (motor)"), (axes[1], "w2", "free_w2", "w2 over CAN")):
+        for j, s in enumerate(segs):
+            t = tick[s] * ts
+            ax.plot(t, p[f"{out}_meas"][s], ".", ms=1.5, color="0.35", label="measured" if j == 0 else None)
+            ax.plot(t, p[out][s], lw=1.0, color="C0", label=f"model, {result.horizon_s:g} s horizon" if j == 0 else None)
+        lo, hi = tick[segs[0], 0], tick[segs[-1], -1] + 1
+        tt = np.arange(max(lo, k0), hi)
+        ax.plot(tt * ts, p[free][tt], "--", lw=0.8, color="C1", label="model, free run")
+        fit = result.fit_percent[f"{out}_rad_s"]
+        ffit = result.free_run_fit_percent[f"{out}_rad_s"]
+        ax.set_title(f"{name}: fit {fit:.1f} % over the horizon, {ffit:.1f} % free run")
+        ax.set_ylabel("speed [rad/s]")
+        ax.legend(loc="upper left", fontsize=8)
+    axes[1].set_xlabel("t [s]")
+    est = ", ".join(f"{k} = {v:.4g} +- {result.std_errors[k]:.2g}" for k, v in result.params.items())
+    fig.suptitle(f"identification: {est}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
