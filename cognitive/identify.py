@@ -36,7 +36,6 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 from scipy.sparse import csr_matrix, lil_matrix
 
@@ -295,6 +294,7 @@ class _Problem:
         return np.concatenate([r1, r2], axis=1).ravel()  # segment-major: a segment's rows together
 
     def sparsity(self) -> csr_matrix:
+        """Pattern of the Jacobian (for checking the block solver against scipy's least_squares)."""
         m = self.S * 2 * self.L
         p = self.n_theta + self.S * self.n_seg_par
         A = lil_matrix((m, p), dtype=np.int8)
@@ -341,35 +341,137 @@ def free_run(rec: Record, cfg: PlantConfig, timing: TimingConfig, x0: np.ndarray
     return out
 
 
-def _solve(prob: _Problem, x0: np.ndarray, max_nfev: int):
-    lb = np.full(x0.size, -np.inf)
-    ub = np.full(x0.size, np.inf)
-    lb[: prob.n_theta] = -math.log(_BOUND_FACTOR)
-    ub[: prob.n_theta] = math.log(_BOUND_FACTOR)
-    x0 = np.clip(x0, lb + 1e-9, ub - 1e-9)
-    return least_squares(prob.residuals, x0, jac_sparsity=prob.sparsity(), bounds=(lb, ub), method="trf",
-                         x_scale="jac", tr_solver="lsmr", ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=max_nfev)
+@dataclass
+class _Fit:
+    x: np.ndarray
+    cost: float
+    nfev: int
+    success: bool
+    message: str
+    se_log: np.ndarray | None = None
 
 
-def _cluster_std(prob: _Problem, jac, r: np.ndarray) -> np.ndarray:
-    """Cluster-robust standard errors of the log-ratio parameters theta (segments as clusters):
-    ``A^-1 (sum_s g_s g_s') A^-1`` with ``A = J'J`` and ``g_s = J_s' r_s``."""
-    J = csr_matrix(jac)
-    A = (J.T @ J).toarray()
-    rows_per = 2 * prob.L
-    seg_of_row = np.arange(J.shape[0]) // rows_per
-    Jr = J.multiply(r[:, None]).tocsr()
-    M = csr_matrix((np.ones(J.shape[0]), (seg_of_row, np.arange(J.shape[0]))), shape=(prob.S, J.shape[0]))
-    G = (M @ Jr).toarray()
-    meat = G.T @ G * (prob.S / max(prob.S - 1, 1))
-    # only the theta block of A^-1 meat A^-1 is needed: solve for the first rows of A^-1
-    E = np.zeros((A.shape[0], prob.n_theta))
-    E[: prob.n_theta, : prob.n_theta] = np.eye(prob.n_theta)
+def _blocks(prob: _Problem, x: np.ndarray, r: np.ndarray):
+    """Forward-difference Jacobian in blocks: ``Jt`` (S, m, p) for theta and ``Js`` (S, m, q) for
+    each segment's own parameters (segments are independent, so perturbing parameter j of every
+    segment at once gives all of their columns j in one run)."""
+    S, q, p = prob.S, prob.n_seg_par, prob.n_theta
+    R = r.reshape(S, -1)
+    Jt = np.empty((S, R.shape[1], p))
+    Js = np.empty((S, R.shape[1], q))
+    eps = np.sqrt(np.finfo(float).eps)
+    for i in range(p):
+        xp = x.copy()
+        h = eps * max(1.0, abs(x[i]))
+        xp[i] += h
+        Jt[:, :, i] = (prob.residuals(xp).reshape(S, -1) - R) / h
+    seg = prob.seg(x)
+    for j in range(q):
+        xp = x.copy()
+        h = eps * np.maximum(1.0, np.abs(seg[:, j]))
+        prob.seg(xp)[:, j] += h
+        Js[:, :, j] = (prob.residuals(xp).reshape(S, -1) - R) / h[:, None]
+    return Jt, Js
+
+
+def _normal(Jt, Js, R):
+    Att = np.einsum("smi,smj->ij", Jt, Jt)
+    Ats = np.einsum("smi,smj->sij", Jt, Js)
+    Ass = np.einsum("smi,smj->sij", Js, Js)
+    gt_s = np.einsum("smi,sm->si", Jt, R)
+    gs = np.einsum("smi,sm->si", Js, R)
+    return Att, Ats, Ass, gt_s, gs
+
+
+def _lm(prob: _Problem, x0: np.ndarray, max_iter: int, ftol: float = 1e-9, xtol: float = 1e-7,
+        fix_theta: bool = False) -> _Fit:
+    """Levenberg-Marquardt on the block structure of the problem: a few global parameters theta
+    and independent segments. The damped normal equations are solved through the Schur
+    complement on theta (a p x p system; the segment blocks are q x q), so an iteration costs a
+    few model runs and O(S) small solves, whatever the record length. theta is kept inside its
+    bounds by projection; ``fix_theta`` moves the segment parameters only. Returns the solution
+    with the cluster-robust standard errors of theta (see :func:`_cluster_se`)."""
+    p, q, S = prob.n_theta, prob.n_seg_par, prob.S
+    lim = math.log(_BOUND_FACTOR)
+    x = x0.copy()
+    x[:p] = np.clip(x[:p], -lim, lim)
+    r = prob.residuals(x)
+    cost = 0.5 * float(r @ r)
+    nfev, lam, nu = 1, None, 2.0
+    success, message = False, f"{max_iter} iterations without convergence"
+    for _ in range(max_iter):
+        Jt, Js = _blocks(prob, x, r)
+        nfev += p + q
+        R = r.reshape(S, -1)
+        Att, Ats, Ass, gt_s, gs = _normal(Jt, Js, R)
+        gt = gt_s.sum(0)
+        dt_diag = np.maximum(np.diag(Att), 1e-300)
+        ds_diag = np.maximum(np.einsum("sii->si", Ass), 1e-300)
+        if lam is None:
+            lam = 1e-3
+        while True:
+            B = np.linalg.inv(Ass + lam * ds_diag[:, :, None] * np.eye(q))
+            AB = np.einsum("sij,sjk->sik", Ats, B)
+            Sc = Att + lam * np.diag(dt_diag) - np.einsum("sik,sjk->ij", AB, Ats)
+            rhs = -gt + np.einsum("sik,sk->i", AB, gs)
+            try:
+                dtheta = np.zeros(p) if fix_theta else np.linalg.solve(Sc, rhs)
+            except np.linalg.LinAlgError:
+                lam *= nu
+                nu *= 2.0
+                continue
+            dseg = -np.einsum("sij,sj->si", B, gs + np.einsum("sji,j->si", Ats, dtheta))
+            xn = x.copy()
+            xn[:p] = np.clip(x[:p] + dtheta, -lim, lim)
+            dtheta = xn[:p] - x[:p]
+            prob.seg(xn)[:] += dseg
+            rn = prob.residuals(xn)
+            nfev += 1
+            cn = 0.5 * float(rn @ rn)
+            # predicted reduction of the linear model
+            step = np.concatenate([dtheta, dseg.ravel()])
+            grad = np.concatenate([gt, gs.ravel()])
+            jstep = np.einsum("smi,i->sm", Jt, dtheta) + np.einsum("smj,sj->sm", Js, dseg)
+            pred = -(grad @ step) - 0.5 * float(np.sum(jstep * jstep))
+            rho = (cost - cn) / pred if pred > 0 else -1.0
+            if np.isfinite(cn) and cn < cost:
+                x, r, old, cost = xn, rn, cost, cn
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3) if rho > 0 else 1.0
+                nu = 2.0
+                break
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e16:
+                old = cost
+                break
+        if lam > 1e16:
+            success, message = True, "no further decrease of the cost"
+            break
+        small_step = float(np.max(np.abs(dtheta))) < xtol
+        if old - cost <= ftol * old or (small_step and old - cost <= 1e3 * ftol * old):
+            success, message = True, f"relative decrease of the cost below {ftol:g}"
+            break
+    Jt, Js = _blocks(prob, x, r)
+    nfev += p + q
+    return _Fit(x, cost, nfev, success, message, _cluster_se(*_normal(Jt, Js, r.reshape(S, -1)), S))
+
+
+def _cluster_se(Att, Ats, Ass, gt_s, gs, S: int) -> np.ndarray:
+    """Cluster-robust standard errors of theta with the segments as clusters: the theta block of
+    ``A^-1 (sum_s g_s g_s') A^-1`` with ``A = J'J`` and ``g_s = J_s' r_s``. Through the Schur
+    complement ``Sc`` on theta it is ``Sc^-1 (sum_s h_s h_s') Sc^-1`` with
+    ``h_s = g_theta,s - A_theta,s A_ss^-1 g_s,s``. The residuals inside a segment are strongly
+    correlated (quantisation, model error); errors that assume white residuals come out far
+    too small."""
     try:
-        Ainv_rows = np.linalg.solve(A, E).T  # (n_theta, p): rows of A^-1 (A symmetric)
+        B = np.linalg.pinv(Ass)  # a segment at standstill inside the gap does not see its twist
+        AB = np.einsum("sij,sjk->sik", Ats, B)
+        Sc = Att - np.einsum("sik,sjk->ij", AB, Ats)
+        h = gt_s - np.einsum("sik,sk->si", AB, gs)
+        Si = np.linalg.inv(Sc)
     except np.linalg.LinAlgError:
-        return np.full(prob.n_theta, np.inf)
-    cov = Ainv_rows @ meat @ Ainv_rows.T
+        return np.full(Att.shape[0], np.inf)
+    cov = Si @ (h.T @ h) @ Si * (S / max(S - 1, 1))
     return np.sqrt(np.maximum(np.diag(cov), 0.0))
 
 
@@ -384,7 +486,7 @@ def identify(
     load: Literal["measured", "unknown"] = "measured",
     max_rel_std_error: float = 0.05,
     min_fit_percent: float = 80.0,
-    max_nfev: int = 200,
+    max_iter: int = 100,
 ) -> IdentificationResult:
     """Estimate ``estimate`` (names of :data:`ESTIMABLE`) from ``rec``, starting from
     ``nominal`` (which also gives J1 and whatever is not estimated); ``sensors`` gives the CAN
@@ -428,7 +530,13 @@ def identify(
     nfev = 0
     sigma = (sig0, sig0)
     prob = None
-    for L in (min(max(10, int(round(0.5 / (f0 * ts)))), n_h), n_h):
+    # pass 1: segments of about half the guessed mode's period, weights from the sensor config;
+    # pass 2: segments of the horizon, weights from the residuals of pass 1, the segment states
+    # fitted first with the parameters of pass 1 held (from the data, the states can lead the
+    # joint fit into a wrong minimum, with the unknown loads of the segments absorbing J2)
+    m = max(1, int(round(n_h / max(10.0, 0.5 / (f0 * ts)))))
+    res = None
+    for L in (n_h // m, n_h):
         prob = _Problem(rec, guess, timing, tuple(estimate), N, Pf, L, load_known, sigma)
         if prob.S < 3:
             raise IdentificationError(
@@ -437,7 +545,9 @@ def identify(
             )
         cfg = prob.plant(np.concatenate([x_theta, np.zeros(prob.S * prob.n_seg_par)]))
         x0 = np.concatenate([x_theta, prob.initial_segments(cfg).ravel()])
-        res = _solve(prob, x0, max_nfev)
+        if res is not None:  # the segment states first, at the parameters of pass 1
+            x0 = _lm(prob, x0, max_iter, fix_theta=True).x
+        res = _lm(prob, x0, max_iter)
         nfev += res.nfev
         x_theta = res.x[: prob.n_theta]
         w1p, w2p = prob.simulate(res.x)
@@ -445,14 +555,10 @@ def identify(
         rms2 = float(np.sqrt(np.sum(((w2p - prob.w2_y) * prob.w2_mask) ** 2) / max(prob.w2_mask.sum(), 1)))
         top = max(rms1, rms2, 1e-12)
         sigma = (max(rms1, 1e-3 * top), max(rms2, 1e-3 * top))
-    assert prob is not None
-    # final pass at the horizon with the residual weights of the previous one
-    prob = _Problem(rec, guess, timing, tuple(estimate), N, Pf, n_h, load_known, sigma)
-    res = _solve(prob, res.x, max_nfev)
-    nfev += res.nfev
+    assert prob is not None and res is not None
     x = res.x
     cfg = prob.plant(x)
-    se_log = _cluster_std(prob, res.jac, res.fun)
+    se_log = res.se_log
     params = {name: _get(cfg, name) for name in estimate}
     std = {name: float(params[name] * se_log[i]) for i, name in enumerate(estimate)}
     # fits over the horizon, and of the free run
@@ -485,7 +591,7 @@ def identify(
     if low:
         reasons.append(f"fit over the {horizon_s:g} s horizon below {min_fit_percent:g} %: {low}")
     if not res.success:
-        reasons.append(f"the optimiser stopped: {res.message}")
+        reasons.append(f"the fit did not converge: {res.message}")
     worst = max(rel.values())
     confidence = float(math.exp(-worst / max_rel_std_error) * np.clip(min(fit.values()) / 100.0, 0.0, 1.0))
     if not np.isfinite(confidence) or at_bound:

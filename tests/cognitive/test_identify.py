@@ -220,3 +220,23 @@ def test_cli_identify_writes_the_result_and_the_figure(tmp_path, prbs_columns):
     assert bad.exit_code == 2 and "junk.parquet" in bad.output
     bad = CliRunner().invoke(app, ["identify", str(data), "--config", str(cfg), "--out", str(tmp_path / "o4"), "--estimate", "mass"])
     assert bad.exit_code == 2 and "mass" in bad.output
+
+
+def test_structured_solver_reaches_the_optimum_scipy_least_squares_finds(prbs_columns):
+    """The block Levenberg-Marquardt (Schur complement on theta) against scipy's trf with the
+    problem's sparsity pattern, as the oracle, on a 3 s record."""
+    from scipy.optimize import least_squares
+
+    import cognitive.identify as ci
+
+    cols, plant, sensors = prbs_columns
+    rec = Record.from_columns({k: v[:3000] for k, v in cols.items()}, 0.001)
+    prob = ci._Problem(rec, ci._design_plant(guess(plant, 1.3, 0.8, 1.2)), TIMING, ci.DEFAULT_ESTIMATE, 10, 1, 100,
+                       True, (0.15, 0.15))  # fmt: skip
+    x0 = np.concatenate([np.zeros(3), prob.initial_segments(prob.guess).ravel()])
+    ours = ci._lm(prob, x0, 200, ftol=1e-12)
+    ref = least_squares(prob.residuals, x0, jac_sparsity=prob.sparsity(), method="trf", x_scale="jac",
+                        tr_solver="lsmr", ftol=1e-12, xtol=1e-12, gtol=1e-12)  # fmt: skip
+    assert ours.success
+    assert ours.cost <= ref.cost * (1 + 1e-6)
+    assert np.allclose(ours.x[:3], ref.x[:3], atol=1e-5)
