@@ -36,6 +36,9 @@ __all__ = [
     "design_parameter_set",
     "controller_matched",
     "design_root_locus",
+    "design_convex",
+    "default_kalman_gains",
+    "reference_weight",
 ]
 
 
@@ -259,14 +262,15 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant]) -> DesignRe
     dd, df, bd, mm, mp = [], [], [], [], []
     for name, p in plants.items():
         pl = p.linear(ts)
-        model = lin.loop_model(pl, ps)
-        z = lin.closed_loop_poles(model)
-        zd = lin.drive_train_mode(pl, ps)
+        ol = lin.open_loop(pl, ps)  # once per plant: poles, the locus and the margin from it
+        z = np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))
+        zd = lin.drive_train_mode(pl, ps, ol=ol)
         band = _band_poles(z, ts)
         dd.append(float(lin.damping_ratio(zd, ts)))
         df.append(float(lin.mode_frequency_hz(zd, ts)))
         bd.append(float(np.min(lin.damping_ratio(band, ts))) if band.size else 1.0)
-        mm.append(lin.modulus_margin(model))
+        w = np.linspace(1e-3, math.pi / ts, 2000)  # the grid of lin.modulus_margin
+        mm.append(float(np.min(np.abs(1.0 - lin.controller_response(ps, w) * lin.frequency_responses(ol, w)[0]))))
         mp.append(lin.stability_radius(z))
     b = np.convolve([1.0, -1.0], ps.controller.num)
     return DesignReport(tuple(plants), tuple(dd), tuple(df), tuple(bd), tuple(mm), tuple(mp),
@@ -700,3 +704,89 @@ def design_root_locus(
     if best is None:
         raise ValueError(f"no gain of the literal structure reaches a modulus margin of {min_modulus_margin}")
     return best[3], scan
+
+
+def reference_weight(p: NominalPlant, ts: float, w: np.ndarray, zeta_ref: float = 1.0) -> np.ndarray:
+    """The comfort weight of the convex design on plant ``p``: its open-loop shaft-torque
+    response (T_ctrl or T_driver -> T_gear) relative to the value at low frequency, over that of
+    a reference mode at the same frequency with damping ``zeta_ref``. ``weight * |S| <= 1`` then
+    says the closed loop's shaft-torque response stays within the reference's."""
+    G = np.abs(_plant_torque_response(p, ts, w))
+    w0 = 2.0 * math.pi * p.f0_hz
+    M = np.abs(w0 * w0 / (w0 * w0 - w * w + 2j * zeta_ref * w0 * w))
+    return G / G[0] / M
+
+
+def design_convex(
+    nominal: NominalPlant,
+    ts: float,
+    delay_samples: int,
+    *,
+    L=None,
+    designer=None,
+    targets=None,
+    robust: bool = True,
+    start: DampingController | None = None,
+    zeta_ref: float = 1.0,
+    envelope: Envelope | None = None,
+    w1_noise_rad_s: float = 0.05,
+    w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
+):
+    """A parameter set by the convex fixed-order design (:mod:`cognitive.convex`): the observer
+    ``L`` (default: the steady-state Kalman gains of :func:`default_kalman_gains`), G_c from
+    the convex-concave iteration over the nominal plant and, if ``robust``, the uncertainty
+    corners, started from ``start`` (e.g. the active set's controller; default: no control).
+    ``designer`` is a built :class:`cognitive.convex.ConvexDesigner` for as many plants (built
+    here if None): re-designs with it only re-solve. Returns (ParameterSet, DesignReport,
+    ConvexResult)."""
+    from cognitive.convex import ConvexDesigner, ConvexTargets
+
+    targets = targets or ConvexTargets()
+    plants = [nominal] + (uncertainty_corners(nominal) if robust else [])
+    if designer is None:
+        designer = ConvexDesigner(ts, len(plants))
+    if designer.n_plants != len(plants) or designer.ts != ts:
+        raise ValueError(f"the designer was built for {designer.n_plants} plants at ts = {designer.ts}; "
+                         f"this design has {len(plants)} at ts = {ts}")
+    if L is None:
+        L = default_kalman_gains(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s)
+    base = _with(_dummy_set(nominal, ts, delay_samples), L=L)
+    ols = [lin.open_loop(q.linear(ts), base) for q in plants]
+
+    def response(f_hz):
+        return np.array([lin.frequency_responses(ol, 2.0 * math.pi * f_hz)[0] for ol in ols])
+
+    def weight(f_hz):
+        return np.array([reference_weight(q, ts, 2.0 * math.pi * f_hz, zeta_ref) for q in plants])
+
+    def stable(c: DampingController) -> bool:
+        return all(lin.stability_radius(np.linalg.eigvals(lin.closed_loop_matrix(ol, c))) < 1.0 for ol in ols)
+
+    if start is not None and not stable(start):
+        start = None  # the active controller does not stabilise the new plants: start from none
+    w0 = 2.0 * math.pi * nominal.f0_hz
+    res = designer.design(response, weight, nominal.f0_hz, targets, start=start, check=stable,
+                          gain_scale=(1.0 + nominal.J1_kgm2 / nominal.J2_kgm2) / (w0 * ts))  # fmt: skip
+    ps = _with(base, controller=res.controller)
+    ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
+    if envelope is not None:
+        ps = ps.model_copy(update={"envelope": envelope})
+    prov = (f"cognitive.design.design_convex: nominal {nominal}, ts {ts}, delay {delay_samples}, robust={robust}, "
+            f"{targets}, zeta_ref {zeta_ref}; {res.iterations} iterations, {res.solves} solves, {res.status}")
+    ps = ps.model_copy(update={"id": parameter_set_id(ps), "provenance": prov})
+    names = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(plants[1:])}
+    return ps, design_report(ps, names), res
+
+
+def default_kalman_gains(p: NominalPlant, ts: float, delay_samples: int, w1_noise_rad_s: float = 0.05,
+                         w2_noise_rad_s: float = 0.5 / math.sqrt(12.0)) -> np.ndarray:
+    """Steady-state Kalman gains with the delay line for a plant family: process-noise torque
+    J1 w0 sigma_w1 sqrt(10) on each inertia (the middle of the grid of
+    :func:`kalman_observer_candidates`; with the convex design it gave the best damping at a
+    margin of 0.5 over the grid at a 20 Hz first mode with a 10-tick delay, and met the targets
+    from 2 to 20 Hz)."""
+    tn = p.J1_kgm2 * 2.0 * math.pi * p.f0_hz * max(w1_noise_rad_s, 1e-6) * math.sqrt(10.0)
+    L, rho = kalman_observer_gains(p, ts, delay_samples, tn, w1_noise_rad_s, max(w2_noise_rad_s, 1e-6), tn)
+    if rho >= 1.0:
+        raise ValueError(f"the Kalman observer for {p} with a delay of {delay_samples} ticks is unstable as run")
+    return L

@@ -263,16 +263,18 @@ def closed_loop_poles(model: LoopModel) -> np.ndarray:
     return np.linalg.eigvals(model.A)
 
 
-def drive_train_mode(plant: PlantLinear, ps: ParameterSet, steps: int = 60) -> complex:
+def drive_train_mode(plant: PlantLinear, ps: ParameterSet, steps: int = 60, ol: "OpenLoop | None" = None) -> complex:
     """The closed-loop pole of the drive-train mode, followed from the open plant's mode as the
-    controller gain goes from 0 to 1 (a root locus)."""
+    controller gain goes from 0 to 1 (a root locus); ``ol``: the plant's :class:`OpenLoop` with
+    the observer of ``ps``, if already built."""
     z_open = np.linalg.eigvals(plant.A)
     target = z_open[np.argmin(np.abs(mode_frequency_hz(z_open, plant.ts) - plant.f0_hz) - 1e-9 * (z_open.imag > 0))]
     if target.imag < 0:
         target = np.conj(target)
     z = target
+    ol = open_loop(plant, ps) if ol is None else ol
     for g in np.linspace(0.0, 1.0, steps + 1):
-        p = np.linalg.eigvals(loop_model(plant, ps, g).A)
+        p = np.linalg.eigvals(closed_loop_matrix(ol, ps.controller, g))
         p = p[(p.imag >= 0) & (np.abs(p) > 1e-12)]
         z = p[np.argmin(np.abs(np.log(p + 0j) - np.log(z + 0j)))]
     return complex(z)
