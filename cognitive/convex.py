@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -68,6 +69,7 @@ class ConvexResult:
     elapsed_s: float
     history: tuple[float, ...] = field(default_factory=tuple)
     status: str = ""
+    zeta_ref: float | None = None  # set by cognitive.design.design_convex
 
 
 def _v(c: DampingController) -> np.ndarray:
@@ -176,7 +178,9 @@ class ConvexDesigner:
     def _solve(self) -> np.ndarray | None:
         self._solves += 1
         try:
-            self.problem.solve(solver=cp.CLARABEL, warm_start=True)
+            with warnings.catch_warnings():  # an inaccurate solution is checked like any other
+                warnings.simplefilter("ignore", UserWarning)
+                self.problem.solve(solver=cp.CLARABEL, warm_start=True)
         except cp.SolverError:
             return None
         if self.problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.v.value is None:

@@ -7,7 +7,7 @@ the design report. Design functions return data (records), never runtime objects
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -38,6 +38,7 @@ __all__ = [
     "design_root_locus",
     "design_convex",
     "default_kalman_gains",
+    "loop_margins",
     "reference_weight",
 ]
 
@@ -234,7 +235,15 @@ def uncertainty_corners(p: NominalPlant, spread: float = 0.3, backlash: float = 
 
 @dataclass(frozen=True)
 class DesignReport:
-    """What a design achieves on each plant it was checked on."""
+    """What a design achieves on each plant it was checked on (the nominal plant and the
+    uncertainty set, named in ``plants`` with their parameters in ``plant_parameters``).
+
+    Margins of the positive-feedback loop L = G_c H (T_ctrl is added to the driver's demand, the
+    critical point is L = 1): ``modulus_margin`` min |1 - L|; ``gain_margin`` the smallest
+    1/|L| where L crosses the positive real axis (the factor on G_c that would reach the
+    critical point; inf if it never crosses); ``phase_margin_deg`` the smallest angle between L
+    and 1 where |L| = 1 (180 if |L| never reaches 1). ``poles_1_40_hz``: the
+    closed-loop poles with a mode from 1 to 40 Hz, as (frequency Hz, damping ratio) pairs."""
 
     plants: tuple[str, ...]
     drive_train_damping: tuple[float, ...]
@@ -244,6 +253,10 @@ class DesignReport:
     max_abs_pole: tuple[float, ...]  # without the free-rolling mode at z = 1
     observer_spectral_radius: float
     Gc_at_1: float
+    gain_margin: tuple[float, ...] = ()
+    phase_margin_deg: tuple[float, ...] = ()
+    poles_1_40_hz: tuple[tuple[tuple[float, float], ...], ...] = ()
+    plant_parameters: tuple[dict, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def as_dict(self) -> dict:
@@ -256,25 +269,52 @@ def _band_poles(z: np.ndarray, ts: float, lo: float = 1.0, hi: float = 40.0) -> 
     return z[(f >= lo) & (f <= hi)]
 
 
+def loop_margins(L: np.ndarray) -> tuple[float, float, float]:
+    """(modulus margin, gain margin, phase margin in degrees) of a positive-feedback loop
+    response L on a frequency grid (see :class:`DesignReport`)."""
+    mm = float(np.min(np.abs(1.0 - L)))
+    ang = np.angle(L)
+    # L crosses the positive real axis where its angle changes sign with Re L > 0
+    cross = np.flatnonzero((np.sign(ang[:-1]) != np.sign(ang[1:])) & (L.real[:-1] > 0) & (L.real[1:] > 0))
+    gm = math.inf
+    for k in cross:
+        t = abs(ang[k]) / (abs(ang[k]) + abs(ang[k + 1]))
+        mag = abs(L[k]) * (1 - t) + abs(L[k + 1]) * t
+        gm = min(gm, 1.0 / mag) if mag > 0 else gm
+    mag = np.abs(L)
+    pm = 180.0
+    for k in np.flatnonzero(np.sign(mag[:-1] - 1.0) != np.sign(mag[1:] - 1.0)):
+        pm = min(pm, float(np.degrees(abs(ang[k]))))
+    return mm, gm, pm
+
+
 def design_report(ps: ParameterSet, plants: dict[str, NominalPlant]) -> DesignReport:
-    """Closed-loop poles, drive-train damping, band damping and modulus margin on each plant."""
+    """Closed-loop poles, drive-train damping, band damping and margins on each plant."""
     ts = ps.sample_time_s
-    dd, df, bd, mm, mp = [], [], [], [], []
+    dd, df, bd, mm, mp, gm, pm, poles = [], [], [], [], [], [], [], []
+    w = np.linspace(1e-3, math.pi / ts, 2000)  # the grid of lin.modulus_margin
     for name, p in plants.items():
         pl = p.linear(ts)
-        ol = lin.open_loop(pl, ps)  # once per plant: poles, the locus and the margin from it
+        ol = lin.open_loop(pl, ps)  # once per plant: poles, the locus and the margins from it
         z = np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))
         zd = lin.drive_train_mode(pl, ps, ol=ol)
         band = _band_poles(z, ts)
         dd.append(float(lin.damping_ratio(zd, ts)))
         df.append(float(lin.mode_frequency_hz(zd, ts)))
         bd.append(float(np.min(lin.damping_ratio(band, ts))) if band.size else 1.0)
-        w = np.linspace(1e-3, math.pi / ts, 2000)  # the grid of lin.modulus_margin
-        mm.append(float(np.min(np.abs(1.0 - lin.controller_response(ps, w) * lin.frequency_responses(ol, w)[0]))))
+        m, g, ph = loop_margins(lin.controller_response(ps, w) * lin.frequency_responses(ol, w)[0])
+        mm.append(m)
+        gm.append(g)
+        pm.append(ph)
         mp.append(lin.stability_radius(z))
+        poles.append(tuple((round(float(f), 4), round(float(zeta), 4)) for f, zeta in
+                           sorted(zip(lin.mode_frequency_hz(band, ts), lin.damping_ratio(band, ts)))))  # fmt: skip
     b = np.convolve([1.0, -1.0], ps.controller.num)
+    params = tuple({"J1_kgm2": p.J1_kgm2, "J2_kgm2": p.J2_kgm2, "stiffness_Nm_per_rad": p.stiffness_Nm_per_rad,
+                    "backlash_half_width_rad": p.backlash_half_width_rad, "f0_hz": p.f0_hz} for p in plants.values())  # fmt: skip
     return DesignReport(tuple(plants), tuple(dd), tuple(df), tuple(bd), tuple(mm), tuple(mp),
-                        lin.observer_spectral_radius(ps), float(np.sum(b) / np.sum(ps.controller.den)))
+                        lin.observer_spectral_radius(ps), float(np.sum(b) / np.sum(ps.controller.den)),
+                        tuple(gm), tuple(pm), tuple(poles), params)
 
 
 def controller_from_vector(x) -> DampingController:
@@ -727,7 +767,7 @@ def design_convex(
     targets=None,
     robust: bool = True,
     start: DampingController | None = None,
-    zeta_ref: float = 1.0,
+    zeta_ref: float | tuple[float, ...] = (0.7, 1.0, 1.4),
     envelope: Envelope | None = None,
     w1_noise_rad_s: float = 0.05,
     w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
@@ -737,8 +777,13 @@ def design_convex(
     the convex-concave iteration over the nominal plant and, if ``robust``, the uncertainty
     corners, started from ``start`` (e.g. the active set's controller; default: no control).
     ``designer`` is a built :class:`cognitive.convex.ConvexDesigner` for as many plants (built
-    here if None): re-designs with it only re-solve. Returns (ParameterSet, DesignReport,
-    ConvexResult)."""
+    here if None): re-designs with it only re-solve.
+
+    The iteration is local, and where it ends depends on the reference mode's damping
+    ``zeta_ref``: with several values each is run and the design with the best drive-train
+    damping on the nominal plant (among those meeting the nominal modulus margin, if any) is
+    kept. A re-design from the active controller needs one (that of the active design).
+    Returns (ParameterSet, DesignReport, ConvexResult)."""
     from cognitive.convex import ConvexDesigner, ConvexTargets
 
     targets = targets or ConvexTargets()
@@ -756,26 +801,34 @@ def design_convex(
     def response(f_hz):
         return np.array([lin.frequency_responses(ol, 2.0 * math.pi * f_hz)[0] for ol in ols])
 
-    def weight(f_hz):
-        return np.array([reference_weight(q, ts, 2.0 * math.pi * f_hz, zeta_ref) for q in plants])
-
     def stable(c: DampingController) -> bool:
         return all(lin.stability_radius(np.linalg.eigvals(lin.closed_loop_matrix(ol, c))) < 1.0 for ol in ols)
 
     if start is not None and not stable(start):
         start = None  # the active controller does not stabilise the new plants: start from none
     w0 = 2.0 * math.pi * nominal.f0_hz
-    res = designer.design(response, weight, nominal.f0_hz, targets, start=start, check=stable,
-                          gain_scale=(1.0 + nominal.J1_kgm2 / nominal.J2_kgm2) / (w0 * ts))  # fmt: skip
-    ps = _with(base, controller=res.controller)
-    ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
-    if envelope is not None:
-        ps = ps.model_copy(update={"envelope": envelope})
-    prov = (f"cognitive.design.design_convex: nominal {nominal}, ts {ts}, delay {delay_samples}, robust={robust}, "
-            f"{targets}, zeta_ref {zeta_ref}; {res.iterations} iterations, {res.solves} solves, {res.status}")
-    ps = ps.model_copy(update={"id": parameter_set_id(ps), "provenance": prov})
     names = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(plants[1:])}
-    return ps, design_report(ps, names), res
+    best = None
+    for zr in (zeta_ref,) if np.isscalar(zeta_ref) else tuple(zeta_ref):
+
+        def weight(f_hz, zr=float(zr)):
+            return np.array([reference_weight(q, ts, 2.0 * math.pi * f_hz, zr) for q in plants])
+
+        res = designer.design(response, weight, nominal.f0_hz, targets, start=start, check=stable,
+                              gain_scale=(1.0 + nominal.J1_kgm2 / nominal.J2_kgm2) / (w0 * ts))  # fmt: skip
+        ps = _with(base, controller=res.controller)
+        ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
+        if envelope is not None:
+            ps = ps.model_copy(update={"envelope": envelope})
+        rep = design_report(ps, names)
+        score = (rep.modulus_margin[0] >= targets.min_modulus_margin - 0.005, rep.drive_train_damping[0])
+        if best is None or score > best[0]:
+            best = (score, float(zr), ps, rep, res)
+    _, zr, ps, rep, res = best
+    prov = (f"cognitive.design.design_convex: nominal {nominal}, ts {ts}, delay {delay_samples}, robust={robust}, "
+            f"{targets}, zeta_ref {zr} of {zeta_ref}; {res.iterations} iterations, {res.solves} solves, {res.status}")
+    ps = ps.model_copy(update={"id": parameter_set_id(ps), "provenance": prov})
+    return ps, rep, replace(res, zeta_ref=zr)
 
 
 def default_kalman_gains(p: NominalPlant, ts: float, delay_samples: int, w1_noise_rad_s: float = 0.05,

@@ -1,0 +1,108 @@
+"""Convex fixed-order design (cvxpy, DPP): structure, stability, targets over first modes from
+2 to 20 Hz, re-design with the built problem, margins of the design report."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cognitive import design as ds
+from cognitive import linear as lin
+from cognitive.convex import ConvexDesigner, ConvexTargets
+
+TS, N = 0.001, 10
+
+
+def plant(f0, J1=0.1, J2=1.717):
+    C = (2 * math.pi * f0) ** 2 * J1 * J2 / (J1 + J2)
+    return ds.NominalPlant(J1, J2, C, 0.05, 0.02, 40.0, 0.7)
+
+
+@pytest.fixture(scope="module")
+def designer():
+    return ConvexDesigner(TS, 5)
+
+
+def test_problem_is_dpp_and_built_once(designer):
+    assert designer.problem.is_dpp()
+    prob = designer.problem
+    ds.design_convex(plant(7.0), TS, N, designer=designer, zeta_ref=1.0)
+    ds.design_convex(plant(12.0), TS, N, designer=designer, zeta_ref=1.0)
+    assert designer.problem is prob  # re-designs re-solve the same problem
+
+
+@pytest.mark.parametrize("f0, J1, J2", [(2.0, 0.1, 1.717), (7.0, 0.1, 1.717), (12.0, 0.05, 0.2), (20.0, 0.1, 1.717)])
+def test_designs_from_2_to_20_hz_reach_damping_and_margin(designer, f0, J1, J2):
+    p = plant(f0, J1, J2)
+    ps, rep, res = ds.design_convex(p, TS, N, designer=designer)
+    assert rep.drive_train_damping[0] >= 0.5, (rep.drive_train_damping, res)
+    assert rep.modulus_margin[0] >= 0.5 - 0.005
+    assert min(rep.modulus_margin[1:]) >= 0.45 - 0.005  # the corners' bound
+    assert max(rep.max_abs_pole) < 1.0
+    # the structural zero at z = 1: G_c(1) = 0 whatever the coefficients
+    assert abs(lin.gc_at(ps.controller, np.array([1.0]))[0]) == 0.0
+    assert rep.gain_margin[0] > 1.0 and rep.phase_margin_deg[0] > 20.0
+
+
+def test_redesign_from_the_active_controller_keeps_the_bounds(designer):
+    p = plant(7.0)
+    ps, rep, res = ds.design_convex(p, TS, N, designer=designer)
+    drifted = p.scaled(C=0.8, backlash=1.5)
+    ps2, rep2, res2 = ds.design_convex(drifted, TS, N, designer=designer, start=ps.controller, zeta_ref=res.zeta_ref)
+    assert rep2.modulus_margin[0] >= 0.5 - 0.005 and rep2.drive_train_damping[0] >= 0.5
+    assert res2.solves <= res.solves  # warm: a few iterations
+    # the iteration never makes the comfort objective worse than where it started
+    assert res2.history[-1] <= res2.history[0] + 1e-9
+
+
+def test_bounds_are_held_on_the_fine_grid_not_only_the_problem_grid(designer):
+    p = plant(4.0)
+    t = ConvexTargets(min_modulus_margin=0.6, corner_modulus_margin=0.55)
+    ps, rep, res = ds.design_convex(p, TS, N, designer=designer, targets=t, zeta_ref=1.0)
+    assert rep.modulus_margin[0] >= 0.6 - 0.005 and min(rep.modulus_margin[1:]) >= 0.55 - 0.005
+
+
+def test_effort_bound_lowers_the_high_frequency_gain(designer):
+    p = plant(7.0)
+    w = 2 * np.pi * np.geomspace(14.0, 499.0, 400)
+    free, _, _ = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0)
+    base = ds._with(ds._dummy_set(p, TS, N), L=np.array(free.observer.L))
+    H = lin.frequency_responses(lin.open_loop(p.linear(TS), base), w)[0]
+
+    def ks(c):
+        G = lin.gc_at(c, np.exp(-1j * w * TS))
+        return float(np.max(np.abs(G / (1 - G * H))))
+
+    k_free = ks(free.controller)
+    bounded, rep, _ = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0,
+                                       targets=ConvexTargets(max_effort_gain=0.5 * k_free))  # fmt: skip
+    assert ks(bounded.controller) <= 0.5 * k_free * 1.01
+    assert rep.modulus_margin[0] >= 0.495
+
+
+def test_bad_targets_and_shapes_are_refused(designer):
+    with pytest.raises(ValueError, match="modulus margins"):
+        ConvexTargets(min_modulus_margin=1.2)
+    with pytest.raises(ValueError, match="max_out_of_band_sensitivity"):
+        ConvexTargets(max_out_of_band_sensitivity=0.9)
+    with pytest.raises(ValueError, match="n_plants"):
+        ConvexDesigner(TS, 0)
+    with pytest.raises(ValueError, match="built for"):
+        ds.design_convex(plant(7.0), TS, N, designer=designer, robust=False)
+    with pytest.raises(ValueError, match="shape"):
+        designer.design(lambda f: np.ones((2, f.size)), lambda f: np.ones((2, f.size)), 7.0)
+
+
+def test_loop_margins_of_known_loops():
+    w = np.linspace(1e-3, np.pi / TS, 4000)
+    # a gain of 1.5 behind 5 ticks: closest to the critical point 1 where the delay turns L
+    # back onto the positive real axis (every 200 Hz), |1 - L| = 0.5 there, gain margin 1/1.5
+    mm, gm, pm = ds.loop_margins(1.5 * np.exp(-5j * w * TS))
+    assert mm == pytest.approx(0.5, abs=1e-3)
+    assert gm == pytest.approx(1 / 1.5, rel=1e-3)
+    assert pm == 180.0  # |L| never equals 1
+    # |L| falls from 2 to 0 while its angle goes from 0 to -90 degrees: |L| = 1 at -45 degrees
+    x = w / w[-1]
+    mm, gm, pm = ds.loop_margins(2.0 * (1 - x) * np.exp(-0.5j * np.pi * x))
+    assert pm == pytest.approx(45.0, abs=0.1)
+    assert gm == math.inf  # it leaves the real axis at w = 0 and never comes back
