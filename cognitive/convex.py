@@ -36,7 +36,10 @@ import numpy as np
 from cognitive import linear as lin
 from controller.params import DampingController
 
-__all__ = ["ConvexTargets", "ConvexDesigner", "ConvexResult"]
+__all__ = ["ConvexTargets", "ConvexDesigner", "ConvexResult", "WEIGHT_CAP"]
+
+#: cap of the comfort weight (relative to its value at low frequency)
+WEIGHT_CAP = 1.0e4
 
 
 @dataclass(frozen=True)
@@ -219,7 +222,7 @@ class ConvexDesigner:
         The grid of the problem is :meth:`grid` of ``f0_hz``; every candidate is also checked
         on a fine grid (2000 linear and 500 logarithmic frequencies), and a frequency where a
         modulus margin (or the effort bound) fails there replaces one of the grid's last ``n_grid // 8`` slots (which start as
-        copies of the first mode), so the next solve holds it too. ``gain_scale`` is the size of
+        spread over the first mode), so the next solve holds it too. ``gain_scale`` is the size of
         the numerator coefficients to expect (the box they stay in is 50 times that).
         ``check(c)``, if given, returns whether a candidate is acceptable (e.g. closed-loop
         eigenvalues inside the unit circle on every plant)."""
@@ -229,15 +232,20 @@ class ConvexDesigner:
         if not f0_hz > 0.0 or f0_hz >= 0.5 / self.ts:
             raise ValueError(f"f0_hz must be in (0, {0.5 / self.ts:g}), got {f0_hz}")
         n_adapt = self.n_grid // 8
-        f = np.sort(np.concatenate([self.grid(f0_hz, self.n_grid - n_adapt), np.full(n_adapt, f0_hz)]))
+        # the adaptive slots start spread over f0/1.5 .. 1.5 f0 (more points on the mode; not on
+        # f0 itself, where an undamped plant's response is infinite)
+        extra = f0_hz * np.geomspace(1 / 1.5, 1.5, n_adapt + 1)[:-1] * (1.0 + 0.5 / n_adapt)
+        f = np.sort(np.concatenate([self.grid(f0_hz, self.n_grid - n_adapt), extra]))
         nyq = 0.5 / self.ts
         f_fine = np.unique(np.concatenate([np.linspace(1e-3, nyq * 0.999, 2000), np.geomspace(0.2, nyq * 0.999, 500)]))
-        slots = list(np.flatnonzero(f == f0_hz)[1:])  # keep one copy of f0
+        slots = [int(np.flatnonzero(f == x)[0]) for x in extra]
         next_slot = 0
 
         def family(fr):
             Hf = np.asarray(response(fr), complex)
-            Wf = np.asarray(weight(fr), float)
+            # an undamped mode makes the weight unbounded at its frequency; the closed loop is
+            # finite there, so a cap (10^4 times the low-frequency value) loses nothing
+            Wf = np.minimum(np.asarray(weight(fr), float), WEIGHT_CAP)
             if Hf.shape != (self.n_plants, fr.size) or Wf.shape != Hf.shape:
                 raise ValueError(f"response and weight must return shape {(self.n_plants, fr.size)}")
             if not np.all(np.isfinite(Hf)) or not np.all(np.isfinite(Wf)) or np.any(Wf < 0):

@@ -788,6 +788,11 @@ def design_convex(
 
     targets = targets or ConvexTargets()
     plants = [nominal] + (uncertainty_corners(nominal) if robust else [])
+    # the iteration needs a stabilising start; an undamped model leaves the loop without control
+    # marginally stable, so the design plants get at least a modal damping of 0.5 % (the
+    # report is on the plants as given)
+    report_plants = plants
+    plants = [_with_min_damping(q, 0.005) for q in plants]
     if designer is None:
         designer = ConvexDesigner(ts, len(plants))
     if designer.n_plants != len(plants) or designer.ts != ts:
@@ -807,7 +812,7 @@ def design_convex(
     if start is not None and not stable(start):
         start = None  # the active controller does not stabilise the new plants: start from none
     w0 = 2.0 * math.pi * nominal.f0_hz
-    names = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(plants[1:])}
+    names = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(report_plants[1:])}
     best = None
     for zr in (zeta_ref,) if np.isscalar(zeta_ref) else tuple(zeta_ref):
 
@@ -829,6 +834,13 @@ def design_convex(
             f"{targets}, zeta_ref {zr} of {zeta_ref}; {res.iterations} iterations, {res.solves} solves, {res.status}")
     ps = ps.model_copy(update={"id": parameter_set_id(ps), "provenance": prov})
     return ps, rep, replace(res, zeta_ref=zr)
+
+
+def _with_min_damping(p: NominalPlant, zeta: float) -> NominalPlant:
+    """``p`` with its shaft damping raised, if needed, to a modal damping ratio of ``zeta``
+    (d = 2 zeta sqrt(C J1 J2 / (J1 + J2)))."""
+    d_min = 2.0 * zeta * math.sqrt(p.stiffness_Nm_per_rad * p.J1_kgm2 * p.J2_kgm2 / (p.J1_kgm2 + p.J2_kgm2))
+    return p if p.damping_Nms_per_rad >= d_min else replace(p, damping_Nms_per_rad=d_min)
 
 
 def default_kalman_gains(p: NominalPlant, ts: float, delay_samples: int, w1_noise_rad_s: float = 0.05,

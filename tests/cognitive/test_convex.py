@@ -55,6 +55,15 @@ def test_redesign_from_the_active_controller_keeps_the_bounds(designer):
     assert res2.history[-1] <= res2.history[0] + 1e-9
 
 
+def test_an_undamped_model_is_designed_for(designer):
+    """d = 0: the loop without control is marginally stable (no stabilising start for the
+    iteration); the design plants get 0.5 % modal damping, the report is on the plant as given."""
+    p = ds.NominalPlant(0.1, 0.4, 150.45, 0.0)
+    ps, rep, _ = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0)
+    assert rep.drive_train_damping[0] >= 0.5 and rep.modulus_margin[0] >= 0.495
+    assert max(rep.max_abs_pole) < 1.0
+
+
 def test_bounds_are_held_on_the_fine_grid_not_only_the_problem_grid(designer):
     p = plant(4.0)
     t = ConvexTargets(min_modulus_margin=0.6, corner_modulus_margin=0.55)
@@ -106,3 +115,20 @@ def test_loop_margins_of_known_loops():
     mm, gm, pm = ds.loop_margins(2.0 * (1 - x) * np.exp(-0.5j * np.pi * x))
     assert pm == pytest.approx(45.0, abs=0.1)
     assert gm == math.inf  # it leaves the real axis at w = 0 and never comes back
+
+
+def test_loop_margins_agree_with_python_control_on_a_design(designer):
+    """Against control.stability_margins on the frequency data of -L (its negative-feedback
+    convention: 1 + (-L) = 1 - L)."""
+    import control
+
+    p = plant(7.0)
+    ps, rep, _ = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.4)
+    w = np.linspace(1e-3, np.pi / TS, 2000)
+    H = lin.frequency_responses(lin.open_loop(p.linear(TS), ps), w)[0]
+    L = lin.controller_response(ps, w) * H
+    gm, pm, sm, *_ = control.stability_margins((np.abs(L), np.degrees(np.unwrap(np.angle(-L))), w))
+    mm, gm_ours, pm_ours = ds.loop_margins(L)
+    assert mm == pytest.approx(sm, rel=1e-3)
+    assert gm_ours == pytest.approx(gm, rel=2e-2)
+    assert pm_ours == pytest.approx(abs(pm), abs=1.0)

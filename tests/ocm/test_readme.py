@@ -12,3 +12,7 @@ def test_readme_python_blocks_run():
     exec(compile("\n".join(blocks), "README.md", "exec"), ns)
     assert ns["res"].stats["max_abs_T_gear_Nm"][0] > 0
     assert abs(ns["T_ctrl"]) <= 50.0
+    ident = ns["ident"]
+    assert ident.identifiable and abs(ident.params["stiffness_Nm_per_rad"] / 150.45663598105114 - 1) < 0.01
+    assert ns["report"].modulus_margin[0] >= 0.49 and ns["report"].drive_train_damping[0] >= 0.5
+    assert ns["front"].chosen in ns["front"].front
