@@ -220,7 +220,13 @@ class _Problem:
         bad = ~np.isfinite(rec.u) | ~np.isfinite(rec.w1)
         if load_known:
             bad |= ~np.isfinite(rec.T_load)
-        starts = np.arange(0, n - length - delay - frame_period, length)
+        # T_ref through the motor loop: its state at the record's start is unknown (taken as
+        # T_mot = T_ref); segments begin once that error has decayed to e^-8
+        first = 0
+        if rec.input_kind == "T_ref":
+            sigma_m = guess.motor.damping_ratio * 2.0 * math.pi * guess.motor.bandwidth_hz
+            first = int(math.ceil(8.0 / (min(sigma_m, 2.0 * math.pi * guess.motor.bandwidth_hz) * rec.ts)))
+        starts = np.arange(first, n - length - delay - frame_period, length)
         keep = np.array([not bad[s : s + length + 1].any() for s in starts], dtype=bool)
         self.n_candidates = starts.size
         self.starts = starts[keep].astype(np.int64)
@@ -254,10 +260,13 @@ class _Problem:
 
     def motor_states(self, cfg: PlantConfig) -> np.ndarray:
         """Segment start states with the torque-loop states filled in: the motor loop does not
-        depend on the mechanics, so one free run of the same model gives them exactly."""
+        depend on the mechanics, so one free run of the same model gives them exactly (from
+        T_mot = T_ref at the record's first tick: a record may start in the middle of a drive)."""
         X0 = np.zeros((self.S, N_STATE))
         if self.kind == 0:
-            tr = free_run(self.rec, cfg, self.timing, np.zeros(N_STATE), self.Tl_rec)
+            x0 = np.zeros(N_STATE)
+            x0[3] = self.u[0]
+            tr = free_run(self.rec, cfg, self.timing, x0, self.Tl_rec)
             X0[:, 3:] = tr[self.starts, 3:]
         return X0
 
@@ -312,7 +321,7 @@ class _Problem:
         f0 = first_mode_hz(cfg)
         win = max(5, int(0.25 / (f0 * ts)) | 1)
         w1 = np.nan_to_num(rec.w1)
-        dw1 = savgol_filter(w1, min(win, (w1.size - 1) | 1 if w1.size % 2 == 0 else w1.size), 2, deriv=1, delta=ts)
+        dw1 = savgol_filter(w1, win, 2, deriv=1, delta=ts)  # records are many windows long
         Tm = np.nan_to_num(rec.u)
         Tg = Tm - cfg.J1_kgm2 * dw1
         C, phiB = cfg.stiffness_Nm_per_rad, cfg.backlash_half_width_rad
