@@ -242,3 +242,22 @@ def test_structured_solver_reaches_the_optimum_scipy_least_squares_finds(prbs_co
     # other's cost and 0.1 % of each other's parameters
     assert ours.cost <= ref.cost * (1 + 1e-4)
     assert np.allclose(ours.x[:3], ref.x[:3], atol=1e-3)
+
+
+def test_shaft_damping_and_motor_bandwidth_can_be_estimated_too(paper):
+    """From T_ref (the motor loop in the model): d and the torque loop's bandwidth beside J2, C
+    and the backlash; from T_mot the bandwidth is not in the data and is refused."""
+    plant, sensors = paper
+    plant = plant.model_copy(update={"damping_Nms_per_rad": 0.5})
+    sensors = sensors.model_copy(update=dict(w2_quantisation_rad_s=0.05))
+    rec = Record.from_columns(columns(plant, sensors, design_prbs(plant, 0.001, 20.0)), 0.001)
+    names = NAMES + ("damping_Nms_per_rad", "motor_bandwidth_hz")
+    g = guess(plant, 1.3, 0.8, 1.3).model_copy(update={"damping_Nms_per_rad": 1.0,
+                                                       "motor": plant.motor.model_copy(update={"bandwidth_hz": 30.0})})
+    res = identify(rec, g, sensors, TIMING, estimate=names)
+    assert abs(res.params["damping_Nms_per_rad"] / 0.5 - 1) < 0.05
+    assert abs(res.params["motor_bandwidth_hz"] / plant.motor.bandwidth_hz - 1) < 0.01
+    assert max(rel_errors(res, truth_of(plant)).values()) < 0.005
+    cols = columns(plant, sensors, design_prbs(plant, 0.001, 20.0), input_kind="T_mot")
+    with pytest.raises(IdentificationError, match="bandwidth"):
+        identify(Record.from_columns(cols, 0.001), g, sensors, TIMING, estimate=names)

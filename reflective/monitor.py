@@ -1,0 +1,173 @@
+"""The monitor: online estimates of the objectives and fault detection from signals the vehicle
+has, once per supervisor period (M ticks), as a pure function of an explicit state.
+
+- Oscillation energy: w1 (the motor encoder, not delayed) band-passed around the first mode
+  (second-order Butterworth, f0/sqrt 2 .. f0 sqrt 2, its state carried across periods), mean
+  square, smoothed with the time constant ``energy_tau_s``. ``degraded`` when it stays above
+  ``degraded_factor`` times the baseline learnt after the last reset (the energy the active
+  set reached), or when the envelope saturates in more than ``max_saturated_share`` of the
+  ticks.
+- Faults, each detectable within one period of its onset (plus its own persistence time):
+  ``nonfinite_input`` (a non-finite w1 or T_mot, or the real-time layer counted a bad input),
+  ``w2_lost`` (w2 invalid for ``w2_lost_ticks`` while the motor turns faster than
+  ``w2_min_speed_rad_s``), ``w2_stuck`` (the CAN value frozen for ``stuck_ticks`` while w1 moves
+  by more than ``stuck_motion_rad_s``), ``w1_stuck`` (the encoder frozen for ``stuck_ticks``
+  while T_mot changes by more than ``stuck_torque_Nm``), ``observer_divergence`` (the real-time
+  layer restarted its state, or |T_gear_hat| beyond ``divergence_factor`` times the torque the
+  motor gave plus ``divergence_margin_Nm``).
+- ``switch_ok``: the driver torque below ``switch_torque_Nm`` and |T_gear_hat| above
+  ``gap_torque_Nm`` (the shaft in contact, not traversing the backlash).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.signal import butter, sosfilt, sosfilt_zi
+
+from reflective.supervisor import Observation
+
+__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_step", "reset_baseline", "innovation_rms"]
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    ts: float
+    f0_hz: float
+    energy_tau_s: float = 0.5
+    degraded_factor: float = 4.0
+    baseline_after_s: float = 2.0
+    max_saturated_share: float = 0.5
+    w2_lost_ticks: int = 10
+    w2_min_speed_rad_s: float = 1.0
+    stuck_ticks: int = 15
+    stuck_motion_rad_s: float = 2.0
+    stuck_torque_Nm: float = 5.0
+    divergence_factor: float = 5.0
+    divergence_margin_Nm: float = 50.0
+    switch_torque_Nm: float = 30.0
+    gap_torque_Nm: float = 5.0
+
+
+@dataclass(frozen=True)
+class MonitorState:
+    sos: np.ndarray
+    zi: np.ndarray
+    energy: float = 0.0
+    baseline: float = float("nan")
+    since_reset: int = 0
+    invalid_run: int = 0
+    w1_last: float = float("nan")
+    w1_run: int = 0
+    w1_torque_range: tuple[float, float] = (math.inf, -math.inf)
+    w2_last: float = float("nan")
+    w2_run: int = 0
+    w2_motion_range: tuple[float, float] = (math.inf, -math.inf)
+    counters: tuple[float, float, float] = (0.0, 0.0, 0.0)  # n_bad_input, n_bad_state, n_saturated
+    T_mot_peak: float = 0.0
+
+
+def monitor_init(cfg: MonitorConfig) -> MonitorState:
+    nyq = 0.5 / cfg.ts
+    lo, hi = cfg.f0_hz / math.sqrt(2.0), min(cfg.f0_hz * math.sqrt(2.0), 0.95 * nyq)
+    sos = butter(2, [lo, hi], btype="band", fs=1.0 / cfg.ts, output="sos")
+    return MonitorState(sos, sosfilt_zi(sos) * 0.0)
+
+
+def reset_baseline(st: MonitorState) -> MonitorState:
+    """After a switch: learn the new set's energy again."""
+    return replace(st, baseline=float("nan"), since_reset=0)
+
+
+def _run(values: np.ndarray, last: float, run: int) -> tuple[float, int]:
+    """Length of the run of exactly equal values at the end of ``values`` (continuing the run
+    of ``last`` from the previous period)."""
+    if values.size == 0:
+        return last, run
+    v = values[-1]
+    diff = np.flatnonzero(values != v)
+    if diff.size:
+        return float(v), int(values.size - 1 - diff[-1])
+    return float(v), run + values.size if v == last else values.size
+
+
+def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray], counters: dict[str, float]
+                 ) -> tuple[MonitorState, Observation]:  # fmt: skip
+    """One period: ``sig`` holds this period's ``w1_meas_rad_s``, ``w2_meas_rad_s``,
+    ``w2_valid``, ``T_mot_est_Nm``, ``T_driver_Nm``, ``T_gear_hat_Nm``; ``counters`` the real-time
+    layer's totals ``n_bad_input``, ``n_bad_state``, ``n_saturated``."""
+    w1 = np.asarray(sig["w1_meas_rad_s"], float)
+    Tm = np.asarray(sig["T_mot_est_Nm"], float)
+    n = w1.size
+    faults = set()
+    fin = np.isfinite(w1) & np.isfinite(Tm)
+    c = (counters.get("n_bad_input", 0.0), counters.get("n_bad_state", 0.0), counters.get("n_saturated", 0.0))
+    if not fin.all() or c[0] > st.counters[0]:
+        faults.add("nonfinite_input")
+    # oscillation energy of w1 around the first mode
+    x = np.where(fin, w1, 0.0)
+    y, zi = sosfilt(st.sos, x, zi=st.zi)
+    ms = float(np.mean(y * y)) if n else 0.0
+    a = math.exp(-n * cfg.ts / cfg.energy_tau_s)
+    energy = a * st.energy + (1 - a) * ms if math.isfinite(ms) else st.energy
+    since = st.since_reset + n
+    baseline = st.baseline
+    if not math.isfinite(baseline) and since * cfg.ts >= cfg.baseline_after_s:
+        baseline = max(energy, 1e-12)
+    # CAN w2 lost
+    valid = np.asarray(sig["w2_valid"], float) > 0.5
+    moving = np.abs(np.nan_to_num(w1)) > cfg.w2_min_speed_rad_s
+    inv = ~valid & moving
+    run = st.invalid_run
+    for v in inv:  # short arrays (one period)
+        run = run + 1 if v else 0
+    if run >= cfg.w2_lost_ticks:
+        faults.add("w2_lost")
+    # frozen sensors
+    w2 = np.asarray(sig["w2_meas_rad_s"], float)
+    w2_last, w2_run = _run(np.where(valid, w2, np.nan), st.w2_last, st.w2_run)
+    lo, hi = st.w2_motion_range if w2_run > n else (math.inf, -math.inf)
+    seg = w1[max(0, n - w2_run):] if w2_run <= n else w1
+    lo, hi = min(lo, float(np.nanmin(seg)) if seg.size else lo), max(hi, float(np.nanmax(seg)) if seg.size else hi)
+    if w2_run >= cfg.stuck_ticks and hi - lo > cfg.stuck_motion_rad_s and np.isfinite(w2_last):
+        faults.add("w2_stuck")
+    w1_last, w1_run = _run(w1, st.w1_last, st.w1_run)
+    tlo, thi = st.w1_torque_range if w1_run > n else (math.inf, -math.inf)
+    seg = Tm[max(0, n - w1_run):] if w1_run <= n else Tm
+    tlo, thi = min(tlo, float(np.nanmin(seg)) if seg.size else tlo), max(thi, float(np.nanmax(seg)) if seg.size else thi)
+    if w1_run >= cfg.stuck_ticks and thi - tlo > cfg.stuck_torque_Nm:
+        faults.add("w1_stuck")
+    # observer divergence
+    Tgh = np.asarray(sig["T_gear_hat_Nm"], float)
+    Tpk = max(0.98 * st.T_mot_peak, float(np.nanmax(np.abs(Tm))) if fin.any() else 0.0)
+    if c[1] > st.counters[1] or not np.all(np.isfinite(Tgh)) or \
+            float(np.max(np.abs(np.nan_to_num(Tgh)))) > cfg.divergence_factor * Tpk + cfg.divergence_margin_Nm:  # fmt: skip
+        faults.add("observer_divergence")
+    sat_share = (c[2] - st.counters[2]) / max(n, 1)
+    degraded = (math.isfinite(baseline) and energy > cfg.degraded_factor * baseline) or sat_share > cfg.max_saturated_share
+    Td = np.asarray(sig["T_driver_Nm"], float)
+    switch_ok = bool(n and abs(Td[-1]) < cfg.switch_torque_Nm and abs(np.nan_to_num(Tgh[-1])) > cfg.gap_torque_Nm)
+    new = replace(st, zi=zi, energy=energy, baseline=baseline, since_reset=since, invalid_run=run, w1_last=w1_last,
+                  w1_run=w1_run, w1_torque_range=(tlo, thi), w2_last=w2_last, w2_run=w2_run, w2_motion_range=(lo, hi),
+                  counters=c, T_mot_peak=Tpk)  # fmt: skip
+    return new, Observation(frozenset(faults), bool(degraded), energy, switch_ok)
+
+
+def innovation_rms(layer, state, inputs: np.ndarray) -> float:
+    """RMS of the w1 innovation (w1 - w1_hat before the update) of a per-tick real-time layer
+    (one set in slot 0, never swapped) replayed on ``inputs`` (rows of RT_INPUTS), advancing
+    ``state`` in place: the shadow run of an observer on live signals."""
+    from controller import rt
+
+    j = rt.RT_SLOT_STATE.index("w1h")
+    acc, m = 0.0, 0
+    out = np.empty(3)
+    for u in inputs:
+        w1h = float(state.S[j])
+        if np.isfinite(u[0]) and np.isfinite(w1h):
+            acc += (u[0] - w1h) ** 2
+            m += 1
+        rt.step(layer, state, u, out)
+    return math.sqrt(acc / m) if m else float("nan")

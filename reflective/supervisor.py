@@ -1,0 +1,340 @@
+"""The supervisor: a state machine that validates, shadow-tests and switches parameter sets,
+monitors the objectives and falls back (the Simplex rule: only what passed the gate acts).
+
+Functional: :meth:`Supervisor.handle` maps (state, event) to (new state, actions); the state is
+a frozen record, every transition is logged (tick, from, to, reason, active and candidate ids).
+Timers count ticks. The composing layer (``ocm``) turns actions into swaps of the real-time
+layer's parameter slots at tick boundaries and feeds observations back every M ticks.
+
+Modes and what moves between them:
+
+- OFF: no damping (the off set, zero controller, is active). ``Enable`` -> NOMINAL.
+- NOMINAL: the active set damps. A ``Propose`` -> CANDIDATE_VALIDATION; a monitor verdict
+  ``degraded`` for ``degraded_ticks`` -> DEGRADED (and a re-identification request); a fault ->
+  FALLBACK.
+- DEGRADED: as NOMINAL, with a re-identification requested; back to NOMINAL after the monitor
+  has been fine for ``recover_ticks``.
+- CANDIDATE_VALIDATION: the gate's static and dynamic checks, decided ``validation_ticks``
+  after the proposal (the decision latency); pass -> SHADOW, fail -> back (the candidate is
+  recorded as rejected and can never become active).
+- SHADOW: the candidate's observer runs beside the active one on live signals for
+  ``limits.shadow_ticks``; its innovation against the active set's decides: pass -> waits for a
+  good moment to switch (low driver torque, the shaft outside the backlash gap; at most
+  ``max_switch_wait_ticks``), then CROSSFADE; fail -> back, rejected.
+- CROSSFADE: a bumpless swap over ``crossfade_ticks``; then NOMINAL with the candidate active,
+  the previous set kept as last known good. If within ``rollback_window_ticks`` the oscillation
+  energy exceeds ``rollback_factor`` times its level before the switch: rollback to the
+  previous set (bumpless), the candidate marked rejected; logged as a transition of the mode
+  to itself (the mode does not change).
+- FALLBACK: on a fault (w2 lost or stale, a stuck or non-finite sensor, observer divergence)
+  from any mode but OFF: the off set (damping faded out over ``fallback_fade_ticks``), or the
+  last known good set for faults that do not concern the sensors (``fallback_to_last_good``);
+  back to NOMINAL with the last known good set once no fault was seen for ``recover_ticks``.
+  A switch in progress is abandoned.
+
+Hysteresis and dwell: after a switch, no new candidate is taken for ``min_dwell_ticks``.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field, replace
+
+from controller.params import DampingController, ParameterSet
+from reflective.gate import Analysis, Candidate, GateLimits, GateResult, shadow_check, validate_dynamic, validate_static
+
+__all__ = [
+    "Mode",
+    "ALLOWED",
+    "SupervisorConfig",
+    "SupervisorState",
+    "Transition",
+    "Observation",
+    "Enable",
+    "Disable",
+    "Propose",
+    "Observe",
+    "Swap",
+    "RequestReidentification",
+    "Supervisor",
+    "off_set",
+    "SENSOR_FAULTS",
+]
+
+
+class Mode(str, enum.Enum):
+    OFF = "OFF"
+    NOMINAL = "NOMINAL"
+    DEGRADED = "DEGRADED"
+    CANDIDATE_VALIDATION = "CANDIDATE_VALIDATION"
+    SHADOW = "SHADOW"
+    CROSSFADE = "CROSSFADE"
+    FALLBACK = "FALLBACK"
+
+
+M = Mode
+#: every transition the machine may make
+ALLOWED: dict[Mode, frozenset[Mode]] = {
+    M.OFF: frozenset({M.NOMINAL}),
+    M.NOMINAL: frozenset({M.NOMINAL, M.OFF, M.DEGRADED, M.CANDIDATE_VALIDATION, M.FALLBACK}),
+    M.DEGRADED: frozenset({M.DEGRADED, M.OFF, M.NOMINAL, M.CANDIDATE_VALIDATION, M.FALLBACK}),
+    M.CANDIDATE_VALIDATION: frozenset({M.OFF, M.NOMINAL, M.DEGRADED, M.SHADOW, M.FALLBACK}),
+    M.SHADOW: frozenset({M.OFF, M.NOMINAL, M.DEGRADED, M.CROSSFADE, M.FALLBACK}),
+    M.CROSSFADE: frozenset({M.OFF, M.NOMINAL, M.FALLBACK}),
+    M.FALLBACK: frozenset({M.OFF, M.NOMINAL}),
+}
+
+#: faults of the sensors: the observer's inputs are bad, so no set can damp; fall back to off
+SENSOR_FAULTS = frozenset({"w2_lost", "w2_stale", "w1_stuck", "w2_stuck", "nonfinite_input", "T_mot_implausible"})
+
+
+def off_set(template: ParameterSet) -> ParameterSet:
+    """The set that does not damp: ``template``'s observer and envelope, G_c = 0."""
+    return template.model_copy(update={
+        "id": "off", "provenance": "reflective.supervisor.off_set: damping off",
+        "controller": DampingController(num=(0.0, 0.0, 0.0), den=(1.0, 0.0, 0.0, 0.0)),
+    })  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    limits: GateLimits
+    validation_ticks: int = 10
+    crossfade_ticks: int = 200
+    fallback_fade_ticks: int = 20
+    max_switch_wait_ticks: int = 2000
+    min_dwell_ticks: int = 2000
+    degraded_ticks: int = 500
+    recover_ticks: int = 500
+    rollback_window_ticks: int = 2000
+    rollback_factor: float = 1.5
+    fallback_to_last_good: bool = True  # for faults that are not sensor faults
+
+
+@dataclass(frozen=True)
+class Transition:
+    tick: int
+    src: str
+    dst: str
+    reason: str
+    active_id: str
+    candidate_id: str
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the monitor saw over the last period (see :mod:`reflective.monitor`)."""
+
+    faults: frozenset[str] = frozenset()
+    degraded: bool = False
+    oscillation_energy: float = 0.0
+    switch_ok: bool = True  # low driver torque and the shaft outside the backlash gap
+    innovation_active: float = float("nan")  # shadow: RMS innovation of the active observer
+    innovation_candidate: float = float("nan")  # shadow: RMS innovation of the candidate's
+
+
+@dataclass(frozen=True)
+class Enable:
+    tick: int
+
+
+@dataclass(frozen=True)
+class Disable:
+    tick: int
+
+
+@dataclass(frozen=True)
+class Propose:
+    tick: int
+    candidate: Candidate
+
+
+@dataclass(frozen=True)
+class Observe:
+    tick: int
+    obs: Observation
+
+
+@dataclass(frozen=True)
+class Swap:
+    """Action: put ``ps`` into the real-time layer at the next tick boundary, cross-faded over
+    ``crossfade_ticks`` (0: atomic)."""
+
+    ps: ParameterSet
+    crossfade_ticks: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class RequestReidentification:
+    reason: str
+
+
+@dataclass(frozen=True)
+class SupervisorState:
+    mode: Mode
+    active: ParameterSet
+    good: ParameterSet  # the set to return to (last known good)
+    off: ParameterSet
+    candidate: ParameterSet | None = None
+    candidate_raw: Candidate | None = None
+    since: int = 0  # tick the mode was entered
+    last_switch: int = -(10**12)
+    bad_since: int | None = None  # first tick of the current run of degraded / faulty periods
+    clear_since: int | None = None  # first tick of the current run of fine periods
+    baseline_energy: float = 0.0
+    rollback_until: int = -1
+    shadow_sum: tuple[float, float, int] = (0.0, 0.0, 0)
+    gate: GateResult | None = None
+    validated: frozenset[str] = frozenset()
+    rejected: frozenset[str] = frozenset()
+    log: tuple[Transition, ...] = field(default_factory=tuple)
+    energy: float = 0.0
+
+
+class Supervisor:
+    """The machine with its configuration and the loop analysis it validates with."""
+
+    def __init__(self, config: SupervisorConfig, analysis: Analysis | None = None, dynamic: bool = True):
+        self.cfg, self.analysis, self.dynamic = config, analysis, dynamic and analysis is not None
+
+    def initial(self, ps: ParameterSet, enabled: bool = True, tick: int = 0) -> SupervisorState:
+        """The start: ``ps`` (designed and validated offline) active, or OFF."""
+        off = off_set(ps)
+        st = SupervisorState(Mode.NOMINAL if enabled else Mode.OFF, ps if enabled else off, ps, off, since=tick,
+                             validated=frozenset({ps.id}))  # fmt: skip
+        return st
+
+    # ------------------------------------------------------------------------------------------
+    def _go(self, st: SupervisorState, tick: int, dst: Mode, reason: str, **upd) -> SupervisorState:
+        if dst not in ALLOWED[st.mode]:  # pragma: no cover - a programming error, tests check it
+            raise RuntimeError(f"transition {st.mode.value} -> {dst.value} is not allowed ({reason})")
+        st = replace(st, **upd)
+        cand = st.candidate_raw.id if st.candidate_raw is not None else ""
+        tr = Transition(tick, st.mode.value, dst.value, reason, st.active.id, cand)
+        return replace(st, mode=dst, since=tick, log=st.log + (tr,))
+
+    def _drop_candidate(self, st: SupervisorState, reject: bool) -> SupervisorState:
+        rej = st.rejected | {st.candidate_raw.id} if reject and st.candidate_raw is not None else st.rejected
+        return replace(st, candidate=None, candidate_raw=None, gate=None, shadow_sum=(0.0, 0.0, 0), rejected=rej)
+
+    def handle(self, st: SupervisorState, ev) -> tuple[SupervisorState, list]:
+        """One event; returns the new state and the actions for the composing layer."""
+        if isinstance(ev, Enable):
+            if st.mode == M.OFF:
+                st = self._go(st, ev.tick, M.NOMINAL, "enabled", active=st.good)
+                return st, [Swap(st.good, self.cfg.crossfade_ticks, "enabled")]
+            return st, []
+        if isinstance(ev, Disable):
+            if st.mode == M.OFF:
+                return st, []
+            st = self._drop_candidate(st, reject=False)
+            st = self._go(st, ev.tick, M.OFF, "disabled", active=st.off)
+            return st, [Swap(st.off, self.cfg.fallback_fade_ticks, "disabled")]
+        if isinstance(ev, Propose):
+            return self._propose(st, ev)
+        if isinstance(ev, Observe):
+            return self._observe(st, ev.tick, ev.obs)
+        raise TypeError(f"unknown event {ev!r}")
+
+    def _propose(self, st: SupervisorState, ev: Propose):
+        c = ev.candidate
+        if st.mode not in (M.NOMINAL, M.DEGRADED):
+            return st, []  # busy, off or in fallback: the proposal is not taken (the caller may retry)
+        if c.id in st.rejected:
+            return st, []
+        if ev.tick - st.last_switch < self.cfg.min_dwell_ticks:
+            return st, []
+        st = replace(st, candidate_raw=c, candidate=None, gate=None)
+        return self._go(st, ev.tick, M.CANDIDATE_VALIDATION, f"candidate {c.id} proposed"), []
+
+    def _back(self, st: SupervisorState, tick: int, reason: str, reject: bool):
+        st = self._drop_candidate(st, reject)
+        return self._go(st, tick, M.NOMINAL, reason)
+
+    def _observe(self, st: SupervisorState, tick: int, obs: Observation):
+        cfg = self.cfg
+        actions: list = []
+        st = replace(st, energy=obs.oscillation_energy)
+        # faults first, from every mode but OFF
+        if obs.faults and st.mode != M.OFF:
+            st = replace(st, clear_since=None)
+            if st.mode != M.FALLBACK:
+                sensor = bool(obs.faults & SENSOR_FAULTS)
+                target = st.off if sensor or not cfg.fallback_to_last_good else st.good
+                st = self._drop_candidate(st, reject=False)
+                st = self._go(st, tick, M.FALLBACK, f"fault: {sorted(obs.faults)}", active=target)
+                actions.append(Swap(target, cfg.fallback_fade_ticks, f"fallback: {sorted(obs.faults)}"))
+            return st, actions
+        if st.mode == M.FALLBACK:
+            clear = tick if st.clear_since is None else st.clear_since
+            st = replace(st, clear_since=clear)
+            if tick - clear >= cfg.recover_ticks:
+                st = self._go(st, tick, M.NOMINAL, "faults cleared", active=st.good, clear_since=None, bad_since=None)
+                actions.append(Swap(st.good, cfg.crossfade_ticks, "recovered"))
+            return st, actions
+        if st.mode == M.OFF:
+            return st, actions
+        # rollback watch after a switch
+        if st.mode in (M.NOMINAL, M.DEGRADED) and tick <= st.rollback_until and st.active.id != st.good.id:
+            if obs.oscillation_energy > cfg.rollback_factor * max(st.baseline_energy, 1e-12):
+                bad = st.active
+                reason = (f"rollback: oscillation energy {obs.oscillation_energy:.3g} > {cfg.rollback_factor} x "
+                          f"{st.baseline_energy:.3g} after switching to {bad.id}")  # fmt: skip
+                st = replace(st, rejected=st.rejected | {bad.id}, active=st.good, rollback_until=-1, last_switch=tick)
+                st = replace(st, log=st.log + (Transition(tick, st.mode.value, st.mode.value, reason, st.active.id, bad.id),))
+                actions.append(Swap(st.good, cfg.crossfade_ticks, f"rollback from {bad.id}"))
+                return st, actions
+        if st.mode in (M.NOMINAL, M.DEGRADED) and tick > st.rollback_until >= 0 and st.active.id != st.good.id:
+            st = replace(st, good=st.active, rollback_until=-1)  # the new set proved itself
+        # monitor verdicts: NOMINAL <-> DEGRADED with hysteresis
+        if obs.degraded:
+            bad_since = tick if st.bad_since is None else st.bad_since
+            st = replace(st, bad_since=bad_since, clear_since=None)
+            if st.mode == M.NOMINAL and tick - bad_since >= cfg.degraded_ticks:
+                st = self._go(st, tick, M.DEGRADED, "objectives degraded")
+                actions.append(RequestReidentification("objectives degraded"))
+        else:
+            clear = tick if st.clear_since is None else st.clear_since
+            st = replace(st, clear_since=clear, bad_since=None)
+            if st.mode == M.DEGRADED and tick - clear >= cfg.recover_ticks:
+                st = self._go(st, tick, M.NOMINAL, "objectives recovered")
+        if st.mode == M.CANDIDATE_VALIDATION and tick - st.since >= cfg.validation_ticks:
+            res = validate_static(st.candidate_raw, cfg.limits, self.analysis)
+            if res.passed and self.dynamic:
+                dyn = validate_dynamic(res.parameter_set, cfg.limits, self.analysis)
+                res = GateResult(res.candidate_id, all(c.passed for c in dyn), res.checks + dyn,
+                                 res.parameter_set if all(c.passed for c in dyn) else None)  # fmt: skip
+            if res.passed:
+                st = replace(st, candidate=res.parameter_set, gate=res)
+                st = self._go(st, tick, M.SHADOW, f"gate passed ({len(res.checks)} checks)")
+            else:
+                st = self._back(st, tick, f"gate failed: {res.reason}", reject=True)
+            return st, actions
+        if st.mode == M.SHADOW:
+            a, c, n = st.shadow_sum
+            if obs.innovation_active == obs.innovation_active and obs.innovation_candidate == obs.innovation_candidate:
+                a, c, n = a + obs.innovation_active**2, c + obs.innovation_candidate**2, n + 1
+            elif obs.innovation_candidate != obs.innovation_candidate and obs.innovation_active == obs.innovation_active:
+                a, c, n = a + obs.innovation_active**2, float("inf"), n + 1  # the candidate diverged
+            st = replace(st, shadow_sum=(a, c, n))
+            if tick - st.since < cfg.limits.shadow_ticks:
+                return st, actions
+            chk = shadow_check((c / max(n, 1)) ** 0.5 if n else float("nan"), (a / max(n, 1)) ** 0.5 if n else 0.0,
+                               cfg.limits)  # fmt: skip
+            if not chk.passed:
+                return self._back(st, tick, f"shadow failed: {chk.message}", reject=True), actions
+            waited = tick - st.since - cfg.limits.shadow_ticks
+            if not obs.switch_ok and waited < cfg.max_switch_wait_ticks:
+                return st, actions  # wait for low torque, outside the gap
+            gate = replace(st.gate, checks=st.gate.checks + (chk,))
+            st = replace(st, gate=gate, validated=st.validated | {st.candidate.id}, baseline_energy=obs.oscillation_energy)
+            st = self._go(st, tick, M.CROSSFADE, f"shadow passed; switching ({'good moment' if obs.switch_ok else 'waited too long'})")
+            actions.append(Swap(st.candidate, cfg.crossfade_ticks, f"switch to {st.candidate.id}"))
+            return st, actions
+        if st.mode == M.CROSSFADE and tick - st.since >= cfg.crossfade_ticks:
+            new = st.candidate
+            st = replace(st, good=st.active, active=new, last_switch=tick, rollback_until=tick + cfg.rollback_window_ticks)
+            st = self._drop_candidate(st, reject=False)
+            st = self._go(st, tick, M.NOMINAL, f"switched to {new.id}")
+        return st, actions
