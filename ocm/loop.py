@@ -20,6 +20,8 @@ one chunk of tiles per thread.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
@@ -70,6 +72,9 @@ __all__ = [
     "SimResult",
     "swap_parameters",
     "rt_counters",
+    "inject_sensor_fault",
+    "crossfade_running",
+    "abort_crossfade",
 ]
 
 #: recordable signals (column names of the time series)
@@ -580,6 +585,49 @@ def swap_parameters(
     Pb = pack_lanes(P, W)
     Pb.flags.writeable = False
     return replace(loop, P=Pb), LoopState(state.k, pack_lanes(S, W), state.SR.copy(), CR.ravel())
+
+
+def crossfade_running(loop: ClosedLoop, state: LoopState) -> np.ndarray:
+    """Per vehicle: whether a cross-fade between the two slots is running."""
+    return lane_values(loop, state, "rtx")[:, RT_XFADE_STATE.index("lam_step")] > 0.0
+
+
+def abort_crossfade(loop: ClosedLoop, state: LoopState, vehicles: Sequence[int] | None = None) -> LoopState:
+    """Stop a running cross-fade at this tick boundary: the active slot stays active alone (its
+    output was never switched off), the other slot's set is dropped. The given state is kept."""
+    B, W = loop.n_lanes, loop.W
+    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
+    S = unpack_lanes(state.S, NS, W, B)
+    for v in lanes:
+        S[v, OS_RTX + RT_XFADE_STATE.index("lam")] = 0.0
+        S[v, OS_RTX + RT_XFADE_STATE.index("lam_step")] = 0.0
+    return LoopState(state.k, pack_lanes(S, W), state.SR.copy(), state.CR.copy())
+
+
+def inject_sensor_fault(loop: ClosedLoop, sensor: str, kind: str | None, value: float = 0.0,
+                        vehicles: Sequence[int] | None = None) -> ClosedLoop:
+    """A loop whose sensor ``sensor`` ("w1", "w2", "T_mot") has the fault ``kind`` (see
+    :data:`sim.sensors.FAULT_CODES`; None clears it) from the next tick on, for some vehicles
+    (default all); ``value`` is the stuck value or the offset. The given loop is kept."""
+    from sim.sensors import FAULT_CODES
+
+    if sensor not in FAULT_CODES:
+        raise ValueError(f"sensor must be one of {list(FAULT_CODES)}, got {sensor!r}")
+    if kind is not None and kind not in FAULT_CODES[sensor]:
+        raise ValueError(f"{sensor} faults are {list(FAULT_CODES[sensor])}, got {kind!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"value must be finite, got {value}")
+    B, W = loop.n_lanes, loop.W
+    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
+    P = unpack_lanes(loop.P, NP, W, B)
+    tag = {"w1": "flt_w1", "w2": "flt_w2", "T_mot": "flt_tm"}[sensor]
+    j = OP_SENS + SENSOR_FIELDS.index(tag)
+    for v in lanes:
+        P[v, j] = 0.0 if kind is None else float(FAULT_CODES[sensor][kind])
+        P[v, j + 1] = value
+    Pb = pack_lanes(P, W)
+    Pb.flags.writeable = False
+    return replace(loop, P=Pb)
 
 
 def rt_counters(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:

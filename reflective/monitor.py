@@ -1,20 +1,25 @@
 """The monitor: online estimates of the objectives and fault detection from signals the vehicle
 has, once per supervisor period (M ticks), as a pure function of an explicit state.
 
-- Oscillation energy: w1 (the motor encoder, not delayed) band-passed around the first mode
-  (second-order Butterworth, f0/sqrt 2 .. f0 sqrt 2, its state carried across periods), mean
-  square, smoothed with the time constant ``energy_tau_s``. ``degraded`` when it stays above
-  ``degraded_factor`` times the baseline learnt after the last reset (the energy the active
-  set reached), or when the envelope saturates in more than ``max_saturated_share`` of the
-  ticks.
+- Oscillation gain: w1 (the motor encoder, not delayed) and the driver's torque, both
+  band-passed around the first mode (second-order Butterworth, f0/sqrt 2 .. f0 sqrt 2, states
+  carried across periods), mean squares smoothed with the time constant ``energy_tau_s``; the
+  gain is sqrt(E_w1 / E_driver), in rad/s per Nm: how much the drive train oscillates per unit
+  of excitation, a property of the damping rather than of the drive (NaN while the excitation
+  is below ``min_excitation_Nm``). ``degraded`` when it exceeds ``degraded_factor`` times the
+  baseline learnt after the last reset (what the active set reached), or when the envelope
+  saturates in more than ``max_saturated_share`` of the ticks.
 - Faults, each detectable within one period of its onset (plus its own persistence time):
   ``nonfinite_input`` (a non-finite w1 or T_mot, or the real-time layer counted a bad input),
   ``w2_lost`` (w2 invalid for ``w2_lost_ticks`` while the motor turns faster than
   ``w2_min_speed_rad_s``), ``w2_stuck`` (the CAN value frozen for ``stuck_ticks`` while w1 moves
-  by more than ``stuck_motion_rad_s``), ``w1_stuck`` (the encoder frozen for ``stuck_ticks``
-  while T_mot changes by more than ``stuck_torque_Nm``), ``observer_divergence`` (the real-time
-  layer restarted its state, or |T_gear_hat| beyond ``divergence_factor`` times the torque the
-  motor gave plus ``divergence_margin_Nm``).
+  ``w2_stuck`` / ``w1_stuck`` (the value held exactly for ``w2_stuck_ticks`` / ``w1_stuck_ticks``
+  while the other speed is
+  more than ``plausible_slip_rad_s`` away: a held value alone is no fault, a quantised speed
+  holds at a steady speed; a stuck sensor is detectable once the speeds part),
+  ``observer_divergence`` (the real-time
+  layer restarted its state, or |T_gear_hat| beyond ``max_gear_torque_Nm``, a bound of the drive
+  train; the brakes can load the shaft with little motor torque, so T_mot is no bound).
 - ``switch_ok``: the driver torque below ``switch_torque_Nm`` and |T_gear_hat| above
   ``gap_torque_Nm`` (the shaft in contact, not traversing the backlash).
 """
@@ -37,16 +42,16 @@ class MonitorConfig:
     ts: float
     f0_hz: float
     energy_tau_s: float = 0.5
-    degraded_factor: float = 4.0
+    min_excitation_Nm: float = 0.5
+    degraded_factor: float = 2.0
     baseline_after_s: float = 2.0
     max_saturated_share: float = 0.5
     w2_lost_ticks: int = 10
     w2_min_speed_rad_s: float = 1.0
-    stuck_ticks: int = 15
-    stuck_motion_rad_s: float = 2.0
-    stuck_torque_Nm: float = 5.0
-    divergence_factor: float = 5.0
-    divergence_margin_Nm: float = 50.0
+    w1_stuck_ticks: int = 15
+    w2_stuck_ticks: int = 60
+    plausible_slip_rad_s: float = 30.0
+    max_gear_torque_Nm: float = 1000.0
     switch_torque_Nm: float = 30.0
     gap_torque_Nm: float = 5.0
 
@@ -55,30 +60,30 @@ class MonitorConfig:
 class MonitorState:
     sos: np.ndarray
     zi: np.ndarray
+    zi_d: np.ndarray | None = None
     energy: float = 0.0
+    excitation: float = 0.0
+    gain_sum: tuple[float, float] = (0.0, 0.0)  # gains and their weights since the last reset
     baseline: float = float("nan")
     since_reset: int = 0
     invalid_run: int = 0
     w1_last: float = float("nan")
     w1_run: int = 0
-    w1_torque_range: tuple[float, float] = (math.inf, -math.inf)
     w2_last: float = float("nan")
     w2_run: int = 0
-    w2_motion_range: tuple[float, float] = (math.inf, -math.inf)
     counters: tuple[float, float, float] = (0.0, 0.0, 0.0)  # n_bad_input, n_bad_state, n_saturated
-    T_mot_peak: float = 0.0
 
 
 def monitor_init(cfg: MonitorConfig) -> MonitorState:
     nyq = 0.5 / cfg.ts
     lo, hi = cfg.f0_hz / math.sqrt(2.0), min(cfg.f0_hz * math.sqrt(2.0), 0.95 * nyq)
     sos = butter(2, [lo, hi], btype="band", fs=1.0 / cfg.ts, output="sos")
-    return MonitorState(sos, sosfilt_zi(sos) * 0.0)
+    return MonitorState(sos, sosfilt_zi(sos) * 0.0, sosfilt_zi(sos) * 0.0)
 
 
 def reset_baseline(st: MonitorState) -> MonitorState:
-    """After a switch: learn the new set's energy again."""
-    return replace(st, baseline=float("nan"), since_reset=0)
+    """After a switch: learn the new set's gain again."""
+    return replace(st, baseline=float("nan"), since_reset=0, gain_sum=(0.0, 0.0))
 
 
 def _run(values: np.ndarray, last: float, run: int) -> tuple[float, int]:
@@ -112,10 +117,17 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     ms = float(np.mean(y * y)) if n else 0.0
     a = math.exp(-n * cfg.ts / cfg.energy_tau_s)
     energy = a * st.energy + (1 - a) * ms if math.isfinite(ms) else st.energy
+    Td = np.asarray(sig["T_driver_Nm"], float)
+    yd, zi_d = sosfilt(st.sos, np.nan_to_num(Td), zi=st.zi_d)
+    exc = a * st.excitation + (1 - a) * (float(np.mean(yd * yd)) if n else 0.0)
+    gain = math.sqrt(energy / exc) if exc > cfg.min_excitation_Nm**2 else math.nan
     since = st.since_reset + n
+    gs, gw = st.gain_sum
+    if math.isfinite(gain):
+        gs, gw = gs + gain * n, gw + n
     baseline = st.baseline
-    if not math.isfinite(baseline) and since * cfg.ts >= cfg.baseline_after_s:
-        baseline = max(energy, 1e-12)
+    if not math.isfinite(baseline) and since * cfg.ts >= cfg.baseline_after_s and gw > 0:
+        baseline = max(gs / gw, 1e-12)
     # CAN w2 lost
     valid = np.asarray(sig["w2_valid"], float) > 0.5
     moving = np.abs(np.nan_to_num(w1)) > cfg.w2_min_speed_rad_s
@@ -125,34 +137,28 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
         run = run + 1 if v else 0
     if run >= cfg.w2_lost_ticks:
         faults.add("w2_lost")
-    # frozen sensors
+    # frozen sensors: a value held exactly while the other speed runs away from it (a held
+    # value alone is no fault: a quantised speed holds at a steady speed)
     w2 = np.asarray(sig["w2_meas_rad_s"], float)
     w2_last, w2_run = _run(np.where(valid, w2, np.nan), st.w2_last, st.w2_run)
-    lo, hi = st.w2_motion_range if w2_run > n else (math.inf, -math.inf)
-    seg = w1[max(0, n - w2_run):] if w2_run <= n else w1
-    lo, hi = min(lo, float(np.nanmin(seg)) if seg.size else lo), max(hi, float(np.nanmax(seg)) if seg.size else hi)
-    if w2_run >= cfg.stuck_ticks and hi - lo > cfg.stuck_motion_rad_s and np.isfinite(w2_last):
+    w1_mean = float(np.mean(w1[fin])) if fin.any() else math.nan
+    if w2_run >= cfg.w2_stuck_ticks and math.isfinite(w2_last) and abs(w1_mean - w2_last) > cfg.plausible_slip_rad_s:
         faults.add("w2_stuck")
     w1_last, w1_run = _run(w1, st.w1_last, st.w1_run)
-    tlo, thi = st.w1_torque_range if w1_run > n else (math.inf, -math.inf)
-    seg = Tm[max(0, n - w1_run):] if w1_run <= n else Tm
-    tlo, thi = min(tlo, float(np.nanmin(seg)) if seg.size else tlo), max(thi, float(np.nanmax(seg)) if seg.size else thi)
-    if w1_run >= cfg.stuck_ticks and thi - tlo > cfg.stuck_torque_Nm:
+    w2_ok = w2[valid & np.isfinite(w2)]
+    if w1_run >= cfg.w1_stuck_ticks and w2_ok.size and abs(w1_last - float(np.mean(w2_ok))) > cfg.plausible_slip_rad_s:
         faults.add("w1_stuck")
     # observer divergence
     Tgh = np.asarray(sig["T_gear_hat_Nm"], float)
-    Tpk = max(0.98 * st.T_mot_peak, float(np.nanmax(np.abs(Tm))) if fin.any() else 0.0)
-    if c[1] > st.counters[1] or not np.all(np.isfinite(Tgh)) or \
-            float(np.max(np.abs(np.nan_to_num(Tgh)))) > cfg.divergence_factor * Tpk + cfg.divergence_margin_Nm:  # fmt: skip
+    if c[1] > st.counters[1] or not np.all(np.isfinite(Tgh)) or float(np.max(np.abs(np.nan_to_num(Tgh)))) > cfg.max_gear_torque_Nm:
         faults.add("observer_divergence")
     sat_share = (c[2] - st.counters[2]) / max(n, 1)
-    degraded = (math.isfinite(baseline) and energy > cfg.degraded_factor * baseline) or sat_share > cfg.max_saturated_share
-    Td = np.asarray(sig["T_driver_Nm"], float)
+    degraded = (math.isfinite(baseline) and math.isfinite(gain) and gain > cfg.degraded_factor * baseline) or \
+        sat_share > cfg.max_saturated_share  # fmt: skip
     switch_ok = bool(n and abs(Td[-1]) < cfg.switch_torque_Nm and abs(np.nan_to_num(Tgh[-1])) > cfg.gap_torque_Nm)
-    new = replace(st, zi=zi, energy=energy, baseline=baseline, since_reset=since, invalid_run=run, w1_last=w1_last,
-                  w1_run=w1_run, w1_torque_range=(tlo, thi), w2_last=w2_last, w2_run=w2_run, w2_motion_range=(lo, hi),
-                  counters=c, T_mot_peak=Tpk)  # fmt: skip
-    return new, Observation(frozenset(faults), bool(degraded), energy, switch_ok)
+    new = replace(st, zi=zi, zi_d=zi_d, energy=energy, excitation=exc, gain_sum=(gs, gw), baseline=baseline, since_reset=since, invalid_run=run, w1_last=w1_last,
+                  w1_run=w1_run, w2_last=w2_last, w2_run=w2_run, counters=c)  # fmt: skip
+    return new, Observation(frozenset(faults), bool(degraded), gain, switch_ok, reference_gain=baseline)
 
 
 def innovation_rms(layer, state, inputs: np.ndarray) -> float:

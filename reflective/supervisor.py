@@ -23,7 +23,8 @@ Modes and what moves between them:
   ``max_switch_wait_ticks``), then CROSSFADE; fail -> back, rejected.
 - CROSSFADE: a bumpless swap over ``crossfade_ticks``; then NOMINAL with the candidate active,
   the previous set kept as last known good. If within ``rollback_window_ticks`` the oscillation
-  energy exceeds ``rollback_factor`` times its level before the switch: rollback to the
+  gain (oscillation per excitation, :mod:`reflective.monitor`) exceeds ``rollback_factor`` times
+  the level the previous set had settled at (the monitor's baseline): rollback to the
   previous set (bumpless), the candidate marked rejected; logged as a transition of the mode
   to itself (the mode does not change).
 - FALLBACK: on a fault (w2 lost or stale, a stuck or non-finite sensor, observer divergence)
@@ -107,7 +108,7 @@ class SupervisorConfig:
     degraded_ticks: int = 500
     recover_ticks: int = 500
     rollback_window_ticks: int = 2000
-    rollback_factor: float = 1.5
+    rollback_factor: float = 2.0
     fallback_to_last_good: bool = True  # for faults that are not sensor faults
 
 
@@ -127,10 +128,11 @@ class Observation:
 
     faults: frozenset[str] = frozenset()
     degraded: bool = False
-    oscillation_energy: float = 0.0
+    oscillation_gain: float = float("nan")  # w1 oscillation per driver excitation (NaN: too little excitation)
     switch_ok: bool = True  # low driver torque and the shaft outside the backlash gap
     innovation_active: float = float("nan")  # shadow: RMS innovation of the active observer
     innovation_candidate: float = float("nan")  # shadow: RMS innovation of the candidate's
+    reference_gain: float = float("nan")  # the gain the active set settled at (the monitor's baseline)
 
 
 @dataclass(frozen=True)
@@ -182,14 +184,14 @@ class SupervisorState:
     last_switch: int = -(10**12)
     bad_since: int | None = None  # first tick of the current run of degraded / faulty periods
     clear_since: int | None = None  # first tick of the current run of fine periods
-    baseline_energy: float = 0.0
+    baseline_gain: float = float("inf")
     rollback_until: int = -1
     shadow_sum: tuple[float, float, int] = (0.0, 0.0, 0)
     gate: GateResult | None = None
     validated: frozenset[str] = frozenset()
     rejected: frozenset[str] = frozenset()
     log: tuple[Transition, ...] = field(default_factory=tuple)
-    energy: float = 0.0
+    gain: float = float("nan")  # the last oscillation gain seen
 
 
 class Supervisor:
@@ -255,7 +257,7 @@ class Supervisor:
     def _observe(self, st: SupervisorState, tick: int, obs: Observation):
         cfg = self.cfg
         actions: list = []
-        st = replace(st, energy=obs.oscillation_energy)
+        st = replace(st, gain=obs.oscillation_gain)
         # faults first, from every mode but OFF
         if obs.faults and st.mode != M.OFF:
             st = replace(st, clear_since=None)
@@ -277,10 +279,10 @@ class Supervisor:
             return st, actions
         # rollback watch after a switch
         if st.mode in (M.NOMINAL, M.DEGRADED) and tick <= st.rollback_until and st.active.id != st.good.id:
-            if obs.oscillation_energy > cfg.rollback_factor * max(st.baseline_energy, 1e-12):
+            if obs.oscillation_gain > cfg.rollback_factor * st.baseline_gain:  # False for NaN
                 bad = st.active
-                reason = (f"rollback: oscillation energy {obs.oscillation_energy:.3g} > {cfg.rollback_factor} x "
-                          f"{st.baseline_energy:.3g} after switching to {bad.id}")  # fmt: skip
+                reason = (f"rollback: oscillation gain {obs.oscillation_gain:.3g} > {cfg.rollback_factor} x "
+                          f"{st.baseline_gain:.3g} after switching to {bad.id}")  # fmt: skip
                 st = replace(st, rejected=st.rejected | {bad.id}, active=st.good, rollback_until=-1, last_switch=tick)
                 st = replace(st, log=st.log + (Transition(tick, st.mode.value, st.mode.value, reason, st.active.id, bad.id),))
                 actions.append(Swap(st.good, cfg.crossfade_ticks, f"rollback from {bad.id}"))
@@ -328,7 +330,8 @@ class Supervisor:
             if not obs.switch_ok and waited < cfg.max_switch_wait_ticks:
                 return st, actions  # wait for low torque, outside the gap
             gate = replace(st.gate, checks=st.gate.checks + (chk,))
-            st = replace(st, gate=gate, validated=st.validated | {st.candidate.id}, baseline_energy=obs.oscillation_energy)
+            ref = obs.reference_gain if obs.reference_gain == obs.reference_gain else float("inf")  # none learnt: no rollback
+            st = replace(st, gate=gate, validated=st.validated | {st.candidate.id}, baseline_gain=ref)
             st = self._go(st, tick, M.CROSSFADE, f"shadow passed; switching ({'good moment' if obs.switch_ok else 'waited too long'})")
             actions.append(Swap(st.candidate, cfg.crossfade_ticks, f"switch to {st.candidate.id}"))
             return st, actions

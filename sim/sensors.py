@@ -38,6 +38,7 @@ __all__ = [
     "initial_sensor_state",
     "sense",
     "can_transfer",
+    "FAULT_CODES",
 ]
 
 SENSOR_FIELDS = (
@@ -56,13 +57,25 @@ SENSOR_FIELDS = (
     "key_w2",
     "key_can",
     "key_tl",
+    # injected faults (studies of the supervisor; 0: none): w1 1 stuck at flt_w1_v, 2 NaN,
+    # 3 offset by flt_w1_v; w2 1 stuck at flt_w2_v, 2 lost (invalid), 3 NaN; T_mot estimate
+    # 1 stuck at flt_tm_v, 2 NaN
+    "flt_w1",
+    "flt_w1_v",
+    "flt_w2",
+    "flt_w2_v",
+    "flt_tm",
+    "flt_tm_v",
 )
 SENSOR_STATE_FIELDS = ("tm_lag", "last_frame", "accept_tick", "held", "cand_frame", "cand_value")
 #: what `sense` returns, in order
 SENSOR_OUTPUTS = ("w1_meas", "w2_meas", "w2_valid", "T_mot_est", "T_load_meas", "w2_age")
 
 (SD_W1, Q_W1, IQ_W1, SD_W2, Q_W2, IQ_W2, W2_MIN, P_LOSS, TM_GAIN, TM_ALPHA, SD_TL,
- KEY_W1, KEY_W2, KEY_CAN, KEY_TL) = range(len(SENSOR_FIELDS))  # fmt: skip
+ KEY_W1, KEY_W2, KEY_CAN, KEY_TL, FLT_W1, FLT_W1_V, FLT_W2, FLT_W2_V, FLT_TM, FLT_TM_V) = range(len(SENSOR_FIELDS))  # fmt: skip
+#: codes of the injected faults, by sensor
+FAULT_CODES = {"w1": {"stuck": 1, "nan": 2, "offset": 3}, "w2": {"stuck": 1, "lost": 2, "nan": 3},
+               "T_mot": {"stuck": 1, "nan": 2}}  # fmt: skip
 TM_LAG, LAST_FRAME, ACCEPT_TICK, HELD, CAND_FRAME, CAND_VALUE = range(len(SENSOR_STATE_FIELDS))
 
 #: random streams per vehicle: w1 noise, w2 noise, CAN (jitter and loss), T_load noise
@@ -96,6 +109,7 @@ def sensor_record(cfg: SensorConfig, timing: TimingConfig, keys: np.ndarray) -> 
         key_can=kf[2],
         key_tl=kf[3],
     )
+    rec.update(dict.fromkeys(("flt_w1", "flt_w1_v", "flt_w2", "flt_w2_v", "flt_tm", "flt_tm_v"), 0.0))
     out = np.array([rec[n] for n in SENSOR_FIELDS], dtype=np.float64)
     out.flags.writeable = False
     return out
@@ -198,6 +212,17 @@ def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
     lag = a * S[at(sb, TM_LAG, W, i)] + (1.0 - a) * Tm
     S[at(sb, TM_LAG, W, i)] = lag
     tme = P[at(pb, TM_GAIN, W, i)] * lag
+    # --- injected faults (selects on read-only fields: the lane loop stays branch free)
+    f1 = P[at(pb, FLT_W1, W, i)]
+    v1 = P[at(pb, FLT_W1_V, W, i)]
+    w1m = v1 if f1 == 1.0 else (np.nan if f1 == 2.0 else (w1m + v1 if f1 == 3.0 else w1m))
+    f2 = P[at(pb, FLT_W2, W, i)]
+    v2 = P[at(pb, FLT_W2_V, W, i)]
+    valid = valid and f2 != 2.0
+    w2m = v2 if f2 == 1.0 else (0.0 if f2 == 2.0 else (np.nan if f2 == 3.0 else w2m))
+    ft = P[at(pb, FLT_TM, W, i)]
+    vt = P[at(pb, FLT_TM_V, W, i)]
+    tme = vt if ft == 1.0 else (np.nan if ft == 2.0 else tme)
     return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last
 
 
