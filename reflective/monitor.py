@@ -10,13 +10,17 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   baseline learnt after the last reset (what the active set reached), or when the envelope
   saturates in more than ``max_saturated_share`` of the ticks.
 - Faults, each detectable within one period of its onset (plus its own persistence time):
-  ``nonfinite_input`` (a non-finite w1 or T_mot, or the real-time layer counted a bad input),
+  ``nonfinite_input`` (a non-finite w1 or T_mot, a non-finite w2 marked valid, or the
+  real-time layer counted a bad input),
   ``w2_lost`` (w2 invalid for ``w2_lost_ticks`` while the motor turns faster than
   ``w2_min_speed_rad_s``), ``w2_stuck`` (the CAN value frozen for ``stuck_ticks`` while w1 moves
   ``w2_stuck`` / ``w1_stuck`` (the value held exactly for ``w2_stuck_ticks`` / ``w1_stuck_ticks``
   while the other speed is
   more than ``plausible_slip_rad_s`` away: a held value alone is no fault, a quantised speed
-  holds at a steady speed; a stuck sensor is detectable once the speeds part),
+  holds at a steady speed; a stuck sensor is detectable once the speeds part; with ``J1_kgm2``
+  a frozen w1 is also a fault when the net torque T_mot - T_gear_hat on J1 over the frozen ticks
+  would have moved it by three quanta), ``T_mot_stuck`` (the T_mot estimate frozen for
+  ``T_mot_stuck_ticks`` while T_ref is on average more than ``T_mot_stuck_Nm`` away),
   ``observer_divergence`` (the real-time
   layer restarted its state, or |T_gear_hat| beyond ``max_gear_torque_Nm``, a bound of the drive
   train; the brakes can load the shaft with little motor torque, so T_mot is no bound).
@@ -51,6 +55,10 @@ class MonitorConfig:
     w1_stuck_ticks: int = 15
     w2_stuck_ticks: int = 60
     plausible_slip_rad_s: float = 30.0
+    J1_kgm2: float | None = None  # with it, a frozen w1 is also checked against the net torque on J1
+    w1_quantum_rad_s: float = 0.0
+    T_mot_stuck_ticks: int = 30
+    T_mot_stuck_Nm: float = 10.0
     max_gear_torque_Nm: float = 1000.0
     switch_torque_Nm: float = 30.0
     gap_torque_Nm: float = 5.0
@@ -71,6 +79,8 @@ class MonitorState:
     w1_run: int = 0
     w2_last: float = float("nan")
     w2_run: int = 0
+    tm_last: float = float("nan")
+    tm_run: int = 0
     counters: tuple[float, float, float] = (0.0, 0.0, 0.0)  # n_bad_input, n_bad_state, n_saturated
 
 
@@ -109,7 +119,8 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     faults = set()
     fin = np.isfinite(w1) & np.isfinite(Tm)
     c = (counters.get("n_bad_input", 0.0), counters.get("n_bad_state", 0.0), counters.get("n_saturated", 0.0))
-    if not fin.all() or c[0] > st.counters[0]:
+    w2_bad = (np.asarray(sig["w2_valid"], float) > 0.5) & ~np.isfinite(np.asarray(sig["w2_meas_rad_s"], float))
+    if not fin.all() or c[0] > st.counters[0] or w2_bad.any():
         faults.add("nonfinite_input")
     # oscillation energy of w1 around the first mode
     x = np.where(fin, w1, 0.0)
@@ -148,8 +159,20 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     w2_ok = w2[valid & np.isfinite(w2)]
     if w1_run >= cfg.w1_stuck_ticks and w2_ok.size and abs(w1_last - float(np.mean(w2_ok))) > cfg.plausible_slip_rad_s:
         faults.add("w1_stuck")
-    # observer divergence
     Tgh = np.asarray(sig["T_gear_hat_Nm"], float)
+    if cfg.J1_kgm2 is not None and w1_run >= cfg.w1_stuck_ticks:
+        # the net torque on J1 over the run's ticks of this period would move w1 by this much
+        m = min(w1_run, n)
+        dw = abs(float(np.nansum(Tm[n - m :] - Tgh[n - m :]))) * cfg.ts / cfg.J1_kgm2
+        if dw > 3.0 * max(cfg.w1_quantum_rad_s, 0.05):
+            faults.add("w1_stuck")
+    # the T_mot estimate frozen while the torque reference is far from it
+    tm_last, tm_run = _run(Tm, st.tm_last, st.tm_run)
+    Tref = np.asarray(sig["T_ref_Nm"], float) if "T_ref_Nm" in sig else None
+    if Tref is not None and tm_run >= cfg.T_mot_stuck_ticks and n and \
+            float(np.nanmean(np.abs(Tref - tm_last))) > cfg.T_mot_stuck_Nm:  # fmt: skip
+        faults.add("T_mot_stuck")
+    # observer divergence
     if c[1] > st.counters[1] or not np.all(np.isfinite(Tgh)) or float(np.max(np.abs(np.nan_to_num(Tgh)))) > cfg.max_gear_torque_Nm:
         faults.add("observer_divergence")
     sat_share = (c[2] - st.counters[2]) / max(n, 1)
@@ -157,7 +180,7 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
         sat_share > cfg.max_saturated_share  # fmt: skip
     switch_ok = bool(n and abs(Td[-1]) < cfg.switch_torque_Nm and abs(np.nan_to_num(Tgh[-1])) > cfg.gap_torque_Nm)
     new = replace(st, zi=zi, zi_d=zi_d, energy=energy, excitation=exc, gain_sum=(gs, gw), baseline=baseline, since_reset=since, invalid_run=run, w1_last=w1_last,
-                  w1_run=w1_run, w2_last=w2_last, w2_run=w2_run, counters=c)  # fmt: skip
+                  w1_run=w1_run, w2_last=w2_last, w2_run=w2_run, tm_last=tm_last, tm_run=tm_run, counters=c)  # fmt: skip
     return new, Observation(frozenset(faults), bool(degraded), gain, switch_ok, reference_gain=baseline)
 
 

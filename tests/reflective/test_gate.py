@@ -1,0 +1,81 @@
+"""The validation gate: every kind of bad candidate is rejected with a reason that names it; a
+good one passes and converts to the same parameter set."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from cognitive import design as ds
+from controller.params import Envelope
+from ocm.paper import paper_setup
+from ocm.supervised import ModelAnalysis
+from reflective.gate import Candidate, GateLimits, shadow_check, validate_dynamic, validate_static
+from sim.plant import effective_J2
+
+TS, N = 0.001, 10
+
+
+@pytest.fixture(scope="module")
+def setup():
+    plant, sensors, timing = paper_setup()
+    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
+                        plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
+    ps, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=Envelope(T_ctrl_max_Nm=100.0))
+    return ps, ModelAnalysis(p, plant, sensors, timing), GateLimits(sample_time_s=TS, delay_samples=N)
+
+
+def test_a_designed_set_passes_every_check_and_converts_back_exactly(setup):
+    ps, analysis, limits = setup
+    c = Candidate.from_parameter_set(ps)
+    res = validate_static(c, limits, analysis)
+    assert res.passed, res.reason
+    names = [k.name for k in res.checks]
+    assert names == ["finite", "gc_at_1", "controller_poles", "envelope", "observer", "closed_loop"]
+    assert np.allclose(res.parameter_set.controller.num, ps.controller.num, rtol=0, atol=1e-12)
+    dyn = validate_dynamic(res.parameter_set, limits, analysis)
+    assert [k.name for k in dyn] == ["manoeuvre:tip_in", "manoeuvre:tip_out", "manoeuvre:zero_crossing"]
+    assert all(k.passed for k in dyn), [k.message for k in dyn]
+
+
+def _bad(c: Candidate, kind: str) -> Candidate:
+    if kind == "nan":
+        return dataclasses.replace(c, b=(math.nan,) + c.b[1:])
+    if kind == "inf_gain":
+        return dataclasses.replace(c, observer=c.observer | {"L": ((math.inf, 0.0), (0.0, 0.0), (0.0, 0.0))})
+    if kind == "gc1":
+        return dataclasses.replace(c, b=c.b[:3] + (c.b[3] + 1e-3 * sum(abs(x) for x in c.b),))
+    if kind == "pole":
+        return dataclasses.replace(c, a=(1.0, -1.1, 0.0, 0.0))  # a pole at z = 1.1
+    if kind == "monic":
+        return dataclasses.replace(c, a=(2.0,) + c.a[1:])
+    if kind == "envelope":
+        return dataclasses.replace(c, envelope=c.envelope | {"T_ctrl_max_Nm": 500.0})
+    if kind == "delay":
+        return dataclasses.replace(c, observer=c.observer | {"delay_samples": 3})
+    if kind == "observer":
+        return dataclasses.replace(c, observer=c.observer | {"L": ((-3.0, 0.0), (0.0, 0.0), (0.0, 0.0))})
+    if kind == "unstable_loop":
+        return dataclasses.replace(c, b=tuple(30.0 * x for x in c.b))
+    raise ValueError(kind)
+
+
+@pytest.mark.parametrize(
+    "kind, check",
+    [("nan", "finite"), ("inf_gain", "finite"), ("gc1", "gc_at_1"), ("pole", "controller_poles"), ("monic", "monic"),
+     ("envelope", "envelope"), ("delay", "delay"), ("observer", "observer"), ("unstable_loop", "closed_loop")],
+)  # fmt: skip
+def test_bad_candidates_are_rejected_by_the_check_that_names_the_problem(setup, kind, check):
+    ps, analysis, limits = setup
+    res = validate_static(_bad(Candidate.from_parameter_set(ps), kind), limits, analysis)
+    assert not res.passed and res.parameter_set is None
+    assert res.checks[-1].name == check and not res.checks[-1].passed
+    assert res.reason == res.checks[-1].message
+
+
+def test_shadow_verdict():
+    limits = GateLimits(sample_time_s=TS, delay_samples=N, max_innovation_ratio=1.5)
+    assert shadow_check(0.14, 0.1, limits).passed
+    assert not shadow_check(0.2, 0.1, limits).passed
+    assert not shadow_check(math.nan, 0.1, limits).passed

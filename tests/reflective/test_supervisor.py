@@ -1,0 +1,186 @@
+"""The supervisor state machine: hypothesis stateful test over random event sequences (a
+candidate that failed validation never becomes active, every transition is an allowed one, the
+machine never reaches an undefined state), and scripted scenarios."""
+
+import dataclasses
+import math
+
+import numpy as np
+from hypothesis import HealthCheck, settings
+from hypothesis import strategies as st
+from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
+
+from controller.params import DampingController, Envelope, ObserverParams, ParameterSet
+from reflective.gate import Candidate, GateLimits, LoopAnalysis, ManoeuvreResult
+from reflective.supervisor import (
+    ALLOWED, Disable, Enable, Mode, Observation, Observe, Propose, RequestReidentification, Supervisor,
+    SupervisorConfig, Swap,
+)  # fmt: skip
+
+TS, N = 0.001, 10
+BASE = ParameterSet(
+    id="base", sample_time_s=TS,
+    observer=ObserverParams(J1_kgm2=0.1, J2_kgm2=1.7, stiffness_Nm_per_rad=180.0, backlash_half_width_rad=0.02,
+                            delay_samples=N, L=((0.3, -0.03), (0.01, 0.02), (-0.03, 0.01))),
+    controller=DampingController(num=(-8.0, 11.2, -3.6), den=(1.0, -2.3, 1.74, -0.432)),
+    envelope=Envelope(T_ctrl_max_Nm=50.0),
+)  # fmt: skip
+
+
+class FakeAnalysis:
+    """The loop and manoeuvre numbers from the candidate's id: ``bad-loop`` unstable,
+    ``bad-margin`` a small margin, ``bad-observer`` a diverging observer, ``bad-dyn`` a
+    manoeuvre with a large overshoot; anything else fine."""
+
+    def loop(self, ps):
+        rad = 1.2 if "bad-loop" in ps.id else 0.95
+        mm = 0.1 if "bad-margin" in ps.id else 0.6
+        return LoopAnalysis(1.01 if "bad-observer" in ps.id else 0.9, {"nominal": (rad, mm), "corner": (rad, mm)})
+
+    def manoeuvres(self, ps):
+        peak = 2.0 if "bad-dyn" in ps.id else 0.8
+        return {"tip_in": ManoeuvreResult(True, peak, 10.0)}
+
+
+def candidate(kind: str, i: int) -> Candidate:
+    c = dataclasses.replace(Candidate.from_parameter_set(BASE), id=f"{kind}-{i}")
+    if kind == "bad-nan":
+        return dataclasses.replace(c, b=(math.nan,) + c.b[1:])
+    if kind == "bad-gc1":
+        return dataclasses.replace(c, b=c.b[:3] + (c.b[3] + 0.1,))
+    if kind == "bad-pole":
+        return dataclasses.replace(c, a=(1.0, -1.2, 0.0, 0.0))
+    if kind == "bad-envelope":
+        return dataclasses.replace(c, envelope=c.envelope | {"T_ctrl_max_Nm": 1e4})
+    return c
+
+
+BAD_KINDS = ("bad-nan", "bad-gc1", "bad-pole", "bad-envelope", "bad-loop", "bad-margin", "bad-observer", "bad-dyn")
+CFG = SupervisorConfig(limits=GateLimits(sample_time_s=TS, delay_samples=N, shadow_ticks=100), validation_ticks=10,
+                       crossfade_ticks=50, min_dwell_ticks=100, degraded_ticks=50, recover_ticks=50,
+                       rollback_window_ticks=200, max_switch_wait_ticks=200)  # fmt: skip
+
+
+class SupervisorMachine(RuleBasedStateMachine):
+    @initialize(enabled=st.booleans())
+    def start(self, enabled):
+        self.sup = Supervisor(CFG, FakeAnalysis())
+        self.st = self.sup.initial(BASE, enabled=enabled)
+        self.tick = 0
+        self.n_log = 0
+        self.proposed_bad: set[str] = set()
+
+    def _apply(self, ev):
+        prev = self.st
+        self.st, actions = self.sup.handle(self.st, ev)
+        for a in actions:
+            assert isinstance(a, (Swap, RequestReidentification))
+            if isinstance(a, Swap):
+                assert a.ps.id == self.st.active.id or a.ps.id == getattr(self.st.candidate, "id", None) or \
+                    a.ps.id in (self.st.good.id, "off")  # fmt: skip
+        assert prev.log == self.st.log[: len(prev.log)]  # the log only grows
+
+    @rule(i=st.integers(0, 5))
+    def propose_good(self, i):
+        self._apply(Propose(self.tick, candidate("good", i)))
+
+    @rule(kind=st.sampled_from(BAD_KINDS), i=st.integers(0, 5))
+    def propose_bad(self, kind, i):
+        self.proposed_bad.add(f"{kind}-{i}")
+        self._apply(Propose(self.tick, candidate(kind, i)))
+
+    @rule(dt=st.integers(1, 400), faults=st.sets(st.sampled_from(["w2_lost", "w1_stuck", "observer_divergence"]), max_size=2),
+          degraded=st.booleans(), switch_ok=st.booleans(), gain=st.one_of(st.just(math.nan), st.floats(0.0, 10.0)),
+          shadow_ratio=st.sampled_from([0.5, 1.0, 3.0, math.nan]))  # fmt: skip
+    def observe(self, dt, faults, degraded, switch_ok, gain, shadow_ratio):
+        self.tick += dt
+        obs = Observation(frozenset(faults), degraded, gain, switch_ok, 0.1, 0.1 * shadow_ratio, 1.0)
+        self._apply(Observe(self.tick, obs))
+
+    @rule(dt=st.integers(1, 400))
+    def quiet(self, dt):
+        self.tick += dt
+        self._apply(Observe(self.tick, Observation(oscillation_gain=1.0, reference_gain=1.0)))
+
+    @rule()
+    def enable(self):
+        self._apply(Enable(self.tick))
+
+    @rule()
+    def disable(self):
+        self._apply(Disable(self.tick))
+
+    @invariant()
+    def defined_state(self):
+        assert isinstance(self.st.mode, Mode)
+        assert self.st.active.id in self.st.validated | {"off"}
+        assert not self.st.active.id.startswith("bad-")
+        assert (self.st.candidate_raw is not None) == (self.st.mode in (Mode.CANDIDATE_VALIDATION, Mode.SHADOW, Mode.CROSSFADE))
+        if self.st.mode in (Mode.SHADOW, Mode.CROSSFADE):
+            assert self.st.candidate is not None and self.st.gate is not None and self.st.gate.passed
+        assert not (self.proposed_bad & self.st.validated)
+        log = self.st.log
+        for j in range(self.n_log, len(log)):
+            tr = log[j]
+            assert Mode(tr.dst) in ALLOWED[Mode(tr.src)], tr
+            if j:
+                assert tr.src == log[j - 1].dst
+            assert tr.tick >= (log[j - 1].tick if j else 0)
+        self.n_log = len(log)
+
+
+SupervisorMachine.TestCase.settings = settings(
+    max_examples=10_000, stateful_step_count=15, deadline=None, derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)  # fmt: skip
+TestSupervisorStateful = SupervisorMachine.TestCase
+
+
+def _run(events):
+    sup = Supervisor(CFG, FakeAnalysis())
+    s = sup.initial(BASE)
+    out = []
+    for ev in events:
+        s, acts = sup.handle(s, ev)
+        out.extend(acts)
+    return s, out
+
+
+def test_a_good_candidate_goes_through_validation_shadow_and_crossfade():
+    ok = Observation(oscillation_gain=1.0, reference_gain=1.0, innovation_active=0.1, innovation_candidate=0.11)
+    evs = [Propose(1000, candidate("good", 1))] + [Observe(1000 + 10 * j, ok) for j in range(1, 60)]
+    s, acts = _run(evs)
+    path = [(t.src, t.dst) for t in s.log]
+    assert path == [("NOMINAL", "CANDIDATE_VALIDATION"), ("CANDIDATE_VALIDATION", "SHADOW"), ("SHADOW", "CROSSFADE"),
+                    ("CROSSFADE", "NOMINAL")]  # fmt: skip
+    # switched at tick 1160; after the rollback window (200 ticks) the new set is the one to return to
+    assert s.active.id == "good-1" and s.good.id == "good-1"
+    assert [a.ps.id for a in acts if isinstance(a, Swap)] == ["good-1"]
+    assert acts[0].crossfade_ticks == CFG.crossfade_ticks
+
+
+def test_rollback_when_the_new_set_oscillates_more():
+    ok = Observation(oscillation_gain=1.0, reference_gain=1.0, innovation_active=0.1, innovation_candidate=0.11)
+    evs = [Propose(1000, candidate("good", 1))] + [Observe(1000 + 10 * j, ok) for j in range(1, 25)]
+    evs += [Observe(1300, Observation(oscillation_gain=5.0, reference_gain=1.0))]  # inside the window
+    s, acts = _run(evs)
+    assert s.active.id == "base" and "good-1" in s.rejected
+    assert "rollback" in s.log[-1].reason and [a.ps.id for a in acts if isinstance(a, Swap)] == ["good-1", "base"]
+
+
+def test_fault_falls_back_to_off_and_recovers():
+    evs = [Observe(100, Observation(faults=frozenset({"w2_lost"})))]
+    evs += [Observe(110 + 10 * j, Observation()) for j in range(60)]
+    s, acts = _run(evs)
+    assert [(t.src, t.dst) for t in s.log] == [("NOMINAL", "FALLBACK"), ("FALLBACK", "NOMINAL")]
+    swaps = [a for a in acts if isinstance(a, Swap)]
+    assert swaps[0].ps.id == "off" and swaps[0].crossfade_ticks == CFG.fallback_fade_ticks
+    assert swaps[1].ps.id == "base" and s.log[1].tick - s.log[0].tick >= CFG.recover_ticks
+
+
+def test_degraded_objectives_request_reidentification_with_hysteresis():
+    bad = Observation(degraded=True)
+    s, acts = _run([Observe(10 * j, bad) for j in range(1, 4)])
+    assert s.mode == Mode.NOMINAL and not acts  # shorter than degraded_ticks
+    s, acts = _run([Observe(10 * j, bad) for j in range(1, 10)])
+    assert s.mode == Mode.DEGRADED and any(isinstance(a, RequestReidentification) for a in acts)
