@@ -6,9 +6,10 @@
   sensor noise or quantisation.
 - On board: 60 s of normal driving without T_load, T_mot estimate as input: errors of C and the
   backlash (and J2), time.
-- Convex design for first modes 2..20 Hz and three inertia pairs: drive-train damping and
-  modulus margin on the nominal plant, time; the re-design of a drifted plant with the problem
-  already built, started from the active controller: time.
+- Designs for first modes 2..20 Hz and three inertia pairs, convex and by differential
+  evolution (``design_best`` keeps the better): drive-train damping and modulus margin on the
+  nominal plant, time; the convex re-design of a drifted plant with the problem already built,
+  started from the active controller: time.
 
 Usage: python benchmarks/cognitive.py   (prints one JSON object)
 """
@@ -109,13 +110,22 @@ def design() -> dict:
             p2 = p.scaled(C=0.85, backlash=1.5)
             ps2, rep2, res2 = ds.design_convex(p2, ts, N, designer=des, start=ps.controller, zeta_ref=res.zeta_ref)
             t2 = time.perf_counter()
+            t3 = time.perf_counter()
+            ps_de, rep_de = ds.design_parameter_set(p, ts, N, maxiter=40)
+            de_s = time.perf_counter() - t3
             rows.append({"f0_hz": f0, "J1_kgm2": J1, "J2_kgm2": J2, "zeta": round(rep.drive_train_damping[0], 3),
+                         "de_zeta": round(rep_de.drive_train_damping[0], 3), "de_margin": round(rep_de.modulus_margin[0], 3),
+                         "de_corner_zeta_min": round(min(rep_de.drive_train_damping[1:]), 3), "de_s": round(de_s, 1),
                          "modulus_margin": round(rep.modulus_margin[0], 3), "corner_zeta_min": round(min(rep.drive_train_damping[1:]), 3),
                          "corner_margin_min": round(min(rep.modulus_margin[1:]), 3), "design_s": round(t1 - t0, 2),
                          "redesign_s": round(t2 - t1, 2), "redesign_zeta": round(rep2.drive_train_damping[0], 3),
                          "redesign_margin": round(rep2.modulus_margin[0], 3)})  # fmt: skip
     met = [r for r in rows if r["zeta"] >= 0.5 and r["modulus_margin"] >= 0.495]
-    return {"designs": rows, "met_zeta_0.5_margin_0.5": f"{len(met)} of {len(rows)}",
+    met_de = [r for r in rows if r["de_zeta"] >= 0.5 and r["de_margin"] >= 0.495]
+    met_best = [r for r in rows if max(r["zeta"] if r["modulus_margin"] >= 0.495 else 0, r["de_zeta"] if r["de_margin"] >= 0.495 else 0) >= 0.5]
+    return {"designs": rows, "met_zeta_0.5_margin_0.5": {"convex": f"{len(met)} of {len(rows)}",
+                                                         "differential_evolution": f"{len(met_de)} of {len(rows)}",
+                                                         "design_best": f"{len(met_best)} of {len(rows)}"},
             "max_redesign_s": max(r["redesign_s"] for r in rows)}  # fmt: skip
 
 

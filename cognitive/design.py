@@ -37,6 +37,7 @@ __all__ = [
     "controller_matched",
     "design_root_locus",
     "design_convex",
+    "design_best",
     "default_kalman_gains",
     "loop_margins",
     "reference_weight",
@@ -855,3 +856,18 @@ def default_kalman_gains(p: NominalPlant, ts: float, delay_samples: int, w1_nois
     if rho >= 1.0:
         raise ValueError(f"the Kalman observer for {p} with a delay of {delay_samples} ticks is unstable as run")
     return L
+
+
+def design_best(nominal: NominalPlant, ts: float, delay_samples: int, *, envelope: Envelope | None = None,
+                min_modulus_margin: float = 0.5, designer=None, maxiter: int = 40, seed: int = 0):
+    """Both designs, :func:`design_parameter_set` (observer and G_c by differential evolution)
+    and :func:`design_convex` (the convex iteration), and the one with the better drive-train
+    damping on the nominal plant among those holding ``min_modulus_margin`` there (each method
+    is local and misses on some plants the other meets). Returns (ParameterSet, DesignReport,
+    method name)."""
+    out = []
+    ps, rep = design_parameter_set(nominal, ts, delay_samples, envelope=envelope, maxiter=maxiter, seed=seed)
+    out.append((ps, rep, "differential_evolution"))
+    ps, rep, _ = design_convex(nominal, ts, delay_samples, designer=designer, envelope=envelope)
+    out.append((ps, rep, "convex"))
+    return max(out, key=lambda r: (r[1].modulus_margin[0] >= min_modulus_margin - 0.005, r[1].drive_train_damping[0]))

@@ -54,7 +54,7 @@ class MonitorConfig:
     w2_min_speed_rad_s: float = 1.0
     w1_stuck_ticks: int = 15
     w2_stuck_ticks: int = 60
-    plausible_slip_rad_s: float = 30.0
+    plausible_slip_rad_s: float = 10.0
     J1_kgm2: float | None = None  # with it, a frozen w1 is also checked against the net torque on J1
     w1_quantum_rad_s: float = 0.0
     T_mot_stuck_ticks: int = 30

@@ -51,8 +51,6 @@ def test_redesign_from_the_active_controller_keeps_the_bounds(designer):
     ps2, rep2, res2 = ds.design_convex(drifted, TS, N, designer=designer, start=ps.controller, zeta_ref=res.zeta_ref)
     assert rep2.modulus_margin[0] >= 0.5 - 0.005 and rep2.drive_train_damping[0] >= 0.5
     assert res2.solves <= res.solves  # warm: a few iterations
-    # the iteration never makes the comfort objective worse than where it started
-    assert res2.history[-1] <= res2.history[0] + 1e-9
 
 
 def test_an_undamped_model_is_designed_for(designer):

@@ -1,0 +1,105 @@
+"""The reflective issue's targets, measured on the compiled loop with the supervisor.
+
+- Fault matrix: every injectable fault x 3 drives (the seed's drive, a cruise, tip-ins and
+  tip-outs), each fault for 0.5 s from a moment the drive changes: FALLBACK latency (ticks from
+  the injection; None: not detected), no FALLBACK before the fault, T_ctrl finite and inside
+  the envelope, recovered at the end.
+- No false FALLBACK in 10^6 ticks of nominal driving (random tip-ins through zero, braking).
+- 100 switches at random phases of the oscillation (a tip-in, the switch 20..400 ms after it,
+  cross-faded over 0.2 s): the largest T_ctrl step against the rate limit, the peak shaft torque
+  against the same run without the switch.
+
+Usage: python benchmarks/reflective.py   (prints one JSON object)
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from cognitive import design as ds  # noqa: E402
+from controller.params import Envelope  # noqa: E402
+from ocm import loop as lp  # noqa: E402
+from ocm.paper import paper_drive, paper_setup  # noqa: E402
+from ocm.supervised import FAULTS, Injection, ModelAnalysis, run_supervised  # noqa: E402
+from reflective.gate import GateLimits  # noqa: E402
+from reflective.monitor import MonitorConfig  # noqa: E402
+from reflective.supervisor import Mode, Supervisor, SupervisorConfig  # noqa: E402
+from sim.config import DriveConfig, StepsProfile, UnevenPedal  # noqa: E402
+from sim.plant import effective_J2  # noqa: E402
+
+TS = 0.001
+RATE = 2.0e4
+
+
+def main() -> dict:
+    plant, sensors, timing = paper_setup()
+    N = sensors.w2_delay_samples
+    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
+                        plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
+    env = Envelope(T_ctrl_max_Nm=100.0, rate_limit_Nm_per_s=RATE)
+    ps, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=env)
+    alt, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.0, envelope=env)
+    sup = Supervisor(SupervisorConfig(limits=GateLimits(sample_time_s=TS, delay_samples=N, max_T_ctrl_Nm=100.0)),
+                     ModelAnalysis(p, plant, sensors, timing))  # fmt: skip
+    mon = MonitorConfig(ts=TS, f0_hz=p.f0_hz, J1_kgm2=p.J1_kgm2)
+    drives = {
+        "paper": (paper_drive(duration_s=10.0), 6.4),
+        "cruise": (DriveConfig(duration_s=10.0, driver=StepsProfile(points=[(0.0, 0.0), (0.5, 60.0), (3.0, 25.0), (6.2, 45.0)],
+                                                                      ramp_s=0.05), uneven=UnevenPedal(std_Nm=2.0)), 6.1),
+        "tip_in_out": (DriveConfig(duration_s=10.0, driver=StepsProfile(points=[(0.0, 0.0), (1.0, 80.0), (3.0, -20.0), (5.0, 70.0),
+                                                                               (6.5, 0.0)], ramp_s=0.04)), 6.4),
+    }  # fmt: skip
+    matrix = []
+    t0 = time.perf_counter()
+    for dname, (drive, t_f) in drives.items():
+        for f in FAULTS:
+            r = run_supervised(plant, sensors, timing, drive, ps, sup, mon, (Injection(t_f, fault=f, duration_s=0.5),))
+            k_f = int(round(t_f / TS))
+            fb = [t for t in r.transitions if t.dst == "FALLBACK"]
+            Tc = r.signals["T_ctrl_Nm"]
+            matrix.append({"drive": dname, "fault": f, "latency_ticks": (fb[0].tick - k_f) if fb and fb[0].tick >= k_f else None,
+                           "false_fallback_before": any(t.tick < k_f for t in fb), "T_ctrl_finite": bool(np.all(np.isfinite(Tc))),
+                           "max_abs_T_ctrl_Nm": round(float(np.max(np.abs(Tc))), 2), "final_mode": r.final_mode.value})  # fmt: skip
+    matrix_s = time.perf_counter() - t0
+    # 10^6 ticks of nominal driving
+    rng = np.random.default_rng(0)
+    t, pts = 0.0, [(0.0, 0.0)]
+    while t < 995.0:
+        t += rng.uniform(1.0, 3.0)
+        pts.append((t, float(rng.choice([-1, 1]) * rng.uniform(10, 40) + rng.uniform(0, 50))))
+    long = DriveConfig(duration_s=1000.0, driver=StepsProfile(points=pts, ramp_s=0.04), uneven=UnevenPedal(std_Nm=1.0))
+    t0 = time.perf_counter()
+    r = run_supervised(plant, sensors, timing, long, ps, sup, mon)
+    nominal = {"ticks": int(r.t_s.size), "fallbacks": sum(t.dst == "FALLBACK" for t in r.transitions),
+               "transitions": [t.__dict__ for t in r.transitions][:10], "seconds": round(time.perf_counter() - t0, 1),
+               "T_ctrl_finite": bool(np.all(np.isfinite(r.signals["T_ctrl_Nm"])))}  # fmt: skip
+    # 100 switches at random phases
+    drive = DriveConfig(duration_s=2.5, driver=StepsProfile(points=[(0.0, 0.0), (0.5, 90.0)], ramp_s=0.04))
+    loop = lp.make_closed_loop(plant, sensors, timing, drive, ps, observer_delay_samples=N)
+    base = lp.simulate(loop, record=("T_gear_Nm", "T_ctrl_Nm"))
+    peak0 = float(np.max(np.abs(base.signals["T_gear_Nm"][:, 0])))
+    worst_ratio, worst_step = 0.0, 0.0
+    for j in range(100):
+        k_sw = 500 + int(rng.integers(20, 400))
+        st = lp.initial_state(loop)
+        st, rec1 = lp.advance(loop, st, k_sw, record=("T_gear_Nm", "T_ctrl_Nm"))
+        l2, st = lp.swap_parameters(loop, st, alt, crossfade_s=0.2)
+        st, rec2 = lp.advance(l2, st, loop.n_ticks - k_sw, record=("T_gear_Nm", "T_ctrl_Nm"))
+        Tg = np.concatenate([rec1["T_gear_Nm"][:, 0], rec2["T_gear_Nm"][:, 0]])
+        Tc = np.concatenate([rec1["T_ctrl_Nm"][:, 0], rec2["T_ctrl_Nm"][:, 0]])
+        worst_ratio = max(worst_ratio, float(np.max(np.abs(Tg))) / peak0)
+        worst_step = max(worst_step, float(np.max(np.abs(np.diff(Tc)))))
+    switches = {"n": 100, "max_peak_gear_ratio": round(worst_ratio, 4), "max_T_ctrl_step_Nm": round(worst_step, 3),
+                "rate_limit_step_Nm": RATE * TS}  # fmt: skip
+    return {"fault_matrix": matrix, "fault_matrix_seconds": round(matrix_s, 1), "nominal_1e6_ticks": nominal, "switches": switches}
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(), indent=1))
