@@ -117,15 +117,18 @@ class ConvexDesigner:
         for i in range(n_plants):
             rhs = self.W[i] @ v + self.w0[i]
             cons.append(cp.SOC(rhs, cp.vstack([self.Bre[i] @ v + self.b0[i], self.Bim[i] @ v]), axis=0))
-        cons.append(cp.SOC(self.W[0] @ v + self.w0[0], cp.vstack([self.Ere @ v, self.Eim @ v]), axis=0))
         cons.append(self.WD @ v + self.wd0 >= 1e-3)
         box = np.array([50.0, 50.0, 50.0, 3.0, 3.0, 1.0])
         cons += [v <= box, v >= -box]
+        effort = cp.SOC(self.W[0] @ v + self.w0[0], cp.vstack([self.Ere @ v, self.Eim @ v]), axis=0)
         # among the controllers that meet the bounds, the one nearest the current (a trust region
         # for the convex-concave iteration)
         obj = cp.Minimize(cp.sum_squares(v - self.v_prev))
-        self.problem = cp.Problem(obj, cons)
-        if not self.problem.is_dpp():  # pragma: no cover - a programming error
+        # two problems, built once each: with the effort bound and without (its cones would
+        # cost a sixth of every solve when no bound is asked for)
+        self.problems = {False: cp.Problem(obj, cons), True: cp.Problem(obj, cons + [effort])}
+        self.problem = self.problems[False]
+        if not all(p.is_dpp() for p in self.problems.values()):  # pragma: no cover - a programming error
             raise RuntimeError("the convex design problem is not DPP")
         self._solves = 0
         self.set_grid(self.grid(1.0))
@@ -220,7 +223,7 @@ class ConvexDesigner:
         once, where the phase of H turns by half a turn.)
 
         The grid of the problem is :meth:`grid` of ``f0_hz``; every candidate is also checked
-        on a fine grid (2000 linear and 500 logarithmic frequencies), and a frequency where a
+        on a fine grid (2000 linear frequencies, the report's, and 50 logarithmic ones below 2 Hz), and a frequency where a
         modulus margin (or the effort bound) fails there replaces one of the grid's last ``n_grid // 8`` slots (which start as
         spread over the first mode), so the next solve holds it too. ``gain_scale`` is the size of
         the numerator coefficients to expect (the box they stay in is 50 times that).
@@ -237,7 +240,7 @@ class ConvexDesigner:
         extra = f0_hz * np.geomspace(1 / 1.5, 1.5, n_adapt + 1)[:-1] * (1.0 + 0.5 / n_adapt)
         f = np.sort(np.concatenate([self.grid(f0_hz, self.n_grid - n_adapt), extra]))
         nyq = 0.5 / self.ts
-        f_fine = np.unique(np.concatenate([np.linspace(1e-3, nyq * 0.999, 2000), np.geomspace(0.2, nyq * 0.999, 500)]))
+        f_fine = np.unique(np.concatenate([np.linspace(1e-3, nyq * 0.999, 2000), np.geomspace(0.2, 2.0, 50)]))
         slots = [int(np.flatnonzero(f == x)[0]) for x in extra]
         next_slot = 0
 
@@ -257,6 +260,7 @@ class ConvexDesigner:
         H_fine, W_fine = family(f_fine)
         q_fine = np.exp(-1j * 2.0 * math.pi * f_fine * self.ts)
         self.s = np.array([gain_scale] * 3 + [1.0, 1.0, 1.0])
+        self.problem = self.problems[targets.max_effort_gain is not None]
 
         def bounds_at(fr):
             """Per plant, the smallest allowed |1/S| (margins, out-of-band) at frequencies fr."""

@@ -289,21 +289,22 @@ def loop_margins(L: np.ndarray) -> tuple[float, float, float]:
     return mm, gm, pm
 
 
-def design_report(ps: ParameterSet, plants: dict[str, NominalPlant]) -> DesignReport:
-    """Closed-loop poles, drive-train damping, band damping and margins on each plant."""
+def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=None) -> DesignReport:
+    """Closed-loop poles, drive-train damping, band damping and margins on each plant;
+    ``open_loops``: the plants' :class:`cognitive.linear.OpenLoop` with ``ps``'s observer, if
+    already built."""
     ts = ps.sample_time_s
     dd, df, bd, mm, mp, gm, pm, poles = [], [], [], [], [], [], [], []
-    w = np.linspace(1e-3, math.pi / ts, 2000)  # the grid of lin.modulus_margin
-    for name, p in plants.items():
+    for j, (name, p) in enumerate(plants.items()):
         pl = p.linear(ts)
-        ol = lin.open_loop(pl, ps)  # once per plant: poles, the locus and the margins from it
+        ol = lin.open_loop(pl, ps) if open_loops is None else open_loops[j]  # poles, locus, margins from it
         z = np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))
         zd = lin.drive_train_mode(pl, ps, ol=ol)
         band = _band_poles(z, ts)
         dd.append(float(lin.damping_ratio(zd, ts)))
         df.append(float(lin.mode_frequency_hz(zd, ts)))
         bd.append(float(np.min(lin.damping_ratio(band, ts))) if band.size else 1.0)
-        m, g, ph = loop_margins(lin.controller_response(ps, w) * lin.frequency_responses(ol, w)[0])
+        m, g, ph = loop_margins(lin.open_loop_transfer(ol, ps))
         mm.append(m)
         gm.append(g)
         pm.append(ph)
@@ -805,7 +806,7 @@ def design_convex(
     ols = [lin.open_loop(q.linear(ts), base) for q in plants]
 
     def response(f_hz):
-        return np.array([lin.frequency_responses(ol, 2.0 * math.pi * f_hz)[0] for ol in ols])
+        return np.array([lin.loop_response(ol, 2.0 * math.pi * f_hz) for ol in ols])
 
     def stable(c: DampingController) -> bool:
         return all(lin.stability_radius(np.linalg.eigvals(lin.closed_loop_matrix(ol, c))) < 1.0 for ol in ols)
@@ -821,12 +822,15 @@ def design_convex(
             return np.array([reference_weight(q, ts, 2.0 * math.pi * f_hz, zr) for q in plants])
 
         res = designer.design(response, weight, nominal.f0_hz, targets, start=start, check=stable,
-                              gain_scale=(1.0 + nominal.J1_kgm2 / nominal.J2_kgm2) / (w0 * ts))  # fmt: skip
+                              gain_scale=(1.0 + nominal.J1_kgm2 / nominal.J2_kgm2) / (w0 * ts),
+                              bisection_steps=4 if start is not None else 5, max_iter=4 if start is not None else 15)  # fmt: skip
         ps = _with(base, controller=res.controller)
         ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
         if envelope is not None:
             ps = ps.model_copy(update={"envelope": envelope})
-        rep = design_report(ps, names)
+        # the report on the plants as given (the design plants may have had damping added)
+        same = all(a is b for a, b in zip(report_plants, plants))
+        rep = design_report(ps, names, ols if same else None)
         score = (rep.modulus_margin[0] >= targets.min_modulus_margin - 0.005, rep.drive_train_damping[0])
         if best is None or score > best[0]:
             best = (score, float(zr), ps, rep, res)

@@ -28,6 +28,9 @@ __all__ = [
     "closed_loop_poles",
     "stability_radius",
     "drive_train_mode",
+    "margin_grid",
+    "loop_response",
+    "open_loop_transfer",
     "modulus_margin",
     "open_loop_response",
     "observer_error_matrix",
@@ -237,6 +240,11 @@ def frequency_responses(ol: OpenLoop, w: np.ndarray) -> tuple[np.ndarray, np.nda
     return out[:, 0], out[:, 1]
 
 
+def loop_response(ol: OpenLoop, w: np.ndarray) -> np.ndarray:
+    """H alone of :func:`frequency_responses` (one right-hand side: half the work)."""
+    return _resolvent(ol.A, ol.B, ol.C, np.exp(1j * np.asarray(w) * ol.ts))
+
+
 def _resolvent(A: np.ndarray, B: np.ndarray, C: np.ndarray, z: np.ndarray) -> np.ndarray:
     """C (z I - A)^-1 B for every z (one batched solve); B is (n,) or (n, m)."""
     Z = z[:, None, None] * np.eye(A.shape[0]) - A
@@ -303,11 +311,22 @@ def loop_transfer(model: LoopModel, w: np.ndarray) -> np.ndarray:
     return controller_response(model.ps, w) * open_loop_response(model, w)
 
 
+def margin_grid(ts: float, n_freq: int = 2000) -> np.ndarray:
+    """The frequencies (rad/s) margins are evaluated on: linear from ~0 to Nyquist."""
+    return np.linspace(1e-3, math.pi / ts, n_freq)
+
+
 def modulus_margin(model: LoopModel, n_freq: int = 2000) -> float:
     """min over frequency of |1 - L|: T_ctrl is added to the driver's demand (positive
     feedback), so the return difference is 1 - L and the sensitivity 1/(1 - L)."""
-    w = np.linspace(1e-3, math.pi / model.ts, n_freq)
-    return float(np.min(np.abs(1.0 - loop_transfer(model, w))))
+    return float(np.min(np.abs(1.0 - loop_transfer(model, margin_grid(model.ts, n_freq)))))
+
+
+def open_loop_transfer(ol: "OpenLoop", ps: ParameterSet, w: np.ndarray | None = None) -> np.ndarray:
+    """L = G_c H of ``ps``'s controller on the open loop ``ol`` (built with ``ps``'s observer),
+    on ``w`` (default :func:`margin_grid`)."""
+    w = margin_grid(ps.sample_time_s) if w is None else w
+    return controller_response(ps, w) * loop_response(ol, w)
 
 
 # --- observer error dynamics -----------------------------------------------------------------

@@ -157,7 +157,6 @@ def evaluate(ps: ParameterSet, plants: dict[str, ds.NominalPlant], w2_noise_rad_
     out: dict[str, float] = {}
     comfort = effort = None
     stress, peak, margin, damping = 0.0, 0.0, math.inf, math.inf
-    w = np.linspace(1e-3, math.pi / ts, 2000)
     for j, name in enumerate(names):
         p = plants[name]
         ol = lin.open_loop(p.linear(ts), ps)
@@ -172,8 +171,7 @@ def evaluate(ps: ParameterSet, plants: dict[str, ds.NominalPlant], w2_noise_rad_
         T_on, T_off = probe.gear_torque(S), probe.gear_torque(np.ones_like(S))
         stress = max(stress, _damage(T_on, sn_exponent) / max(_damage(T_off, sn_exponent), 1e-300))
         peak = max(peak, float(np.max(np.abs(T_on))) / probe.step)
-        H, _ = lin.frequency_responses(ol, w)
-        margin = min(margin, float(np.min(np.abs(1.0 - lin.controller_response(ps, w) * H))))
+        margin = min(margin, float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol, ps)))))
         damping = min(damping, float(lin.damping_ratio(lin.drive_train_mode(p.linear(ts), ps, ol=ol), ts)))
         if j == 0:
             off = probe.oscillation_rms(np.ones_like(S))

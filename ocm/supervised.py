@@ -39,12 +39,11 @@ class ModelAnalysis:
         self._uncontrolled: dict[str, float] = {}
 
     def loop(self, ps: ParameterSet) -> LoopAnalysis:
-        w = np.linspace(1e-3, math.pi / ps.sample_time_s, 2000)
         out = {}
         for name, p in self.plants.items():
             ol = lin.open_loop(p.linear(ps.sample_time_s), ps)
             z = np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))
-            mm = float(np.min(np.abs(1.0 - lin.controller_response(ps, w) * lin.frequency_responses(ol, w)[0])))
+            mm = float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol, ps))))
             out[name] = (lin.stability_radius(z), mm)
         return LoopAnalysis(lin.observer_spectral_radius(ps), out)
 

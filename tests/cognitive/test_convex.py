@@ -28,7 +28,7 @@ def test_problem_is_dpp_and_built_once(designer):
     prob = designer.problem
     ds.design_convex(plant(7.0), TS, N, designer=designer, zeta_ref=1.0)
     ds.design_convex(plant(12.0), TS, N, designer=designer, zeta_ref=1.0)
-    assert designer.problem is prob  # re-designs re-solve the same problem
+    assert designer.problem is prob and prob in designer.problems.values()  # re-designs re-solve the built problem
 
 
 @pytest.mark.parametrize("f0, J1, J2", [(2.0, 0.1, 1.717), (7.0, 0.1, 1.717), (12.0, 0.05, 0.2), (20.0, 0.1, 1.717)])
