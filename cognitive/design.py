@@ -769,7 +769,7 @@ def design_convex(
     targets=None,
     robust: bool = True,
     start: DampingController | None = None,
-    zeta_ref: float | tuple[float, ...] = (0.7, 1.0, 1.4),
+    zeta_ref: float | tuple[float, ...] = (0.7, 1.0, 1.4, 3.0),
     envelope: Envelope | None = None,
     w1_noise_rad_s: float = 0.05,
     w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),

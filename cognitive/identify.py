@@ -19,8 +19,13 @@ response is chaotic, and single shooting from guesses a factor 2 off diverges on
   of half the guessed mode's period (a continuation: from a factor 2 off, the phase of a whole
   horizon can wrap into a wrong minimum), the second the prediction horizon.
 - Standard errors are cluster-robust (sandwich) with the segments as clusters: the residuals of a
-  segment are strongly correlated (quantisation, model error), and the Gauss-Newton errors
-  ``sqrt(diag((J'J)^-1)) * rms`` that assume white residuals come out far too small.
+  segment are strongly correlated (quantisation, model error), which errors from the Jacobian
+  alone ignore (they were found 10-30 x too small); a test compares these errors with the spread
+  of the estimates over noise realisations.
+- The least-squares problem (a few parameters, hundreds of independent segments) is solved by a
+  block Levenberg-Marquardt: the damped normal equations through the Schur complement on the
+  parameters, the segments as small blocks (scipy's sparse trf, the test oracle, took 5-27 s on
+  a 60 s window where this takes 2-3.5 s).
 - The fit is in percent per output (NRMSE, as MATLAB's ``compare``) over the prediction horizon;
   the free-run fit over the whole record is reported beside it.
 

@@ -126,6 +126,7 @@ class SupervisedRun:
     validated: frozenset[str]
     reidentification_requests: tuple[int, ...] = field(default_factory=tuple)
     faults: tuple[tuple[str, int, int], ...] = field(default_factory=tuple)  # (name, first tick, end tick)
+    ignored: tuple[tuple[int, str, str], ...] = field(default_factory=tuple)  # proposals not taken: (tick, id, why)
 
 
 RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm", "w1_rad_s",
@@ -221,4 +222,4 @@ def run_supervised(
     t = np.arange(signals["T_ref_Nm"].size) * ts
     cnt = {name: float(v[0]) for name, v in lp.rt_counters(loop, state).items()}
     return SupervisedRun(sst.log, signals, t, sst.mode, tuple(active_ids), period_ticks, cnt, sst.rejected,
-                         sst.validated, tuple(reid), tuple((f[2], f[0], f[1]) for f in faults))  # fmt: skip
+                         sst.validated, tuple(reid), tuple((f[2], f[0], f[1]) for f in faults), sst.ignored)  # fmt: skip

@@ -191,6 +191,8 @@ class SupervisorState:
     validated: frozenset[str] = frozenset()
     rejected: frozenset[str] = frozenset()
     log: tuple[Transition, ...] = field(default_factory=tuple)
+    #: proposals not taken, with the reason (busy, rejected before, within the dwell time)
+    ignored: tuple[tuple[int, str, str], ...] = field(default_factory=tuple)
     gain: float = float("nan")  # the last oscillation gain seen
 
 
@@ -241,12 +243,15 @@ class Supervisor:
 
     def _propose(self, st: SupervisorState, ev: Propose):
         c = ev.candidate
+        why = None
         if st.mode not in (M.NOMINAL, M.DEGRADED):
-            return st, []  # busy, off or in fallback: the proposal is not taken (the caller may retry)
-        if c.id in st.rejected:
-            return st, []
-        if ev.tick - st.last_switch < self.cfg.min_dwell_ticks:
-            return st, []
+            why = f"not taken in {st.mode.value}"  # busy, off or in fallback: the caller may retry
+        elif c.id in st.rejected:
+            why = "rejected before"
+        elif ev.tick - st.last_switch < self.cfg.min_dwell_ticks:
+            why = f"within the dwell time of {self.cfg.min_dwell_ticks} ticks after a switch"
+        if why is not None:
+            return replace(st, ignored=st.ignored + ((ev.tick, c.id, why),)), []
         st = replace(st, candidate_raw=c, candidate=None, gate=None)
         return self._go(st, ev.tick, M.CANDIDATE_VALIDATION, f"candidate {c.id} proposed"), []
 

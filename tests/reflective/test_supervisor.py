@@ -82,7 +82,10 @@ class SupervisorMachine(RuleBasedStateMachine):
 
     @rule(i=st.integers(0, 5))
     def propose_good(self, i):
+        before = (len(self.st.log), len(self.st.ignored))
         self._apply(Propose(self.tick, candidate("good", i)))
+        # a proposal is taken (a transition) or recorded as ignored: never lost
+        assert (len(self.st.log), len(self.st.ignored)) != before
 
     @rule(kind=st.sampled_from(BAD_KINDS), i=st.integers(0, 5))
     def propose_bad(self, kind, i):
