@@ -29,22 +29,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from cognitive import design as ds  # noqa: E402
 from cognitive.convex import ConvexDesigner  # noqa: E402
 from cognitive.identify import Record, design_prbs, identify, identify_window  # noqa: E402
-from ocm import loop as lp  # noqa: E402
+from ocm.identification import simulated_record  # noqa: E402
 from ocm.paper import paper_setup  # noqa: E402
 from sim.config import CoefficientLoadConfig, DriveConfig, StepsProfile, TimingConfig, UnevenPedal  # noqa: E402
 from sim.plant import effective_J2  # noqa: E402
 
 TIMING = TimingConfig()
-SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_load_meas_Nm")
 
 
 def record(plant, sensors, drive, input_kind="T_ref", with_load=True):
-    res = lp.simulate(lp.make_closed_loop(plant, sensors, TIMING, drive, None), record=SIGNALS)
-    s = {k: v[:, 0] for k, v in res.signals.items()}
-    cols = {"t_s": res.t_s, "w1_rad_s": s["w1_meas_rad_s"], "w2_rad_s": s["w2_meas_rad_s"], "w2_valid": s["w2_valid"]}
-    if with_load:
-        cols["T_load_Nm"] = s["T_load_meas_Nm"]
-    cols[f"{input_kind}_Nm"] = s["T_ref_Nm" if input_kind == "T_ref" else "T_mot_est_Nm"]
+    cols = simulated_record(plant, sensors, TIMING, drive, input_kind=input_kind, with_load=with_load)
     return Record.from_columns(cols, TIMING.sample_time_s)
 
 

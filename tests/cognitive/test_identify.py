@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cognitive.identify import IdentificationError, Record, design_prbs, identify, identify_window
-from ocm import loop as lp
+from ocm.identification import simulated_record
 from ocm.paper import paper_setup
 from sim.config import CoefficientLoadConfig, DriveConfig, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
 from sim.plant import effective_J2
@@ -16,17 +16,10 @@ from tests.conftest import two_mass
 TIMING = TimingConfig(sample_time_s=0.001)
 REALISTIC = dict(w1_noise_rad_s=0.01, w2_noise_rad_s=0.05, T_load_noise_Nm=1.0)
 NAMES = ("J2_kgm2", "stiffness_Nm_per_rad", "backlash_half_width_rad")
-SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_load_meas_Nm")
 
 
 def columns(plant, sensors, drive, seed=0, timing=TIMING, input_kind="T_ref"):
-    loop = lp.make_closed_loop(plant, sensors, timing, drive, None, seed=seed)
-    res = lp.simulate(loop, record=SIGNALS)
-    s = {k: v[:, 0] for k, v in res.signals.items()}
-    cols = {"t_s": res.t_s, "w1_rad_s": s["w1_meas_rad_s"], "w2_rad_s": s["w2_meas_rad_s"],
-            "w2_valid": s["w2_valid"], "T_load_Nm": s["T_load_meas_Nm"]}  # fmt: skip
-    cols["T_ref_Nm" if input_kind == "T_ref" else "T_mot_Nm"] = s["T_ref_Nm" if input_kind == "T_ref" else "T_mot_est_Nm"]
-    return cols
+    return simulated_record(plant, sensors, timing, drive, seed=seed, input_kind=input_kind)
 
 
 def truth_of(plant):
