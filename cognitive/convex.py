@@ -193,11 +193,6 @@ class ConvexDesigner:
             return None
         return np.array(self.v.value, dtype=float) * self.s
 
-    def sensitivity(self, H: np.ndarray, c: DampingController) -> np.ndarray:
-        """|S| of ``c`` on the grid for each plant (rows)."""
-        Gc = lin.gc_at(c, self.q)
-        return 1.0 / np.abs(1.0 - Gc[None, :] * H)
-
     def design(
         self,
         response: Callable[[np.ndarray], np.ndarray],
@@ -262,13 +257,14 @@ class ConvexDesigner:
         self.s = np.array([gain_scale] * 3 + [1.0, 1.0, 1.0])
         self.problem = self.problems[targets.max_effort_gain is not None]
 
-        def bounds_at(fr):
-            """Per plant, the smallest allowed |1/S| (margins, out-of-band) at frequencies fr."""
+        def bounds_at(fr, out_of_band=True):
+            """Per plant, the smallest allowed |1/S| at frequencies fr: the modulus margins and
+            (``out_of_band``) the nominal plant's out-of-band bound."""
             lo_f, hi_f = f0_hz / targets.band_factor, f0_hz * targets.band_factor
             outside = (fr >= 1.0) & (fr <= 40.0) & ((fr < lo_f) | (fr > hi_f))
             out = [np.full(fr.size, targets.min_modulus_margin if i == 0 else targets.corner_modulus_margin)
                    for i in range(self.n_plants)]  # fmt: skip
-            if targets.max_out_of_band_sensitivity is not None:
+            if out_of_band and targets.max_out_of_band_sensitivity is not None:
                 out[0] = np.where(outside, np.maximum(out[0], 1.0 / targets.max_out_of_band_sensitivity), out[0])
             return out
 
@@ -280,8 +276,7 @@ class ConvexDesigner:
 
         # the fine check holds the modulus margins (safety); the out-of-band bound, like the
         # comfort one, is held on the problem's grid
-        base_fine = [np.full(f_fine.size, targets.min_modulus_margin if i == 0 else targets.corner_modulus_margin)
-                     for i in range(self.n_plants)]  # fmt: skip
+        base_fine = np.array(bounds_at(f_fine, out_of_band=False))
         eta_fine = eta_at(f_fine)
 
         def fine_violation(cand):
@@ -289,9 +284,9 @@ class ConvexDesigner:
             most, or None."""
             Gc = lin.gc_at(cand, q_fine)
             R = np.abs(1.0 - Gc[None, :] * H_fine)  # |1/S|
-            short = np.array(base_fine) - R
-            if targets.max_effort_gain is not None:
-                short = np.maximum(short, (np.abs(Gc)[None, :] * eta_fine - R)[:1].repeat(self.n_plants, 0) * (np.arange(self.n_plants) == 0)[:, None])
+            short = base_fine - R
+            if targets.max_effort_gain is not None:  # |G_c S| <= 1/eta on the nominal plant
+                short[0] = np.maximum(short[0], np.abs(Gc) * eta_fine - R[0])
             k = np.unravel_index(np.argmax(short), short.shape)
             return f_fine[k[1]] if short[k] > 2e-3 else None
 

@@ -38,6 +38,7 @@ __all__ = [
     "design_root_locus",
     "design_convex",
     "design_best",
+    "tip_in_grid",
     "default_kalman_gains",
     "loop_margins",
     "reference_weight",
@@ -394,6 +395,22 @@ def _plant_torque_response(p: NominalPlant, ts: float, w: np.ndarray) -> np.ndar
     return lin._resolvent(pl.A, pl.B, _gear_torque_row(p), np.exp(1j * w * ts))
 
 
+def tip_in_grid(p: NominalPlant, ts: float, ramp_s: float, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """A tip-in on an FFT grid of n ticks: (z = e^{2 pi j k/n}, the spectrum of a driver torque
+    pulse of 1 Nm, up at tick 100 and down at tick n/2 + 100 with ramps of ``ramp_s``, the power
+    response |B|^2 of the band-pass f0/2 .. 2 f0 (2nd-order Butterworth applied forward and
+    backward: zero phase), the ramp in ticks)."""
+    from scipy.signal import butter, sosfreqz
+
+    z = np.exp(2j * np.pi * np.arange(n) / n)
+    r = max(1, int(round(ramp_s / ts)))
+    k = np.arange(n)
+    u = np.clip((k - 100) / r, 0.0, 1.0) - np.clip((k - 100 - n // 2) / r, 0.0, 1.0)
+    sos = butter(2, [0.5 * p.f0_hz, 2.0 * p.f0_hz], btype="band", fs=1.0 / ts, output="sos")
+    _, Bf = sosfreqz(sos, worN=2.0 * np.pi * np.arange(n) / n, whole=True)
+    return z, np.fft.fft(u), np.abs(Bf) ** 2, r
+
+
 class _SettlingProbe:
     """The linear nominal loop's tip-in response, computed on an FFT grid: a pulse of the
     driver torque (ramp up at tick 100, down at tick n/2 + 100), the shaft torque less its
@@ -402,27 +419,18 @@ class _SettlingProbe:
     on a record; the settling time is read off the up-ramp half."""
 
     def __init__(self, p: NominalPlant, ts: float, ramp_s: float, n: int = 2048):
-        from scipy.signal import butter, sosfreqz
-
         self.n, self.ts = n, ts
-        self.z = np.exp(2j * np.pi * np.arange(n) / n)
+        self.z, U, Bp, r = tip_in_grid(p, ts, ramp_s, n)
         pl = p.linear(ts)
         J1, J2 = p.J1_kgm2, p.J2_kgm2
         Tm = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
         Tl = np.array([0.0, p.viscous_load_Nms_per_rad, 0.0, 0.0, 0.0])  # the viscous load
         dev = lin._resolvent(pl.A, pl.B, _gear_torque_row(p) - (J2 * Tm + J1 * Tl) / (J1 + J2), self.z)
-        r = max(1, int(round(ramp_s / ts)))
-        u = np.zeros(n)
-        k = np.arange(n)
-        u += np.clip((k - 100) / r, 0.0, 1.0) - np.clip((k - 100 - n // 2) / r, 0.0, 1.0)
-        f0 = p.f0_hz
-        sos = butter(2, [0.5 * f0, 2.0 * f0], btype="band", fs=1.0 / ts, output="sos")
-        _, Bf = sosfreqz(sos, worN=2.0 * np.pi * np.arange(n) / n, whole=True)
         analytic = np.zeros(n)
         analytic[1 : n // 2] = 2.0
-        self.base = dev * np.fft.fft(u) * np.abs(Bf) ** 2 * analytic
+        self.base = dev * U * Bp * analytic
         self.start, self.ramp = 100, r
-        self.period = max(1, int(round(1.0 / (f0 * ts))))
+        self.period = max(1, int(round(1.0 / (p.f0_hz * ts))))
 
     def settling_s(self, S: np.ndarray) -> float:
         env = np.abs(np.fft.ifft(self.base * S))[self.start : self.start + self.n // 2 - self.period]

@@ -411,7 +411,7 @@ def _lm(prob: _Problem, x0: np.ndarray, max_iter: int, ftol: float = 1e-9, xtol:
     x[:p] = np.clip(x[:p], -lim, lim)
     r = prob.residuals(x)
     cost = 0.5 * float(r @ r)
-    nfev, lam, nu = 1, None, 2.0
+    nfev, lam, nu = 1, 1e-3, 2.0
     success, message = False, f"{max_iter} iterations without convergence"
     for _ in range(max_iter):
         Jt, Js = _blocks(prob, x, r)
@@ -421,8 +421,6 @@ def _lm(prob: _Problem, x0: np.ndarray, max_iter: int, ftol: float = 1e-9, xtol:
         gt = gt_s.sum(0)
         dt_diag = np.maximum(np.diag(Att), 1e-300)
         ds_diag = np.maximum(np.einsum("sii->si", Ass), 1e-300)
-        if lam is None:
-            lam = 1e-3
         while True:
             B = np.linalg.inv(Ass + lam * ds_diag[:, :, None] * np.eye(q))
             AB = np.einsum("sij,sjk->sik", Ats, B)

@@ -114,10 +114,8 @@ class _TipIn:
     """Tip-in responses of the linear loop on an FFT grid (see the module docstring)."""
 
     def __init__(self, p: ds.NominalPlant, ts: float, ramp_s: float = 0.04, n: int = 4096):
-        from scipy.signal import butter, sosfreqz
-
         self.n, self.ts, self.p = n, ts, p
-        self.z = np.exp(2j * np.pi * np.arange(n) / n)
+        self.z, self.U, self.Bp, _ = ds.tip_in_grid(p, ts, ramp_s, n)
         pl = p.linear(ts)
         # T_ref -> T_gear; the free-rolling pole at z = 1 cancels in the shaft torque, but the
         # solve at z = 1 itself is singular: the DC bin from just beside it
@@ -125,14 +123,6 @@ class _TipIn:
         zz[0] = np.exp(1j * 1e-4 * 2.0 * np.pi / n)
         self.Gg = lin._resolvent(pl.A, pl.B, ds._gear_torque_row(p), zz)
         self.Gg[0] = self.Gg[0].real
-        r = max(1, int(round(ramp_s / ts)))
-        k = np.arange(n)
-        u = np.clip((k - 100) / r, 0.0, 1.0) - np.clip((k - 100 - n // 2) / r, 0.0, 1.0)
-        self.U = np.fft.fft(u)
-        f0 = p.f0_hz
-        sos = butter(2, [0.5 * f0, 2.0 * f0], btype="band", fs=1.0 / ts, output="sos")
-        _, Bf = sosfreqz(sos, worN=2.0 * np.pi * np.arange(n) / n, whole=True)
-        self.Bp = np.abs(Bf) ** 2
         self.step = p.J2_kgm2 / (p.J1_kgm2 + p.J2_kgm2)  # quasi-static T_gear per Nm of T_ref
 
     def gear_torque(self, S: np.ndarray) -> np.ndarray:

@@ -50,6 +50,20 @@ def identification_record(cfg: PlantConfig, timing: TimingConfig, input_kind: st
     return P
 
 
+@njit(inline="always")
+def _step(P, X, u, Tl, k, kind, ts, substeps):
+    """The tick k of an open-loop run on state X, in place: for kind 1 the motor states set to
+    T_mot(k) and its slope to the next tick (first-order hold; the last tick held), then
+    ``substeps`` RK4 steps with the inputs of tick k."""
+    n = u.shape[0]
+    if kind == 1:
+        X[TM] = u[k]
+        X[DTM] = (u[k + 1] - u[k]) / ts if k + 1 < n else 0.0
+    h = ts / substeps
+    for _ in range(substeps):
+        two_mass_step(P, 0, X, 0, 1, 0, u[k], Tl[k], 0.0, h, False)
+
+
 @njit(cache=True)
 def run_segments(P, X0, u, Tl, starts, length, kind, ts, substeps, w1_out, w2_out, dphi_out):
     """Run each segment s from state ``X0[s]`` (N_STATE values) at tick ``starts[s]`` for
@@ -58,39 +72,27 @@ def run_segments(P, X0, u, Tl, starts, length, kind, ts, substeps, w1_out, w2_ou
 
     Kind 0: ``u`` is T_ref and the motor states of X0 are used. Kind 1: ``u`` is T_mot (the
     motor states of X0 are ignored; the last tick of the record is held)."""
-    n = u.shape[0]
-    h = ts / substeps
     X = np.empty(N_STATE)
     for s in range(starts.shape[0]):
         for j in range(N_STATE):
             X[j] = X0[s, j]
         k0 = starts[s]
         for j in range(length):
-            k = k0 + j
             w1_out[s, j] = X[W1]
             w2_out[s, j] = X[W2]
             dphi_out[s, j] = X[DPHI]
-            if kind == 1:
-                X[TM] = u[k]
-                X[DTM] = (u[k + 1] - u[k]) / ts if k + 1 < n else 0.0
-            for _ in range(substeps):
-                two_mass_step(P, 0, X, 0, 1, 0, u[k], Tl[k], 0.0, h, False)
+            _step(P, X, u, Tl, k0 + j, kind, ts, substeps)
 
 
 @njit(cache=True)
 def run_free(P, x0, u, Tl, kind, ts, substeps, out):
     """One free run over the whole record from state ``x0``: row k of ``out`` (n x N_STATE) is
-    the state x_k. Kind as in :func:`run_segments`."""
-    n = u.shape[0]
-    h = ts / substeps
+    the state x_k (its motor states are those of the torque loop for kind 0; for kind 1 they are
+    the previous tick's hold). Kind as in :func:`run_segments`."""
     X = np.empty(N_STATE)
     for j in range(N_STATE):
         X[j] = x0[j]
-    for k in range(n):
-        if kind == 1:
-            X[TM] = u[k]
-            X[DTM] = (u[k + 1] - u[k]) / ts if k + 1 < n else 0.0
+    for k in range(u.shape[0]):
         for j in range(N_STATE):
             out[k, j] = X[j]
-        for _ in range(substeps):
-            two_mass_step(P, 0, X, 0, 1, 0, u[k], Tl[k], 0.0, h, False)
+        _step(P, X, u, Tl, k, kind, ts, substeps)
