@@ -21,7 +21,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/ocm demo --out results/demo --overwrite
+	$(BIN)/ocm run examples/paper.toml --out results/paper --overwrite
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/closed_loop.py

@@ -52,6 +52,7 @@ from sim.plant import DPHI, W1, W2, first_mode_hz
 
 __all__ = [
     "ESTIMABLE",
+    "open_loop_model",
     "IdentificationError",
     "Record",
     "IdentificationResult",
@@ -198,7 +199,7 @@ def _get(cfg: PlantConfig, name: str) -> float:
     return cfg.motor.bandwidth_hz if name == "motor_bandwidth_hz" else float(getattr(cfg, ESTIMABLE[name]))
 
 
-def _design_plant(nominal: PlantConfig) -> PlantConfig:
+def open_loop_model(nominal: PlantConfig) -> PlantConfig:
     """The guess as the open-loop model: two masses, J2 the effective wheel-side inertia, no
     load coefficients (the record's T_load is the whole resisting torque)."""
     from sim.plant import effective_J2
@@ -527,7 +528,7 @@ def identify(
             f"the record has {rec.n} ticks ({rec.n * ts:g} s); with a horizon of {horizon_s:g} s and a CAN delay "
             f"of {N} ticks it needs at least {need} ({need * ts:g} s)"
         )
-    guess = _design_plant(nominal)
+    guess = open_loop_model(nominal)
     u = rec.u[np.isfinite(rec.u)]
     w1 = rec.w1[np.isfinite(rec.w1)]
     if u.size < need or np.ptp(u) <= 1e-9 * max(1.0, np.abs(u).max()):

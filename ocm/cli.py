@@ -89,16 +89,40 @@ def simulate(
 
 
 @app.command()
-def demo(
-    out: Path = typer.Option(Path("results/demo"), "--out", help="results folder"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="allow writing into an existing folder"),
+def run(
+    config: Path = typer.Argument(..., help="experiment config (TOML)"),
+    out: Path = typer.Option(..., "--out", help="results folder"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow writing into an existing, non-empty folder"),
+    no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures (faster)"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar, no summary table"),
 ) -> None:
-    """The paper scenario: design for its plant, the seed's drive without and with control; KPIs, figures."""
-    from ocm.simulate import run_demo
+    """Run an experiment: identification, design, every scenario without and with the OCM;
+    writes the results folder (summary.json, timeseries/, events.parquet, figures/, report.html)."""
+    from ocm.config import ConfigError, load_config
+    from ocm.experiment import ResultsFolderError, run as run_experiment, summary_table
 
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        _fail_input(f"{out} exists and is not empty; pass --overwrite to write into it")
-    typer.echo(json.dumps(run_demo(out), indent=2))
+    try:
+        cfg = load_config(config)
+        res = run_experiment(cfg, out, overwrite=overwrite, progress=not quiet, figures=not no_figures, source=config)
+    except (ConfigError, ResultsFolderError) as e:
+        _fail_input(str(e))
+    if not quiet:
+        typer.echo(summary_table(res.summary))
+        typer.echo(f"results in {out}/ (open {out}/report.html)")
+
+
+@app.command()
+def report(results: Path = typer.Argument(..., help="results folder written by `ocm run`")) -> None:
+    """Rebuild report.html from a results folder."""
+    from ocm.store import ReportError, write_report
+
+    if not results.is_dir():
+        _fail_input(f"{results}: no such folder")
+    try:
+        path = write_report(results)
+    except ReportError as e:
+        _fail_input(str(e))
+    typer.echo(str(path))
 
 
 @app.command()

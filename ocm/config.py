@@ -12,13 +12,98 @@ import json
 import math
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
-from sim.config import DriveConfig, Model, PlantConfig, SensorConfig, TimingConfig
+from sim.config import DriveConfig, Model, PlantConfig, PRBSProfile, SensorConfig, TimingConfig
 
-__all__ = ["ScenarioConfig", "ExperimentConfig", "ConfigError", "load_config", "parse_config", "format_validation_error"]
+__all__ = ["ScenarioConfig", "ExperimentConfig", "OCMConfig", "IdentificationConfig", "FaultInjection",
+           "CandidateInjection", "PlantDrift", "ConfigError", "load_config", "parse_config", "format_validation_error"]  # fmt: skip
+
+#: the built-in design methods of ocm.core.DESIGN_METHODS
+BUILTIN_DESIGNS = ("convex", "evolution", "best")
+
+FaultKind = Literal["w2_lost", "w2_stuck", "w2_nan", "w1_stuck", "w1_nan", "w1_glitch", "T_mot_nan", "T_mot_stuck"]
+
+
+class FaultInjection(Model):
+    """A sensor fault from ``time_s`` for ``duration_s`` (a stuck sensor holds its last value;
+    ``value`` is the offset of ``w1_glitch``)."""
+
+    kind: FaultKind
+    time_s: float = Field(ge=0.0, le=1.0e7)
+    duration_s: float = Field(0.5, gt=0.0, le=1.0e7)
+    value: float = Field(500.0, ge=-1.0e6, le=1.0e6, description="offset of w1_glitch, rad/s")
+
+
+class CandidateInjection(Model):
+    """A candidate parameter set proposed to the supervisor at ``time_s``: ``redesign`` (a fresh
+    design on [nominal]), deliberately bad ones (``unstable``: a controller pole outside the unit
+    circle; ``gc1_nonzero``: G_c(1) != 0; ``aggressive``: ten times the gain), or ``file``: a
+    parameter-set JSON at ``path`` (relative to the config file)."""
+
+    kind: Literal["redesign", "unstable", "gc1_nonzero", "aggressive", "file"]
+    time_s: float = Field(ge=0.0, le=1.0e7)
+    path: str | None = None
+
+    @model_validator(mode="after")
+    def _path_for_file(self) -> "CandidateInjection":
+        if (self.kind == "file") != (self.path is not None):
+            raise ValueError("path is required for kind = 'file' and allowed only there")
+        return self
+
+
+class PlantDrift(Model):
+    """From ``time_s`` on, the simulated drive train's parameters times these factors (the
+    controller is not told: the OCM has to notice)."""
+
+    time_s: float = Field(ge=0.0, le=1.0e7)
+    stiffness_factor: float = Field(1.0, ge=0.05, le=20.0)
+    backlash_factor: float = Field(1.0, ge=0.0, le=20.0)
+    J2_factor: float = Field(1.0, ge=0.05, le=20.0)
+    damping_factor: float = Field(1.0, ge=0.0, le=100.0)
+
+
+class OCMConfig(Model):
+    """The operator-controller module. ``mode``: ``off`` (no damping), ``fixed`` (designed once
+    on [nominal], supervised), ``adaptive`` (designed on the model identified from the
+    [identification] test drive, or on [nominal]; re-identified and re-designed when the
+    monitor sees the drive train drift)."""
+
+    mode: Literal["off", "fixed", "adaptive"] = "adaptive"
+    design: str = Field("convex", min_length=1, description="convex | evolution | best | module:function")
+    T_ctrl_max_Nm: float = Field(100.0, gt=0.0, le=1.0e4)
+    rate_limit_Nm_per_s: float = Field(2.0e4, gt=0.0, le=1.0e9)
+    supervisor_period_samples: int = Field(10, ge=1, le=100000, strict=True)
+    identification_window_s: float = Field(10.0, gt=0.0, le=3600.0, description="window of a re-identification")
+    decision_latency_s: float = Field(0.5, ge=0.0, le=3600.0, description="from the window to the proposal")
+    crossfade_s: float = Field(0.2, ge=0.0, le=100.0)
+    shadow_s: float = Field(0.5, gt=0.0, le=3600.0)
+    shadow_innovation_ratio: float = Field(2.5, gt=1.0, le=100.0,
+                                           description="candidate's band innovation RMS over the active set's, at most")
+    reidentify_interval_s: float = Field(20.0, gt=0.0, le=1.0e6)
+    min_dwell_s: float = Field(2.0, ge=0.0, le=1.0e6)
+    uncertainty_spread: float = Field(0.3, ge=0.0, lt=1.0, description="J2 and stiffness corners of the gate, relative")
+
+    @model_validator(mode="after")
+    def _design_name(self) -> "OCMConfig":
+        if self.design not in BUILTIN_DESIGNS and ":" not in self.design:
+            raise ValueError(f"design must be one of {list(BUILTIN_DESIGNS)} or 'module:function', got {self.design!r}")
+        return self
+
+
+class IdentificationConfig(Model):
+    """A test drive before the scenarios (seed Fig. 3): PRBS on the simulated plant without
+    damping, identification from [nominal] as the guess; in adaptive mode the first design
+    uses the identified model. ``driver`` defaults to :func:`cognitive.identify.design_prbs`."""
+
+    duration_s: float = Field(20.0, gt=0.0, le=3600.0)
+    driver: PRBSProfile | None = None
+    estimate: list[Literal["J2_kgm2", "stiffness_Nm_per_rad", "backlash_half_width_rad", "damping_Nms_per_rad",
+                           "motor_bandwidth_hz"]] = Field(
+        default_factory=lambda: ["J2_kgm2", "stiffness_Nm_per_rad", "backlash_half_width_rad"], min_length=1)  # fmt: skip
+    horizon_s: float = Field(0.2, ge=0.005, le=10.0)
 
 
 class ConfigError(ValueError):
@@ -26,9 +111,20 @@ class ConfigError(ValueError):
 
 
 class ScenarioConfig(DriveConfig):
-    """A named drive."""
+    """A named drive, with faults, candidates and drifts of the drive train injected at given times."""
 
     name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$")
+    faults: list[FaultInjection] = Field(default_factory=list)
+    candidates: list[CandidateInjection] = Field(default_factory=list)
+    drift: list[PlantDrift] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _inside(self) -> "ScenarioConfig":
+        late = [f"{k}[{i}].time_s = {x.time_s}" for k in ("faults", "candidates", "drift")
+                for i, x in enumerate(getattr(self, k)) if x.time_s >= self.duration_s]  # fmt: skip
+        if late:
+            raise ValueError(f"injections after the end of the drive (duration_s = {self.duration_s}): {', '.join(late)}")
+        return self
 
 
 class ExperimentConfig(Model):
@@ -39,6 +135,8 @@ class ExperimentConfig(Model):
     sensors: SensorConfig = SensorConfig()
     timing: TimingConfig = TimingConfig()
     scenario: list[ScenarioConfig] = Field(default_factory=lambda: [ScenarioConfig(name="default")], min_length=1)
+    ocm: OCMConfig = OCMConfig()
+    identification: IdentificationConfig | None = None
     seed: int = Field(0, ge=0, le=2**63 - 1, strict=True, description="seed of the sensor noise")
 
     @model_validator(mode="after")
@@ -84,7 +182,7 @@ def format_validation_error(err: ValidationError, root: Any = ExperimentConfig) 
     """One line per problem: ``key.path = value: what is wrong``."""
     lines = []
     for e in err.errors():
-        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p in ("coefficients", "road", "tip_in", "steps", "prbs", "constant", "sinusoid", "bumps", "roughness")))
+        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p in ("coefficients", "road", "tip_in", "steps", "prbs", "constant", "sinusoid", "bumps", "roughness", "PRBSProfile")))
         path = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in loc).replace(".[", "[") or "(root)"
         typ = e["type"]
         if typ == "extra_forbidden":

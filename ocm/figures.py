@@ -135,3 +135,79 @@ def plot_identification(result, ts: float, path: Path, window_s: float = 2.0) ->
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_bode(plants: dict, ps, path: Path) -> Path:
+    """The loop transfer L = G_c H of ``ps`` (positive feedback, the critical point is L = 1)
+    on each plant of ``plants`` (name -> cognitive.design.NominalPlant): magnitude and phase,
+    and |1 - L| against the modulus margin; the margins of the nominal plant in the title."""
+    from cognitive import design as ds
+    from cognitive import linear as lin
+
+    ts = ps.sample_time_s
+    w = lin.margin_grid(ts)
+    f = w / (2 * np.pi * ts)
+    fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    title = ""
+    for j, (name, p) in enumerate(plants.items()):
+        L = lin.open_loop_transfer(lin.open_loop(p.linear(ts), ps), ps, w)
+        mm, gm, pm = ds.loop_margins(L)
+        if j == 0:
+            title = f"{name}: modulus margin {mm:.3f}, gain margin {20 * np.log10(gm):.1f} dB, phase margin {pm:.0f} deg"
+        kw = dict(lw=1.2 if j == 0 else 0.7, alpha=1.0 if j == 0 else 0.6, label=name)
+        axes[0].semilogx(f, 20 * np.log10(np.maximum(np.abs(L), 1e-12)), **kw)
+        axes[1].semilogx(f, np.degrees(np.angle(L)), **kw)
+        axes[2].semilogx(f, np.abs(1 - L), **kw)
+    axes[0].axhline(0.0, color="0.5", lw=0.6)
+    axes[0].set_ylabel("|L| [dB]")
+    axes[1].set_ylabel("arg L [deg]")
+    axes[1].axhline(0.0, color="0.5", lw=0.6)
+    axes[2].axhline(0.5, color="r", lw=0.8, ls=":", label="modulus margin 0.5")
+    axes[2].set_ylabel("|1 - L|")
+    axes[2].set_xlabel("f [Hz]")
+    axes[2].set_ylim(0, 2.5)
+    axes[0].legend(fontsize=7, ncol=3)
+    axes[2].legend(fontsize=7)
+    axes[0].set_title(f"loop transfer G_c H (positive feedback)\n{title}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+_MODES = ("OFF", "FALLBACK", "NOMINAL", "DEGRADED", "CANDIDATE_VALIDATION", "SHADOW", "CROSSFADE")
+
+
+def plot_supervision(sig: dict, transitions, ts: float, path: Path, fixed: dict | None = None, title: str = "") -> Path:
+    """The supervisor's mode over time above the shaft torque and T_ctrl (with the fixed first
+    design beside the adaptive run, if given)."""
+    t = sig["t_s"]
+    fig, axes = plt.subplots(3, 1, figsize=(12, 7.5), sharex=True, gridspec_kw={"height_ratios": [1, 2, 1.3]})
+    tt, mm = [0.0], ["NOMINAL" if not transitions else transitions[0].src]
+    for tr in transitions:
+        tt.append(tr.tick * ts)
+        mm.append(tr.dst)
+    tt.append(t[-1] if t.size else 0.0)
+    mm.append(mm[-1])
+    axes[0].step(tt, [_MODES.index(m) for m in mm], where="post", color="k", lw=1.0)
+    axes[0].set_yticks(range(len(_MODES)), _MODES, fontsize=7)
+    axes[0].set_title(title or "supervisor mode", fontsize=10)
+    if fixed is not None:
+        axes[1].plot(t, fixed["T_gear_Nm"], lw=0.6, color="C1", alpha=0.8, label="T_gear, fixed first design")
+        axes[2].plot(t, fixed["T_ctrl_Nm"], lw=0.6, color="C1", alpha=0.8, label="fixed")
+    axes[1].plot(t, sig["T_gear_Nm"], lw=0.6, color="C0", label="T_gear, OCM")
+    axes[1].plot(t, sig["T_driver_Nm"], lw=0.8, color="0.4", label="T_driver")
+    axes[1].set_ylabel("torque [Nm]")
+    axes[1].legend(loc="upper right", fontsize=8)
+    axes[2].plot(t, sig["T_ctrl_Nm"], lw=0.6, color="C0", label="OCM")
+    axes[2].set_ylabel("T_ctrl [Nm]")
+    axes[2].set_xlabel("t [s]")
+    axes[2].legend(loc="upper right", fontsize=8)
+    for tr in transitions:
+        if tr.reason.startswith(("switched", "rollback", "fault")):
+            for ax in axes[1:]:
+                ax.axvline(tr.tick * ts, color="r" if tr.dst == "FALLBACK" else "g", lw=0.6, ls="--")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -73,6 +73,7 @@ __all__ = [
     "swap_parameters",
     "rt_counters",
     "inject_sensor_fault",
+    "set_plant",
     "crossfade_running",
     "abort_crossfade",
 ]
@@ -82,11 +83,13 @@ SIGNALS = (
     "T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm",
     "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_load_meas_Nm",
     "T_brake_Nm", "T_dist_Nm", "dphi_rad", "w1_meas_rad_s", "w2_age_samples", "w3_rad_s",
+    "w1_innovation_rad_s",
 )  # fmt: skip
 STATS = ("max_abs_T_gear_Nm", "max_abs_T_ctrl_Nm")
 #: real-time step in the loop: "none" (T_ref = T_driver), "seed" (the seed's observer and an
 #: expanded G_c(z), the SPEC workload) or "rt" (controller.rt: two parameter slots, envelope)
 CONTROLLERS = {"none": 0, "seed": 1, "rt": 2}
+#: w1_innovation_rad_s: w1_meas - w1_hat of the active observer before its update (NaN without one)
 
 PARAM_LAYOUT = Layout.of(
     plant=PLANT_FIELDS, sensors=SENSOR_FIELDS, controller=CTRL_FIELDS, rt0=RT_FIELDS, rt1=RT_FIELDS
@@ -112,7 +115,12 @@ OS_PLANT, OS_SENS, OS_CTRL, OS_RT0, OS_RT1, OS_RTX, OS_SIG, OS_STAT = (
     STATE_LAYOUT[n].offset for n in ("plant", "sensors", "controller", "rt0", "rt1", "rtx", "signals", "stats")
 )
 (G_TDRV, G_TREF, G_TMOT, G_TCTRL, G_TGEAR, G_TGH, G_TLOAD, G_W1, G_W2, G_W2M, G_W2V, G_TME, G_TLM,
- G_TB, G_TDIST, G_DPHI, G_W1M, G_AGE, G_W3) = range(len(SIGNALS))  # fmt: skip
+ G_TB, G_TDIST, G_DPHI, G_W1M, G_AGE, G_W3, G_INNOV) = range(len(SIGNALS))  # fmt: skip
+# where the active observer's w1 estimate lives (for the recorded innovation w1_meas - w1_hat)
+_CTRL_NONE, _CTRL_SEED, _CTRL_RT = 0, 1, 2
+_RT_W1H = RT_SLOT_STATE.index("w1h")
+_SEED_W1H = CTRL_STATE_FIELDS.index("w1h")
+_RTX_ACTIVE = RT_XFADE_STATE.index("active")
 # compile-time feature flags of a run
 F_JITTER = 1  # CAN latency jitter: each lane reads its own ring slot
 F_FULL_LOAD = 2  # quadratic, sign-dependent or brake load terms are present
@@ -231,6 +239,16 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
                 w1 = S[at(sp, 0, W, i)]
                 w2 = S[at(sp, 1, W, i)]
                 w1m, w2m, w2v, tme, tlm, age = sense(P, ps, S, ss, W, i, kk, w1, Tm, TL, timeout, noise)
+                if rec_now:  # the active observer's innovation, before its update
+                    tb = t * NW * W
+                    if ctrl == _CTRL_RT:
+                        sb = tb + (NP + OS_RT1) * W if S[at(tb + (NP + OS_RTX) * W, _RTX_ACTIVE, W, i)] > 0.5 \
+                            else tb + (NP + OS_RT0) * W  # fmt: skip
+                        S[at(sg, G_INNOV, W, i)] = w1m - S[at(sb, _RT_W1H, W, i)]
+                    elif ctrl == _CTRL_SEED:
+                        S[at(sg, G_INNOV, W, i)] = w1m - S[at(tb + (NP + OS_CTRL) * W, _SEED_W1H, W, i)]
+                    else:
+                        S[at(sg, G_INNOV, W, i)] = np.nan
                 Tref, Tc, Tgh = realtime_step(
                     ctrl, P, S, CR, t * NW * W, rc, rc1, W, i, oslot, nobs, w1m, w2m, w2v, tme, Td
                 )
@@ -625,6 +643,33 @@ def inject_sensor_fault(loop: ClosedLoop, sensor: str, kind: str | None, value: 
     for v in lanes:
         P[v, j] = 0.0 if kind is None else float(FAULT_CODES[sensor][kind])
         P[v, j + 1] = value
+    Pb = pack_lanes(P, W)
+    Pb.flags.writeable = False
+    return replace(loop, P=Pb)
+
+
+def set_plant(loop: ClosedLoop, plant: PlantConfig, timing: TimingConfig,
+              vehicles: Sequence[int] | None = None) -> ClosedLoop:
+    """A loop whose simulated drive train is ``plant`` from the next tick on, for some vehicles
+    (default all), the plant state carried over (a drift or an aging step of the truth, not of
+    what the controller believes). The model kind must stay, and a linear-load loop cannot take
+    a plant with quadratic or sign-dependent load terms (the run's compiled features are fixed).
+    The given loop is kept."""
+    if plant.model != loop.model_name:
+        raise ValueError(f"the loop runs the {loop.model_name} model; cannot switch to {plant.model}")
+    if abs(timing.sample_time_s - loop.ts) > 0:
+        raise ValueError(f"the loop runs a sample time of {loop.ts} s, got {timing.sample_time_s}")
+    rec = plant_record(plant, timing)
+    pl = PARAM_LAYOUT["plant"]
+    if not loop.features & F_FULL_LOAD and (rec[pl.index("c2")] or rec[pl.index("cc2")]):
+        raise ValueError("this loop was compiled for a linear load; the new plant has quadratic or sign-dependent terms")
+    B, W = loop.n_lanes, loop.W
+    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
+    if any(not 0 <= v < B for v in lanes):
+        raise ValueError(f"vehicles must be in 0..{B - 1}, got {vehicles}")
+    P = unpack_lanes(loop.P, NP, W, B)
+    for v in lanes:
+        P[v, OP_PLANT : OP_PLANT + len(PLANT_FIELDS)] = rec
     Pb = pack_lanes(P, W)
     Pb.flags.writeable = False
     return replace(loop, P=Pb)

@@ -7,7 +7,6 @@ model with backlash).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -15,12 +14,11 @@ import numpy as np
 
 from cognitive import design as ds
 from cognitive import linear as lin
-from controller import rt
 from controller.params import ParameterSet
 from ocm import loop as lp
 from reflective.gate import Candidate, LoopAnalysis, ManoeuvreResult
-from reflective.monitor import MonitorConfig, innovation_rms, monitor_init, monitor_step, reset_baseline
-from reflective.supervisor import Mode, Observe, Propose, RequestReidentification, Supervisor, Swap
+from reflective.monitor import MonitorConfig
+from reflective.supervisor import Mode, Supervisor
 from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig
 
 __all__ = ["ModelAnalysis", "Injection", "SupervisedRun", "run_supervised", "FAULTS", "FAULT_KINDS"]
@@ -127,11 +125,7 @@ class SupervisedRun:
     reidentification_requests: tuple[int, ...] = field(default_factory=tuple)
     faults: tuple[tuple[str, int, int], ...] = field(default_factory=tuple)  # (name, first tick, end tick)
     ignored: tuple[tuple[int, str, str], ...] = field(default_factory=tuple)  # proposals not taken: (tick, id, why)
-
-
-RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm", "w1_rad_s",
-          "w2_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "w1_meas_rad_s")  # fmt: skip
-_RT_IN = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm")
+    jobs: tuple = field(default_factory=tuple)  # the cognitive layer's jobs (ocm.core.Job)
 
 
 def run_supervised(
@@ -146,80 +140,20 @@ def run_supervised(
     period_ticks: int = 10,
     seed: int = 0,
     enabled: bool = True,
+    plant_changes: tuple = (),
+    cognitive=None,
+    progress=None,
 ) -> SupervisedRun:
     """The drive on the compiled loop with the supervisor every ``period_ticks``: its actions
     become swaps at the tick boundary (a running cross-fade is stopped first for a fallback),
     the monitor's observation and, in SHADOW, the innovations of the active and the candidate
-    observers (both replayed per tick on the period's live signals) are its input."""
-    if period_ticks < 1:
-        raise ValueError(f"period_ticks must be >= 1, got {period_ticks}")
-    ts = timing.sample_time_s
-    loop = lp.make_closed_loop(plant, sensors, timing, drive, initial, seed=seed,
-                               observer_delay_samples=initial.observer.delay_samples)  # fmt: skip
-    state = lp.initial_state(loop)
-    sst = supervisor.initial(initial, enabled)
-    if not enabled:
-        loop, state = lp.swap_parameters(loop, state, sst.active)
-    mst = monitor_init(monitor)
-    props = sorted((int(round(j.time_s / ts)), i, j.candidate) for i, j in enumerate(injections) if j.candidate is not None)
-    faults = sorted((int(round(j.time_s / ts)), int(round((j.time_s + j.duration_s) / ts)), j.fault, j.value)
-                    for j in injections if j.fault is not None)  # fmt: skip
-    parts: dict[str, list] = {k: [] for k in RECORD}
-    active_ids, reid = [], []
-    shadow = None  # (layer_active, state_active, layer_candidate, state_candidate)
-    on: dict[str, tuple[int, int]] = {}
-    last_sig = None
-    n_total = loop.n_ticks
-    while state.k < n_total:
-        k = state.k
-        # faults start and end at the period boundary
-        for a, b, name, value in faults:
-            sensor, kind = FAULTS[name]
-            if a <= k < b and name not in on:
-                v = value
-                if kind == "stuck" and last_sig is not None:
-                    v = float({"w1": last_sig["w1_meas_rad_s"], "w2": last_sig["w2_meas_rad_s"],
-                               "T_mot": last_sig["T_mot_est_Nm"]}[sensor][-1])  # fmt: skip
-                    v = v if math.isfinite(v) else 0.0
-                loop = lp.inject_sensor_fault(loop, sensor, kind, v)
-                on[name] = (a, b)
-            elif name in on and k >= b and on[name] == (a, b):
-                loop = lp.inject_sensor_fault(loop, sensor, None)
-                del on[name]
-        while props and props[0][0] <= k:
-            _, _, cand = props.pop(0)
-            sst, _ = supervisor.handle(sst, Propose(k, cand))
-        m = min(period_ticks, n_total - k)
-        state, rec = lp.advance(loop, state, m, record=RECORD)
-        sig = {name: rec[name][:, 0].copy() for name in RECORD}
-        for name in RECORD:
-            parts[name].append(sig[name])
-        last_sig = sig
-        cnt = {name: float(v[0]) for name, v in lp.rt_counters(loop, state).items()}
-        mst, obs = monitor_step(monitor, mst, sig, cnt)
-        if sst.mode == Mode.SHADOW and sst.candidate is not None:
-            if shadow is None:
-                la, lc = rt.make_realtime(sst.active), rt.make_realtime(sst.candidate)
-                shadow = (la, rt.initial_rt_state(la), lc, rt.initial_rt_state(lc))
-            la, sa, lc, sc = shadow
-            U = np.column_stack([sig[c] for c in _RT_IN])
-            obs = dataclasses.replace(obs, innovation_active=innovation_rms(la, sa, U),
-                                      innovation_candidate=innovation_rms(lc, sc, U))  # fmt: skip
-        else:
-            shadow = None
-        sst, actions = supervisor.handle(sst, Observe(state.k, obs))
-        for act in actions:
-            if isinstance(act, Swap):
-                if lp.crossfade_running(loop, state)[0]:
-                    state = lp.abort_crossfade(loop, state)
-                loop, state = lp.swap_parameters(loop, state, act.ps, crossfade_s=act.crossfade_ticks * ts)
-                if act.reason.startswith(("switch", "rollback", "recovered")):
-                    mst = reset_baseline(mst)
-            elif isinstance(act, RequestReidentification):
-                reid.append(state.k)
-        active_ids.append(sst.active.id)
-    signals = {name: np.concatenate(v) for name, v in parts.items()}
-    t = np.arange(signals["T_ref_Nm"].size) * ts
-    cnt = {name: float(v[0]) for name, v in lp.rt_counters(loop, state).items()}
-    return SupervisedRun(sst.log, signals, t, sst.mode, tuple(active_ids), period_ticks, cnt, sst.rejected,
-                         sst.validated, tuple(reid), tuple((f[2], f[0], f[1]) for f in faults), sst.ignored)  # fmt: skip
+    observers (both replayed per tick on the period's live signals) are its input.
+
+    ``plant_changes``: (time_s, PlantConfig) pairs, the simulated truth from then on (a drift;
+    the controller is not told). ``cognitive``: an :class:`ocm.core.CognitiveLayer` that
+    answers re-identification requests with candidates (see :class:`ocm.core.OCM`)."""
+    from ocm.core import run_layers
+
+    return run_layers(plant, sensors, timing, drive, initial, supervisor, monitor, injections=injections,
+                      period_ticks=period_ticks, seed=seed, enabled=enabled, plant_changes=plant_changes,
+                      cognitive=cognitive, progress=progress)  # fmt: skip

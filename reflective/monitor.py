@@ -9,6 +9,13 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   is below ``min_excitation_Nm``). ``degraded`` when it exceeds ``degraded_factor`` times the
   baseline learnt after the last reset (what the active set reached), or when the envelope
   saturates in more than ``max_saturated_share`` of the ticks.
+- Model drift: the active observer's w1 innovation (``w1_innovation_rad_s``, w1 - w1_hat
+  before the update) and the driver's torque, both band-passed over f0/2 .. 2 f0 (the mode of
+  a drifted drive train moves), give a model-error gain sqrt(E_innovation / E_driver) the same
+  way; ``drifted`` when it exceeds ``drift_factor`` times its baseline (learnt after the last
+  reset, like the oscillation gain). A wrong stiffness or backlash in the observer's model
+  shows in the innovation long before the damping suffers (the design is robust): it is the
+  trigger for re-identification, not a verdict on the objectives.
 - Faults, each detectable within one period of its onset (plus its own persistence time):
   ``nonfinite_input`` (a non-finite w1 or T_mot, a non-finite w2 marked valid, or the
   real-time layer counted a bad input),
@@ -38,7 +45,7 @@ from scipy.signal import butter, sosfilt, sosfilt_zi
 
 from reflective.supervisor import Observation
 
-__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_step", "reset_baseline", "innovation_rms"]
+__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovation_rms"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +69,10 @@ class MonitorConfig:
     max_gear_torque_Nm: float = 1000.0
     switch_torque_Nm: float = 30.0
     gap_torque_Nm: float = 5.0
+    drift_factor: float = 2.0
+    recent_tau_s: float = 5.0  # smoothing of the recent oscillation gain (the rollback's reference)
+    drift_tau_s: float = 2.0  # smoothing of the innovation and excitation energies
+    drift_baseline_s: float = 8.0  # the baseline is the mean gain over this long after a reset
 
 
 @dataclass(frozen=True)
@@ -82,18 +93,42 @@ class MonitorState:
     tm_last: float = float("nan")
     tm_run: int = 0
     counters: tuple[float, float, float] = (0.0, 0.0, 0.0)  # n_bad_input, n_bad_state, n_saturated
+    # model drift: the wide band's filter, its states (innovation, driver), energies, baseline
+    sos_wide: np.ndarray | None = None
+    zi_e: np.ndarray | None = None
+    zi_dw: np.ndarray | None = None
+    innovation_energy: float = 0.0
+    excitation_wide: float = 0.0
+    drift_sum: tuple[float, float] = (0.0, 0.0)
+    drift_baseline: float = float("nan")
+    recent_gain: float = float("nan")  # the oscillation gain smoothed over recent_tau_s
 
 
-def monitor_init(cfg: MonitorConfig) -> MonitorState:
+def monitor_init(cfg: MonitorConfig, w1_rad_s: float = 0.0, T_driver_Nm: float = 0.0) -> MonitorState:
+    """The monitor at rest, its band-pass filters in steady state for a constant ``w1_rad_s``
+    and ``T_driver_Nm`` (a monitor started while driving sees no start-up transient)."""
     nyq = 0.5 / cfg.ts
     lo, hi = cfg.f0_hz / math.sqrt(2.0), min(cfg.f0_hz * math.sqrt(2.0), 0.95 * nyq)
     sos = butter(2, [lo, hi], btype="band", fs=1.0 / cfg.ts, output="sos")
-    return MonitorState(sos, sosfilt_zi(sos) * 0.0, sosfilt_zi(sos) * 0.0)
+    wide = butter(2, [0.5 * cfg.f0_hz, min(2.0 * cfg.f0_hz, 0.95 * nyq)], btype="band", fs=1.0 / cfg.ts, output="sos")
+    z, zw = sosfilt_zi(sos), sosfilt_zi(wide)
+    w1 = w1_rad_s if math.isfinite(w1_rad_s) else 0.0
+    Td = T_driver_Nm if math.isfinite(T_driver_Nm) else 0.0
+    return MonitorState(sos, z * w1, z * Td, sos_wide=wide, zi_e=zw * 0.0, zi_dw=zw * Td)
+
+
+def monitor_retune(cfg: MonitorConfig, st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> MonitorState:
+    """The monitor on a new first mode (``cfg.f0_hz``): new filters in steady state, the
+    baselines to learn again, the fault detectors' memory (runs, counters) kept."""
+    new = monitor_init(cfg, w1_rad_s, T_driver_Nm)
+    keep = ("invalid_run", "w1_last", "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "counters")
+    return replace(new, **{k: getattr(st, k) for k in keep})
 
 
 def reset_baseline(st: MonitorState) -> MonitorState:
     """After a switch: learn the new set's gain again."""
-    return replace(st, baseline=float("nan"), since_reset=0, gain_sum=(0.0, 0.0))
+    return replace(st, baseline=float("nan"), since_reset=0, gain_sum=(0.0, 0.0), drift_sum=(0.0, 0.0),
+                   drift_baseline=float("nan"))
 
 
 def _run(values: np.ndarray, last: float, run: int) -> tuple[float, int]:
@@ -137,8 +172,29 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     if math.isfinite(gain):
         gs, gw = gs + gain * n, gw + n
     baseline = st.baseline
+    recent = st.recent_gain
+    if math.isfinite(gain):
+        r = math.exp(-n * cfg.ts / cfg.recent_tau_s)
+        recent = gain if not math.isfinite(recent) else r * recent + (1 - r) * gain
     if not math.isfinite(baseline) and since * cfg.ts >= cfg.baseline_after_s and gw > 0:
         baseline = max(gs / gw, 1e-12)
+    # model drift: the innovation over the wide band, per driver excitation there
+    drift_gain, drifted = math.nan, False
+    ie, exw, ds_, db = st.innovation_energy, st.excitation_wide, st.drift_sum, st.drift_baseline
+    zi_e, zi_dw = st.zi_e, st.zi_dw
+    if "w1_innovation_rad_s" in sig and n:
+        e = np.asarray(sig["w1_innovation_rad_s"], float)
+        ye, zi_e = sosfilt(st.sos_wide, np.where(np.isfinite(e), e, 0.0), zi=st.zi_e)
+        ydw, zi_dw = sosfilt(st.sos_wide, np.nan_to_num(Td), zi=st.zi_dw)
+        b = math.exp(-n * cfg.ts / cfg.drift_tau_s)
+        ie = b * ie + (1 - b) * float(np.mean(ye * ye))
+        exw = b * exw + (1 - b) * float(np.mean(ydw * ydw))
+        if exw > cfg.min_excitation_Nm**2 and np.isfinite(e).all():
+            drift_gain = math.sqrt(ie / exw)
+            ds_ = (ds_[0] + drift_gain * n, ds_[1] + n)
+        if not math.isfinite(db) and since * cfg.ts >= cfg.drift_baseline_s and ds_[1] > 0:
+            db = max(ds_[0] / ds_[1], 1e-12)
+        drifted = math.isfinite(db) and math.isfinite(drift_gain) and drift_gain > cfg.drift_factor * db
     # CAN w2 lost
     valid = np.asarray(sig["w2_valid"], float) > 0.5
     moving = np.abs(np.nan_to_num(w1)) > cfg.w2_min_speed_rad_s
@@ -180,8 +236,11 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
         sat_share > cfg.max_saturated_share  # fmt: skip
     switch_ok = bool(n and abs(Td[-1]) < cfg.switch_torque_Nm and abs(np.nan_to_num(Tgh[-1])) > cfg.gap_torque_Nm)
     new = replace(st, zi=zi, zi_d=zi_d, energy=energy, excitation=exc, gain_sum=(gs, gw), baseline=baseline, since_reset=since, invalid_run=run, w1_last=w1_last,
-                  w1_run=w1_run, w2_last=w2_last, w2_run=w2_run, tm_last=tm_last, tm_run=tm_run, counters=c)  # fmt: skip
-    return new, Observation(frozenset(faults), bool(degraded), gain, switch_ok, reference_gain=baseline)
+                  w1_run=w1_run, w2_last=w2_last, w2_run=w2_run, tm_last=tm_last, tm_run=tm_run, counters=c,
+                  zi_e=zi_e, zi_dw=zi_dw, innovation_energy=ie, excitation_wide=exw, drift_sum=ds_, drift_baseline=db,
+                  recent_gain=recent)  # fmt: skip
+    return new, Observation(frozenset(faults), bool(degraded), gain, switch_ok, reference_gain=baseline,
+                            drifted=bool(drifted), model_error_gain=drift_gain, recent_gain=recent)
 
 
 def innovation_rms(layer, state, inputs: np.ndarray) -> float:

@@ -14,6 +14,9 @@ Modes and what moves between them:
   FALLBACK.
 - DEGRADED: as NOMINAL, with a re-identification requested; back to NOMINAL after the monitor
   has been fine for ``recover_ticks``.
+- Model drift (the monitor's innovation check) for ``drift_ticks`` in NOMINAL or DEGRADED:
+  a re-identification request, at most one per ``reidentify_interval_ticks``; the mode stays
+  (the damping may still be fine: the model no longer is).
 - CANDIDATE_VALIDATION: the gate's static and dynamic checks, decided ``validation_ticks``
   after the proposal (the decision latency); pass -> SHADOW, fail -> back (the candidate is
   recorded as rejected and can never become active).
@@ -24,7 +27,8 @@ Modes and what moves between them:
 - CROSSFADE: a bumpless swap over ``crossfade_ticks``; then NOMINAL with the candidate active,
   the previous set kept as last known good. If within ``rollback_window_ticks`` the oscillation
   gain (oscillation per excitation, :mod:`reflective.monitor`) exceeds ``rollback_factor`` times
-  the level the previous set had settled at (the monitor's baseline): rollback to the
+  the level of the previous set (the larger of its settled baseline and its gain over the
+  last seconds, the monitor's ``recent_gain``): rollback to the
   previous set (bumpless), the candidate marked rejected; logged as a transition of the mode
   to itself (the mode does not change).
 - FALLBACK: on a fault (w2 lost or stale, a stuck or non-finite sensor, observer divergence)
@@ -110,6 +114,8 @@ class SupervisorConfig:
     rollback_window_ticks: int = 2000
     rollback_factor: float = 2.0
     fallback_to_last_good: bool = True  # for faults that are not sensor faults
+    drift_ticks: int = 1000  # a model drift seen this long asks for a re-identification
+    reidentify_interval_ticks: int = 20000  # at most one request per interval
 
 
 @dataclass(frozen=True)
@@ -133,6 +139,9 @@ class Observation:
     innovation_active: float = float("nan")  # shadow: RMS innovation of the active observer
     innovation_candidate: float = float("nan")  # shadow: RMS innovation of the candidate's
     reference_gain: float = float("nan")  # the gain the active set settled at (the monitor's baseline)
+    drifted: bool = False  # the observer's model no longer fits (innovation per excitation up)
+    model_error_gain: float = float("nan")
+    recent_gain: float = float("nan")  # the oscillation gain over the last seconds (slowly smoothed)
 
 
 @dataclass(frozen=True)
@@ -194,6 +203,8 @@ class SupervisorState:
     #: proposals not taken, with the reason (busy, rejected before, within the dwell time)
     ignored: tuple[tuple[int, str, str], ...] = field(default_factory=tuple)
     gain: float = float("nan")  # the last oscillation gain seen
+    drift_since: int | None = None  # first tick of the current run of drifted periods
+    last_request: int = -(10**12)  # tick of the last re-identification request
 
 
 class Supervisor:
@@ -299,13 +310,23 @@ class Supervisor:
             bad_since = tick if st.bad_since is None else st.bad_since
             st = replace(st, bad_since=bad_since, clear_since=None)
             if st.mode == M.NOMINAL and tick - bad_since >= cfg.degraded_ticks:
-                st = self._go(st, tick, M.DEGRADED, "objectives degraded")
+                st = self._go(st, tick, M.DEGRADED, "objectives degraded", last_request=tick)
                 actions.append(RequestReidentification("objectives degraded"))
         else:
             clear = tick if st.clear_since is None else st.clear_since
             st = replace(st, clear_since=clear, bad_since=None)
             if st.mode == M.DEGRADED and tick - clear >= cfg.recover_ticks:
                 st = self._go(st, tick, M.NOMINAL, "objectives recovered")
+        # model drift: ask the cognitive layer, at most once per interval (the mode stays)
+        if obs.drifted:
+            since = tick if st.drift_since is None else st.drift_since
+            st = replace(st, drift_since=since)
+            if st.mode in (M.NOMINAL, M.DEGRADED) and tick - since >= cfg.drift_ticks and \
+                    tick - st.last_request >= cfg.reidentify_interval_ticks:  # fmt: skip
+                st = replace(st, last_request=tick)
+                actions.append(RequestReidentification(f"model drift (innovation gain {obs.model_error_gain:.3g})"))
+        else:
+            st = replace(st, drift_since=None)
         if st.mode == M.CANDIDATE_VALIDATION and tick - st.since >= cfg.validation_ticks:
             res = validate_static(st.candidate_raw, cfg.limits, self.analysis)
             if res.passed and self.dynamic:
@@ -335,7 +356,10 @@ class Supervisor:
             if not obs.switch_ok and waited < cfg.max_switch_wait_ticks:
                 return st, actions  # wait for low torque, outside the gap
             gate = replace(st.gate, checks=st.gate.checks + (chk,))
-            ref = obs.reference_gain if obs.reference_gain == obs.reference_gain else float("inf")  # none learnt: no rollback
+            # the level to hold: what the previous set settled at, or what it reaches now if that is
+            # more (after a drift the old level is out of reach for any set); none learnt: no rollback
+            seen = [g for g in (obs.reference_gain, obs.recent_gain) if g == g]
+            ref = max(seen) if seen else float("inf")
             st = replace(st, gate=gate, validated=st.validated | {st.candidate.id}, baseline_gain=ref)
             st = self._go(st, tick, M.CROSSFADE, f"shadow passed; switching ({'good moment' if obs.switch_ok else 'waited too long'})")
             actions.append(Swap(st.candidate, cfg.crossfade_ticks, f"switch to {st.candidate.id}"))

@@ -224,7 +224,7 @@ def test_structured_solver_reaches_the_optimum_scipy_least_squares_finds(prbs_co
 
     cols, plant, sensors = prbs_columns
     rec = Record.from_columns({k: v[:3000] for k, v in cols.items()}, 0.001)
-    prob = ci._Problem(rec, ci._design_plant(guess(plant, 1.3, 0.8, 1.2)), TIMING, ci.DEFAULT_ESTIMATE, 10, 1, 100,
+    prob = ci._Problem(rec, ci.open_loop_model(guess(plant, 1.3, 0.8, 1.2)), TIMING, ci.DEFAULT_ESTIMATE, 10, 1, 100,
                        True, (0.15, 0.15))  # fmt: skip
     x0 = np.concatenate([np.zeros(3), prob.initial_segments(prob.guess).ravel()])
     ours = ci._lm(prob, x0, 200, ftol=1e-12)

@@ -1,0 +1,381 @@
+"""The operator-controller module: the three layers on one clock.
+
+- controller: the real-time layer in the compiled loop, every tick;
+- reflective: the monitor and the supervisor every ``period_ticks``; their actions become
+  parameter swaps at the tick boundary;
+- cognitive: asynchronous jobs. When the supervisor asks for a re-identification, the
+  cognitive layer records a window of the signals a vehicle has (from the request on), then
+  identifies and re-designs on it. In simulation the job's compute time is not charged to
+  simulated time; its result is proposed to the supervisor ``latency_ticks`` after the window
+  is complete (the decision latency), with the identified model as the gate's analysis.
+
+Extension points (protocols, nothing to edit in the package): a :class:`CognitiveLayer`
+(what answers a re-identification request), a :data:`DesignMethod` (how a parameter set is
+designed for a model; :func:`design_method` resolves built-in names and ``module:function``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+from scipy.signal import sosfilt, sosfilt_zi
+
+from cognitive import design as ds
+from controller import rt
+from controller.params import Envelope, ParameterSet
+from ocm import loop as lp
+from reflective.gate import Analysis, Candidate
+from reflective.monitor import MonitorConfig, monitor_init, monitor_retune, monitor_step, reset_baseline
+from reflective.supervisor import Observe, Propose, RequestReidentification, Supervisor, Swap, Mode
+from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
+from sim.plant import effective_J2
+
+__all__ = ["CognitiveLayer", "JobResult", "Job", "Reidentify", "DesignMethod", "design_method", "DESIGN_METHODS",
+           "nominal_of", "run_layers", "WINDOW_SIGNALS"]  # fmt: skip
+
+#: signals a cognitive job gets for its window (what the vehicle has, no true states)
+WINDOW_SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", "w2_valid")
+
+#: (nominal model, sample time, CAN delay, envelope) -> (parameter set, design report)
+DesignMethod = Callable[[ds.NominalPlant, float, int, Envelope], tuple[ParameterSet, ds.DesignReport]]
+
+
+def _convex(nominal, ts, N, envelope):
+    ps, rep, _ = ds.design_convex(nominal, ts, N, envelope=envelope)
+    return ps, rep
+
+
+def _evolution(nominal, ts, N, envelope):
+    return ds.design_parameter_set(nominal, ts, N, envelope=envelope)
+
+
+def _best(nominal, ts, N, envelope):
+    ps, rep, _ = ds.design_best(nominal, ts, N, envelope=envelope)
+    return ps, rep
+
+
+#: built-in design methods by name
+DESIGN_METHODS: dict[str, DesignMethod] = {"convex": _convex, "evolution": _evolution, "best": _best}
+
+
+def design_method(name: str) -> DesignMethod:
+    """A built-in method (:data:`DESIGN_METHODS`) or ``package.module:function`` with the
+    signature of :data:`DesignMethod`."""
+    if name in DESIGN_METHODS:
+        return DESIGN_METHODS[name]
+    if ":" not in name:
+        raise ValueError(f"design method must be one of {sorted(DESIGN_METHODS)} or 'module:function', got {name!r}")
+    mod, _, fn = name.partition(":")
+    try:
+        f = getattr(importlib.import_module(mod), fn)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"design method {name!r} cannot be imported: {e}") from None
+    if not callable(f):
+        raise ValueError(f"design method {name!r} is not callable")
+    return f
+
+
+def nominal_of(plant: PlantConfig) -> ds.NominalPlant:
+    """The design model of a plant config: J2 with the vehicle of a road load."""
+    return ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
+                           plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class JobResult:
+    """What a cognitive job returns: a candidate (None: nothing to propose, ``info`` says why),
+    the analysis the gate should validate it with (the identified model), the first mode the
+    monitor should watch with the candidate active, and the job's record for the report."""
+
+    candidate: Candidate | None
+    analysis: Analysis | None = None
+    f0_hz: float = math.nan
+    info: dict = field(default_factory=dict)
+    parameter_set: ParameterSet | None = None
+    report: object = None
+    accept_model: bool = False  # nothing to propose, the model is known: the monitor learns its baselines again
+
+
+class CognitiveLayer(Protocol):
+    """Answers re-identification requests: records ``window_ticks`` of :data:`WINDOW_SIGNALS`
+    after a request, then :meth:`job` computes; the result is proposed ``latency_ticks`` later."""
+
+    window_ticks: int
+    latency_ticks: int
+
+    def job(self, tick: int, window: dict[str, np.ndarray], active: ParameterSet) -> JobResult: ...
+
+
+@dataclass(frozen=True)
+class Job:
+    """One cognitive job as it went: requested, window recorded from ``start`` to ``done``,
+    proposed at ``proposed`` (-1: nothing proposed)."""
+
+    reason: str
+    requested: int
+    start: int
+    done: int = -1
+    proposed: int = -1
+    candidate_id: str = ""
+    info: dict = field(default_factory=dict)
+
+
+class Reidentify:
+    """The default cognitive layer: on-board identification (:func:`cognitive.identify.identify_window`)
+    of J2, the stiffness and the backlash from the window, started from the last identified
+    model (first: ``nominal``); a re-design with ``design`` on the identified model; the gate's
+    analysis (:class:`ocm.supervised.ModelAnalysis`) on it. Nothing is proposed when the
+    window does not identify the model (no zero crossing, too little excitation), when the
+    identified model is within ``min_change`` (relative, per parameter) of the active set's
+    design model (the drive train did not drift), or when no re-design damps the identified
+    model better (by ``min_improvement`` in damping ratio, at a modulus margin of ``min_margin``)
+    than the active set does: then the model is accepted and the monitor learns its baselines
+    again. The re-designs: ``design`` from scratch, and the active controller improved by the
+    convex iteration started from it (a local method keeps what it has)."""
+
+    def __init__(self, nominal: PlantConfig, sensors: SensorConfig, timing: TimingConfig, design: DesignMethod,
+                 envelope: Envelope, *, window_s: float = 10.0, latency_s: float = 0.5, min_change: float = 0.05,
+                 spread: float = 0.3, min_margin: float = 0.5, min_improvement: float = 0.02):  # fmt: skip
+        self.model, self.sensors, self.timing = nominal, sensors, timing
+        self.design, self.envelope, self.min_change, self.spread = design, envelope, min_change, spread
+        self.min_margin, self.min_improvement = min_margin, min_improvement
+        self.window_ticks = max(1, int(round(window_s / timing.sample_time_s)))
+        self.latency_ticks = max(0, int(round(latency_s / timing.sample_time_s)))
+        self.designs: dict[str, tuple[ParameterSet, object, PlantConfig]] = {}
+
+    def job(self, tick: int, window: dict[str, np.ndarray], active: ParameterSet) -> JobResult:
+        from cognitive.identify import IdentificationError, Record, identify_window, open_loop_model
+        from ocm.supervised import ModelAnalysis
+
+        ts = self.timing.sample_time_s
+        cols = {"t_s": np.arange(window["w1_meas_rad_s"].size) * ts, "T_mot_Nm": window["T_mot_est_Nm"],
+                "w1_rad_s": window["w1_meas_rad_s"], "w2_rad_s": window["w2_meas_rad_s"], "w2_valid": window["w2_valid"]}  # fmt: skip
+        try:
+            res = identify_window(Record.from_columns(cols, ts, "T_mot"), self.model, self.sensors, self.timing)
+        except IdentificationError as e:
+            return JobResult(None, info={"outcome": "no identification", "reason": str(e)})
+        info = {"identified": res.params, "std_errors": res.std_errors, "confidence": res.confidence,
+                "identifiable": res.identifiable, "reason": res.reason, "elapsed_s": res.elapsed_s}  # fmt: skip
+        if not res.identifiable:
+            return JobResult(None, info=info | {"outcome": "not identifiable"})
+        upd = {k: v for k, v in res.params.items() if k in PlantConfig.model_fields}
+        model = open_loop_model(self.model).model_copy(update=upd)  # J2 with the vehicle, as identified
+        before = self.designs.get(active.id, (None, None, self.model))[2]
+        before = open_loop_model(before)
+        change = {k: abs(getattr(model, k) / getattr(before, k) - 1.0) for k in upd if getattr(before, k) > 0}
+        info["relative_change"] = change
+        if change and max(change.values()) < self.min_change:
+            self.model = model
+            return JobResult(None, info=info | {"outcome": f"no drift (all changes < {self.min_change:.0%})"},
+                             accept_model=True)
+        nominal = nominal_of(model)
+        N = self.sensors.w2_delay_samples
+        self.model = model
+        # the fresh design, and the active controller improved on the identified model (the
+        # convex iteration started from it, with the observer re-designed): the better of the
+        # two is proposed if it damps the identified model better than the active set does
+        plants = {"identified": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal, self.spread))}
+        active_rep = ds.design_report(active, plants) if active.id != "off" else None
+        options = [self.design(nominal, ts, N, self.envelope)]
+        if active_rep is not None:
+            ps_s, rep_s, _ = ds.design_convex(nominal, ts, N, start=active.controller, zeta_ref=1.0, envelope=self.envelope)
+            options.append((ps_s, rep_s))
+        ok = [o for o in options if o[1].modulus_margin[0] >= self.min_margin] or options
+        ps, rep = max(ok, key=lambda o: o[1].drive_train_damping[0])
+        info |= {"design_damping_ratio": rep.drive_train_damping[0], "design_modulus_margin": rep.modulus_margin[0]}
+        if active_rep is not None:
+            za, ma = active_rep.drive_train_damping[0], active_rep.modulus_margin[0]
+            info |= {"active_damping_ratio": za, "active_modulus_margin": ma}
+            if ma >= self.min_margin and za >= rep.drive_train_damping[0] - self.min_improvement:
+                return JobResult(None, info=info | {"outcome": f"the active set stays (damping {za:.3f} on the "
+                                                    f"identified model, a re-design {rep.drive_train_damping[0]:.3f})"},
+                                 accept_model=True)  # fmt: skip
+        self.designs[ps.id] = (ps, rep, model)
+        analysis = ModelAnalysis(nominal, model, self.sensors, self.timing, spread=self.spread)
+        return JobResult(Candidate.from_parameter_set(ps), analysis, nominal.f0_hz, info | {"outcome": "proposed"}, ps, rep)
+
+
+RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm", "w1_rad_s",
+          "w2_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "w1_meas_rad_s", "w1_innovation_rad_s")  # fmt: skip
+_RT_IN = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm")
+
+
+def _innovations(layer, st, U: np.ndarray) -> np.ndarray:
+    """The w1 innovations (w1 - w1_hat before the update) of a per-tick real-time layer
+    replayed on the rows of ``U`` (RT_INPUTS), advancing ``st`` in place."""
+    j = rt.RT_SLOT_STATE.index("w1h")
+    e = np.empty(U.shape[0])
+    y = np.empty(3)
+    for i, u in enumerate(U):
+        e[i] = u[0] - st.S[j]
+        rt.step(layer, st, u, y)
+    return e
+
+
+def _warm_replay(loop: lp.ClosedLoop, state: lp.LoopState, ps: ParameterSet):
+    """A per-tick real-time layer with ``ps`` whose observer starts from the state (and the
+    delay ring) of the loop's active observer at this tick boundary: the shadow run."""
+    layer = rt.make_realtime(ps)
+    st = rt.initial_rt_state(layer)
+    x = lp.lane_values(loop, state, "rtx")[0]
+    a = int(x[rt.RT_XFADE_STATE.index("active")])
+    slot = lp.lane_values(loop, state, "rt1" if a else "rt0")[0]
+    st.S[: rt.NRS] = slot
+    n = max(int(loop.ints[lp.I_NOBS]), 1)
+    st.R[:n] = state.CR.reshape(-1, 2, n, loop.W)[0, a, :, 0]
+    st.k = state.k
+    return layer, st
+
+
+def run_layers(
+    plant: PlantConfig,
+    sensors: SensorConfig,
+    timing: TimingConfig,
+    drive: DriveConfig,
+    initial: ParameterSet,
+    supervisor: Supervisor,
+    monitor: MonitorConfig,
+    *,
+    injections=(),
+    period_ticks: int = 10,
+    seed: int = 0,
+    enabled: bool = True,
+    plant_changes=(),
+    cognitive: CognitiveLayer | None = None,
+    progress=None,
+):
+    """The three layers on one clock over ``drive`` (see :func:`ocm.supervised.run_supervised`
+    for the arguments); returns a :class:`ocm.supervised.SupervisedRun`. ``progress``: a
+    callable taking the number of ticks advanced (e.g. a tqdm bar's ``update``)."""
+    from ocm.supervised import FAULTS, SupervisedRun
+
+    if period_ticks < 1:
+        raise ValueError(f"period_ticks must be >= 1, got {period_ticks}")
+    ts = timing.sample_time_s
+    loop = lp.make_closed_loop(plant, sensors, timing, drive, initial, seed=seed,
+                               observer_delay_samples=initial.observer.delay_samples)  # fmt: skip
+    state = lp.initial_state(loop)
+    sst = supervisor.initial(initial, enabled)
+    if not enabled:
+        loop, state = lp.swap_parameters(loop, state, sst.active)
+    mcfg = monitor
+    dynamic = supervisor.dynamic if supervisor.analysis is not None else True  # for the jobs' analyses
+    f0_of = {initial.id: monitor.f0_hz}
+    mst = monitor_init(mcfg)
+    props = sorted((int(round(j.time_s / ts)), i, j.candidate) for i, j in enumerate(injections) if j.candidate is not None)
+    props = [(k, i, c, None) for k, i, c in props]  # (tick, order, candidate, job result)
+    faults = sorted((int(round(j.time_s / ts)), int(round((j.time_s + j.duration_s) / ts)), j.fault, j.value)
+                    for j in injections if j.fault is not None)  # fmt: skip
+    changes = sorted(((int(round(t / ts)), i, p) for i, (t, p) in enumerate(plant_changes)), key=lambda x: x[:2])
+    parts: dict[str, list] = {k: [] for k in RECORD}
+    active_ids, reid, jobs = [], [], []
+    job: Job | None = None  # the job recording its window or waiting for its latency
+    window: dict[str, list] = {}
+    shadow = None  # the candidate's replayed real-time layer and its state
+    recentre = None  # (set id, its first mode, tick): re-centre the monitor on the set's mode
+    on: dict[str, tuple[int, int]] = {}
+    last_sig = None
+    n_total = loop.n_ticks
+    while state.k < n_total:
+        k = state.k
+        while changes and changes[0][0] <= k:
+            loop = lp.set_plant(loop, changes.pop(0)[2], timing)
+        # faults start and end at the period boundary
+        for a, b, name, value in faults:
+            sensor, kind = FAULTS[name]
+            if a <= k < b and name not in on:
+                v = value
+                if kind == "stuck" and last_sig is not None:
+                    v = float({"w1": last_sig["w1_meas_rad_s"], "w2": last_sig["w2_meas_rad_s"],
+                               "T_mot": last_sig["T_mot_est_Nm"]}[sensor][-1])  # fmt: skip
+                    v = v if math.isfinite(v) else 0.0
+                loop = lp.inject_sensor_fault(loop, sensor, kind, v)
+                on[name] = (a, b)
+            elif name in on and k >= b and on[name] == (a, b):
+                loop = lp.inject_sensor_fault(loop, sensor, None)
+                del on[name]
+        while props and props[0][0] <= k:
+            _, _, cand, jr = props.pop(0)
+            if jr is not None and jr.analysis is not None:  # validate with the model the job identified
+                supervisor = Supervisor(supervisor.cfg, jr.analysis, dynamic)
+                f0_of[cand.id] = jr.f0_hz
+            sst, _ = supervisor.handle(sst, Propose(k, cand))
+        m = min(period_ticks, n_total - k)
+        state, rec = lp.advance(loop, state, m, record=RECORD)
+        sig = {name: rec[name][:, 0].copy() for name in RECORD}
+        for name in RECORD:
+            parts[name].append(sig[name])
+        last_sig = sig
+        if progress is not None:
+            progress(m)
+        # the cognitive job: record its window, compute, schedule the proposal
+        if job is not None and job.done < 0:
+            for name in WINDOW_SIGNALS:
+                window[name].append(sig[name])
+            if sum(a.size for a in window["w1_meas_rad_s"]) >= cognitive.window_ticks:
+                jr = cognitive.job(state.k, {n: np.concatenate(v) for n, v in window.items()}, sst.active)
+                job = dataclasses.replace(job, done=state.k, info=jr.info)
+                if jr.candidate is not None:
+                    at = state.k + cognitive.latency_ticks
+                    props.append((at, len(injections) + len(jobs), jr.candidate, jr))
+                    props.sort(key=lambda x: x[:2])
+                    job = dataclasses.replace(job, proposed=at, candidate_id=jr.candidate.id)
+                jobs.append(job)
+                job = None
+                if jr.accept_model:
+                    mst = reset_baseline(mst)
+        cnt = {name: float(v[0]) for name, v in lp.rt_counters(loop, state).items()}
+        mst, obs = monitor_step(mcfg, mst, sig, cnt)
+        if sst.mode == Mode.SHADOW and sst.candidate is not None:
+            # both observers' w1 innovations over the band of the monitor's drift check
+            # (f0/2 .. 2 f0: the load estimate's slow error and the encoder noise left out)
+            U = np.column_stack([sig[c] for c in _RT_IN])
+            if shadow is None:  # the candidate's observer, started from the live one's state
+                zi = sosfilt_zi(mst.sos_wide) * 0.0
+                shadow = (*_warm_replay(loop, state, sst.candidate), zi, zi.copy())
+            layer, rst, zi_a, zi_c = shadow
+            e_c = _innovations(layer, rst, U)
+            e_a = sig["w1_innovation_rad_s"]
+            ya, zi_a = sosfilt(mst.sos_wide, np.where(np.isfinite(e_a), e_a, 0.0), zi=zi_a)
+            yc, zi_c = sosfilt(mst.sos_wide, np.where(np.isfinite(e_c), e_c, 0.0), zi=zi_c)
+            shadow = (layer, rst, zi_a, zi_c)
+            rms_c = float(np.sqrt(np.mean(yc * yc))) if np.isfinite(e_c).all() else math.nan
+            obs = dataclasses.replace(obs, innovation_active=float(np.sqrt(np.mean(ya * ya))),
+                                      innovation_candidate=rms_c)  # fmt: skip
+        else:
+            shadow = None
+        sst, actions = supervisor.handle(sst, Observe(state.k, obs))
+        for act in actions:
+            if isinstance(act, Swap):
+                if lp.crossfade_running(loop, state)[0]:
+                    state = lp.abort_crossfade(loop, state)
+                loop, state = lp.swap_parameters(loop, state, act.ps, crossfade_s=act.crossfade_ticks * ts)
+                if act.reason.startswith(("switch", "rollback", "recovered")):
+                    mst = reset_baseline(mst)
+                    # the monitor moves to the new set's mode once the set has proved itself
+                    # (the rollback check compares gains in the band the previous set was judged in)
+                    f0 = f0_of.get(act.ps.id, mcfg.f0_hz)
+                    recentre = (act.ps.id, f0, state.k + supervisor.cfg.crossfade_ticks
+                                + supervisor.cfg.rollback_window_ticks) if f0 == f0 and f0 != mcfg.f0_hz else None
+            elif isinstance(act, RequestReidentification):
+                reid.append(state.k)
+                if cognitive is not None and job is None and not any(p[3] is not None for p in props):
+                    job = Job(act.reason, state.k, state.k)
+                    window = {n: [] for n in WINDOW_SIGNALS}
+        if recentre is not None and state.k > recentre[2]:
+            if sst.active.id == recentre[0] and sst.mode == Mode.NOMINAL:
+                mcfg = dataclasses.replace(mcfg, f0_hz=recentre[1])
+                mst = monitor_retune(mcfg, mst, float(np.nan_to_num(sig["w1_meas_rad_s"][-1])), float(sig["T_driver_Nm"][-1]))
+            recentre = None
+        active_ids.append(sst.active.id)
+    signals = {name: np.concatenate(v) for name, v in parts.items()}
+    t = np.arange(signals["T_ref_Nm"].size) * ts
+    cnt = {name: float(v[0]) for name, v in lp.rt_counters(loop, state).items()}
+    return SupervisedRun(sst.log, signals, t, sst.mode, tuple(active_ids), period_ticks, cnt, sst.rejected,
+                         sst.validated, tuple(reid), tuple((f[2], f[0], f[1]) for f in faults), sst.ignored,
+                         tuple(jobs) + ((job,) if job is not None else ()))  # fmt: skip

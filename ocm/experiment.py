@@ -1,0 +1,379 @@
+"""``ocm run``: an experiment config in, results out (the Python API is :func:`run`).
+
+Per experiment: the optional identification test drive ([identification], seed Fig. 3); the
+first design (``[ocm] mode``: none for ``off``; on [nominal] for ``fixed``; on the identified
+model, else [nominal], for ``adaptive``); then per scenario the drive without control (the
+reference of the KPIs), and with the OCM: the real-time layer every tick, the supervisor every
+``supervisor_period_samples``, in ``adaptive`` mode the cognitive layer's re-identification
+and re-design; in ``adaptive`` mode the fixed first design on the same drive beside it.
+Faults, candidates and drifts of the drive train come from the scenario.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cognitive import design as ds
+from controller.params import Envelope, ParameterSet
+from ocm.config import ExperimentConfig, load_config
+from ocm.core import Reidentify, design_method, nominal_of, run_layers
+from ocm.kpi import damping_kpis
+from ocm.supervised import Injection, ModelAnalysis
+from reflective.gate import Candidate, GateLimits
+from reflective.monitor import MonitorConfig
+from reflective.supervisor import Supervisor, SupervisorConfig
+from sim.config import PlantConfig
+
+__all__ = ["run", "Results", "ScenarioResult", "TIMESERIES_COLUMNS", "ResultsFolderError"]
+
+#: columns of timeseries/<scenario>.parquet
+TIMESERIES_COLUMNS = ("t_s", "T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm",
+                      "T_load_Nm", "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm",
+                      "w1_meas_rad_s", "w1_innovation_rad_s")  # fmt: skip
+
+
+class ResultsFolderError(ValueError):
+    """The results folder cannot be used (it exists and is not empty, and no --overwrite)."""
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    name: str
+    kpis: dict
+    signals: dict[str, np.ndarray]  # with the OCM (the mode's run), TIMESERIES_COLUMNS
+    uncontrolled: dict[str, np.ndarray]
+    fixed: dict[str, np.ndarray] | None = None  # adaptive mode: the first design kept fixed
+    run: object = None  # ocm.supervised.SupervisedRun of the mode's run
+
+
+@dataclass(frozen=True)
+class Results:
+    """What :func:`run` returns and ``ocm run`` writes."""
+
+    config: ExperimentConfig
+    summary: dict
+    scenarios: dict[str, ScenarioResult]
+    events: list[dict]
+    parameter_sets: dict[str, ParameterSet]
+    identification: object = None  # cognitive.identify.IdentificationResult of the test drive
+    design_report: object = None
+    out: Path | None = None
+
+
+def _candidate(kind: str, base: ParameterSet, nominal: ds.NominalPlant, ts: float, N: int, env: Envelope,
+               design, source: Path | None) -> tuple[Candidate, ParameterSet | None]:  # fmt: skip
+    """An injected candidate (see :class:`ocm.config.CandidateInjection`)."""
+    good = Candidate.from_parameter_set(base)
+    if kind == "redesign":
+        ps, _ = design(nominal, ts, N, env)
+        return Candidate.from_parameter_set(ps), ps
+    if kind == "gc1_nonzero":
+        return dataclasses.replace(good, id=f"{base.id}-gc1", b=good.b[:3] + (good.b[3] + 0.1 * (abs(good.b[0]) + 1e-3),)), None
+    if kind == "aggressive":
+        return dataclasses.replace(good, id=f"{base.id}-x10", b=tuple(10.0 * x for x in good.b)), None
+    if kind == "unstable":  # a controller pole at z = 1.2
+        a = np.convolve([1.0, -1.2], [1.0, 0.0, 0.0])
+        return dataclasses.replace(good, id=f"{base.id}-unstable", a=tuple(float(x) for x in a)), None
+    raise ValueError(kind)
+
+
+def _file_candidate(path: Path) -> tuple[Candidate, ParameterSet]:
+    from pydantic import ValidationError
+
+    from ocm.config import ConfigError
+
+    try:
+        ps = ParameterSet.model_validate_json(path.read_text())
+    except OSError as e:
+        raise ConfigError(f"candidate file {path}: cannot read it ({e.strerror})") from None
+    except ValidationError as e:
+        errs = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in e.errors()[:5])
+        raise ConfigError(f"candidate file {path} is not a valid parameter set: {errs}") from None
+    return Candidate.from_parameter_set(ps), ps
+
+
+def _drifted(plant: PlantConfig, d) -> PlantConfig:
+    upd = {"stiffness_Nm_per_rad": plant.stiffness_Nm_per_rad * d.stiffness_factor,
+           "backlash_half_width_rad": plant.backlash_half_width_rad * d.backlash_factor,
+           "J2_kgm2": plant.J2_kgm2 * d.J2_factor, "damping_Nms_per_rad": plant.damping_Nms_per_rad * d.damping_factor}  # fmt: skip
+    return plant.model_copy(update=upd)
+
+
+def _columns(run_, ts: float) -> dict[str, np.ndarray]:
+    s = run_.signals
+    return {"t_s": run_.t_s} | {c: s[c] for c in TIMESERIES_COLUMNS[1:]}
+
+
+def _supervision(run_, ts: float) -> dict:
+    tr = run_.transitions
+    return {
+        "final_mode": run_.final_mode.value,
+        "final_set": run_.active_ids[-1] if run_.active_ids else "",
+        "transitions": len(tr),
+        "fallbacks": sum(t.dst == "FALLBACK" for t in tr),
+        "switches": sum(t.reason.startswith("switched to") for t in tr),
+        "rollbacks": sum(t.reason.startswith("rollback") for t in tr),
+        "rejected": sorted(run_.rejected),
+        "reidentification_requests_s": [k * ts for k in run_.reidentification_requests],
+        "jobs": [{"requested_s": j.requested * ts, "window_done_s": j.done * ts if j.done >= 0 else None,
+                  "proposed_s": j.proposed * ts if j.proposed >= 0 else None, "candidate": j.candidate_id}
+                 | {k: v for k, v in j.info.items() if k in ("outcome", "identified", "relative_change", "confidence")}
+                 for j in run_.jobs],  # fmt: skip
+        "envelope_counters": run_.counters,
+    }
+
+
+def _kpis(off: dict, on: dict, ts: float, f0: float, inertias) -> dict:
+    try:
+        return damping_kpis(off, on, ts, f0, inertias_kgm2=inertias)
+    except ValueError as e:  # too short for the spectrum
+        return {"error": str(e), "max_abs_T_ctrl_Nm": float(np.max(np.abs(on["T_ctrl_Nm"])))}
+
+
+def _after(sig: dict, k0: int) -> dict:
+    return {k: v[k0:] for k, v in sig.items()}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    return x
+
+
+def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *, overwrite: bool = False,
+        progress: bool = False, figures: bool = True, source: Path | None = None) -> Results:  # fmt: skip
+    """Run an experiment; with ``out``, write the results folder (see the module docstring and
+    DESIGN.md): ``config.json``, ``summary.json``, ``timeseries/<scenario>.parquet``,
+    ``timeseries/uncontrolled/<scenario>.parquet``, ``events.parquet``, ``paramsets/<id>.json``,
+    ``identification.json``, ``figures/*.png`` and ``report.html``."""
+    if not isinstance(config, ExperimentConfig):
+        source = Path(config)
+        config = load_config(config)
+    cfg = config
+    if out is not None:
+        out = Path(out)
+        if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+            raise ResultsFolderError(f"{out} exists and is not empty; pass --overwrite to write into it")
+    ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
+    oc = cfg.ocm
+    env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
+    design = design_method(oc.design)
+    believed = cfg.nominal_plant
+    ident = None
+    ident_doc = None
+    if cfg.identification is not None:
+        ident, ident_doc, believed = _identify(cfg, believed)
+    model = believed if oc.mode == "adaptive" else cfg.nominal_plant
+    nominal = nominal_of(model)
+    psets: dict[str, ParameterSet] = {}
+    rep = None
+    if oc.mode != "off" or any(s.candidates for s in cfg.scenario):
+        ps0, rep = design(nominal, ts, N, env)
+    else:  # damping off throughout: the default observer and no controller
+        ps0 = _template(nominal, ts, N, env)
+    psets[ps0.id] = ps0
+    f0 = nominal.f0_hz
+    limits = GateLimits(sample_time_s=ts, delay_samples=N, max_T_ctrl_Nm=oc.T_ctrl_max_Nm,
+                        max_rate_Nm_per_s=oc.rate_limit_Nm_per_s, shadow_ticks=max(1, round(oc.shadow_s / ts)),
+                        max_innovation_ratio=oc.shadow_innovation_ratio)  # fmt: skip
+    scfg = SupervisorConfig(limits=limits, crossfade_ticks=round(oc.crossfade_s / ts), min_dwell_ticks=round(oc.min_dwell_s / ts),
+                            reidentify_interval_ticks=max(1, round(oc.reidentify_interval_s / ts)))  # fmt: skip
+    analysis = ModelAnalysis(nominal, model, cfg.sensors, cfg.timing, spread=oc.uncertainty_spread)
+    mon = MonitorConfig(ts=ts, f0_hz=f0, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg))
+    inertias = (cfg.plant.J1_kgm2, nominal_of(cfg.plant).J2_kgm2)
+    from ocm.paper import mode_hz
+
+    results: dict[str, ScenarioResult] = {}
+    events: list[dict] = []
+    summary: dict = {"mode": oc.mode, "design": oc.design, "first_mode_hz": f0, "initial_set": ps0.id,
+                     "design_model": dataclasses.asdict(nominal),
+                     "scenarios": {}}  # fmt: skip
+    if rep is not None:
+        summary["design_report"] = rep.as_dict()
+    if ident_doc is not None:
+        summary["identification"] = {k: ident_doc[k] for k in ("params", "std_errors", "fit_percent", "identifiable", "elapsed_s")}
+    total = sum(round(s.duration_s / ts) for s in cfg.scenario) * (3 if oc.mode == "adaptive" else 2 if oc.mode == "fixed" else 1)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="tick", unit_scale=True, desc="ocm run")
+    upd = bar.update if bar is not None else None
+    for sc in cfg.scenario:
+        injections = [Injection(f.time_s, fault=f.kind, duration_s=f.duration_s, value=f.value) for f in sc.faults]
+        for c in sc.candidates:
+            if c.kind == "file":
+                p = Path(c.path)
+                if not p.is_absolute() and source is not None:
+                    p = source.parent / p
+                cand, ps = _file_candidate(p)
+            else:
+                cand, ps = _candidate(c.kind, ps0, nominal, ts, N, env, design, source)
+            if ps is not None:
+                psets[ps.id] = ps
+            injections.append(Injection(c.time_s, candidate=cand))
+        changes = tuple((d.time_s, _drifted(cfg.plant, d)) for d in sc.drift)
+        common = dict(period_ticks=oc.supervisor_period_samples, seed=cfg.seed, plant_changes=changes, progress=upd)
+        sup = Supervisor(scfg, analysis)
+        off_run = run_layers(cfg.plant, cfg.sensors, cfg.timing, sc, ps0, sup, mon, enabled=False, **common)
+        off = _columns(off_run, ts)
+        fixed_run = cog = None
+        if oc.mode == "off":
+            main = off_run
+        else:
+            if oc.mode == "adaptive":
+                cog = Reidentify(model, cfg.sensors, cfg.timing, design, env, window_s=oc.identification_window_s,
+                                 latency_s=oc.decision_latency_s, spread=oc.uncertainty_spread)  # fmt: skip
+                cog.designs[ps0.id] = (ps0, rep, model)
+            main = run_layers(cfg.plant, cfg.sensors, cfg.timing, sc, ps0, sup, mon, injections=tuple(injections),
+                              cognitive=cog, **common)  # fmt: skip
+            if cog is not None:
+                fixed_run = run_layers(cfg.plant, cfg.sensors, cfg.timing, sc, ps0, sup, mon,
+                                       injections=tuple(injections), **common)  # fmt: skip
+                for ps_, _, _ in cog.designs.values():
+                    psets[ps_.id] = ps_
+        on = _columns(main, ts)
+        f0_sc = mode_hz(cfg.plant, off["T_gear_Nm"], ts)
+        k = {"f0_hz": f0_sc}
+        if oc.mode != "off":
+            k = _kpis(off, on, ts, f0_sc, inertias)
+        else:
+            k["max_abs_T_gear_Nm"] = float(np.max(np.abs(off["T_gear_Nm"])))
+        entry = {"duration_s": sc.duration_s, "kpis": k, "supervision": _supervision(main, ts)}
+        fixed = None
+        if fixed_run is not None:
+            fixed = _columns(fixed_run, ts)
+            entry["kpis_fixed"] = _kpis(off, fixed, ts, f0_sc, inertias)
+            sw = [t.tick for t in main.transitions if t.reason.startswith("switched to")]
+            if sw and (off["t_s"].size - sw[-1]) * ts >= 4.0:
+                k0 = sw[-1]
+                entry["after_last_switch"] = {"from_s": k0 * ts,
+                                              "adaptive": _kpis(_after(off, k0), _after(on, k0), ts, f0_sc, inertias),
+                                              "fixed": _kpis(_after(off, k0), _after(fixed, k0), ts, f0_sc, inertias)}  # fmt: skip
+        if oc.mode != "off":
+            truth = changes[-1][1] if changes else cfg.plant
+            final = psets.get(main.active_ids[-1]) if main.active_ids else None
+            entry["final_truth"] = _probe(truth, final or ps0, cfg, f0_sc)
+            if fixed_run is not None:
+                entry["final_truth_fixed"] = _probe(truth, ps0, cfg, f0_sc)
+        summary["scenarios"][sc.name] = entry
+        results[sc.name] = ScenarioResult(sc.name, k, on, off, fixed, main)
+        events += _events(sc.name, main, ts)
+    if bar is not None:
+        bar.close()
+    summary = _jsonable(summary)
+    res = Results(cfg, summary, results, events, psets, ident, rep, out)
+    if out is not None:
+        from ocm.store import write_results
+
+        write_results(res, out, ident_doc, figures=figures)
+    return res
+
+
+def _probe(truth: PlantConfig, ps: ParameterSet, cfg: ExperimentConfig, f0: float) -> dict:
+    """The active set at the end of a scenario on the drive train as it is then: the damping
+    ratio of its mode in the linearised loop, the modulus margin and the settling time after a
+    clean tip-in (the seed's measure, without the uneven pedal)."""
+    from ocm.paper import tip_in_drive, with_and_without
+
+    if ps.id == "off":
+        return {"parameter_set": "off"}
+    rep = ds.design_report(ps, {"truth": nominal_of(truth)})
+    _, _, k = with_and_without(truth, cfg.sensors, cfg.timing, tip_in_drive(), ps, seed=cfg.seed, f0_hz=f0)
+    return {"parameter_set": ps.id, "closed_loop_damping_ratio": rep.drive_train_damping[0],
+            "modulus_margin": rep.modulus_margin[0], "tip_in_settling_time_s": k["settling_time_s"],
+            "tip_in_settling_time_uncontrolled_s": k["settling_time_uncontrolled_s"]}  # fmt: skip
+
+
+def _template(nominal: ds.NominalPlant, ts: float, N: int, env: Envelope) -> ParameterSet:
+    """The set of mode ``off``: the default observer (it only estimates), G_c = 0."""
+    from reflective.supervisor import off_set
+
+    ps = ds._dummy_set(nominal, ts, N, L=ds.default_kalman_gains(nominal, ts, N)).model_copy(update={"envelope": env})
+    return off_set(ps)
+
+
+def _w1_quantum(cfg: ExperimentConfig) -> float:
+    n = cfg.sensors.w1_encoder_counts_per_rev
+    return 2.0 * math.pi / (n * cfg.timing.sample_time_s) if n else 0.0
+
+
+def _events(name: str, r, ts: float) -> list[dict]:
+    ev = [{"scenario": name, "t_s": t.tick * ts, "tick": t.tick, "kind": "transition", "src": t.src, "dst": t.dst,
+           "reason": t.reason, "active_id": t.active_id, "candidate_id": t.candidate_id} for t in r.transitions]  # fmt: skip
+    for f, a, b in r.faults:
+        ev.append({"scenario": name, "t_s": a * ts, "tick": a, "kind": "fault", "src": "", "dst": "",
+                   "reason": f"{f} injected until {b * ts:.3f} s", "active_id": "", "candidate_id": ""})  # fmt: skip
+    for k, cid, why in r.ignored:
+        ev.append({"scenario": name, "t_s": k * ts, "tick": k, "kind": "proposal_ignored", "src": "", "dst": "",
+                   "reason": why, "active_id": "", "candidate_id": cid})  # fmt: skip
+    for j in r.jobs:
+        ev.append({"scenario": name, "t_s": j.requested * ts, "tick": j.requested, "kind": "reidentification",
+                   "src": "", "dst": "", "reason": f"{j.reason}: {j.info.get('outcome', 'window not complete')}",
+                   "active_id": "", "candidate_id": j.candidate_id})  # fmt: skip
+    return sorted(ev, key=lambda e: (e["tick"], e["kind"]))
+
+
+def _identify(cfg: ExperimentConfig, believed: PlantConfig):
+    """The test drive and its identification; returns (result, JSON document, the model to believe)."""
+    from cognitive.identify import Record, design_prbs, identify, open_loop_model
+    from ocm.identification import simulated_record
+    from sim.config import DriveConfig
+
+    ic = cfg.identification
+    ts = cfg.timing.sample_time_s
+    drive = DriveConfig(duration_s=ic.duration_s, driver=ic.driver, seed=cfg.seed) if ic.driver is not None else \
+        design_prbs(believed, ts, ic.duration_s, seed=cfg.seed)  # fmt: skip
+    cols = simulated_record(cfg.plant, cfg.sensors, cfg.timing, drive, seed=cfg.seed)
+    rec = Record.from_columns(cols, ts)
+    res = identify(rec, believed, cfg.sensors, cfg.timing, estimate=tuple(ic.estimate), horizon_s=ic.horizon_s,
+                   load="measured")  # fmt: skip
+    doc = {"input": rec.input_kind, "load": "measured", "n_ticks": rec.n, "drive": drive.model_dump(mode="json")} | res.as_dict()
+    model = believed
+    if res.identifiable:
+        upd = {k: v for k, v in res.params.items() if k in PlantConfig.model_fields}
+        model = open_loop_model(believed).model_copy(update=upd)
+        if "motor_bandwidth_hz" in res.params:
+            model = model.model_copy(update={"motor": model.motor.model_copy(update={"bandwidth_hz": res.params["motor_bandwidth_hz"]})})
+    return res, _jsonable(doc), model
+
+
+def _num(d: dict | None, key: str, fmt: str = "{:.1f}") -> str:
+    v = (d or {}).get(key)
+    return fmt.format(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"
+
+
+def summary_table(summary: dict) -> str:
+    """The KPIs per scenario as a plain-text table (printed at the end of ``ocm run``): the
+    spectral peak reductions and the largest T_ctrl over the drive; the damping ratio and the
+    settling after a clean tip-in of the set active at the end, on the drive train as it is then."""
+    rows = [("scenario", "peak red. [dB]", "at f0 [dB]", "max|T_ctrl| [Nm]", "zeta (end)", "tip-in settling [s]",
+             "switches", "fallbacks", "final set")]  # fmt: skip
+    for name, e in summary["scenarios"].items():
+        sv = e["supervision"]
+        rows.append((name, _num(e["kpis"], "peak_reduction_db"), _num(e["kpis"], "peak_reduction_at_f0_db"),
+                     _num(e["kpis"], "max_abs_T_ctrl_Nm"), _num(e.get("final_truth"), "closed_loop_damping_ratio", "{:.3f}"),
+                     _num(e.get("final_truth"), "tip_in_settling_time_s", "{:.3f}"), str(sv["switches"]),
+                     str(sv["fallbacks"]), sv["final_set"]))  # fmt: skip
+        if "kpis_fixed" in e:
+            k, t = e["kpis_fixed"], e.get("final_truth_fixed")
+            rows.append((f"{name} (fixed)", _num(k, "peak_reduction_db"), _num(k, "peak_reduction_at_f0_db"),
+                         _num(k, "max_abs_T_ctrl_Nm"), _num(t, "closed_loop_damping_ratio", "{:.3f}"),
+                         _num(t, "tip_in_settling_time_s", "{:.3f}"), "", "", (t or {}).get("parameter_set", "")))  # fmt: skip
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows]
+    return "\n".join([lines[0], "-" * len(lines[0])] + lines[1:])

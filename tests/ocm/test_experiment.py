@@ -1,0 +1,124 @@
+"""`ocm run` / `ocm.run`: a config in, the results folder out; bad configs rejected with exit
+code 2 naming the key; the OCM's pieces (plant drift, the recorded innovation, the shadow's
+warm start) checked against what they must equal."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ocm import loop as lp
+from ocm.cli import app
+from ocm.config import parse_config
+from ocm.experiment import TIMESERIES_COLUMNS, ResultsFolderError, run
+from ocm.paper import paper_drive, paper_setup
+from ocm.records import read_table
+from ocm.store import read_events, write_report
+
+PLANT = {"J1_kgm2": 0.1, "J2_kgm2": 0.1, "stiffness_Nm_per_rad": 183.08, "backlash_half_width_rad": 0.02,
+         "load": {"kind": "road"}}  # fmt: skip
+SMALL = {
+    "plant": PLANT,
+    "sensors": {"w2_delay_samples": 10, "w2_quantisation_rad_s": 0.5},
+    "ocm": {"mode": "fixed"},
+    "scenario": [
+        {"name": "tips", "duration_s": 6.0,
+         "driver": {"kind": "steps", "ramp_s": 0.04, "points": [[0.0, 0.0], [1.0, 60.0], [3.0, -30.0], [4.5, 50.0]]},
+         "faults": [{"kind": "w2_lost", "time_s": 2.0, "duration_s": 0.3}],
+         "candidates": [{"kind": "unstable", "time_s": 1.5}, {"kind": "gc1_nonzero", "time_s": 3.6}]},
+    ],
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "res"
+    return run(parse_config(SMALL), out), out
+
+
+def test_run_writes_the_results_folder(results):
+    res, out = results
+    for f in ("config.json", "summary.json", "events.parquet", "report.html", "timeseries/tips.parquet",
+              "timeseries/uncontrolled/tips.parquet", f"paramsets/{res.summary['initial_set']}.json",
+              "figures/time_series_tips.png", "figures/spectrum_tips.png", "figures/root_locus.png", "figures/bode.png"):
+        assert (out / f).is_file(), f
+    ts = read_table(out / "timeseries" / "tips.parquet")
+    assert set(TIMESERIES_COLUMNS) <= set(ts) and ts["t_s"].size == 6000
+    assert json.loads((out / "config.json").read_text())["ocm"]["mode"] == "fixed"
+    s = json.loads((out / "summary.json").read_text())
+    k = s["scenarios"]["tips"]["kpis"]
+    assert k["peak_reduction_db"] > 10.0 and abs(k["max_abs_T_ctrl_Nm"]) <= 100.0 + 1e-9
+    # the injected bad candidates were rejected, the w2 loss fell back and recovered
+    sv = s["scenarios"]["tips"]["supervision"]
+    assert len(sv["rejected"]) == 2 and sv["fallbacks"] == 1 and sv["final_set"] == res.summary["initial_set"]
+    ev = read_events(out / "events.parquet")
+    kinds = {e["kind"] for e in ev}
+    assert {"transition", "fault"} <= kinds
+    assert any(e["dst"] == "FALLBACK" and 2.0 <= e["t_s"] <= 2.03 for e in ev)
+    # the uncontrolled reference has no T_ctrl; the run with control the same driver input
+    un = read_table(out / "timeseries" / "uncontrolled" / "tips.parquet")
+    assert np.all(un["T_ctrl_Nm"] == 0.0) and np.array_equal(un["T_driver_Nm"], ts["T_driver_Nm"])
+
+
+def test_report_is_rebuilt_from_the_folder_alone(results, tmp_path):
+    _, out = results
+    (out / "report.html").unlink()
+    write_report(out)
+    text = (out / "report.html").read_text()
+    assert "KPIs per scenario" in text and "figures/spectrum_tips.png" in text and "FALLBACK" in text
+    r = CliRunner().invoke(app, ["report", str(tmp_path)])
+    assert r.exit_code == 2 and "missing summary.json" in r.output
+
+
+def test_nothing_is_written_into_an_existing_folder_without_overwrite(results):
+    _, out = results
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(ResultsFolderError, match="--overwrite"):
+        run(parse_config(SMALL), out)
+    assert before == {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[ocm]\nmode = 'sometimes'\n", "ocm.mode"),
+    ("[ocm]\nmodes = 'off'\n", "ocm.modes: unknown key"),
+    ("[ocm]\nT_ctrl_max_Nm = -1.0\n", "ocm.T_ctrl_max_Nm"),
+    ("[[scenario]]\nname = 'a'\n[[scenario]]\nname = 'a'\n", "used twice"),
+    ("[[scenario]]\nname = 'a'\nduration_s = 2.0\nfaults = [{kind = 'w2_lost', time_s = 5.0}]\n", "faults[0].time_s"),
+    ("[[scenario]]\nname = 'a'\nfaults = [{kind = 'w3_gone', time_s = 1.0}]\n", "scenario[0].faults[0].kind"),
+])  # fmt: skip
+def test_bad_configs_exit_2_naming_the_key(tmp_path, text, needle):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    for cmd in (["validate", str(p)], ["run", str(p), "--out", str(tmp_path / "out")]):
+        r = CliRunner().invoke(app, cmd)
+        assert r.exit_code == 2, r.output
+        assert needle in r.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_plant_drift_innovation_and_warm_shadow():
+    """set_plant changes the truth from the next tick (the run before is unchanged, the plant
+    state carries over); the recorded innovation is w1_meas - w1_hat of the active observer,
+    and a shadow replay of the active set from the live state reproduces it exactly."""
+    from cognitive import design as ds
+    from controller.params import Envelope
+    from ocm.core import _RT_IN, _innovations, _warm_replay, nominal_of
+    from ocm.paper import corner_plant
+
+    plant, sensors, timing = paper_setup()
+    ps, _, _ = ds.design_convex(nominal_of(plant), 0.001, 10, zeta_ref=1.0, envelope=Envelope(T_ctrl_max_Nm=100.0))
+    loop = lp.make_closed_loop(plant, sensors, timing, paper_drive(duration_s=8.0), ps)
+    rec = ("w1_innovation_rad_s", "T_gear_Nm", "w1_rad_s") + _RT_IN
+    st, a = lp.advance(loop, lp.initial_state(loop), 5003, record=rec)
+    layer, rst = _warm_replay(loop, st, ps)
+    st2, b = lp.advance(loop, st, 400, record=rec)
+    e = _innovations(layer, rst, np.column_stack([b[c][:, 0] for c in _RT_IN]))
+    assert np.array_equal(e, b["w1_innovation_rad_s"][:, 0])
+    soft = lp.set_plant(loop, corner_plant(plant, 1.0, 0.5), timing)
+    st3, c = lp.advance(soft, st, 400, record=rec)
+    assert not np.array_equal(c["T_gear_Nm"], b["T_gear_Nm"])
+    assert c["w1_rad_s"][0, 0] == b["w1_rad_s"][0, 0]  # the state carries over
+    assert c["T_gear_Nm"][0, 0] == pytest.approx(0.5 * b["T_gear_Nm"][0, 0], rel=0.02)  # half the stiffness at once
+    with pytest.raises(ValueError, match="model"):
+        lp.set_plant(loop, plant.model_copy(update={"model": "extended"}), timing)
