@@ -115,7 +115,7 @@ def test_plant_drift_innovation_and_warm_shadow():
     st2, b = lp.advance(loop, st, 400, record=rec)
     e = _innovations(layer, rst, np.column_stack([b[c][:, 0] for c in _RT_IN]))
     assert np.array_equal(e, b["w1_innovation_rad_s"][:, 0])
-    soft = lp.set_plant(loop, corner_plant(plant, 1.0, 0.5), timing)
+    soft = lp.set_plant(loop, corner_plant(plant, 1.0, 0.5, backlash=1.0), timing)
     st3, c = lp.advance(soft, st, 400, record=rec)
     assert not np.array_equal(c["T_gear_Nm"], b["T_gear_Nm"])
     assert c["w1_rad_s"][0, 0] == b["w1_rad_s"][0, 0]  # the state carries over
