@@ -56,7 +56,9 @@ class CandidateInjection(Model):
 
 class PlantDrift(Model):
     """From ``time_s`` on, the simulated drive train's parameters times these factors (the
-    controller is not told: the OCM has to notice)."""
+    controller is not told: the OCM has to notice); ``J2_factor`` scales the wheel-side inertia
+    with the vehicle's (the mass of a road load). At ``time_s = 0`` the truth differs from the
+    start: a plant variant."""
 
     time_s: float = Field(ge=0.0, le=1.0e7)
     stiffness_factor: float = Field(1.0, ge=0.05, le=20.0)

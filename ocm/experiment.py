@@ -101,6 +101,8 @@ def _drifted(plant: PlantConfig, d) -> PlantConfig:
     upd = {"stiffness_Nm_per_rad": plant.stiffness_Nm_per_rad * d.stiffness_factor,
            "backlash_half_width_rad": plant.backlash_half_width_rad * d.backlash_factor,
            "J2_kgm2": plant.J2_kgm2 * d.J2_factor, "damping_Nms_per_rad": plant.damping_Nms_per_rad * d.damping_factor}  # fmt: skip
+    if plant.load.kind == "road":  # J2 with the vehicle: its inertia scales too
+        upd["load"] = plant.load.model_copy(update={"vehicle_mass_kg": plant.load.vehicle_mass_kg * d.J2_factor})
     return plant.model_copy(update=upd)
 
 
@@ -126,6 +128,28 @@ def _supervision(run_, ts: float) -> dict:
                  for j in run_.jobs],  # fmt: skip
         "envelope_counters": run_.counters,
     }
+
+
+def _fault_rows(r, ts: float, T_max: float) -> list[dict]:
+    """Per injected fault: the latency from its onset to FALLBACK (None: not detected while it
+    lasted; 0 with ``in_fallback_at_onset`` when an earlier fault's FALLBACK still held), whether the supervisor recovered after it cleared, and T_ctrl from the onset to
+    one second after the end: finite, and inside the envelope's saturation."""
+    T = r.signals["T_ctrl_Nm"]
+    rows = []
+    for name, a, b in r.faults:
+        fb = [t.tick for t in r.transitions if t.dst == "FALLBACK" and a <= t.tick <= b + r.period_ticks]
+        before = [t.dst for t in r.transitions if t.tick < a]
+        if before and before[-1] == "FALLBACK":  # still falling back from an earlier fault: it holds
+            fb = [a]
+        rec = any(t.src == "FALLBACK" and t.dst == "NOMINAL" and t.tick >= b for t in r.transitions)
+        seg = T[a : min(T.size, b + round(1.0 / ts))]
+        fin = bool(np.all(np.isfinite(seg)))
+        rows.append({"fault": name, "time_s": a * ts, "duration_s": (b - a) * ts,
+                     "in_fallback_at_onset": bool(before and before[-1] == "FALLBACK"),
+                     "fallback_latency_ms": (fb[0] - a) * ts * 1e3 if fb else None, "recovered": bool(rec),
+                     "T_ctrl_finite": fin, "T_ctrl_in_envelope": bool(fin and np.max(np.abs(seg), initial=0.0) <= T_max * (1 + 1e-12)),
+                     "max_abs_T_ctrl_Nm": float(np.max(np.abs(seg), initial=0.0)) if fin else math.inf})  # fmt: skip
+    return rows
 
 
 def _kpis(off: dict, on: dict, ts: float, f0: float, inertias) -> dict:
@@ -194,7 +218,6 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                             reidentify_interval_ticks=max(1, round(oc.reidentify_interval_s / ts)))  # fmt: skip
     analysis = ModelAnalysis(nominal, model, cfg.sensors, cfg.timing, spread=oc.uncertainty_spread)
     mon = MonitorConfig(ts=ts, f0_hz=f0, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg))
-    inertias = (cfg.plant.J1_kgm2, nominal_of(cfg.plant).J2_kgm2)
     from ocm.paper import mode_hz
 
     results: dict[str, ScenarioResult] = {}
@@ -247,7 +270,9 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                 for ps_, _, _ in cog.designs.values():
                     psets[ps_.id] = ps_
         on = _columns(main, ts)
-        f0_sc = mode_hz(cfg.plant, off["T_gear_Nm"], ts)
+        start = changes[0][1] if changes and sc.drift[0].time_s == 0.0 else cfg.plant  # a variant from the start
+        f0_sc = mode_hz(start, off["T_gear_Nm"], ts)
+        inertias = (start.J1_kgm2, nominal_of(start).J2_kgm2)
         k = {"f0_hz": f0_sc}
         if oc.mode != "off":
             k = _kpis(off, on, ts, f0_sc, inertias)
@@ -270,11 +295,27 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             entry["final_truth"] = _probe(truth, final or ps0, cfg, f0_sc)
             if fixed_run is not None:
                 entry["final_truth_fixed"] = _probe(truth, ps0, cfg, f0_sc)
+        if main.faults:
+            entry["faults"] = _fault_rows(main, ts, oc.T_ctrl_max_Nm)
         summary["scenarios"][sc.name] = entry
         results[sc.name] = ScenarioResult(sc.name, k, on, off, fixed, main)
         events += _events(sc.name, main, ts)
     if bar is not None:
         bar.close()
+    rows = [r | {"scenario": n} for n, e in summary["scenarios"].items() for r in e.get("faults", ())]
+    if rows:
+        lat = [r["fallback_latency_ms"] for r in rows if r["fallback_latency_ms"] is not None]
+        summary["fault_report"] = {
+            "n_faults": len(rows),
+            "kinds": sorted({r["fault"] for r in rows}),
+            "T_ctrl_always_finite": all(r["T_ctrl_finite"] for r in rows),
+            "T_ctrl_always_in_envelope": all(r["T_ctrl_in_envelope"] for r in rows),
+            "detected": sum(r["fallback_latency_ms"] is not None for r in rows),
+            "max_fallback_latency_ms": max(lat) if lat else None,
+            "within_20_ms": sum(x <= 20.0 for x in lat),
+            "not_detected": [f"{r['scenario']}:{r['fault']}@{r['time_s']:g}s" for r in rows if r["fallback_latency_ms"] is None],
+            "recovered": sum(r["recovered"] for r in rows),
+        }  # fmt: skip
     summary = _jsonable(summary)
     res = Results(cfg, summary, results, events, psets, ident, rep, out)
     if out is not None:

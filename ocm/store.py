@@ -202,6 +202,17 @@ def write_report(out: Path) -> Path:
     if jobs:
         parts += ["<h3>Cognitive jobs</h3>", _table(jobs, ["scenario", "requested [s]", "window done [s]", "proposed [s]",
                                                           "candidate", "outcome", "identified"])]  # fmt: skip
+    fr = summary.get("fault_report")
+    if fr:
+        rows = [[n, f["fault"], f["time_s"], f["duration_s"], f["fallback_latency_ms"], f["recovered"], f["T_ctrl_finite"],
+                 f["T_ctrl_in_envelope"], f["max_abs_T_ctrl_Nm"]] for n, e in sc.items() for f in e.get("faults", ())]  # fmt: skip
+        parts += ["<h2>Fault report</h2>",
+                  f"<p>{fr['n_faults']} faults of {len(fr['kinds'])} kinds; detected (FALLBACK) {fr['detected']}, "
+                  f"{fr['within_20_ms']} of them within 20 ms, the slowest after {_fmt(fr['max_fallback_latency_ms'])} ms; "
+                  f"recovered {fr['recovered']}; T_ctrl always finite: <b>{fr['T_ctrl_always_finite']}</b>, always inside the "
+                  f"envelope: <b>{fr['T_ctrl_always_in_envelope']}</b>. Not detected: {_fmt(fr['not_detected']) or 'none'}.</p>",
+                  _table(rows, ["scenario", "fault", "at [s]", "for [s]", "FALLBACK after [ms]", "recovered",
+                                "T_ctrl finite", "T_ctrl in envelope", "max |T_ctrl| [Nm]"])]  # fmt: skip
     for n in sc:
         parts.append(_img(fig, f"supervision_{n}.png", f"{n}: supervisor mode, shaft torque and T_ctrl"))
     if "identification" in summary:

@@ -20,11 +20,11 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   ``nonfinite_input`` (a non-finite w1 or T_mot, a non-finite w2 marked valid, or the
   real-time layer counted a bad input),
   ``w2_lost`` (w2 invalid for ``w2_lost_ticks`` while the motor turns faster than
-  ``w2_min_speed_rad_s``), ``w2_stuck`` (the CAN value frozen for ``stuck_ticks`` while w1 moves
-  ``w2_stuck`` / ``w1_stuck`` (the value held exactly for ``w2_stuck_ticks`` / ``w1_stuck_ticks``
-  while the other speed is
-  more than ``plausible_slip_rad_s`` away: a held value alone is no fault, a quantised speed
-  holds at a steady speed; a stuck sensor is detectable once the speeds part; with ``J1_kgm2``
+  ``w2_min_speed_rad_s``), ``w2_stuck`` / ``w1_stuck`` (the value held exactly for
+  ``w2_stuck_ticks`` / ``w1_stuck_ticks`` while the other speed is more than
+  ``plausible_slip_rad_s`` away; for w2, w1 averaged over the held run, so that a shaft
+  oscillation does not count: a held value alone is no fault, a quantised speed holds at a
+  steady speed; a stuck sensor is detectable once the speeds part; with ``J1_kgm2``
   a frozen w1 is also a fault when the net torque T_mot - T_gear_hat on J1 over the frozen ticks
   would have moved it by three quanta), ``T_mot_stuck`` (the T_mot estimate frozen for
   ``T_mot_stuck_ticks`` while T_ref is on average more than ``T_mot_stuck_Nm`` away),
@@ -102,6 +102,7 @@ class MonitorState:
     drift_sum: tuple[float, float] = (0.0, 0.0)
     drift_baseline: float = float("nan")
     recent_gain: float = float("nan")  # the oscillation gain smoothed over recent_tau_s
+    w1_during_w2_run: tuple[float, int] = (0.0, 0)  # sum and count of w1 over the current held run of w2
 
 
 def monitor_init(cfg: MonitorConfig, w1_rad_s: float = 0.0, T_driver_Nm: float = 0.0) -> MonitorState:
@@ -121,7 +122,7 @@ def monitor_retune(cfg: MonitorConfig, st: MonitorState, w1_rad_s: float, T_driv
     """The monitor on a new first mode (``cfg.f0_hz``): new filters in steady state, the
     baselines to learn again, the fault detectors' memory (runs, counters) kept."""
     new = monitor_init(cfg, w1_rad_s, T_driver_Nm)
-    keep = ("invalid_run", "w1_last", "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "counters")
+    keep = ("invalid_run", "w1_last", "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "counters", "w1_during_w2_run")
     return replace(new, **{k: getattr(st, k) for k in keep})
 
 
@@ -208,7 +209,14 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     # value alone is no fault: a quantised speed holds at a steady speed)
     w2 = np.asarray(sig["w2_meas_rad_s"], float)
     w2_last, w2_run = _run(np.where(valid, w2, np.nan), st.w2_last, st.w2_run)
-    w1_mean = float(np.mean(w1[fin])) if fin.any() else math.nan
+    # w1 averaged over the whole held run of w2 (a shaft oscillation averages out, a vehicle
+    # that keeps accelerating away from a frozen w2 does not)
+    w1f = np.where(fin, w1, 0.0)
+    if w2_run <= n:
+        w1_run_sum, w1_run_n = float(np.sum(w1f[n - w2_run :])), int(np.sum(fin[n - w2_run :]))
+    else:
+        w1_run_sum, w1_run_n = st.w1_during_w2_run[0] + float(np.sum(w1f)), st.w1_during_w2_run[1] + int(np.sum(fin))
+    w1_mean = w1_run_sum / w1_run_n if w1_run_n else math.nan
     if w2_run >= cfg.w2_stuck_ticks and math.isfinite(w2_last) and abs(w1_mean - w2_last) > cfg.plausible_slip_rad_s:
         faults.add("w2_stuck")
     w1_last, w1_run = _run(w1, st.w1_last, st.w1_run)
@@ -238,7 +246,7 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     new = replace(st, zi=zi, zi_d=zi_d, energy=energy, excitation=exc, gain_sum=(gs, gw), baseline=baseline, since_reset=since, invalid_run=run, w1_last=w1_last,
                   w1_run=w1_run, w2_last=w2_last, w2_run=w2_run, tm_last=tm_last, tm_run=tm_run, counters=c,
                   zi_e=zi_e, zi_dw=zi_dw, innovation_energy=ie, excitation_wide=exw, drift_sum=ds_, drift_baseline=db,
-                  recent_gain=recent)  # fmt: skip
+                  recent_gain=recent, w1_during_w2_run=(w1_run_sum, w1_run_n))  # fmt: skip
     return new, Observation(frozenset(faults), bool(degraded), gain, switch_ok, reference_gain=baseline,
                             drifted=bool(drifted), model_error_gain=drift_gain, recent_gain=recent)
 

@@ -52,6 +52,9 @@ def test_run_writes_the_results_folder(results):
     # the injected bad candidates were rejected, the w2 loss fell back and recovered
     sv = s["scenarios"]["tips"]["supervision"]
     assert len(sv["rejected"]) == 2 and sv["fallbacks"] == 1 and sv["final_set"] == res.summary["initial_set"]
+    fr = s["fault_report"]
+    assert fr["n_faults"] == 1 and fr["detected"] == 1 and fr["within_20_ms"] == 1 and fr["recovered"] == 1
+    assert fr["T_ctrl_always_finite"] and fr["T_ctrl_always_in_envelope"]
     ev = read_events(out / "events.parquet")
     kinds = {e["kind"] for e in ev}
     assert {"transition", "fault"} <= kinds
