@@ -132,21 +132,56 @@ class Reidentify:
     analysis (:class:`ocm.supervised.ModelAnalysis`) on it. Nothing is proposed when the
     window does not identify the model (no zero crossing, too little excitation), when the
     identified model is within ``min_change`` (relative, per parameter) of the active set's
-    design model (the drive train did not drift), or when no re-design damps the identified
-    model better (by ``min_improvement`` in damping ratio, at a modulus margin of ``min_margin``)
-    than the active set does: then the model is accepted and the monitor learns its baselines
-    again. The re-designs: ``design`` from scratch, and the active controller improved by the
+    design model (the drive train did not drift), or when no re-design beats the active set on
+    the identified model (:meth:`score`, :meth:`choose`: the settling after a tip-in on the
+    nonlinear model with backlash, at a modulus margin and no worse at zero crossings): then the
+    model is accepted and the monitor learns its baselines again. The re-designs: ``design``
+    from scratch, and the active controller improved by the
     convex iteration started from it (a local method keeps what it has)."""
 
     def __init__(self, nominal: PlantConfig, sensors: SensorConfig, timing: TimingConfig, design: DesignMethod,
                  envelope: Envelope, *, window_s: float = 10.0, latency_s: float = 0.5, min_change: float = 0.05,
-                 spread: float = 0.3, min_margin: float = 0.5, min_improvement: float = 0.02):  # fmt: skip
+                 spread: float = 0.3, min_margin: float = 0.5, min_improvement: float = 0.1):  # fmt: skip
         self.model, self.sensors, self.timing = nominal, sensors, timing
         self.design, self.envelope, self.min_change, self.spread = design, envelope, min_change, spread
         self.min_margin, self.min_improvement = min_margin, min_improvement
         self.window_ticks = max(1, int(round(window_s / timing.sample_time_s)))
         self.latency_ticks = max(0, int(round(latency_s / timing.sample_time_s)))
         self.designs: dict[str, tuple[ParameterSet, object, PlantConfig]] = {}
+
+    def score(self, ps: ParameterSet, rep, model: PlantConfig, f0_hz: float) -> dict:
+        """A set on the identified model: the linear loop's modulus margin and drive-train
+        damping, and on the nonlinear model with backlash the settling time after a clean tip-in
+        and the largest oscillation after a zero crossing of the torque, relative to no control."""
+        from ocm.paper import crossing_growth, tip_in_drive, with_and_without
+        from sim.config import DriveConfig, StepsProfile
+
+        _, _, k = with_and_without(model, self.sensors, self.timing, tip_in_drive(), ps, f0_hz=f0_hz)
+        zc = DriveConfig(duration_s=3.0, driver=StepsProfile(points=[(0.0, 50.0), (1.0, -40.0), (2.0, 50.0)], ramp_s=0.04))
+        off, on, _ = with_and_without(model, self.sensors, self.timing, zc, ps, f0_hz=f0_hz)
+        g = crossing_growth(off, on, self.timing.sample_time_s, f0_hz, window_s=min(0.9, 3.0 / f0_hz))
+        return {"modulus_margin": rep.modulus_margin[0], "damping_ratio": rep.drive_train_damping[0],
+                "tip_in_settling_time_s": k["settling_time_s"], "crossing_growth": float(g.max()) if g.size else math.nan}
+
+    def choose(self, scores: dict[str, dict]) -> str | None:
+        """The option with the shortest tip-in settling among those with the modulus margin
+        ``min_margin`` and no more oscillation at zero crossings than the active set (10 %
+        slack); the active set (if it is an option and feasible) unless the best beats its
+        settling by ``min_improvement`` (relative)."""
+        def ok(v):
+            return all(math.isfinite(v[k]) for k in ("modulus_margin", "tip_in_settling_time_s", "crossing_growth"))
+
+        act = scores.get("active")
+        cross_cap = 1.1 * act["crossing_growth"] + 0.02 if act is not None and ok(act) else math.inf
+        feas = {n: v for n, v in scores.items() if ok(v) and v["modulus_margin"] >= self.min_margin
+                and v["crossing_growth"] <= cross_cap}  # fmt: skip
+        if not feas:
+            return None
+        best = min(feas, key=lambda n: (feas[n]["tip_in_settling_time_s"], n != "active"))
+        if "active" in feas and best != "active":
+            if feas[best]["tip_in_settling_time_s"] > (1.0 - self.min_improvement) * feas["active"]["tip_in_settling_time_s"]:
+                return "active"
+        return best
 
     def job(self, tick: int, window: dict[str, np.ndarray], active: ParameterSet) -> JobResult:
         from cognitive.identify import IdentificationError, Record, identify_window, open_loop_model
@@ -176,25 +211,21 @@ class Reidentify:
         nominal = nominal_of(model)
         N = self.sensors.w2_delay_samples
         self.model = model
-        # the fresh design, and the active controller improved on the identified model (the
-        # convex iteration started from it, with the observer re-designed): the better of the
-        # two is proposed if it damps the identified model better than the active set does
         plants = {"identified": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal, self.spread))}
-        active_rep = ds.design_report(active, plants) if active.id != "off" else None
-        options = [self.design(nominal, ts, N, self.envelope)]
-        if active_rep is not None:
+        options = [("design", *self.design(nominal, ts, N, self.envelope))]
+        if active.id != "off":
             ps_s, rep_s, _ = ds.design_convex(nominal, ts, N, start=active.controller, zeta_ref=1.0, envelope=self.envelope)
-            options.append((ps_s, rep_s))
-        ok = [o for o in options if o[1].modulus_margin[0] >= self.min_margin] or options
-        ps, rep = max(ok, key=lambda o: o[1].drive_train_damping[0])
-        info |= {"design_damping_ratio": rep.drive_train_damping[0], "design_modulus_margin": rep.modulus_margin[0]}
-        if active_rep is not None:
-            za, ma = active_rep.drive_train_damping[0], active_rep.modulus_margin[0]
-            info |= {"active_damping_ratio": za, "active_modulus_margin": ma}
-            if ma >= self.min_margin and za >= rep.drive_train_damping[0] - self.min_improvement:
-                return JobResult(None, info=info | {"outcome": f"the active set stays (damping {za:.3f} on the "
-                                                    f"identified model, a re-design {rep.drive_train_damping[0]:.3f})"},
-                                 accept_model=True)  # fmt: skip
+            options.append(("from_active", ps_s, rep_s))
+            options.append(("active", active, ds.design_report(active, plants)))
+        scores = {name: self.score(ps_, rep_, model, nominal.f0_hz) for name, ps_, rep_ in options}
+        info["options"] = scores
+        name = self.choose(scores)
+        if name == "active" or name is None:
+            return JobResult(None, info=info | {"outcome": "the active set stays: no re-design does better on the "
+                                                "identified model"}, accept_model=True)  # fmt: skip
+        _, ps, rep = next(o for o in options if o[0] == name)
+        info |= {"chosen": name, "design_damping_ratio": rep.drive_train_damping[0],
+                 "design_modulus_margin": rep.modulus_margin[0]}  # fmt: skip
         self.designs[ps.id] = (ps, rep, model)
         analysis = ModelAnalysis(nominal, model, self.sensors, self.timing, spread=self.spread)
         return JobResult(Candidate.from_parameter_set(ps), analysis, nominal.f0_hz, info | {"outcome": "proposed"}, ps, rep)
@@ -217,6 +248,32 @@ def _innovations(layer, st, U: np.ndarray) -> np.ndarray:
     return e
 
 
+def loop_params_observer(loop: lp.ClosedLoop, slot: int) -> tuple[float, float]:
+    """(stiffness, backlash half width) of the observer model in a slot of vehicle 0."""
+    from controller.rt import C_, PHIB
+
+    rec = lp.lane_values_params(loop, "rt1" if slot else "rt0")[0]
+    return float(rec[C_]), float(rec[PHIB])
+
+
+def _equivalent_twist(dphi: float, C_a: float, phib_a: float, C_c: float, phib_c: float) -> float:
+    """The twist at which a model (C_c, phib_c) has the gear torque that (C_a, phib_a) has at
+    ``dphi``; in the gap, the same relative position in it."""
+    T = C_a * (dphi - min(max(dphi, -phib_a), phib_a))
+    if T > 0.0:
+        return T / C_c + phib_c
+    if T < 0.0:
+        return T / C_c - phib_c
+    return dphi / phib_a * phib_c if phib_a > 0.0 else 0.0
+
+
+def _last_levels(sig: dict | None) -> tuple[float, float]:
+    """(w1, T_driver) at the end of a period: the levels a retuned monitor's filters start at."""
+    if sig is None:
+        return 0.0, 0.0
+    return float(np.nan_to_num(sig["w1_meas_rad_s"][-1])), float(np.nan_to_num(sig["T_driver_Nm"][-1]))
+
+
 def _warm_replay(loop: lp.ClosedLoop, state: lp.LoopState, ps: ParameterSet):
     """A per-tick real-time layer with ``ps`` whose observer starts from the state (and the
     delay ring) of the loop's active observer at this tick boundary: the shadow run."""
@@ -226,6 +283,12 @@ def _warm_replay(loop: lp.ClosedLoop, state: lp.LoopState, ps: ParameterSet):
     a = int(x[rt.RT_XFADE_STATE.index("active")])
     slot = lp.lane_values(loop, state, "rt1" if a else "rt0")[0]
     st.S[: rt.NRS] = slot
+    # the shaft twist re-expressed so that the candidate's model gives the same gear torque
+    # estimate (its stiffness and backlash may differ: a copied twist would start it off by
+    # their ratio)
+    a_obs = loop_params_observer(loop, a)
+    j = rt.RT_SLOT_STATE.index("dphih")
+    st.S[j] = _equivalent_twist(float(slot[j]), *a_obs, ps.observer.stiffness_Nm_per_rad, ps.observer.backlash_half_width_rad)
     n = max(int(loop.ints[lp.I_NOBS]), 1)
     st.R[:n] = state.CR.reshape(-1, 2, n, loop.W)[0, a, :, 0]
     st.k = state.k
@@ -278,6 +341,7 @@ def run_layers(
     window: dict[str, list] = {}
     shadow = None  # the candidate's replayed real-time layer and its state
     recentre = None  # (set id, its first mode, tick): re-centre the monitor on the set's mode
+    widened = False  # the monitor's band holds the active and the candidate's modes
     on: dict[str, tuple[int, int]] = {}
     last_sig = None
     n_total = loop.n_ticks
@@ -305,6 +369,15 @@ def run_layers(
                 supervisor = Supervisor(supervisor.cfg, jr.analysis, dynamic)
                 f0_of[cand.id] = jr.f0_hz
             sst, _ = supervisor.handle(sst, Propose(k, cand))
+            f_c = f0_of.get(cand.id, math.nan)
+            if sst.mode == Mode.CANDIDATE_VALIDATION and sst.candidate_raw.id == cand.id and f_c == f_c and \
+                    abs(f_c / mcfg.f0_hz - 1.0) > 0.05:  # fmt: skip
+                # the candidate is for a moved mode: watch a band holding both, from now on, so
+                # that the rollback compares the sets' oscillation in the same band
+                lo, hi = min(f_c, mcfg.f0_hz), max(f_c, mcfg.f0_hz)
+                mcfg = dataclasses.replace(mcfg, f0_hz=math.sqrt(lo * hi), band_ratio=monitor.band_ratio * math.sqrt(hi / lo))
+                mst = monitor_retune(mcfg, mst, *_last_levels(last_sig))
+                widened = True
         m = min(period_ticks, n_total - k)
         state, rec = lp.advance(loop, state, m, record=RECORD)
         sig = {name: rec[name][:, 0].copy() for name in RECORD}
@@ -360,8 +433,9 @@ def run_layers(
                     # the monitor moves to the new set's mode once the set has proved itself
                     # (the rollback check compares gains in the band the previous set was judged in)
                     f0 = f0_of.get(act.ps.id, mcfg.f0_hz)
-                    recentre = (act.ps.id, f0, state.k + supervisor.cfg.crossfade_ticks
-                                + supervisor.cfg.rollback_window_ticks) if f0 == f0 and f0 != mcfg.f0_hz else None
+                    c = supervisor.cfg
+                    recentre = (act.ps.id, f0, state.k + c.crossfade_ticks + c.rollback_settle_ticks
+                                + c.rollback_window_ticks) if act.reason.startswith("switch") and widened else None
             elif isinstance(act, RequestReidentification):
                 reid.append(state.k)
                 if cognitive is not None and job is None and not any(p[3] is not None for p in props):
@@ -369,9 +443,15 @@ def run_layers(
                     window = {n: [] for n in WINDOW_SIGNALS}
         if recentre is not None and state.k > recentre[2]:
             if sst.active.id == recentre[0] and sst.mode == Mode.NOMINAL:
-                mcfg = dataclasses.replace(mcfg, f0_hz=recentre[1])
-                mst = monitor_retune(mcfg, mst, float(np.nan_to_num(sig["w1_meas_rad_s"][-1])), float(sig["T_driver_Nm"][-1]))
+                mcfg = dataclasses.replace(mcfg, f0_hz=recentre[1], band_ratio=monitor.band_ratio)
+                mst = monitor_retune(mcfg, mst, *_last_levels(sig))
             recentre = None
+            widened = False
+        if widened and recentre is None and sst.mode in (Mode.NOMINAL, Mode.DEGRADED, Mode.FALLBACK):
+            # the candidate is gone (rejected, rolled back, a fault): back to the active set's band
+            mcfg = dataclasses.replace(mcfg, f0_hz=f0_of.get(sst.active.id, monitor.f0_hz), band_ratio=monitor.band_ratio)
+            mst = monitor_retune(mcfg, mst, *_last_levels(sig))
+            widened = False
         active_ids.append(sst.active.id)
     signals = {name: np.concatenate(v) for name, v in parts.items()}
     t = np.arange(signals["T_ref_Nm"].size) * ts

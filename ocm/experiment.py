@@ -124,7 +124,8 @@ def _supervision(run_, ts: float) -> dict:
         "reidentification_requests_s": [k * ts for k in run_.reidentification_requests],
         "jobs": [{"requested_s": j.requested * ts, "window_done_s": j.done * ts if j.done >= 0 else None,
                   "proposed_s": j.proposed * ts if j.proposed >= 0 else None, "candidate": j.candidate_id}
-                 | {k: v for k, v in j.info.items() if k in ("outcome", "identified", "relative_change", "confidence")}
+                 | {k: v for k, v in j.info.items() if k in ("outcome", "identified", "relative_change", "confidence",
+                                                             "chosen", "options")}
                  for j in run_.jobs],  # fmt: skip
         "envelope_counters": run_.counters,
     }
@@ -215,9 +216,11 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                         max_rate_Nm_per_s=oc.rate_limit_Nm_per_s, shadow_ticks=max(1, round(oc.shadow_s / ts)),
                         max_innovation_ratio=oc.shadow_innovation_ratio)  # fmt: skip
     scfg = SupervisorConfig(limits=limits, crossfade_ticks=round(oc.crossfade_s / ts), min_dwell_ticks=round(oc.min_dwell_s / ts),
-                            reidentify_interval_ticks=max(1, round(oc.reidentify_interval_s / ts)))  # fmt: skip
+                            reidentify_interval_ticks=max(1, round(oc.reidentify_interval_s / ts)),
+                            rollback_settle_ticks=round(2.0 * MonitorConfig.energy_tau_s / ts))  # fmt: skip
     analysis = ModelAnalysis(nominal, model, cfg.sensors, cfg.timing, spread=oc.uncertainty_spread)
-    mon = MonitorConfig(ts=ts, f0_hz=f0, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg))
+    mon = MonitorConfig(ts=ts, f0_hz=f0, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg),
+                        max_twist_rad=_max_twist(cfg, nominal))
     from ocm.paper import mode_hz
 
     results: dict[str, ScenarioResult] = {}
@@ -286,9 +289,14 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             sw = [t.tick for t in main.transitions if t.reason.startswith("switched to")]
             if sw and (off["t_s"].size - sw[-1]) * ts >= 4.0:
                 k0 = sw[-1]
-                entry["after_last_switch"] = {"from_s": k0 * ts,
-                                              "adaptive": _kpis(_after(off, k0), _after(on, k0), ts, f0_sc, inertias),
-                                              "fixed": _kpis(_after(off, k0), _after(fixed, k0), ts, f0_sc, inertias)}  # fmt: skip
+                # the drive train as it is after the last drift before the switch: its mode
+                now = [p for t, p in changes if t <= k0 * ts]
+                truth = now[-1] if now else cfg.plant
+                f0_now = mode_hz(truth, off["T_gear_Nm"][k0:], ts)
+                inr = (truth.J1_kgm2, nominal_of(truth).J2_kgm2)
+                entry["after_last_switch"] = {"from_s": k0 * ts, "f0_hz": f0_now,
+                                              "adaptive": _kpis(_after(off, k0), _after(on, k0), ts, f0_now, inr),
+                                              "fixed": _kpis(_after(off, k0), _after(fixed, k0), ts, f0_now, inr)}  # fmt: skip
         if oc.mode != "off":
             truth = changes[-1][1] if changes else cfg.plant
             final = psets.get(main.active_ids[-1]) if main.active_ids else None
@@ -346,6 +354,26 @@ def _template(nominal: ds.NominalPlant, ts: float, N: int, env: Envelope) -> Par
 
     ps = ds._dummy_set(nominal, ts, N, L=ds.default_kalman_gains(nominal, ts, N)).model_copy(update={"envelope": env})
     return off_set(ps)
+
+
+def _max_twist(cfg: ExperimentConfig, nominal: ds.NominalPlant) -> float:
+    """1.5 times the twist range of the design model's shaft between the largest positive and
+    negative torques (driver demand of any scenario plus the damping's saturation), gap
+    included: the bound of the monitor's stuck-w2 check."""
+    from sim.profiles import make_drive
+
+    peak = 0.0
+    for sc in cfg.scenario:
+        d = make_drive(sc, cfg.timing.sample_time_s)
+        peak = max(peak, float(np.max(np.abs(_driver_samples(d)))))
+    T = peak + cfg.ocm.T_ctrl_max_Nm
+    return 1.5 * (2.0 * T / nominal.stiffness_Nm_per_rad + 4.0 * nominal.backlash_half_width_rad)
+
+
+def _driver_samples(drive) -> np.ndarray:
+    from sim.profiles import drive_block
+
+    return drive_block(drive, 0, drive.n_ticks)[0]  # the driver row of DRIVE_ROWS
 
 
 def _w1_quantum(cfg: ExperimentConfig) -> float:

@@ -693,6 +693,13 @@ def lane_values(loop: ClosedLoop, state: LoopState, section: str) -> np.ndarray:
     return rows[:, sec.offset : sec.offset + sec.size]
 
 
+def lane_values_params(loop: ClosedLoop, section: str) -> np.ndarray:
+    """Copy of one parameter section, shape (n_vehicles, n_fields)."""
+    rows = unpack_lanes(loop.P, NP, loop.W, loop.n_lanes)
+    sec = PARAM_LAYOUT[section]
+    return rows[:, sec.offset : sec.offset + sec.size]
+
+
 def plant_state(loop: ClosedLoop, state: LoopState) -> np.ndarray:
     """Plant states (n_vehicles, n_state) of the loop's model."""
     return lane_values(loop, state, "plant")[:, : len(STATE_FIELDS[loop.model_name])]

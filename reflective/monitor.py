@@ -2,7 +2,8 @@
 has, once per supervisor period (M ticks), as a pure function of an explicit state.
 
 - Oscillation gain: w1 (the motor encoder, not delayed) and the driver's torque, both
-  band-passed around the first mode (second-order Butterworth, f0/sqrt 2 .. f0 sqrt 2, states
+  band-passed around the first mode (second-order Butterworth, f0/r .. f0 r with r =
+  ``band_ratio``, sqrt 2 by default; a candidate for a moved mode widens it to both; states
   carried across periods), mean squares smoothed with the time constant ``energy_tau_s``; the
   gain is sqrt(E_w1 / E_driver), in rad/s per Nm: how much the drive train oscillates per unit
   of excitation, a property of the damping rather than of the drive (NaN while the excitation
@@ -10,7 +11,7 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   baseline learnt after the last reset (what the active set reached), or when the envelope
   saturates in more than ``max_saturated_share`` of the ticks.
 - Model drift: the active observer's w1 innovation (``w1_innovation_rad_s``, w1 - w1_hat
-  before the update) and the driver's torque, both band-passed over f0/2 .. 2 f0 (the mode of
+  before the update) and the driver's torque, both band-passed over f0/2 .. 2 f0 (r sqrt 2; the mode of
   a drifted drive train moves), give a model-error gain sqrt(E_innovation / E_driver) the same
   way; ``drifted`` when it exceeds ``drift_factor`` times its baseline (learnt after the last
   reset, like the oscillation gain). A wrong stiffness or backlash in the observer's model
@@ -23,7 +24,9 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   ``w2_min_speed_rad_s``), ``w2_stuck`` / ``w1_stuck`` (the value held exactly for
   ``w2_stuck_ticks`` / ``w1_stuck_ticks`` while the other speed is more than
   ``plausible_slip_rad_s`` away; for w2, w1 averaged over the held run, so that a shaft
-  oscillation does not count: a held value alone is no fault, a quantised speed holds at a
+  oscillation does not count, and the slip integrated over the run beyond ``max_twist_rad``
+  (the most the shaft can twist: a soft shaft unwinding after a tip-out slips for a while, a
+  vehicle driving away from a frozen w2 slips without bound): a held value alone is no fault, a quantised speed holds at a
   steady speed; a stuck sensor is detectable once the speeds part; with ``J1_kgm2``
   a frozen w1 is also a fault when the net torque T_mot - T_gear_hat on J1 over the frozen ticks
   would have moved it by three quanta), ``T_mot_stuck`` (the T_mot estimate frozen for
@@ -53,6 +56,7 @@ class MonitorConfig:
     ts: float
     f0_hz: float
     energy_tau_s: float = 0.5
+    band_ratio: float = math.sqrt(2.0)  # the oscillation band is f0 / band_ratio .. f0 * band_ratio
     min_excitation_Nm: float = 0.5
     degraded_factor: float = 2.0
     baseline_after_s: float = 2.0
@@ -62,6 +66,7 @@ class MonitorConfig:
     w1_stuck_ticks: int = 15
     w2_stuck_ticks: int = 60
     plausible_slip_rad_s: float = 10.0
+    max_twist_rad: float = 0.0  # w2_stuck also needs the slip integrated over the held run beyond this
     J1_kgm2: float | None = None  # with it, a frozen w1 is also checked against the net torque on J1
     w1_quantum_rad_s: float = 0.0
     T_mot_stuck_ticks: int = 30
@@ -109,9 +114,10 @@ def monitor_init(cfg: MonitorConfig, w1_rad_s: float = 0.0, T_driver_Nm: float =
     """The monitor at rest, its band-pass filters in steady state for a constant ``w1_rad_s``
     and ``T_driver_Nm`` (a monitor started while driving sees no start-up transient)."""
     nyq = 0.5 / cfg.ts
-    lo, hi = cfg.f0_hz / math.sqrt(2.0), min(cfg.f0_hz * math.sqrt(2.0), 0.95 * nyq)
+    lo, hi = cfg.f0_hz / cfg.band_ratio, min(cfg.f0_hz * cfg.band_ratio, 0.95 * nyq)
+    wr = cfg.band_ratio * math.sqrt(2.0)  # the drift check's wider band
     sos = butter(2, [lo, hi], btype="band", fs=1.0 / cfg.ts, output="sos")
-    wide = butter(2, [0.5 * cfg.f0_hz, min(2.0 * cfg.f0_hz, 0.95 * nyq)], btype="band", fs=1.0 / cfg.ts, output="sos")
+    wide = butter(2, [cfg.f0_hz / wr, min(cfg.f0_hz * wr, 0.95 * nyq)], btype="band", fs=1.0 / cfg.ts, output="sos")
     z, zw = sosfilt_zi(sos), sosfilt_zi(wide)
     w1 = w1_rad_s if math.isfinite(w1_rad_s) else 0.0
     Td = T_driver_Nm if math.isfinite(T_driver_Nm) else 0.0
@@ -217,7 +223,9 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     else:
         w1_run_sum, w1_run_n = st.w1_during_w2_run[0] + float(np.sum(w1f)), st.w1_during_w2_run[1] + int(np.sum(fin))
     w1_mean = w1_run_sum / w1_run_n if w1_run_n else math.nan
-    if w2_run >= cfg.w2_stuck_ticks and math.isfinite(w2_last) and abs(w1_mean - w2_last) > cfg.plausible_slip_rad_s:
+    slip = abs(w1_mean - w2_last)
+    if w2_run >= cfg.w2_stuck_ticks and math.isfinite(w2_last) and slip > cfg.plausible_slip_rad_s and \
+            slip * w2_run * cfg.ts > cfg.max_twist_rad:  # fmt: skip
         faults.add("w2_stuck")
     w1_last, w1_run = _run(w1, st.w1_last, st.w1_run)
     w2_ok = w2[valid & np.isfinite(w2)]

@@ -28,7 +28,8 @@ Modes and what moves between them:
   the previous set kept as last known good. If within ``rollback_window_ticks`` the oscillation
   gain (oscillation per excitation, :mod:`reflective.monitor`) exceeds ``rollback_factor`` times
   the level of the previous set (the larger of its settled baseline and its gain over the
-  last seconds, the monitor's ``recent_gain``): rollback to the
+  last seconds, the monitor's ``recent_gain``), looked at from ``rollback_settle_ticks`` after
+  the switch on (before, the smoothed gain still holds the previous set's oscillation): rollback to the
   previous set (bumpless), the candidate marked rejected; logged as a transition of the mode
   to itself (the mode does not change).
 - FALLBACK: on a fault (w2 lost or stale, a stuck or non-finite sensor, observer divergence)
@@ -113,6 +114,7 @@ class SupervisorConfig:
     recover_ticks: int = 500
     rollback_window_ticks: int = 2000
     rollback_factor: float = 2.0
+    rollback_settle_ticks: int = 0  # the monitor's gain reflects the new set only after its smoothing time
     fallback_to_last_good: bool = True  # for faults that are not sensor faults
     drift_ticks: int = 1000  # a model drift seen this long asks for a re-identification
     reidentify_interval_ticks: int = 20000  # at most one request per interval
@@ -294,7 +296,8 @@ class Supervisor:
         if st.mode == M.OFF:
             return st, actions
         # rollback watch after a switch
-        if st.mode in (M.NOMINAL, M.DEGRADED) and tick <= st.rollback_until and st.active.id != st.good.id:
+        if st.mode in (M.NOMINAL, M.DEGRADED) and tick <= st.rollback_until and st.active.id != st.good.id and \
+                tick - st.last_switch >= cfg.rollback_settle_ticks:  # fmt: skip
             if obs.oscillation_gain > cfg.rollback_factor * st.baseline_gain:  # False for NaN
                 bad = st.active
                 reason = (f"rollback: oscillation gain {obs.oscillation_gain:.3g} > {cfg.rollback_factor} x "
@@ -366,7 +369,7 @@ class Supervisor:
             return st, actions
         if st.mode == M.CROSSFADE and tick - st.since >= cfg.crossfade_ticks:
             new = st.candidate
-            st = replace(st, good=st.active, active=new, last_switch=tick, rollback_until=tick + cfg.rollback_window_ticks)
+            st = replace(st, good=st.active, active=new, last_switch=tick, rollback_until=tick + cfg.rollback_settle_ticks + cfg.rollback_window_ticks)
             st = self._drop_candidate(st, reject=False)
             st = self._go(st, tick, M.NOMINAL, f"switched to {new.id}")
         return st, actions
