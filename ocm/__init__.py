@@ -8,3 +8,11 @@ def run(config, out=None, **kwargs):
     from ocm.experiment import run as _run
 
     return _run(config, out, **kwargs)
+
+
+def __getattr__(name):
+    if name == "OCM":
+        from ocm.core import OCM
+
+        return OCM
+    raise AttributeError(f"module 'ocm' has no attribute {name!r}")

@@ -22,7 +22,7 @@ __all__ = ["ScenarioConfig", "ExperimentConfig", "OCMConfig", "IdentificationCon
            "CandidateInjection", "PlantDrift", "ConfigError", "load_config", "parse_config", "format_validation_error"]  # fmt: skip
 
 #: the built-in design methods of ocm.core.DESIGN_METHODS
-BUILTIN_DESIGNS = ("convex", "evolution", "best")
+BUILTIN_DESIGNS = ("convex", "evolution", "best", "pareto")
 
 FaultKind = Literal["w2_lost", "w2_stuck", "w2_nan", "w1_stuck", "w1_nan", "w1_glitch", "T_mot_nan", "T_mot_stuck"]
 
@@ -67,6 +67,22 @@ class PlantDrift(Model):
     damping_factor: float = Field(1.0, ge=0.0, le=100.0)
 
 
+class TargetConfig(Model):
+    """Weights of the objectives (comfort, robustness, effort, stress) that pick one design of the
+    Pareto set (``design = "pareto"``); normalised to sum 1."""
+
+    comfort: float = Field(0.4, ge=0.0, le=1.0e3)
+    robustness: float = Field(0.3, ge=0.0, le=1.0e3)
+    effort: float = Field(0.15, ge=0.0, le=1.0e3)
+    stress: float = Field(0.15, ge=0.0, le=1.0e3)
+
+    @model_validator(mode="after")
+    def _not_all_zero(self) -> "TargetConfig":
+        if self.comfort + self.robustness + self.effort + self.stress <= 0.0:
+            raise ValueError("at least one weight must be > 0")
+        return self
+
+
 class OCMConfig(Model):
     """The operator-controller module. ``mode``: ``off`` (no damping), ``fixed`` (designed once
     on [nominal], supervised), ``adaptive`` (designed on the model identified from the
@@ -74,7 +90,9 @@ class OCMConfig(Model):
     monitor sees the drive train drift)."""
 
     mode: Literal["off", "fixed", "adaptive"] = "adaptive"
-    design: str = Field("convex", min_length=1, description="convex | evolution | best | module:function")
+    design: str = Field("convex", min_length=1, description="convex | evolution | best | pareto | module:function")
+    target: TargetConfig = TargetConfig()
+    pareto_report: bool = Field(False, description="with another design method: the Pareto set beside it in the report")
     T_ctrl_max_Nm: float = Field(100.0, gt=0.0, le=1.0e4)
     rate_limit_Nm_per_s: float = Field(2.0e4, gt=0.0, le=1.0e9)
     supervisor_period_samples: int = Field(10, ge=1, le=100000, strict=True)

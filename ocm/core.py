@@ -35,7 +35,7 @@ from reflective.supervisor import Observe, Propose, RequestReidentification, Sup
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.plant import effective_J2
 
-__all__ = ["CognitiveLayer", "JobResult", "Job", "Reidentify", "DesignMethod", "design_method", "DESIGN_METHODS",
+__all__ = ["OCM", "ParetoDesign", "CognitiveLayer", "JobResult", "Job", "Reidentify", "DesignMethod", "design_method", "DESIGN_METHODS",
            "nominal_of", "run_layers", "WINDOW_SIGNALS"]  # fmt: skip
 
 #: signals a cognitive job gets for its window (what the vehicle has, no true states)
@@ -59,13 +59,40 @@ def _best(nominal, ts, N, envelope):
     return ps, rep
 
 
-#: built-in design methods by name
-DESIGN_METHODS: dict[str, DesignMethod] = {"convex": _convex, "evolution": _evolution, "best": _best}
+class ParetoDesign:
+    """The design method ``pareto``: convex designs over a grid of modulus margins and reference
+    dampings (:func:`cognitive.pareto.design_pareto`), their objectives, the Pareto front and
+    the design ``target`` picks. The last :class:`cognitive.pareto.ParetoSet` is kept for the
+    report."""
+
+    def __init__(self, target=None, margins=(0.45, 0.6), zeta_refs=(0.7, 1.4)):
+        from cognitive.pareto import TargetVector
+
+        self.target = target or TargetVector()
+        self.margins, self.zeta_refs = margins, zeta_refs
+        self.last = None
+
+    def __call__(self, nominal, ts, N, envelope):
+        from cognitive.pareto import design_pareto
+
+        self.last = design_pareto(nominal, ts, N, target=self.target, margins=self.margins, zeta_refs=self.zeta_refs,
+                                  envelope=envelope)  # fmt: skip
+        ps = self.last.best
+        plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
+        return ps, ds.design_report(ps, plants)
 
 
-def design_method(name: str) -> DesignMethod:
-    """A built-in method (:data:`DESIGN_METHODS`) or ``package.module:function`` with the
-    signature of :data:`DesignMethod`."""
+#: built-in design methods by name ("pareto" with the default target vector)
+DESIGN_METHODS: dict[str, DesignMethod] = {"convex": _convex, "evolution": _evolution, "best": _best,
+                                           "pareto": ParetoDesign()}  # fmt: skip
+
+
+def design_method(name: str, target=None) -> DesignMethod:
+    """A built-in method (:data:`DESIGN_METHODS`; ``pareto`` picks with ``target``, a
+    :class:`cognitive.pareto.TargetVector`) or ``package.module:function`` with the signature
+    of :data:`DesignMethod`."""
+    if name == "pareto":
+        return ParetoDesign(target)
     if name in DESIGN_METHODS:
         return DESIGN_METHODS[name]
     if ":" not in name:
@@ -246,6 +273,28 @@ def _innovations(layer, st, U: np.ndarray) -> np.ndarray:
         e[i] = u[0] - st.S[j]
         rt.step(layer, st, u, y)
     return e
+
+
+@dataclass(frozen=True)
+class OCM:
+    """The operator-controller module of one vehicle: the ``initial`` set (designed and
+    validated offline), the ``supervisor`` (its configuration and gate analysis), the
+    ``monitor``'s configuration, the ``cognitive`` layer (None: no re-identification, the
+    ``fixed`` mode), the supervisor's period in ticks. :meth:`run` drives it over a drive on the
+    compiled loop (:func:`run_layers`); a fresh run starts from the same state every time."""
+
+    initial: ParameterSet
+    supervisor: Supervisor
+    monitor: MonitorConfig
+    cognitive: CognitiveLayer | None = None
+    period_ticks: int = 10
+
+    def run(self, plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, drive: DriveConfig, *,
+            injections=(), plant_changes=(), seed: int = 0, enabled: bool = True, progress=None):  # fmt: skip
+        """The drive with the OCM in the loop; returns :class:`ocm.supervised.SupervisedRun`."""
+        return run_layers(plant, sensors, timing, drive, self.initial, self.supervisor, self.monitor,
+                          injections=injections, period_ticks=self.period_ticks, seed=seed, enabled=enabled,
+                          plant_changes=plant_changes, cognitive=self.cognitive, progress=progress)  # fmt: skip
 
 
 def loop_params_observer(loop: lp.ClosedLoop, slot: int) -> tuple[float, float]:

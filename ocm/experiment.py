@@ -21,7 +21,7 @@ import numpy as np
 from cognitive import design as ds
 from controller.params import Envelope, ParameterSet
 from ocm.config import ExperimentConfig, load_config
-from ocm.core import Reidentify, design_method, nominal_of, run_layers
+from ocm.core import OCM, Reidentify, design_method, nominal_of
 from ocm.kpi import damping_kpis
 from ocm.supervised import Injection, ModelAnalysis
 from reflective.gate import Candidate, GateLimits
@@ -63,6 +63,8 @@ class Results:
     identification: object = None  # cognitive.identify.IdentificationResult of the test drive
     design_report: object = None
     out: Path | None = None
+    pareto: object = None  # cognitive.pareto.ParetoSet of the initial design (design = "pareto" or pareto_report)
+    pareto_used: list | None = None  # with pareto_report: the objectives of the design used
 
 
 def _candidate(kind: str, base: ParameterSet, nominal: ds.NominalPlant, ts: float, N: int, env: Envelope,
@@ -196,7 +198,9 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
     oc = cfg.ocm
     env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
-    design = design_method(oc.design)
+    from cognitive.pareto import TargetVector
+
+    design = design_method(oc.design, TargetVector(**oc.target.model_dump()))
     believed = cfg.nominal_plant
     ident = None
     ident_doc = None
@@ -211,6 +215,19 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     else:  # damping off throughout: the default observer and no controller
         ps0 = _template(nominal, ts, N, env)
     psets[ps0.id] = ps0
+    pareto = getattr(design, "last", None)  # the initial design's Pareto set (design = "pareto")
+    used = None  # the objectives of the design used, when it is not one of the Pareto set's
+    if pareto is None and oc.pareto_report and oc.mode != "off":
+        from cognitive.pareto import OBJECTIVES, evaluate
+
+        from ocm.core import ParetoDesign
+
+        side = ParetoDesign(TargetVector(**oc.target.model_dump()))
+        side(nominal, ts, N, env)
+        pareto = side.last
+        plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
+        ev = evaluate(ps0, plants)
+        used = [ev[k] for k in OBJECTIVES]
     f0 = nominal.f0_hz
     limits = GateLimits(sample_time_s=ts, delay_samples=N, max_T_ctrl_Nm=oc.T_ctrl_max_Nm,
                         max_rate_Nm_per_s=oc.rate_limit_Nm_per_s, shadow_ticks=max(1, round(oc.shadow_s / ts)),
@@ -230,6 +247,14 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                      "scenarios": {}}  # fmt: skip
     if rep is not None:
         summary["design_report"] = rep.as_dict()
+    if pareto is not None:
+        from cognitive.pareto import OBJECTIVES
+
+        summary["pareto"] = {"objectives": list(OBJECTIVES), "settings": list(pareto.settings), "F": pareto.F.tolist(),
+                             "front": pareto.front.tolist(), "chosen": int(pareto.chosen),
+                             "target": dict(zip(OBJECTIVES, pareto.target.as_array().tolist())),
+                             "sets": [p.id for p in pareto.sets], "design_used": ps0.id,
+                             "design_used_objectives": used}  # fmt: skip
     if ident_doc is not None:
         summary["identification"] = {k: ident_doc[k] for k in ("params", "std_errors", "fit_percent", "identifiable", "elapsed_s")}
     total = sum(round(s.duration_s / ts) for s in cfg.scenario) * (3 if oc.mode == "adaptive" else 2 if oc.mode == "fixed" else 1)
@@ -253,9 +278,9 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                 psets[ps.id] = ps
             injections.append(Injection(c.time_s, candidate=cand))
         changes = tuple((d.time_s, _drifted(cfg.plant, d)) for d in sc.drift)
-        common = dict(period_ticks=oc.supervisor_period_samples, seed=cfg.seed, plant_changes=changes, progress=upd)
-        sup = Supervisor(scfg, analysis)
-        off_run = run_layers(cfg.plant, cfg.sensors, cfg.timing, sc, ps0, sup, mon, enabled=False, **common)
+        common = dict(seed=cfg.seed, plant_changes=changes, progress=upd)
+        fixed_ocm = OCM(ps0, Supervisor(scfg, analysis), mon, None, oc.supervisor_period_samples)
+        off_run = fixed_ocm.run(cfg.plant, cfg.sensors, cfg.timing, sc, enabled=False, **common)
         off = _columns(off_run, ts)
         fixed_run = cog = None
         if oc.mode == "off":
@@ -265,11 +290,10 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                 cog = Reidentify(model, cfg.sensors, cfg.timing, design, env, window_s=oc.identification_window_s,
                                  latency_s=oc.decision_latency_s, spread=oc.uncertainty_spread)  # fmt: skip
                 cog.designs[ps0.id] = (ps0, rep, model)
-            main = run_layers(cfg.plant, cfg.sensors, cfg.timing, sc, ps0, sup, mon, injections=tuple(injections),
-                              cognitive=cog, **common)  # fmt: skip
+            main = dataclasses.replace(fixed_ocm, cognitive=cog).run(cfg.plant, cfg.sensors, cfg.timing, sc,
+                                                                     injections=tuple(injections), **common)  # fmt: skip
             if cog is not None:
-                fixed_run = run_layers(cfg.plant, cfg.sensors, cfg.timing, sc, ps0, sup, mon,
-                                       injections=tuple(injections), **common)  # fmt: skip
+                fixed_run = fixed_ocm.run(cfg.plant, cfg.sensors, cfg.timing, sc, injections=tuple(injections), **common)
                 for ps_, _, _ in cog.designs.values():
                     psets[ps_.id] = ps_
         on = _columns(main, ts)
@@ -325,7 +349,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             "recovered": sum(r["recovered"] for r in rows),
         }  # fmt: skip
     summary = _jsonable(summary)
-    res = Results(cfg, summary, results, events, psets, ident, rep, out)
+    res = Results(cfg, summary, results, events, psets, ident, rep, out, pareto, used)
     if out is not None:
         from ocm.store import write_results
 

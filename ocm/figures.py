@@ -211,3 +211,38 @@ def plot_supervision(sig: dict, transitions, ts: float, path: Path, fixed: dict 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_pareto(pareto, path: Path, used=None) -> Path:
+    """The designs of a Pareto set in the comfort / robustness plane (colour: effort, size:
+    stress), the non-dominated ones ringed, the target vector's choice starred; ``used``: the
+    objectives of the design actually used, if it is another one (a black diamond)."""
+    from cognitive.pareto import OBJECTIVES
+
+    F = np.asarray(pareto.F, dtype=float)
+    ic, ir, ie, isr = (OBJECTIVES.index(n) for n in ("comfort", "robustness", "effort", "stress"))
+    fig, ax = plt.subplots(figsize=(7.5, 5.5))
+    ok = np.all(np.isfinite(F), axis=1)
+    st = F[ok, isr]
+    size = 30 + 120 * (st - st.min()) / (np.ptp(st) or 1.0) if st.size else 30
+    sc = ax.scatter(F[ok, ic], F[ok, ir], c=F[ok, ie], s=size, cmap="viridis", zorder=2)
+    fig.colorbar(sc, ax=ax, label="effort")
+    fr = np.asarray(pareto.front, dtype=int)
+    ax.scatter(F[fr, ic], F[fr, ir], s=260, facecolors="none", edgecolors="k", lw=1.0, label="Pareto front", zorder=3)
+    ax.scatter(F[pareto.chosen, ic], F[pareto.chosen, ir], marker="*", s=350, color="r", zorder=4,
+               label="chosen by the target vector")  # fmt: skip
+    if used is not None:
+        ax.scatter([used[ic]], [used[ir]], marker="D", s=90, color="k", zorder=5, label="design used")
+    for j, st_ in enumerate(pareto.settings):
+        if ok[j]:
+            ax.annotate(f"mm {st_['min_modulus_margin']:g}, zeta {st_['zeta_ref']:g}", (F[j, ic], F[j, ir]), fontsize=7,
+                        xytext=(5, 5), textcoords="offset points")  # fmt: skip
+    w = dict(zip(OBJECTIVES, pareto.target.as_array()))
+    ax.set_xlabel("comfort (residual oscillation after a tip-in, lower is better)")
+    ax.set_ylabel("robustness (1 - smallest modulus margin)")
+    ax.set_title("designs and their objectives; target " + ", ".join(f"{k} {v:.2f}" for k, v in w.items()), fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -92,6 +92,10 @@ def _figures(res, fig: Path) -> None:
         plot_root_locus(nominal.linear(ts), ps0, fig / "root_locus.png")
         plants = {"design model": nominal} | {f"corner {i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
         plot_bode(plants, ps0, fig / "bode.png")
+    if getattr(res, "pareto", None) is not None:
+        from ocm.figures import plot_pareto
+
+        plot_pareto(res.pareto, fig / "pareto_front.png", getattr(res, "pareto_used", None))
     for name, sr in res.scenarios.items():
         f0 = res.summary["scenarios"][name]["kpis"].get("f0_hz") or res.summary["first_mode_hz"]
         plot_time_series(sr.uncontrolled, sr.signals, fig / f"time_series_{name}.png", f"scenario {name}")
@@ -221,6 +225,17 @@ def write_report(out: Path) -> Path:
         parts += ["<h2>Identification (test drive)</h2>", _table(rows, ["parameter", "estimate", "std error"]),
                   f"<p>fit {_fmt(idn['fit_percent'])} %; {html.escape(str(idn['identifiable']))}</p>",
                   _img(fig, "identification_fit.png", "measured and identified model (seed Fig. 3)")]  # fmt: skip
+    if "pareto" in summary:
+        pa = summary["pareto"]
+        rows = [[pa["sets"][i], pa["settings"][i].get("min_modulus_margin"), pa["settings"][i].get("zeta_ref")]
+                + list(pa["F"][i]) + ["front" if i in pa["front"] else "", "chosen" if i == pa["chosen"] else ""]
+                for i in range(len(pa["sets"]))]  # fmt: skip
+        parts += ["<h2>Multi-objective design</h2>",
+                  f"<p>Target vector: {_fmt(pa['target'])} (weights of the objectives scaled over the front).</p>",
+                  _table(rows, ["set", "modulus margin held", "reference damping"] + pa["objectives"] + ["", ""])]  # fmt: skip
+        if pa.get("design_used_objectives"):
+            parts.append(_table([[pa["design_used"]] + list(pa["design_used_objectives"])],
+                                ["design used (not of the set)"] + pa["objectives"]))  # fmt: skip
     if "design_report" in summary:
         dr = summary["design_report"]
         keys = ("drive_train_damping", "drive_train_frequency_hz", "min_damping_1_40_hz", "modulus_margin", "gain_margin",
@@ -230,6 +245,7 @@ def write_report(out: Path) -> Path:
                   f"<p>G_c(1) = {_fmt(dr['Gc_at_1'])}; observer spectral radius {_fmt(dr['observer_spectral_radius'])}</p>",
                   _table(rows, ["plant"] + list(keys)),
                   _img(fig, "root_locus.png", "root locus of the damping loop (seed Fig. 5)"),
+                  _img(fig, "pareto_front.png", "the designs' objectives, the Pareto front and the target vector's choice"),
                   _img(fig, "bode.png", "loop transfer with margins")]  # fmt: skip
     parts.append("<h2>Time series and spectra</h2>")
     for n in sc:

@@ -125,3 +125,23 @@ def test_plant_drift_innovation_and_warm_shadow():
     assert c["T_gear_Nm"][0, 0] == pytest.approx(0.5 * b["T_gear_Nm"][0, 0], rel=0.02)  # half the stiffness at once
     with pytest.raises(ValueError, match="model"):
         lp.set_plant(loop, plant.model_copy(update={"model": "extended"}), timing)
+
+
+def test_pareto_design_picks_from_the_front_with_the_target_vector(tmp_path):
+    import ocm
+    from ocm.core import OCM
+
+    assert ocm.OCM is OCM
+    cfg = dict(SMALL, ocm={"mode": "fixed", "design": "pareto", "target": {"comfort": 1.0, "robustness": 0.0,
+                                                                           "effort": 0.0, "stress": 0.0}})  # fmt: skip
+    cfg["scenario"] = [{"name": "tip", "duration_s": 3.0, "driver": {"kind": "steps", "points": [[0.0, 0.0], [1.0, 60.0]],
+                                                                     "ramp_s": 0.04}}]  # fmt: skip
+    res = run(parse_config(cfg), tmp_path / "res")
+    pa = res.summary["pareto"]
+    assert pa["chosen"] in pa["front"] and res.summary["initial_set"] == pa["sets"][pa["chosen"]]
+    # comfort only: the chosen design has the best comfort on the front
+    comfort = [pa["F"][i][pa["objectives"].index("comfort")] for i in pa["front"]]
+    assert pa["F"][pa["chosen"]][pa["objectives"].index("comfort")] == min(comfort)
+    assert (tmp_path / "res" / "figures" / "pareto_front.png").is_file()
+    with pytest.raises(Exception, match="at least one weight"):
+        parse_config(dict(cfg, ocm={"design": "pareto", "target": {"comfort": 0, "robustness": 0, "effort": 0, "stress": 0}}))
