@@ -36,7 +36,7 @@ import numpy as np
 from cognitive import linear as lin
 from controller.params import DampingController
 
-__all__ = ["ConvexTargets", "ConvexDesigner", "ConvexResult", "WEIGHT_CAP"]
+__all__ = ["ConvexTargets", "ConvexDesigner", "ConvexResult", "WEIGHT_CAP", "designer_for"]
 
 #: cap of the comfort weight (relative to its value at low frequency)
 WEIGHT_CAP = 1.0e4
@@ -224,6 +224,10 @@ class ConvexDesigner:
         the numerator coefficients to expect (the box they stay in is 50 times that).
         ``check(c)``, if given, returns whether a candidate is acceptable (e.g. closed-loop
         eigenvalues inside the unit circle on every plant)."""
+        # warm starts within this design only: Clarabel's persistent solver (cvxpy's solver
+        # cache) starts afresh, so that a design does not depend on the designs before it
+        for p in self.problems.values():
+            getattr(p, "_solver_cache", {}).clear()
         t0 = time.perf_counter()
         if not gain_scale > 0.0 or not math.isfinite(gain_scale):
             raise ValueError(f"gain_scale must be finite and > 0, got {gain_scale}")
@@ -359,6 +363,18 @@ class ConvexDesigner:
         return ConvexResult(c, peak(c, fine=True), band_s, it, self._solves, time.perf_counter() - t0, tuple(history),
                             status)
 
+
+
+_DESIGNERS: dict[tuple[float, int, int], "ConvexDesigner"] = {}
+
+
+def designer_for(ts: float, n_plants: int, n_grid: int = 160) -> "ConvexDesigner":
+    """A :class:`ConvexDesigner` for these sizes, built once per process and then re-solved
+    (its Parameters are set before every solve; not for concurrent use from threads)."""
+    key = (float(ts), int(n_plants), int(n_grid))
+    if key not in _DESIGNERS:
+        _DESIGNERS[key] = ConvexDesigner(ts, n_plants, n_grid)
+    return _DESIGNERS[key]
 
 def _controller_or_none(v: np.ndarray) -> DampingController | None:
     try:

@@ -786,15 +786,15 @@ def design_convex(
     ``L`` (default: the steady-state Kalman gains of :func:`default_kalman_gains`), G_c from
     the convex-concave iteration over the nominal plant and, if ``robust``, the uncertainty
     corners, started from ``start`` (e.g. the active set's controller; default: no control).
-    ``designer`` is a built :class:`cognitive.convex.ConvexDesigner` for as many plants (built
-    here if None): re-designs with it only re-solve.
+    ``designer`` is a built :class:`cognitive.convex.ConvexDesigner` for as many plants (None:
+    the one of :func:`cognitive.convex.designer_for`, built once per process): re-designs with it only re-solve.
 
     The iteration is local, and where it ends depends on the reference mode's damping
     ``zeta_ref``: with several values each is run and the design with the best drive-train
     damping on the nominal plant (among those meeting the nominal modulus margin, if any) is
     kept. A re-design from the active controller needs one (that of the active design).
     Returns (ParameterSet, DesignReport, ConvexResult)."""
-    from cognitive.convex import ConvexDesigner, ConvexTargets
+    from cognitive.convex import ConvexTargets, designer_for
 
     targets = targets or ConvexTargets()
     plants = [nominal] + (uncertainty_corners(nominal) if robust else [])
@@ -804,7 +804,7 @@ def design_convex(
     report_plants = plants
     plants = [_with_min_damping(q, 0.005) for q in plants]
     if designer is None:
-        designer = ConvexDesigner(ts, len(plants))
+        designer = designer_for(ts, len(plants))
     if designer.n_plants != len(plants) or designer.ts != ts:
         raise ValueError(f"the designer was built for {designer.n_plants} plants at ts = {designer.ts}; "
                          f"this design has {len(plants)} at ts = {ts}")

@@ -245,13 +245,13 @@ def design_pareto(
     reference mode and the bound on |G_c S| at high frequency; their objectives over the nominal
     plant and the uncertainty corners; the Pareto front; the design the target vector (adapted
     to ``conditions`` by :func:`adapt_target`, if given) picks."""
-    from cognitive.convex import ConvexDesigner, ConvexTargets
+    from cognitive.convex import ConvexTargets, designer_for
 
     rules: tuple[str, ...] = ()
     if conditions is not None:
         target, rules = adapt_target(target, conditions)
     plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
-    designer = designer or ConvexDesigner(ts, len(plants))
+    designer = designer or designer_for(ts, len(plants))
     sets, settings, rows, details = [], [], [], []
     L = ds.default_kalman_gains(nominal, ts, delay_samples)
     for m in margins:

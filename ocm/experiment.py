@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -108,6 +109,45 @@ def _drifted(plant: PlantConfig, d) -> PlantConfig:
     return plant.model_copy(update=upd)
 
 
+def uncontrolled(cfg: ExperimentConfig, sc, ps: ParameterSet, changes=(), progress=None,
+                 period_ticks: int | None = None) -> dict[str, np.ndarray]:
+    """The scenario without damping (the KPIs' reference): the compiled loop with the off set
+    of ``ps`` (its observer runs, G_c = 0), the drifts applied, no supervisor (nothing it could
+    do: the same as :func:`ocm.core.run_layers` with ``enabled=False``, in a few calls)."""
+    from ocm import loop as lp
+    from ocm.core import RECORD
+    from reflective.supervisor import off_set
+
+    ts = cfg.timing.sample_time_s
+    off = off_set(ps)
+    loop = lp.make_closed_loop(cfg.plant, cfg.sensors, cfg.timing, sc, off, seed=cfg.seed,
+                               observer_delay_samples=off.observer.delay_samples)  # fmt: skip
+    state = lp.initial_state(loop)
+    M = period_ticks or cfg.ocm.supervisor_period_samples  # drifts act at the supervisor's period boundaries
+
+    def at(t):
+        return min(loop.n_ticks, -(-int(round(t / ts)) // M) * M)
+
+    marks = sorted({at(t) for t, _ in changes} | {loop.n_ticks})
+    plants = {}
+    for t, p in changes:
+        plants[at(t)] = p
+    parts: dict[str, list] = {k: [] for k in RECORD}
+    for m in marks:
+        for k in sorted(plants):
+            if k <= state.k:
+                loop = lp.set_plant(loop, plants.pop(k), cfg.timing)
+        if m > state.k:
+            res = lp.simulate(loop, state, m - state.k, record=RECORD)
+            state = res.state
+            for k in RECORD:
+                parts[k].append(res.signals[k][:, 0])
+            if progress is not None:
+                progress(res.t_s.size)
+    sig = {k: np.concatenate(v) for k, v in parts.items()}
+    return {"t_s": np.arange(sig["T_ref_Nm"].size) * ts} | {c: sig[c] for c in TIMESERIES_COLUMNS[1:]}
+
+
 def _columns(run_, ts: float) -> dict[str, np.ndarray]:
     s = run_.signals
     return {"t_s": run_.t_s} | {c: s[c] for c in TIMESERIES_COLUMNS[1:]}
@@ -197,6 +237,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             raise ResultsFolderError(f"{out} exists and is not empty; pass --overwrite to write into it")
     ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
     oc = cfg.ocm
+    timings: dict[str, float] = {}
     env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
     from cognitive.pareto import TargetVector
 
@@ -205,11 +246,14 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     ident = None
     ident_doc = None
     if cfg.identification is not None:
+        t0 = time.perf_counter()
         ident, ident_doc, believed = _identify(cfg, believed)
+        timings["identification"] = time.perf_counter() - t0
     model = believed if oc.mode == "adaptive" else cfg.nominal_plant
     nominal = nominal_of(model)
     psets: dict[str, ParameterSet] = {}
     rep = None
+    t0 = time.perf_counter()
     if oc.mode != "off" or any(s.candidates for s in cfg.scenario):
         ps0, rep = design(nominal, ts, N, env)
     else:  # damping off throughout: the default observer and no controller
@@ -218,16 +262,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     pareto = getattr(design, "last", None)  # the initial design's Pareto set (design = "pareto")
     used = None  # the objectives of the design used, when it is not one of the Pareto set's
     if pareto is None and oc.pareto_report and oc.mode != "off":
-        from cognitive.pareto import OBJECTIVES, evaluate
-
-        from ocm.core import ParetoDesign
-
-        side = ParetoDesign(TargetVector(**oc.target.model_dump()))
-        side(nominal, ts, N, env)
-        pareto = side.last
-        plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
-        ev = evaluate(ps0, plants)
-        used = [ev[k] for k in OBJECTIVES]
+        pareto, used, timings["pareto_report"] = _pareto_beside(nominal, ts, N, env, ps0, TargetVector(**oc.target.model_dump()))
     f0 = nominal.f0_hz
     limits = GateLimits(sample_time_s=ts, delay_samples=N, max_T_ctrl_Nm=oc.T_ctrl_max_Nm,
                         max_rate_Nm_per_s=oc.rate_limit_Nm_per_s, shadow_ticks=max(1, round(oc.shadow_s / ts)),
@@ -248,23 +283,19 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     if rep is not None:
         summary["design_report"] = rep.as_dict()
     if pareto is not None:
-        from cognitive.pareto import OBJECTIVES
-
-        summary["pareto"] = {"objectives": list(OBJECTIVES), "settings": list(pareto.settings), "F": pareto.F.tolist(),
-                             "front": pareto.front.tolist(), "chosen": int(pareto.chosen),
-                             "target": dict(zip(OBJECTIVES, pareto.target.as_array().tolist())),
-                             "sets": [p.id for p in pareto.sets], "design_used": ps0.id,
-                             "design_used_objectives": used}  # fmt: skip
+        _pareto_summary(summary, pareto, ps0, used)
     if ident_doc is not None:
         summary["identification"] = {k: ident_doc[k] for k in ("params", "std_errors", "fit_percent", "identifiable", "elapsed_s")}
-    total = sum(round(s.duration_s / ts) for s in cfg.scenario) * (3 if oc.mode == "adaptive" else 2 if oc.mode == "fixed" else 1)
+    total = sum(round(s.duration_s / ts) for s in cfg.scenario) * (3 if oc.mode == "adaptive" else 2)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=total, unit="tick", unit_scale=True, desc="ocm run")
     upd = bar.update if bar is not None else None
+    timings["design"] = time.perf_counter() - t0 - timings.get("pareto_report", 0.0)
     for sc in cfg.scenario:
+        t0 = time.perf_counter()
         injections = [Injection(f.time_s, fault=f.kind, duration_s=f.duration_s, value=f.value) for f in sc.faults]
         for c in sc.candidates:
             if c.kind == "file":
@@ -280,11 +311,11 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
         changes = tuple((d.time_s, _drifted(cfg.plant, d)) for d in sc.drift)
         common = dict(seed=cfg.seed, plant_changes=changes, progress=upd)
         fixed_ocm = OCM(ps0, Supervisor(scfg, analysis), mon, None, oc.supervisor_period_samples)
-        off_run = fixed_ocm.run(cfg.plant, cfg.sensors, cfg.timing, sc, enabled=False, **common)
-        off = _columns(off_run, ts)
+        off = uncontrolled(cfg, sc, ps0, changes, upd)
         fixed_run = cog = None
-        if oc.mode == "off":
-            main = off_run
+        if oc.mode == "off":  # the supervisor runs, OFF throughout (faults and candidates are logged)
+            main = fixed_ocm.run(cfg.plant, cfg.sensors, cfg.timing, sc, enabled=False, injections=tuple(injections),
+                                 seed=cfg.seed, plant_changes=changes)  # fmt: skip
         else:
             if oc.mode == "adaptive":
                 cog = Reidentify(model, cfg.sensors, cfg.timing, design, env, window_s=oc.identification_window_s,
@@ -331,6 +362,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             entry["faults"] = _fault_rows(main, ts, oc.T_ctrl_max_Nm)
         summary["scenarios"][sc.name] = entry
         results[sc.name] = ScenarioResult(sc.name, k, on, off, fixed, main)
+        timings[f"scenario {sc.name}"] = time.perf_counter() - t0
         events += _events(sc.name, main, ts)
     if bar is not None:
         bar.close()
@@ -348,6 +380,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             "not_detected": [f"{r['scenario']}:{r['fault']}@{r['time_s']:g}s" for r in rows if r["fallback_latency_ms"] is None],
             "recovered": sum(r["recovered"] for r in rows),
         }  # fmt: skip
+    summary["timings_s"] = timings  # wall clock of the steps (figures and report: written after)
     summary = _jsonable(summary)
     res = Results(cfg, summary, results, events, psets, ident, rep, out, pareto, used)
     if out is not None:
@@ -355,6 +388,26 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
 
         write_results(res, out, ident_doc, figures=figures)
     return res
+
+
+def _pareto_beside(nominal, ts, N, env, ps0, target):
+    """The Pareto set of convex designs for the report, the objectives of ``ps0``, the time taken."""
+    from cognitive.pareto import OBJECTIVES, design_pareto, evaluate
+
+    t0 = time.perf_counter()
+    plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
+    pareto = design_pareto(nominal, ts, N, target=target, margins=(0.45, 0.6), zeta_refs=(0.7, 1.4), envelope=env)
+    ev = evaluate(ps0, plants)
+    return pareto, [ev[k] for k in OBJECTIVES], time.perf_counter() - t0
+
+
+def _pareto_summary(summary: dict, pareto, ps0: ParameterSet, used) -> None:
+    from cognitive.pareto import OBJECTIVES
+
+    summary["pareto"] = {"objectives": list(OBJECTIVES), "settings": list(pareto.settings), "F": pareto.F.tolist(),
+                         "front": pareto.front.tolist(), "chosen": int(pareto.chosen),
+                         "target": dict(zip(OBJECTIVES, pareto.target.as_array().tolist())),
+                         "sets": [p.id for p in pareto.sets], "design_used": ps0.id, "design_used_objectives": used}  # fmt: skip
 
 
 def _probe(truth: PlantConfig, ps: ParameterSet, cfg: ExperimentConfig, f0: float) -> dict:

@@ -145,3 +145,26 @@ def test_pareto_design_picks_from_the_front_with_the_target_vector(tmp_path):
     assert (tmp_path / "res" / "figures" / "pareto_front.png").is_file()
     with pytest.raises(Exception, match="at least one weight"):
         parse_config(dict(cfg, ocm={"design": "pareto", "target": {"comfort": 0, "robustness": 0, "effort": 0, "stress": 0}}))
+
+
+def test_the_uncontrolled_reference_equals_the_supervised_loop_switched_off():
+    from cognitive import design as ds
+    from ocm.core import OCM, nominal_of
+    from ocm.experiment import _drifted, _columns, uncontrolled
+    from reflective.gate import GateLimits
+    from reflective.monitor import MonitorConfig
+    from reflective.supervisor import Supervisor, SupervisorConfig
+
+    cfg = parse_config(dict(SMALL, scenario=[{"name": "d", "duration_s": 3.0, "drift": [{"time_s": 1.2345, "stiffness_factor": 0.5}],
+                                              "driver": {"kind": "steps", "points": [[0.0, 0.0], [0.5, 60.0]], "ramp_s": 0.04}}]))  # fmt: skip
+    sc = cfg.scenario[0]
+    nominal = nominal_of(cfg.plant)
+    ps = ds._dummy_set(nominal, 0.001, 10, L=ds.default_kalman_gains(nominal, 0.001, 10))
+    changes = tuple((d.time_s, _drifted(cfg.plant, d)) for d in sc.drift)
+    sup = Supervisor(SupervisorConfig(limits=GateLimits(sample_time_s=0.001, delay_samples=10)))
+    r = OCM(ps, sup, MonitorConfig(ts=0.001, f0_hz=nominal.f0_hz)).run(cfg.plant, cfg.sensors, cfg.timing, sc,
+                                                                       enabled=False, plant_changes=changes)  # fmt: skip
+    a, b = uncontrolled(cfg, sc, ps, changes), _columns(r, 0.001)
+    assert set(a) == set(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
