@@ -168,7 +168,7 @@ class Reidentify:
 
     def __init__(self, nominal: PlantConfig, sensors: SensorConfig, timing: TimingConfig, design: DesignMethod,
                  envelope: Envelope, *, window_s: float = 10.0, latency_s: float = 0.5, min_change: float = 0.05,
-                 spread: float = 0.3, min_margin: float = 0.5, min_improvement: float = 0.1):  # fmt: skip
+                 spread: float = 0.3, min_margin: float = 0.45, min_improvement: float = 0.1):  # fmt: skip
         self.model, self.sensors, self.timing = nominal, sensors, timing
         self.design, self.envelope, self.min_change, self.spread = design, envelope, min_change, spread
         self.min_margin, self.min_improvement = min_margin, min_improvement
@@ -352,8 +352,8 @@ def run_layers(
     initial: ParameterSet,
     supervisor: Supervisor,
     monitor: MonitorConfig,
-    *,
     injections=(),
+    *,
     period_ticks: int = 10,
     seed: int = 0,
     enabled: bool = True,
@@ -361,9 +361,18 @@ def run_layers(
     cognitive: CognitiveLayer | None = None,
     progress=None,
 ):
-    """The three layers on one clock over ``drive`` (see :func:`ocm.supervised.run_supervised`
-    for the arguments); returns a :class:`ocm.supervised.SupervisedRun`. ``progress``: a
-    callable taking the number of ticks advanced (e.g. a tqdm bar's ``update``)."""
+    """The three layers on one clock over ``drive``; returns :class:`ocm.supervised.SupervisedRun`.
+
+    The compiled loop runs ``period_ticks`` at a time; then the monitor and the supervisor see
+    the period, and the supervisor's actions become swaps at the tick boundary (a running
+    cross-fade is stopped first for a fallback). In SHADOW the candidate's observer is replayed
+    per tick on the period's live signals, from the live observer's state, and its innovation
+    compared with the active one's. ``injections``: :class:`ocm.supervised.Injection` (faults
+    and candidates at given times). ``plant_changes``: (time_s, PlantConfig) pairs, the
+    simulated truth from the first period boundary at or after then (a drift; the controller
+    is not told). ``cognitive``: a :class:`CognitiveLayer` that answers re-identification
+    requests with candidates. ``enabled=False``: the supervisor starts OFF (damping off).
+    ``progress``: a callable taking the number of ticks advanced (a tqdm bar's ``update``)."""
     from ocm.supervised import FAULTS, SupervisedRun
 
     if period_ticks < 1:

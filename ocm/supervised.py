@@ -16,9 +16,9 @@ from cognitive import design as ds
 from cognitive import linear as lin
 from controller.params import ParameterSet
 from ocm import loop as lp
+from ocm.core import run_layers
 from reflective.gate import Candidate, LoopAnalysis, ManoeuvreResult
-from reflective.monitor import MonitorConfig
-from reflective.supervisor import Mode, Supervisor
+from reflective.supervisor import Mode
 from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig
 
 __all__ = ["ModelAnalysis", "Injection", "SupervisedRun", "run_supervised", "FAULTS", "FAULT_KINDS"]
@@ -128,32 +128,5 @@ class SupervisedRun:
     jobs: tuple = field(default_factory=tuple)  # the cognitive layer's jobs (ocm.core.Job)
 
 
-def run_supervised(
-    plant: PlantConfig,
-    sensors: SensorConfig,
-    timing: TimingConfig,
-    drive: DriveConfig,
-    initial: ParameterSet,
-    supervisor: Supervisor,
-    monitor: MonitorConfig,
-    injections: tuple[Injection, ...] = (),
-    period_ticks: int = 10,
-    seed: int = 0,
-    enabled: bool = True,
-    plant_changes: tuple = (),
-    cognitive=None,
-    progress=None,
-) -> SupervisedRun:
-    """The drive on the compiled loop with the supervisor every ``period_ticks``: its actions
-    become swaps at the tick boundary (a running cross-fade is stopped first for a fallback),
-    the monitor's observation and, in SHADOW, the innovations of the active and the candidate
-    observers (both replayed per tick on the period's live signals) are its input.
-
-    ``plant_changes``: (time_s, PlantConfig) pairs, the simulated truth from then on (a drift;
-    the controller is not told). ``cognitive``: an :class:`ocm.core.CognitiveLayer` that
-    answers re-identification requests with candidates (see :class:`ocm.core.OCM`)."""
-    from ocm.core import run_layers
-
-    return run_layers(plant, sensors, timing, drive, initial, supervisor, monitor, injections=injections,
-                      period_ticks=period_ticks, seed=seed, enabled=enabled, plant_changes=plant_changes,
-                      cognitive=cognitive, progress=progress)  # fmt: skip
+#: the supervised loop (with ``cognitive``, the whole OCM); see :func:`ocm.core.run_layers`
+run_supervised = run_layers
