@@ -36,7 +36,7 @@ from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.plant import effective_J2
 
 __all__ = ["OCM", "ParetoDesign", "CognitiveLayer", "JobResult", "Job", "Reidentify", "DesignMethod", "design_method", "DESIGN_METHODS",
-           "nominal_of", "run_layers", "WINDOW_SIGNALS"]  # fmt: skip
+           "nominal_of", "identified_plant", "run_layers", "WINDOW_SIGNALS"]  # fmt: skip
 
 #: signals a cognitive job gets for its window (what the vehicle has, no true states)
 WINDOW_SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", "w2_valid")
@@ -107,6 +107,26 @@ def design_method(name: str, target=None) -> DesignMethod:
     return f
 
 
+def identified_plant(base: PlantConfig, params: dict) -> PlantConfig:
+    """``base`` (the model believed: its load, the vehicle data) with identified parameters.
+    Identification estimates the effective wheel-side inertia (the vehicle included); with a
+    road load lumped into J2 the wheel-side part is that less the vehicle's inertia. When the
+    estimate is below the vehicle's inertia (it contradicts the vehicle data), the load-free
+    open-loop model of the identification is returned, J2 as estimated."""
+    from cognitive.identify import open_loop_model
+
+    upd = {k: v for k, v in params.items() if k in PlantConfig.model_fields}
+    if "motor_bandwidth_hz" in params:
+        upd["motor"] = base.motor.model_copy(update={"bandwidth_hz": params["motor_bandwidth_hz"]})
+    if "J2_kgm2" in upd:
+        lumped = effective_J2(base) - base.J2_kgm2  # the vehicle's part
+        wheel = upd["J2_kgm2"] - lumped
+        if wheel <= 0.0:
+            return open_loop_model(base).model_copy(update=upd)
+        upd["J2_kgm2"] = wheel
+    return base.model_copy(update=upd)
+
+
 def nominal_of(plant: PlantConfig) -> ds.NominalPlant:
     """The design model of a plant config: J2 with the vehicle of a road load."""
     return ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
@@ -168,10 +188,11 @@ class Reidentify:
 
     def __init__(self, nominal: PlantConfig, sensors: SensorConfig, timing: TimingConfig, design: DesignMethod,
                  envelope: Envelope, *, window_s: float = 10.0, latency_s: float = 0.5, min_change: float = 0.05,
-                 spread: float = 0.3, min_margin: float = 0.45, min_improvement: float = 0.1):  # fmt: skip
+                 spread: float = 0.3, min_margin: float = 0.45, min_improvement: float = 0.1,
+                 max_stationary: float = 1e-3):  # fmt: skip
         self.model, self.sensors, self.timing = nominal, sensors, timing
         self.design, self.envelope, self.min_change, self.spread = design, envelope, min_change, spread
-        self.min_margin, self.min_improvement = min_margin, min_improvement
+        self.min_margin, self.min_improvement, self.max_stationary = min_margin, min_improvement, max_stationary
         self.window_ticks = max(1, int(round(window_s / timing.sample_time_s)))
         self.latency_ticks = max(0, int(round(latency_s / timing.sample_time_s)))
         self.designs: dict[str, tuple[ParameterSet, object, PlantConfig]] = {}
@@ -183,25 +204,43 @@ class Reidentify:
         from ocm.paper import crossing_growth, tip_in_drive, with_and_without
         from sim.config import DriveConfig, StepsProfile
 
-        _, _, k = with_and_without(model, self.sensors, self.timing, tip_in_drive(), ps, f0_hz=f0_hz)
+        drive = tip_in_drive()
+        _, on_t, k = with_and_without(model, self.sensors, self.timing, drive, ps, f0_hz=f0_hz)
+        rise = _rise_time(on_t["T_gear_Nm"], drive.driver.points[1][0], self.timing.sample_time_s)
         zc = DriveConfig(duration_s=3.0, driver=StepsProfile(points=[(0.0, 50.0), (1.0, -40.0), (2.0, 50.0)], ramp_s=0.04))
         off, on, _ = with_and_without(model, self.sensors, self.timing, zc, ps, f0_hz=f0_hz)
         g = crossing_growth(off, on, self.timing.sample_time_s, f0_hz, window_s=min(0.9, 3.0 / f0_hz))
         return {"modulus_margin": rep.modulus_margin[0], "damping_ratio": rep.drive_train_damping[0],
-                "tip_in_settling_time_s": k["settling_time_s"], "crossing_growth": float(g.max()) if g.size else math.nan}
+                "tip_in_settling_time_s": k["settling_time_s"], "crossing_growth": float(g.max()) if g.size else math.nan,
+                "stationary_torque_change": k["stationary_torque_change"], "rise_time_s": rise}
 
     def choose(self, scores: dict[str, dict]) -> str | None:
         """The option with the shortest tip-in settling among those with the modulus margin
-        ``min_margin`` and no more oscillation at zero crossings than the active set (10 %
-        slack); the active set (if it is an option and feasible) unless the best beats its
-        settling by ``min_improvement`` (relative)."""
+        ``min_margin`` and a stationary torque change (the mean T_ctrl over the steady drive
+        after the tip-in, relative to the demand: a slow tail holds the driver back) within
+        ``max_stationary`` or 1.5 times the active set's. While the active set holds the margin
+        (it is healthy), also no more oscillation at zero crossings than it (10 % slack) and a
+        rise time of the shaft torque after the tip-in at most 1.25 times its own (damping must
+        not cost the response to the driver), and it stays unless the best beats its settling
+        by ``min_improvement`` (relative). None: no option qualifies."""
         def ok(v):
-            return all(math.isfinite(v[k]) for k in ("modulus_margin", "tip_in_settling_time_s", "crossing_growth"))
+            return all(math.isfinite(v[k]) for k in ("modulus_margin", "tip_in_settling_time_s", "crossing_growth",
+                                                     "stationary_torque_change", "rise_time_s"))
 
         act = scores.get("active")
-        cross_cap = 1.1 * act["crossing_growth"] + 0.02 if act is not None and ok(act) else math.inf
+        healthy = act is not None and ok(act) and act["modulus_margin"] >= self.min_margin
+        # while the active set is healthy, an option must not be worse than it at zero crossings
+        # (10 % slack) or in its response to the driver (the rise time of the shaft torque after
+        # the tip-in, 25 %): damping must not cost drivability. An active set out of its margin
+        # is replaced by the best option that holds the margin, slower or not.
+        cross_cap = 1.1 * act["crossing_growth"] + 0.02 if healthy else math.inf
+        rise_cap = 1.25 * act["rise_time_s"] + 0.02 if healthy else math.inf
+        # a slow tail of G_c holds the driver's torque back for seconds
+        stat_cap = max(self.max_stationary, 1.5 * abs(act["stationary_torque_change"])) if act is not None and ok(act) \
+            else self.max_stationary  # fmt: skip
         feas = {n: v for n, v in scores.items() if ok(v) and v["modulus_margin"] >= self.min_margin
-                and v["crossing_growth"] <= cross_cap}  # fmt: skip
+                and v["crossing_growth"] <= cross_cap and abs(v["stationary_torque_change"]) <= stat_cap
+                and v["rise_time_s"] <= rise_cap}  # fmt: skip
         if not feas:
             return None
         best = min(feas, key=lambda n: (feas[n]["tip_in_settling_time_s"], n != "active"))
@@ -211,7 +250,7 @@ class Reidentify:
         return best
 
     def job(self, tick: int, window: dict[str, np.ndarray], active: ParameterSet) -> JobResult:
-        from cognitive.identify import IdentificationError, Record, identify_window, open_loop_model
+        from cognitive.identify import IdentificationError, Record, identify_window
         from ocm.supervised import ModelAnalysis
 
         ts = self.timing.sample_time_s
@@ -225,11 +264,12 @@ class Reidentify:
                 "identifiable": res.identifiable, "reason": res.reason, "elapsed_s": res.elapsed_s}  # fmt: skip
         if not res.identifiable:
             return JobResult(None, info=info | {"outcome": "not identifiable"})
-        upd = {k: v for k, v in res.params.items() if k in PlantConfig.model_fields}
-        model = open_loop_model(self.model).model_copy(update=upd)  # J2 with the vehicle, as identified
+        model = identified_plant(self.model, res.params)
         before = self.designs.get(active.id, (None, None, self.model))[2]
-        before = open_loop_model(before)
-        change = {k: abs(getattr(model, k) / getattr(before, k) - 1.0) for k in upd if getattr(before, k) > 0}
+        was, now = nominal_of(before), nominal_of(model)
+        pairs = {"J2_kgm2": (was.J2_kgm2, now.J2_kgm2), "stiffness_Nm_per_rad": (was.stiffness_Nm_per_rad, now.stiffness_Nm_per_rad),
+                 "backlash_half_width_rad": (was.backlash_half_width_rad, now.backlash_half_width_rad)}  # fmt: skip
+        change = {k: abs(b / a - 1.0) for k, (a, b) in pairs.items() if k in res.params and a > 0}
         info["relative_change"] = change
         if change and max(change.values()) < self.min_change:
             self.model = model
@@ -314,6 +354,19 @@ def _equivalent_twist(dphi: float, C_a: float, phib_a: float, C_c: float, phib_c
     if T < 0.0:
         return T / C_c - phib_c
     return dphi / phib_a * phib_c if phib_a > 0.0 else 0.0
+
+
+def _rise_time(T_gear: np.ndarray, t_step_s: float, ts: float, level: float = 0.9) -> float:
+    """From the step at ``t_step_s`` until the shaft torque first reaches ``level`` of its final
+    value (the mean over the last 0.5 s); NaN if it never does."""
+    T = np.asarray(T_gear, dtype=float)
+    k0 = int(round(t_step_s / ts))
+    final = float(np.mean(T[-max(1, int(round(0.5 / ts))) :]))
+    before = float(T[max(0, k0 - 1)])
+    target = before + level * (final - before)
+    seg = T[k0:]
+    hit = np.flatnonzero(seg >= target) if final >= before else np.flatnonzero(seg <= target)
+    return float(hit[0] * ts) if hit.size else math.nan
 
 
 def _last_levels(sig: dict | None) -> tuple[float, float]:

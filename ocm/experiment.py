@@ -22,7 +22,7 @@ import numpy as np
 from cognitive import design as ds
 from controller.params import Envelope, ParameterSet
 from ocm.config import ExperimentConfig, load_config
-from ocm.core import OCM, Reidentify, design_method, nominal_of
+from ocm.core import OCM, Reidentify, design_method, identified_plant, nominal_of
 from ocm.kpi import damping_kpis
 from ocm.supervised import Injection, ModelAnalysis
 from reflective.gate import Candidate, GateLimits
@@ -355,9 +355,10 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
         if oc.mode != "off":
             truth = changes[-1][1] if changes else cfg.plant
             final = psets.get(main.active_ids[-1]) if main.active_ids else None
-            entry["final_truth"] = _probe(truth, final or ps0, cfg, f0_sc)
+            f0_end = mode_hz(truth, off["T_gear_Nm"][-round(min(10.0, sc.duration_s / 2) / ts):], ts)
+            entry["final_truth"] = _probe(truth, final or ps0, cfg, f0_end)
             if fixed_run is not None:
-                entry["final_truth_fixed"] = _probe(truth, ps0, cfg, f0_sc)
+                entry["final_truth_fixed"] = _probe(truth, ps0, cfg, f0_end)
         if main.faults:
             entry["faults"] = _fault_rows(main, ts, oc.T_ctrl_max_Nm)
         summary["scenarios"][sc.name] = entry
@@ -420,7 +421,7 @@ def _probe(truth: PlantConfig, ps: ParameterSet, cfg: ExperimentConfig, f0: floa
         return {"parameter_set": "off"}
     rep = ds.design_report(ps, {"truth": nominal_of(truth)})
     _, _, k = with_and_without(truth, cfg.sensors, cfg.timing, tip_in_drive(), ps, seed=cfg.seed, f0_hz=f0)
-    return {"parameter_set": ps.id, "closed_loop_damping_ratio": rep.drive_train_damping[0],
+    return {"parameter_set": ps.id, "f0_hz": f0, "closed_loop_damping_ratio": rep.drive_train_damping[0],
             "modulus_margin": rep.modulus_margin[0], "tip_in_settling_time_s": k["settling_time_s"],
             "tip_in_settling_time_uncontrolled_s": k["settling_time_uncontrolled_s"]}  # fmt: skip
 
@@ -476,7 +477,7 @@ def _events(name: str, r, ts: float) -> list[dict]:
 
 def _identify(cfg: ExperimentConfig, believed: PlantConfig):
     """The test drive and its identification; returns (result, JSON document, the model to believe)."""
-    from cognitive.identify import Record, design_prbs, identify, open_loop_model
+    from cognitive.identify import Record, design_prbs, identify
     from ocm.identification import simulated_record
     from sim.config import DriveConfig
 
@@ -489,12 +490,7 @@ def _identify(cfg: ExperimentConfig, believed: PlantConfig):
     res = identify(rec, believed, cfg.sensors, cfg.timing, estimate=tuple(ic.estimate), horizon_s=ic.horizon_s,
                    load="measured")  # fmt: skip
     doc = {"input": rec.input_kind, "load": "measured", "n_ticks": rec.n, "drive": drive.model_dump(mode="json")} | res.as_dict()
-    model = believed
-    if res.identifiable:
-        upd = {k: v for k, v in res.params.items() if k in PlantConfig.model_fields}
-        model = open_loop_model(believed).model_copy(update=upd)
-        if "motor_bandwidth_hz" in res.params:
-            model = model.model_copy(update={"motor": model.motor.model_copy(update={"bandwidth_hz": res.params["motor_bandwidth_hz"]})})
+    model = identified_plant(believed, res.params) if res.identifiable else believed
     return res, _jsonable(doc), model
 
 
