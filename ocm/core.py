@@ -30,7 +30,7 @@ from controller import rt
 from controller.params import Envelope, ParameterSet
 from ocm import loop as lp
 from reflective.gate import Analysis, Candidate
-from reflective.monitor import MonitorConfig, monitor_init, monitor_retune, monitor_step, reset_baseline
+from reflective.monitor import MonitorConfig, innovations, monitor_init, monitor_retune, monitor_step, reset_baseline
 from reflective.supervisor import Observe, Propose, RequestReidentification, Supervisor, Swap, Mode
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.plant import effective_J2
@@ -303,18 +303,6 @@ RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_ge
 _RT_IN = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm")
 
 
-def _innovations(layer, st, U: np.ndarray) -> np.ndarray:
-    """The w1 innovations (w1 - w1_hat before the update) of a per-tick real-time layer
-    replayed on the rows of ``U`` (RT_INPUTS), advancing ``st`` in place."""
-    j = rt.RT_SLOT_STATE.index("w1h")
-    e = np.empty(U.shape[0])
-    y = np.empty(3)
-    for i, u in enumerate(U):
-        e[i] = u[0] - st.S[j]
-        rt.step(layer, st, u, y)
-    return e
-
-
 @dataclass(frozen=True)
 class OCM:
     """The operator-controller module of one vehicle: the ``initial`` set (designed and
@@ -523,7 +511,7 @@ def run_layers(
                 zi = sosfilt_zi(mst.sos_wide) * 0.0
                 shadow = (*_warm_replay(loop, state, sst.candidate), zi, zi.copy())
             layer, rst, zi_a, zi_c = shadow
-            e_c = _innovations(layer, rst, U)
+            e_c = innovations(layer, rst, U)
             e_a = sig["w1_innovation_rad_s"]
             ya, zi_a = sosfilt(mst.sos_wide, np.where(np.isfinite(e_a), e_a, 0.0), zi=zi_a)
             yc, zi_c = sosfilt(mst.sos_wide, np.where(np.isfinite(e_c), e_c, 0.0), zi=zi_c)

@@ -48,7 +48,7 @@ from scipy.signal import butter, sosfilt, sosfilt_zi
 
 from reflective.supervisor import Observation
 
-__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovation_rms"]
+__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovations"]
 
 
 @dataclass(frozen=True)
@@ -259,19 +259,16 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
                             drifted=bool(drifted), model_error_gain=drift_gain, recent_gain=recent)
 
 
-def innovation_rms(layer, state, inputs: np.ndarray) -> float:
-    """RMS of the w1 innovation (w1 - w1_hat before the update) of a per-tick real-time layer
-    (one set in slot 0, never swapped) replayed on ``inputs`` (rows of RT_INPUTS), advancing
-    ``state`` in place: the shadow run of an observer on live signals."""
+def innovations(layer, state, inputs: np.ndarray) -> np.ndarray:
+    """The w1 innovations (w1 - w1_hat before the update) of a per-tick real-time layer
+    (:func:`controller.rt.make_realtime`) replayed on ``inputs`` (rows of RT_INPUTS), advancing
+    ``state`` in place: the shadow run of a candidate's observer on live signals."""
     from controller import rt
 
     j = rt.RT_SLOT_STATE.index("w1h")
-    acc, m = 0.0, 0
-    out = np.empty(3)
-    for u in inputs:
-        w1h = float(state.S[j])
-        if np.isfinite(u[0]) and np.isfinite(w1h):
-            acc += (u[0] - w1h) ** 2
-            m += 1
-        rt.step(layer, state, u, out)
-    return math.sqrt(acc / m) if m else float("nan")
+    e = np.empty(inputs.shape[0])
+    y = np.empty(3)
+    for i, u in enumerate(inputs):
+        e[i] = u[0] - state.S[j]
+        rt.step(layer, state, u, y)
+    return e

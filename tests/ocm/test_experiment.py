@@ -106,7 +106,8 @@ def test_plant_drift_innovation_and_warm_shadow():
     and a shadow replay of the active set from the live state reproduces it exactly."""
     from cognitive import design as ds
     from controller.params import Envelope
-    from ocm.core import _RT_IN, _innovations, _warm_replay, nominal_of
+    from ocm.core import _RT_IN, _warm_replay, nominal_of
+    from reflective.monitor import innovations
     from ocm.paper import corner_plant
 
     plant, sensors, timing = paper_setup()
@@ -116,7 +117,7 @@ def test_plant_drift_innovation_and_warm_shadow():
     st, a = lp.advance(loop, lp.initial_state(loop), 5003, record=rec)
     layer, rst = _warm_replay(loop, st, ps)
     st2, b = lp.advance(loop, st, 400, record=rec)
-    e = _innovations(layer, rst, np.column_stack([b[c][:, 0] for c in _RT_IN]))
+    e = innovations(layer, rst, np.column_stack([b[c][:, 0] for c in _RT_IN]))
     assert np.array_equal(e, b["w1_innovation_rad_s"][:, 0])
     soft = lp.set_plant(loop, corner_plant(plant, 1.0, 0.5, backlash=1.0), timing)
     st3, c = lp.advance(soft, st, 400, record=rec)
