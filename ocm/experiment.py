@@ -85,6 +85,11 @@ def _candidate(kind: str, base: ParameterSet, nominal: ds.NominalPlant, ts: floa
     raise ValueError(kind)
 
 
+def _resolve(p: Path, source: Path | None) -> Path:
+    """A path of the config, relative to the config file's folder."""
+    return p if p.is_absolute() or source is None else Path(source).parent / p
+
+
 def _file_candidate(path: Path) -> tuple[Candidate, ParameterSet]:
     from pydantic import ValidationError
 
@@ -238,6 +243,9 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
     oc = cfg.ocm
     timings: dict[str, float] = {}
+    # candidate files are read before anything is computed: a bad one fails at once
+    files = {(i, j): _file_candidate(_resolve(Path(c.path), source)) for i, sc in enumerate(cfg.scenario)
+             for j, c in enumerate(sc.candidates) if c.kind == "file"}  # fmt: skip
     env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
     from cognitive.pareto import TargetVector
 
@@ -294,15 +302,12 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
         bar = tqdm(total=total, unit="tick", unit_scale=True, desc="ocm run")
     upd = bar.update if bar is not None else None
     timings["design"] = time.perf_counter() - t0 - timings.get("pareto_report", 0.0)
-    for sc in cfg.scenario:
+    for i_sc, sc in enumerate(cfg.scenario):
         t0 = time.perf_counter()
         injections = [Injection(f.time_s, fault=f.kind, duration_s=f.duration_s, value=f.value) for f in sc.faults]
-        for c in sc.candidates:
+        for j, c in enumerate(sc.candidates):
             if c.kind == "file":
-                p = Path(c.path)
-                if not p.is_absolute() and source is not None:
-                    p = source.parent / p
-                cand, ps = _file_candidate(p)
+                cand, ps = files[(i_sc, j)]
             else:
                 cand, ps = _candidate(c.kind, ps0, nominal, ts, N, env, design, source)
             if ps is not None:

@@ -169,3 +169,14 @@ def test_the_uncontrolled_reference_equals_the_supervised_loop_switched_off():
     assert set(a) == set(b)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_a_missing_candidate_file_fails_before_anything_is_computed(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('[[scenario]]\nname = "b"\nduration_s = 1.0\ncandidates = [{ kind = "file", time_s = 0.2, path = "set.json" }]\n')
+    r = CliRunner().invoke(app, ["run", str(p), "--out", str(tmp_path / "out"), "--quiet"])
+    assert r.exit_code == 2 and "candidate file" in r.output and str(tmp_path / "set.json") in r.output
+    assert not (tmp_path / "out").exists()
+    (tmp_path / "set.json").write_text('{"id": "x"}')
+    r = CliRunner().invoke(app, ["run", str(p), "--out", str(tmp_path / "out"), "--quiet"])
+    assert r.exit_code == 2 and "not a valid parameter set" in r.output
