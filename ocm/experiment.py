@@ -238,7 +238,9 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     cfg = config
     if out is not None:
         out = Path(out)
-        if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        if out.exists() and not out.is_dir():
+            raise ResultsFolderError(f"{out} exists and is not a folder")
+        if out.exists() and any(out.iterdir()) and not overwrite:
             raise ResultsFolderError(f"{out} exists and is not empty; pass --overwrite to write into it")
     ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
     oc = cfg.ocm
