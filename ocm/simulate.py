@@ -11,7 +11,7 @@ from ocm.config import ExperimentConfig
 from sim.analysis import oscillation_rms
 from sim.plant import first_mode_hz
 
-__all__ = ["run_open_loop", "run_demo", "write_csv"]
+__all__ = ["run_open_loop", "run_paper_design", "write_csv"]
 
 RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm",
           "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid")  # fmt: skip
@@ -50,7 +50,7 @@ def run_open_loop(cfg: ExperimentConfig, out: Path | None = None, decimation: in
     return result
 
 
-def run_demo(out: Path, maxiter: int = 40) -> dict:
+def run_paper_design(out: Path, maxiter: int = 40) -> dict:
     """The paper scenario: the default design (cognitive.design) for the paper plant, then the
     seed's drive without and with it on the nonlinear loop. Writes summary.json (KPIs against
     the targets, the design report), paramsets/<id>.json, CSV time series and figures (time

@@ -33,8 +33,8 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
     # the w2 quantisation keep T_gear moving; a real design must)
 
 
-def test_demo_designs_for_the_paper_scenario_and_meets_the_damping_targets(tmp_path):
-    """`ocm demo`: cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10
+def test_the_default_design_for_the_paper_scenario_meets_the_damping_targets(tmp_path):
+    """`ocm.simulate.run_paper_design`: cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10
     ticks of CAN delay, w2 quantised to 0.5 rad/s), run on the nonlinear loop over the seed's
     drive. The real-time issue's nominal targets except the settling time (0.24 s here against
     0.2 s, asserted loosely), no growth at the zero crossings, robustness on two corners with
@@ -43,9 +43,9 @@ def test_demo_designs_for_the_paper_scenario_and_meets_the_damping_targets(tmp_p
 
     from controller.params import ParameterSet
     from ocm.paper import corner_plant, damping_report, paper_setup
-    from ocm.simulate import run_demo
+    from ocm.simulate import run_paper_design
 
-    s = run_demo(tmp_path)
+    s = run_paper_design(tmp_path)
     for name in ("time_series", "spectrum", "root_locus", "root_locus_seed_literal"):
         png = tmp_path / "figures" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
