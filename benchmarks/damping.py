@@ -20,7 +20,6 @@ import time
 from cognitive import design as ds
 from controller.params import Envelope
 from ocm.paper import corner_plant, damping_report, extended_plant, paper_setup
-from sim.plant import effective_J2
 
 KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db",
         "settling_time_s", "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm")  # fmt: skip
@@ -29,8 +28,7 @@ KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at
 def measure(quick: bool) -> list[dict]:
     plant, sensors, timing = paper_setup()
     N = sensors.w2_delay_samples
-    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
-                        plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)
+    p = ds.NominalPlant.from_plant(plant)
     out = []
     for variant in ("none", "model"):
         t0 = time.perf_counter()

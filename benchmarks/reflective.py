@@ -30,9 +30,8 @@ from ocm.paper import paper_drive, paper_setup  # noqa: E402
 from ocm.supervised import FAULTS, Injection, ModelAnalysis, run_supervised  # noqa: E402
 from reflective.gate import GateLimits  # noqa: E402
 from reflective.monitor import MonitorConfig  # noqa: E402
-from reflective.supervisor import Mode, Supervisor, SupervisorConfig  # noqa: E402
+from reflective.supervisor import Supervisor, SupervisorConfig  # noqa: E402
 from sim.config import DriveConfig, StepsProfile, UnevenPedal  # noqa: E402
-from sim.plant import effective_J2  # noqa: E402
 
 TS = 0.001
 RATE = 2.0e4
@@ -41,8 +40,7 @@ RATE = 2.0e4
 def main() -> dict:
     plant, sensors, timing = paper_setup()
     N = sensors.w2_delay_samples
-    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
-                        plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
+    p = ds.NominalPlant.from_plant(plant)
     env = Envelope(T_ctrl_max_Nm=100.0, rate_limit_Nm_per_s=RATE)
     ps, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=env)
     alt, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.0, envelope=env)

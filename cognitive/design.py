@@ -66,6 +66,15 @@ class NominalPlant:
         return lin.plant_linear(self.J1_kgm2, self.J2_kgm2, self.stiffness_Nm_per_rad, self.damping_Nms_per_rad,
                                 self.motor_bandwidth_hz, self.motor_damping_ratio, self.viscous_load_Nms_per_rad, ts)
 
+    @classmethod
+    def from_plant(cls, plant) -> "NominalPlant":
+        """The design model of a :class:`sim.config.PlantConfig`: J2 with the vehicle of a road
+        load lumped in, the plant's stiffness, damping, backlash and motor loop."""
+        from sim.plant import effective_J2
+
+        return cls(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
+                   plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)
+
     def scaled(self, J2: float = 1.0, C: float = 1.0, backlash: float = 1.0) -> "NominalPlant":
         from dataclasses import replace
 
@@ -233,6 +242,12 @@ def _with(ps: ParameterSet, L=None, controller: DampingController | None = None)
 def uncertainty_corners(p: NominalPlant, spread: float = 0.3, backlash: float = 2.0) -> list[NominalPlant]:
     """The four corners J2 x (1 -+ spread), C x (1 -+ spread), backlash scaled."""
     return [p.scaled(J2=a, C=b, backlash=backlash) for a in (1 - spread, 1 + spread) for b in (1 - spread, 1 + spread)]
+
+
+def with_corners(p: NominalPlant, spread: float = 0.3, name: str = "nominal") -> dict[str, NominalPlant]:
+    """``p`` under ``name`` and its :func:`uncertainty_corners` as ``corner0`` .. ``corner3``:
+    the plants a set is designed, reported and validated on."""
+    return {name: p} | {f"corner{i}": q for i, q in enumerate(uncertainty_corners(p, spread))}
 
 
 @dataclass(frozen=True)

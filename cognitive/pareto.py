@@ -250,7 +250,7 @@ def design_pareto(
     rules: tuple[str, ...] = ()
     if conditions is not None:
         target, rules = adapt_target(target, conditions)
-    plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
+    plants = ds.with_corners(nominal)
     designer = designer or designer_for(ts, len(plants))
     sets, settings, rows, details = [], [], [], []
     L = ds.default_kalman_gains(nominal, ts, delay_samples)

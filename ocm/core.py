@@ -36,7 +36,7 @@ from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.plant import effective_J2
 
 __all__ = ["OCM", "ParetoDesign", "CognitiveLayer", "JobResult", "Job", "Reidentify", "DesignMethod", "design_method", "DESIGN_METHODS",
-           "nominal_of", "identified_plant", "run_layers", "WINDOW_SIGNALS"]  # fmt: skip
+           "identified_plant", "run_layers", "WINDOW_SIGNALS"]  # fmt: skip
 
 #: signals a cognitive job gets for its window (what the vehicle has, no true states)
 WINDOW_SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", "w2_valid")
@@ -78,8 +78,7 @@ class ParetoDesign:
         self.last = design_pareto(nominal, ts, N, target=self.target, margins=self.margins, zeta_refs=self.zeta_refs,
                                   envelope=envelope)  # fmt: skip
         ps = self.last.best
-        plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
-        return ps, ds.design_report(ps, plants)
+        return ps, ds.design_report(ps, ds.with_corners(nominal))
 
 
 #: built-in design methods by name ("pareto" with the default target vector)
@@ -125,12 +124,6 @@ def identified_plant(base: PlantConfig, params: dict) -> PlantConfig:
             return open_loop_model(base).model_copy(update=upd)
         upd["J2_kgm2"] = wheel
     return base.model_copy(update=upd)
-
-
-def nominal_of(plant: PlantConfig) -> ds.NominalPlant:
-    """The design model of a plant config: J2 with the vehicle of a road load."""
-    return ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
-                           plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -266,7 +259,7 @@ class Reidentify:
             return JobResult(None, info=info | {"outcome": "not identifiable"})
         model = identified_plant(self.model, res.params)
         before = self.designs.get(active.id, (None, None, self.model))[2]
-        was, now = nominal_of(before), nominal_of(model)
+        was, now = ds.NominalPlant.from_plant(before), ds.NominalPlant.from_plant(model)
         pairs = {"J2_kgm2": (was.J2_kgm2, now.J2_kgm2), "stiffness_Nm_per_rad": (was.stiffness_Nm_per_rad, now.stiffness_Nm_per_rad),
                  "backlash_half_width_rad": (was.backlash_half_width_rad, now.backlash_half_width_rad)}  # fmt: skip
         change = {k: abs(b / a - 1.0) for k, (a, b) in pairs.items() if k in res.params and a > 0}
@@ -275,10 +268,10 @@ class Reidentify:
             self.model = model
             return JobResult(None, info=info | {"outcome": f"no drift (all changes < {self.min_change:.0%})"},
                              accept_model=True)
-        nominal = nominal_of(model)
+        nominal = ds.NominalPlant.from_plant(model)
         N = self.sensors.w2_delay_samples
         self.model = model
-        plants = {"identified": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal, self.spread))}
+        plants = ds.with_corners(nominal, self.spread, "identified")
         options = [("design", *self.design(nominal, ts, N, self.envelope))]
         if active.id != "off":
             ps_s, rep_s, _ = ds.design_convex(nominal, ts, N, start=active.controller, zeta_ref=1.0, envelope=self.envelope)

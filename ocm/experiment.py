@@ -22,13 +22,14 @@ import numpy as np
 from cognitive import design as ds
 from controller.params import Envelope, ParameterSet
 from ocm.config import ExperimentConfig, load_config
-from ocm.core import OCM, Reidentify, design_method, identified_plant, nominal_of
+from ocm.core import OCM, Reidentify, design_method, identified_plant
 from ocm.kpi import damping_kpis
 from ocm.supervised import Injection, ModelAnalysis
 from reflective.gate import Candidate, GateLimits
 from reflective.monitor import MonitorConfig
 from reflective.supervisor import Supervisor, SupervisorConfig
 from sim.config import PlantConfig
+from sim.plant import effective_J2
 
 __all__ = ["run", "Results", "ScenarioResult", "TIMESERIES_COLUMNS", "ResultsFolderError"]
 
@@ -260,7 +261,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
         ident, ident_doc, believed = _identify(cfg, believed)
         timings["identification"] = time.perf_counter() - t0
     model = believed if oc.mode == "adaptive" else cfg.nominal_plant
-    nominal = nominal_of(model)
+    nominal = ds.NominalPlant.from_plant(model)
     psets: dict[str, ParameterSet] = {}
     rep = None
     t0 = time.perf_counter()
@@ -337,7 +338,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
         on = _columns(main, ts)
         start = changes[0][1] if changes and sc.drift[0].time_s == 0.0 else cfg.plant  # a variant from the start
         f0_sc = mode_hz(start, off["T_gear_Nm"], ts)
-        inertias = (start.J1_kgm2, nominal_of(start).J2_kgm2)
+        inertias = (start.J1_kgm2, effective_J2(start))
         k = {"f0_hz": f0_sc}
         if oc.mode != "off":
             k = _kpis(off, on, ts, f0_sc, inertias)
@@ -355,7 +356,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                 now = [p for t, p in changes if t <= k0 * ts]
                 truth = now[-1] if now else cfg.plant
                 f0_now = mode_hz(truth, off["T_gear_Nm"][k0:], ts)
-                inr = (truth.J1_kgm2, nominal_of(truth).J2_kgm2)
+                inr = (truth.J1_kgm2, effective_J2(truth))
                 entry["after_last_switch"] = {"from_s": k0 * ts, "f0_hz": f0_now,
                                               "adaptive": _kpis(_after(off, k0), _after(on, k0), ts, f0_now, inr),
                                               "fixed": _kpis(_after(off, k0), _after(fixed, k0), ts, f0_now, inr)}  # fmt: skip
@@ -403,7 +404,7 @@ def _pareto_beside(nominal, ts, N, env, ps0, target):
     from cognitive.pareto import OBJECTIVES, design_pareto, evaluate
 
     t0 = time.perf_counter()
-    plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal))}
+    plants = ds.with_corners(nominal)
     pareto = design_pareto(nominal, ts, N, target=target, margins=(0.45, 0.6), zeta_refs=(0.7, 1.4), envelope=env)
     ev = evaluate(ps0, plants)
     return pareto, [ev[k] for k in OBJECTIVES], time.perf_counter() - t0
@@ -426,7 +427,7 @@ def _probe(truth: PlantConfig, ps: ParameterSet, cfg: ExperimentConfig, f0: floa
 
     if ps.id == "off":
         return {"parameter_set": "off"}
-    rep = ds.design_report(ps, {"truth": nominal_of(truth)})
+    rep = ds.design_report(ps, {"truth": ds.NominalPlant.from_plant(truth)})
     _, _, k = with_and_without(truth, cfg.sensors, cfg.timing, tip_in_drive(), ps, seed=cfg.seed, f0_hz=f0)
     return {"parameter_set": ps.id, "f0_hz": f0, "closed_loop_damping_ratio": rep.drive_train_damping[0],
             "modulus_margin": rep.modulus_margin[0], "tip_in_settling_time_s": k["settling_time_s"],

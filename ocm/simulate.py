@@ -63,16 +63,13 @@ def run_paper_design(out: Path, maxiter: int = 40) -> dict:
     from ocm.figures import plot_root_locus, plot_spectrum, plot_time_series
     from ocm.paper import paper_runs, paper_setup
     from ocm.tune import TARGETS
-    from sim.plant import effective_J2
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "figures").mkdir(exist_ok=True)
     (out / "paramsets").mkdir(exist_ok=True)
     plant, sensors, timing = paper_setup()
     ts, N = timing.sample_time_s, sensors.w2_delay_samples
-    nominal = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad,
-                              plant.damping_Nms_per_rad, plant.backlash_half_width_rad,
-                              plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
+    nominal = ds.NominalPlant.from_plant(plant)
     ps, rep = ds.design_parameter_set(nominal, ts, N, envelope=Envelope(T_ctrl_max_Nm=100.0), maxiter=maxiter)
     (out / "paramsets" / f"{ps.id}.json").write_text(ps.model_dump_json(indent=2))
     off, on, k = paper_runs(plant, sensors, timing, ps)

@@ -33,7 +33,7 @@ class ModelAnalysis:
     def __init__(self, nominal: ds.NominalPlant, plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig,
                  spread: float = 0.3):  # fmt: skip
         self.nominal, self.plant, self.sensors, self.timing = nominal, plant, sensors, timing
-        self.plants = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(nominal, spread))}
+        self.plants = ds.with_corners(nominal, spread)
         self._uncontrolled: dict[str, float] = {}
 
     def loop(self, ps: ParameterSet) -> LoopAnalysis:

@@ -54,7 +54,7 @@ def test_rules_move_weight_to_robustness_when_identification_confidence_is_low()
 
 def test_objectives_of_no_control_and_of_a_damping_design():
     p = plant()
-    plants = {"nominal": p} | {f"corner{i}": q for i, q in enumerate(ds.uncertainty_corners(p))}
+    plants = ds.with_corners(p)
     off = ds._with(ds._dummy_set(p, TS, N, L=ds.default_kalman_gains(p, TS, N)))
     ev0 = pa.evaluate(off, plants)
     assert ev0["comfort"] == pytest.approx(1.0) and ev0["stress"] == pytest.approx(1.0)

@@ -6,7 +6,8 @@ import math
 import pytest
 
 from controller.params import Envelope
-from ocm.core import Reidentify, _rise_time, identified_plant, nominal_of
+from cognitive.design import NominalPlant
+from ocm.core import Reidentify, _rise_time, identified_plant
 from ocm.paper import paper_setup
 
 
@@ -51,9 +52,9 @@ def test_rise_time():
 
 def test_identified_plant_keeps_the_vehicle():
     plant, _, _ = paper_setup()
-    eff = nominal_of(plant).J2_kgm2
+    eff = NominalPlant.from_plant(plant).J2_kgm2
     m = identified_plant(plant, {"J2_kgm2": eff * 1.1, "stiffness_Nm_per_rad": 90.0, "backlash_half_width_rad": 0.03})
-    assert m.load == plant.load and nominal_of(m).J2_kgm2 == pytest.approx(eff * 1.1)
+    assert m.load == plant.load and NominalPlant.from_plant(m).J2_kgm2 == pytest.approx(eff * 1.1)
     assert m.stiffness_Nm_per_rad == 90.0 and m.backlash_half_width_rad == 0.03
     # an inertia below the vehicle's own contradicts the vehicle data: the load-free model, J2 as estimated
     low = identified_plant(plant, {"J2_kgm2": 0.5 * (eff - plant.J2_kgm2)})

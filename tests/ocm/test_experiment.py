@@ -106,12 +106,12 @@ def test_plant_drift_innovation_and_warm_shadow():
     and a shadow replay of the active set from the live state reproduces it exactly."""
     from cognitive import design as ds
     from controller.params import Envelope
-    from ocm.core import _RT_IN, _warm_replay, nominal_of
+    from ocm.core import _RT_IN, _warm_replay
     from reflective.monitor import innovations
     from ocm.paper import corner_plant
 
     plant, sensors, timing = paper_setup()
-    ps, _, _ = ds.design_convex(nominal_of(plant), 0.001, 10, zeta_ref=1.0, envelope=Envelope(T_ctrl_max_Nm=100.0))
+    ps, _, _ = ds.design_convex(ds.NominalPlant.from_plant(plant), 0.001, 10, zeta_ref=1.0, envelope=Envelope(T_ctrl_max_Nm=100.0))
     loop = lp.make_closed_loop(plant, sensors, timing, paper_drive(duration_s=8.0), ps)
     rec = ("w1_innovation_rad_s", "T_gear_Nm", "w1_rad_s") + _RT_IN
     st, a = lp.advance(loop, lp.initial_state(loop), 5003, record=rec)
@@ -150,7 +150,7 @@ def test_pareto_design_picks_from_the_front_with_the_target_vector(tmp_path):
 
 def test_the_uncontrolled_reference_equals_the_supervised_loop_switched_off():
     from cognitive import design as ds
-    from ocm.core import OCM, nominal_of
+    from ocm.core import OCM
     from ocm.experiment import _drifted, _columns, uncontrolled
     from reflective.gate import GateLimits
     from reflective.monitor import MonitorConfig
@@ -159,7 +159,7 @@ def test_the_uncontrolled_reference_equals_the_supervised_loop_switched_off():
     cfg = parse_config(dict(SMALL, scenario=[{"name": "d", "duration_s": 3.0, "drift": [{"time_s": 1.2345, "stiffness_factor": 0.5}],
                                               "driver": {"kind": "steps", "points": [[0.0, 0.0], [0.5, 60.0]], "ramp_s": 0.04}}]))  # fmt: skip
     sc = cfg.scenario[0]
-    nominal = nominal_of(cfg.plant)
+    nominal = ds.NominalPlant.from_plant(cfg.plant)
     ps = ds._dummy_set(nominal, 0.001, 10, L=ds.default_kalman_gains(nominal, 0.001, 10))
     changes = tuple((d.time_s, _drifted(cfg.plant, d)) for d in sc.drift)
     sup = Supervisor(SupervisorConfig(limits=GateLimits(sample_time_s=0.001, delay_samples=10)))

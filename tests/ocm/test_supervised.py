@@ -13,7 +13,6 @@ from ocm.supervised import FAULTS, Injection, ModelAnalysis, run_supervised
 from reflective.gate import Candidate, GateLimits
 from reflective.monitor import MonitorConfig
 from reflective.supervisor import Mode, Supervisor, SupervisorConfig
-from sim.plant import effective_J2
 
 TS = 0.001
 
@@ -22,8 +21,7 @@ TS = 0.001
 def setup():
     plant, sensors, timing = paper_setup()
     N = sensors.w2_delay_samples
-    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
-                        plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
+    p = ds.NominalPlant.from_plant(plant)
     env = Envelope(T_ctrl_max_Nm=100.0, rate_limit_Nm_per_s=2.0e4)
     ps, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=env)
     alt, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.0, envelope=env)

@@ -12,7 +12,6 @@ from controller.params import Envelope
 from ocm.paper import paper_setup
 from ocm.supervised import ModelAnalysis
 from reflective.gate import Candidate, GateLimits, shadow_check, validate_dynamic, validate_static
-from sim.plant import effective_J2
 
 TS, N = 0.001, 10
 
@@ -20,8 +19,7 @@ TS, N = 0.001, 10
 @pytest.fixture(scope="module")
 def setup():
     plant, sensors, timing = paper_setup()
-    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, plant.damping_Nms_per_rad,
-                        plant.backlash_half_width_rad, plant.motor.bandwidth_hz, plant.motor.damping_ratio)  # fmt: skip
+    p = ds.NominalPlant.from_plant(plant)
     ps, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=Envelope(T_ctrl_max_Nm=100.0))
     return ps, ModelAnalysis(p, plant, sensors, timing), GateLimits(sample_time_s=TS, delay_samples=N)
 
