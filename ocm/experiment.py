@@ -22,7 +22,7 @@ import numpy as np
 from cognitive import design as ds
 from controller.params import Envelope, ParameterSet
 from ocm.config import ExperimentConfig, load_config
-from ocm.core import OCM, Reidentify, design_method, identified_plant
+from ocm.core import OCM, RECORD, Reidentify, design_method, identified_plant
 from ocm.kpi import damping_kpis
 from ocm.supervised import Injection, ModelAnalysis
 from reflective.gate import Candidate, GateLimits
@@ -33,10 +33,8 @@ from sim.plant import effective_J2
 
 __all__ = ["run", "Results", "ScenarioResult", "TIMESERIES_COLUMNS", "ResultsFolderError"]
 
-#: columns of timeseries/<scenario>.parquet
-TIMESERIES_COLUMNS = ("t_s", "T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm",
-                      "T_load_Nm", "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm",
-                      "w1_meas_rad_s", "w1_innovation_rad_s")  # fmt: skip
+#: columns of timeseries/<scenario>.parquet: the time and what the OCM's loop records
+TIMESERIES_COLUMNS = ("t_s", *RECORD)
 
 
 class ResultsFolderError(ValueError):
@@ -70,7 +68,7 @@ class Results:
 
 
 def _candidate(kind: str, base: ParameterSet, nominal: ds.NominalPlant, ts: float, N: int, env: Envelope,
-               design, source: Path | None) -> tuple[Candidate, ParameterSet | None]:  # fmt: skip
+               design) -> tuple[Candidate, ParameterSet | None]:  # fmt: skip
     """An injected candidate (see :class:`ocm.config.CandidateInjection`)."""
     good = Candidate.from_parameter_set(base)
     if kind == "redesign":
@@ -107,12 +105,11 @@ def _file_candidate(path: Path) -> tuple[Candidate, ParameterSet]:
 
 
 def _drifted(plant: PlantConfig, d) -> PlantConfig:
-    upd = {"stiffness_Nm_per_rad": plant.stiffness_Nm_per_rad * d.stiffness_factor,
-           "backlash_half_width_rad": plant.backlash_half_width_rad * d.backlash_factor,
-           "J2_kgm2": plant.J2_kgm2 * d.J2_factor, "damping_Nms_per_rad": plant.damping_Nms_per_rad * d.damping_factor}  # fmt: skip
-    if plant.load.kind == "road":  # J2 with the vehicle: its inertia scales too
-        upd["load"] = plant.load.model_copy(update={"vehicle_mass_kg": plant.load.vehicle_mass_kg * d.J2_factor})
-    return plant.model_copy(update=upd)
+    """The plant after a :class:`ocm.config.PlantDrift` (J2 with the vehicle's inertia)."""
+    from ocm.paper import corner_plant
+
+    p = corner_plant(plant, d.J2_factor, d.stiffness_factor, d.backlash_factor)
+    return p.model_copy(update={"damping_Nms_per_rad": plant.damping_Nms_per_rad * d.damping_factor})
 
 
 def uncontrolled(cfg: ExperimentConfig, sc, ps: ParameterSet, changes=(), progress=None,
@@ -121,7 +118,6 @@ def uncontrolled(cfg: ExperimentConfig, sc, ps: ParameterSet, changes=(), progre
     of ``ps`` (its observer runs, G_c = 0), the drifts applied, no supervisor (nothing it could
     do: the same as :func:`ocm.core.run_layers` with ``enabled=False``, in a few calls)."""
     from ocm import loop as lp
-    from ocm.core import RECORD
     from reflective.supervisor import off_set
 
     ts = cfg.timing.sample_time_s
@@ -252,7 +248,8 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
     from cognitive.pareto import TargetVector
 
-    design = design_method(oc.design, TargetVector(**oc.target.model_dump()))
+    target = TargetVector(**oc.target.model_dump())
+    design = design_method(oc.design, target)
     believed = cfg.nominal_plant
     ident = None
     ident_doc = None
@@ -273,7 +270,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
     pareto = getattr(design, "last", None)  # the initial design's Pareto set (design = "pareto")
     used = None  # the objectives of the design used, when it is not one of the Pareto set's
     if pareto is None and oc.pareto_report and oc.mode != "off":
-        pareto, used, timings["pareto_report"] = _pareto_beside(nominal, ts, N, env, ps0, TargetVector(**oc.target.model_dump()))
+        pareto, used, timings["pareto_report"] = _pareto_beside(nominal, ts, N, env, ps0, target)
     f0 = nominal.f0_hz
     limits = GateLimits(sample_time_s=ts, delay_samples=N, max_T_ctrl_Nm=oc.T_ctrl_max_Nm,
                         max_rate_Nm_per_s=oc.rate_limit_Nm_per_s, shadow_ticks=max(1, round(oc.shadow_s / ts)),
@@ -312,7 +309,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             if c.kind == "file":
                 cand, ps = files[(i_sc, j)]
             else:
-                cand, ps = _candidate(c.kind, ps0, nominal, ts, N, env, design, source)
+                cand, ps = _candidate(c.kind, ps0, nominal, ts, N, env, design)
             if ps is not None:
                 psets[ps.id] = ps
             injections.append(Injection(c.time_s, candidate=cand))
@@ -323,7 +320,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
         fixed_run = cog = None
         if oc.mode == "off":  # the supervisor runs, OFF throughout (faults and candidates are logged)
             main = fixed_ocm.run(cfg.plant, cfg.sensors, cfg.timing, sc, enabled=False, injections=tuple(injections),
-                                 seed=cfg.seed, plant_changes=changes)  # fmt: skip
+                                 **common)  # fmt: skip
         else:
             if oc.mode == "adaptive":
                 cog = Reidentify(model, cfg.sensors, cfg.timing, design, env, window_s=oc.identification_window_s,

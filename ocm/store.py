@@ -18,9 +18,7 @@ import os
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
-from ocm.records import read_table, write_table
+from ocm.records import write_table
 
 __all__ = ["write_results", "write_report", "ReportError", "EVENT_COLUMNS"]
 
@@ -260,6 +258,3 @@ def write_report(out: Path) -> Path:
     _write_text(path, "\n".join(p for p in parts if p))
     return path
 
-
-def read_timeseries(out: Path, scenario: str) -> dict[str, np.ndarray]:
-    return read_table(Path(out) / "timeseries" / f"{scenario}.parquet")
