@@ -150,6 +150,32 @@ def _run(values: np.ndarray, last: float, run: int) -> tuple[float, int]:
     return float(v), run + values.size if v == last else values.size
 
 
+def _band_gain(sos, x, Td, zi_x, zi_d, energy: float, excitation: float, smooth: float, min_excitation_Nm: float,
+               valid: bool = True):  # fmt: skip
+    """One period of a gain per excitation: ``x`` and the driver's torque band-passed by
+    ``sos`` (filter states carried), their mean squares smoothed by the factor ``smooth``;
+    sqrt(E_x / E_driver), NaN while the excitation is below ``min_excitation_Nm`` or not
+    ``valid``. Returns (gain, zi_x, zi_d, energy, excitation)."""
+    y, zi_x = sosfilt(sos, x, zi=zi_x)
+    yd, zi_d = sosfilt(sos, np.nan_to_num(Td), zi=zi_d)
+    ms = float(np.mean(y * y)) if x.size else 0.0
+    energy = smooth * energy + (1 - smooth) * ms if math.isfinite(ms) else energy
+    excitation = smooth * excitation + (1 - smooth) * (float(np.mean(yd * yd)) if x.size else 0.0)
+    gain = math.sqrt(energy / excitation) if valid and excitation > min_excitation_Nm**2 else math.nan
+    return gain, zi_x, zi_d, energy, excitation
+
+
+def _learn(total: tuple[float, float], gain: float, n: int, baseline: float, due: bool) -> tuple[tuple[float, float], float]:
+    """The running sum of a gain weighted by ticks since the last reset, and its baseline: the
+    mean so far, fixed once ``due`` (long enough after the reset) if not learnt yet."""
+    s, w = total
+    if math.isfinite(gain):
+        s, w = s + gain * n, w + n
+    if not math.isfinite(baseline) and due and w > 0:
+        baseline = max(s / w, 1e-12)
+    return (s, w), baseline
+
+
 def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray], counters: dict[str, float]
                  ) -> tuple[MonitorState, Observation]:  # fmt: skip
     """One period: ``sig`` holds this period's ``w1_meas_rad_s``, ``w2_meas_rad_s``,
@@ -164,43 +190,27 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     w2_bad = (np.asarray(sig["w2_valid"], float) > 0.5) & ~np.isfinite(np.asarray(sig["w2_meas_rad_s"], float))
     if not fin.all() or c[0] > st.counters[0] or w2_bad.any():
         faults.add("nonfinite_input")
-    # oscillation energy of w1 around the first mode
-    x = np.where(fin, w1, 0.0)
-    y, zi = sosfilt(st.sos, x, zi=st.zi)
-    ms = float(np.mean(y * y)) if n else 0.0
-    a = math.exp(-n * cfg.ts / cfg.energy_tau_s)
-    energy = a * st.energy + (1 - a) * ms if math.isfinite(ms) else st.energy
+    # oscillation energy of w1 around the first mode, per driver excitation there
     Td = np.asarray(sig["T_driver_Nm"], float)
-    yd, zi_d = sosfilt(st.sos, np.nan_to_num(Td), zi=st.zi_d)
-    exc = a * st.excitation + (1 - a) * (float(np.mean(yd * yd)) if n else 0.0)
-    gain = math.sqrt(energy / exc) if exc > cfg.min_excitation_Nm**2 else math.nan
+    a = math.exp(-n * cfg.ts / cfg.energy_tau_s)
+    gain, zi, zi_d, energy, exc = _band_gain(st.sos, np.where(fin, w1, 0.0), Td, st.zi, st.zi_d, st.energy,
+                                             st.excitation, a, cfg.min_excitation_Nm)  # fmt: skip
     since = st.since_reset + n
-    gs, gw = st.gain_sum
-    if math.isfinite(gain):
-        gs, gw = gs + gain * n, gw + n
-    baseline = st.baseline
+    (gs, gw), baseline = _learn(st.gain_sum, gain, n, st.baseline, since * cfg.ts >= cfg.baseline_after_s)
     recent = st.recent_gain
     if math.isfinite(gain):
         r = math.exp(-n * cfg.ts / cfg.recent_tau_s)
         recent = gain if not math.isfinite(recent) else r * recent + (1 - r) * gain
-    if not math.isfinite(baseline) and since * cfg.ts >= cfg.baseline_after_s and gw > 0:
-        baseline = max(gs / gw, 1e-12)
     # model drift: the innovation over the wide band, per driver excitation there
     drift_gain, drifted = math.nan, False
     ie, exw, ds_, db = st.innovation_energy, st.excitation_wide, st.drift_sum, st.drift_baseline
     zi_e, zi_dw = st.zi_e, st.zi_dw
     if "w1_innovation_rad_s" in sig and n:
         e = np.asarray(sig["w1_innovation_rad_s"], float)
-        ye, zi_e = sosfilt(st.sos_wide, np.where(np.isfinite(e), e, 0.0), zi=st.zi_e)
-        ydw, zi_dw = sosfilt(st.sos_wide, np.nan_to_num(Td), zi=st.zi_dw)
         b = math.exp(-n * cfg.ts / cfg.drift_tau_s)
-        ie = b * ie + (1 - b) * float(np.mean(ye * ye))
-        exw = b * exw + (1 - b) * float(np.mean(ydw * ydw))
-        if exw > cfg.min_excitation_Nm**2 and np.isfinite(e).all():
-            drift_gain = math.sqrt(ie / exw)
-            ds_ = (ds_[0] + drift_gain * n, ds_[1] + n)
-        if not math.isfinite(db) and since * cfg.ts >= cfg.drift_baseline_s and ds_[1] > 0:
-            db = max(ds_[0] / ds_[1], 1e-12)
+        drift_gain, zi_e, zi_dw, ie, exw = _band_gain(st.sos_wide, np.where(np.isfinite(e), e, 0.0), Td, zi_e, zi_dw,
+                                                      ie, exw, b, cfg.min_excitation_Nm, bool(np.isfinite(e).all()))  # fmt: skip
+        ds_, db = _learn(ds_, drift_gain, n, db, since * cfg.ts >= cfg.drift_baseline_s)
         drifted = math.isfinite(db) and math.isfinite(drift_gain) and drift_gain > cfg.drift_factor * db
     # CAN w2 lost
     valid = np.asarray(sig["w2_valid"], float) > 0.5
