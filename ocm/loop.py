@@ -571,6 +571,22 @@ def advance(
     return LoopState(k0 + n, S, SR, CR), {name: REC[r] for r, name in enumerate(record)}
 
 
+def _lanes(loop: ClosedLoop, vehicles: Sequence[int] | None) -> list[int]:
+    """The vehicles (lanes) an edit applies to: all, or the given ones, each checked."""
+    B = loop.n_lanes
+    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
+    if any(not 0 <= v < B for v in lanes):
+        raise ValueError(f"vehicles must be in 0..{B - 1}, got {vehicles}")
+    return lanes
+
+
+def _with_params(loop: ClosedLoop, P: np.ndarray) -> ClosedLoop:
+    """The loop with the per-lane parameter rows ``P`` packed into its (read-only) bank."""
+    Pb = pack_lanes(P, loop.W)
+    Pb.flags.writeable = False
+    return replace(loop, P=Pb)
+
+
 def swap_parameters(
     loop: ClosedLoop,
     state: LoopState,
@@ -584,9 +600,7 @@ def swap_parameters(
     if loop.ctrl != CONTROLLERS["rt"]:
         raise ValueError("parameter sets can be swapped only in a loop built with ParameterSet controllers")
     B, W = loop.n_lanes, loop.W
-    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
-    if any(not 0 <= v < B for v in lanes):
-        raise ValueError(f"vehicles must be in 0..{B - 1}, got {vehicles}")
+    lanes = _lanes(loop, vehicles)
     news = _as_list(new, len(lanes), "new")
     for ps in news:
         if ps.sample_time_s != loop.ts:
@@ -600,9 +614,7 @@ def swap_parameters(
         rings = CR[v // W, :, :, v % W].copy()
         place_set(P[v], S[v], rings, (OP_RT0, OP_RT1), (OS_RT0, OS_RT1), OS_RTX, ps, crossfade_s, int(loop.ints[I_NOBS]))
         CR[v // W, :, :, v % W] = rings
-    Pb = pack_lanes(P, W)
-    Pb.flags.writeable = False
-    return replace(loop, P=Pb), LoopState(state.k, pack_lanes(S, W), state.SR.copy(), CR.ravel())
+    return _with_params(loop, P), LoopState(state.k, pack_lanes(S, W), state.SR.copy(), CR.ravel())
 
 
 def crossfade_running(loop: ClosedLoop, state: LoopState) -> np.ndarray:
@@ -614,7 +626,7 @@ def abort_crossfade(loop: ClosedLoop, state: LoopState, vehicles: Sequence[int] 
     """Stop a running cross-fade at this tick boundary: the active slot stays active alone (its
     output was never switched off), the other slot's set is dropped. The given state is kept."""
     B, W = loop.n_lanes, loop.W
-    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
+    lanes = _lanes(loop, vehicles)
     S = unpack_lanes(state.S, NS, W, B)
     for v in lanes:
         S[v, OS_RTX + RT_XFADE_STATE.index("lam")] = 0.0
@@ -636,16 +648,14 @@ def inject_sensor_fault(loop: ClosedLoop, sensor: str, kind: str | None, value: 
     if not math.isfinite(value):
         raise ValueError(f"value must be finite, got {value}")
     B, W = loop.n_lanes, loop.W
-    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
+    lanes = _lanes(loop, vehicles)
     P = unpack_lanes(loop.P, NP, W, B)
     tag = {"w1": "flt_w1", "w2": "flt_w2", "T_mot": "flt_tm"}[sensor]
     j = OP_SENS + SENSOR_FIELDS.index(tag)
     for v in lanes:
         P[v, j] = 0.0 if kind is None else float(FAULT_CODES[sensor][kind])
         P[v, j + 1] = value
-    Pb = pack_lanes(P, W)
-    Pb.flags.writeable = False
-    return replace(loop, P=Pb)
+    return _with_params(loop, P)
 
 
 def set_plant(loop: ClosedLoop, plant: PlantConfig, timing: TimingConfig,
@@ -664,15 +674,11 @@ def set_plant(loop: ClosedLoop, plant: PlantConfig, timing: TimingConfig,
     if not loop.features & F_FULL_LOAD and (rec[pl.index("c2")] or rec[pl.index("cc2")]):
         raise ValueError("this loop was compiled for a linear load; the new plant has quadratic or sign-dependent terms")
     B, W = loop.n_lanes, loop.W
-    lanes = list(range(B)) if vehicles is None else [int(v) for v in vehicles]
-    if any(not 0 <= v < B for v in lanes):
-        raise ValueError(f"vehicles must be in 0..{B - 1}, got {vehicles}")
+    lanes = _lanes(loop, vehicles)
     P = unpack_lanes(loop.P, NP, W, B)
     for v in lanes:
         P[v, OP_PLANT : OP_PLANT + len(PLANT_FIELDS)] = rec
-    Pb = pack_lanes(P, W)
-    Pb.flags.writeable = False
-    return replace(loop, P=Pb)
+    return _with_params(loop, P)
 
 
 def rt_counters(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:
