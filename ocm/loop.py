@@ -329,12 +329,23 @@ def _call_specialised(dispatcher, literals: tuple, args: tuple):
     """
     if numba.config.DISABLE_JIT:  # plain Python, for debugging: the same code, interpreted
         return dispatcher(*literals, *args)
-    sig = tuple(numba.types.literal(v) for v in literals) + tuple(numba.typeof(a) for a in args)
-    cres = dispatcher.overloads.get(sig)
-    if cres is None:
-        dispatcher.compile(sig)  # straight to the literal signature (or load it from the cache)
-        cres = dispatcher.overloads[sig]
-    return cres.entry_point(*literals, *args)
+    # numba.typeof of every argument costs more than a short run: the entry point is looked up
+    # by a cheap key of the argument types (dtype, dimensions, layout, writability of arrays)
+    key = (id(dispatcher), literals) + tuple(
+        (a.dtype.num, a.ndim, a.flags.c_contiguous, a.flags.writeable) if isinstance(a, np.ndarray) else type(a)
+        for a in args)  # fmt: skip
+    entry = _ENTRY_POINTS.get(key)
+    if entry is None:
+        sig = tuple(numba.types.literal(v) for v in literals) + tuple(numba.typeof(a) for a in args)
+        cres = dispatcher.overloads.get(sig)
+        if cres is None:
+            dispatcher.compile(sig)  # straight to the literal signature (or load it from the cache)
+            cres = dispatcher.overloads[sig]
+        entry = _ENTRY_POINTS[key] = cres.entry_point
+    return entry(*literals, *args)
+
+
+_ENTRY_POINTS: dict[tuple, object] = {}
 
 
 # ---------------------------------------------------------------------------------------------

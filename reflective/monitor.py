@@ -41,14 +41,18 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from functools import lru_cache
 
 import numpy as np
-from scipy.signal import butter, sosfilt, sosfilt_zi
+from numba import njit
+from scipy.signal import butter, sosfilt_zi
 
+import controller  # noqa: F401  (sets numba's cache folder before the first cached kernel)
 from reflective.supervisor import Observation
 
-__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovations"]
+__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovations",
+           "FAULT_NAMES"]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -80,34 +84,51 @@ class MonitorConfig:
     drift_baseline_s: float = 8.0  # the baseline is the mean gain over this long after a reset
 
 
+#: the faults the monitor detects, in the order of their bits in the kernel's output
+FAULT_NAMES = ("nonfinite_input", "w2_lost", "w2_stuck", "w1_stuck", "T_mot_stuck", "observer_divergence")
+
+# the configuration as the kernel reads it (MonitorConfig's fields but f0 and band_ratio, which
+# make the filters; J1 NaN for None)
+_CV = tuple(f.name for f in fields(MonitorConfig) if f.name not in ("f0_hz", "band_ratio"))
+(TS, TAU_E, MIN_EXC, DEG_F, BASE_AFTER, MAX_SAT, W2_LOST, W2_MIN_SPEED, W1_STUCK, W2_STUCK, SLIP, MAX_TWIST, J1, W1_Q,
+ TM_STUCK, TM_STUCK_NM, MAX_GEAR, SWITCH_T, GAP_T, DRIFT_F, TAU_R, TAU_D, DRIFT_BASE) = range(len(_CV))  # fmt: skip
+
+#: the monitor's scalar state (the filter states are an array of their own)
+STATE_FIELDS = ("energy", "excitation", "gain_sum", "gain_weight", "baseline", "since_reset", "invalid_run", "w1_last",
+                "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "n_bad_input", "n_bad_state", "n_saturated",
+                "innovation_energy", "excitation_wide", "drift_sum", "drift_weight", "drift_baseline", "recent_gain",
+                "w1_run_sum", "w1_run_n")  # fmt: skip
+(E, EXC, GS, GW, BASE, SINCE, INV_RUN, W1_LAST, W1_RUN, W2_LAST, W2_RUN, TM_LAST, TM_RUN, C0, C1, C2, IE, EXW, DS, DW, DB,
+ RECENT, W1R_SUM, W1R_N) = range(len(STATE_FIELDS))  # fmt: skip
+_NAN_AT_REST = (BASE, W1_LAST, W2_LAST, TM_LAST, DB, RECENT)
+# the filter states: oscillation band (w1, driver), drift band (innovation, driver)
+ZX, ZD, ZE, ZDW = range(4)
+#: the kernel's output per period
+OUT_FIELDS = ("faults", "degraded", "oscillation_gain", "switch_ok", "reference_gain", "drifted", "model_error_gain",
+              "recent_gain")  # fmt: skip
+
+
 @dataclass(frozen=True)
 class MonitorState:
+    """The monitor's state: the band-pass filters (``sos``, ``sos_wide``, fixed by the first
+    mode), the scalars of :data:`STATE_FIELDS` (``x``) and the filter states (``z``, shape
+    (4, sections, 2): oscillation band w1 and driver, drift band innovation and driver). Read a
+    scalar by name: ``st["baseline"]``."""
+
     sos: np.ndarray
-    zi: np.ndarray
-    zi_d: np.ndarray | None = None
-    energy: float = 0.0
-    excitation: float = 0.0
-    gain_sum: tuple[float, float] = (0.0, 0.0)  # gains and their weights since the last reset
-    baseline: float = float("nan")
-    since_reset: int = 0
-    invalid_run: int = 0
-    w1_last: float = float("nan")
-    w1_run: int = 0
-    w2_last: float = float("nan")
-    w2_run: int = 0
-    tm_last: float = float("nan")
-    tm_run: int = 0
-    counters: tuple[float, float, float] = (0.0, 0.0, 0.0)  # n_bad_input, n_bad_state, n_saturated
-    # model drift: the wide band's filter, its states (innovation, driver), energies, baseline
-    sos_wide: np.ndarray | None = None
-    zi_e: np.ndarray | None = None
-    zi_dw: np.ndarray | None = None
-    innovation_energy: float = 0.0
-    excitation_wide: float = 0.0
-    drift_sum: tuple[float, float] = (0.0, 0.0)
-    drift_baseline: float = float("nan")
-    recent_gain: float = float("nan")  # the oscillation gain smoothed over recent_tau_s
-    w1_during_w2_run: tuple[float, int] = (0.0, 0)  # sum and count of w1 over the current held run of w2
+    sos_wide: np.ndarray
+    x: np.ndarray
+    z: np.ndarray
+
+    def __getitem__(self, name: str) -> float:
+        return float(self.x[STATE_FIELDS.index(name)])
+
+
+@lru_cache(maxsize=256)
+def _config_vector(cfg: MonitorConfig) -> np.ndarray:
+    v = np.array([getattr(cfg, n) if getattr(cfg, n) is not None else math.nan for n in _CV], dtype=np.float64)
+    v.setflags(write=False)
+    return v
 
 
 def monitor_init(cfg: MonitorConfig, w1_rad_s: float = 0.0, T_driver_Nm: float = 0.0) -> MonitorState:
@@ -118,155 +139,263 @@ def monitor_init(cfg: MonitorConfig, w1_rad_s: float = 0.0, T_driver_Nm: float =
     wr = cfg.band_ratio * math.sqrt(2.0)  # the drift check's wider band
     sos = butter(2, [lo, hi], btype="band", fs=1.0 / cfg.ts, output="sos")
     wide = butter(2, [cfg.f0_hz / wr, min(cfg.f0_hz * wr, 0.95 * nyq)], btype="band", fs=1.0 / cfg.ts, output="sos")
-    z, zw = sosfilt_zi(sos), sosfilt_zi(wide)
     w1 = w1_rad_s if math.isfinite(w1_rad_s) else 0.0
     Td = T_driver_Nm if math.isfinite(T_driver_Nm) else 0.0
-    return MonitorState(sos, z * w1, z * Td, sos_wide=wide, zi_e=zw * 0.0, zi_dw=zw * Td)
+    z = np.zeros((4,) + sosfilt_zi(sos).shape)
+    z[ZX], z[ZD] = sosfilt_zi(sos) * w1, sosfilt_zi(sos) * Td
+    z[ZDW] = sosfilt_zi(wide) * Td
+    x = np.zeros(len(STATE_FIELDS))
+    x[list(_NAN_AT_REST)] = math.nan
+    return MonitorState(sos, wide, x, z)
+
+
+#: what a retuned monitor keeps: the fault detectors' memory (runs, counters)
+_KEEP = [STATE_FIELDS.index(n) for n in ("invalid_run", "w1_last", "w1_run", "w2_last", "w2_run", "tm_last", "tm_run",
+                                         "n_bad_input", "n_bad_state", "n_saturated", "w1_run_sum", "w1_run_n")]  # fmt: skip
 
 
 def monitor_retune(cfg: MonitorConfig, st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> MonitorState:
     """The monitor on a new first mode (``cfg.f0_hz``): new filters in steady state, the
     baselines to learn again, the fault detectors' memory (runs, counters) kept."""
     new = monitor_init(cfg, w1_rad_s, T_driver_Nm)
-    keep = ("invalid_run", "w1_last", "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "counters", "w1_during_w2_run")
-    return replace(new, **{k: getattr(st, k) for k in keep})
+    new.x[_KEEP] = st.x[_KEEP]
+    return new
 
 
 def reset_baseline(st: MonitorState) -> MonitorState:
     """After a switch: learn the new set's gain again."""
-    return replace(st, baseline=float("nan"), since_reset=0, gain_sum=(0.0, 0.0), drift_sum=(0.0, 0.0),
-                   drift_baseline=float("nan"))
+    x = st.x.copy()
+    x[[BASE, DB]] = math.nan
+    x[[SINCE, GS, GW, DS, DW]] = 0.0
+    return replace(st, x=x)
 
 
-def _run(values: np.ndarray, last: float, run: int) -> tuple[float, int]:
-    """Length of the run of exactly equal values at the end of ``values`` (continuing the run
-    of ``last`` from the previous period)."""
-    if values.size == 0:
-        return last, run
-    v = values[-1]
-    diff = np.flatnonzero(values != v)
-    if diff.size:
-        return float(v), int(values.size - 1 - diff[-1])
-    return float(v), run + values.size if v == last else values.size
+@njit(cache=True, inline="always")
+def _finite0(v):
+    """numpy's nan_to_num: NaN to 0, infinities to the largest finite values."""
+    if v != v:
+        return 0.0
+    if v == np.inf:
+        return 1.7976931348623157e308
+    if v == -np.inf:
+        return -1.7976931348623157e308
+    return v
 
 
-def _band_gain(sos, x, Td, zi_x, zi_d, energy: float, excitation: float, smooth: float, min_excitation_Nm: float,
-               valid: bool = True):  # fmt: skip
-    """One period of a gain per excitation: ``x`` and the driver's torque band-passed by
-    ``sos`` (filter states carried), their mean squares smoothed by the factor ``smooth``;
-    sqrt(E_x / E_driver), NaN while the excitation is below ``min_excitation_Nm`` or not
-    ``valid``. Returns (gain, zi_x, zi_d, energy, excitation)."""
-    y, zi_x = sosfilt(sos, x, zi=zi_x)
-    yd, zi_d = sosfilt(sos, np.nan_to_num(Td), zi=zi_d)
-    ms = float(np.mean(y * y)) if x.size else 0.0
-    energy = smooth * energy + (1 - smooth) * ms if math.isfinite(ms) else energy
-    excitation = smooth * excitation + (1 - smooth) * (float(np.mean(yd * yd)) if x.size else 0.0)
-    gain = math.sqrt(energy / excitation) if valid and excitation > min_excitation_Nm**2 else math.nan
-    return gain, zi_x, zi_d, energy, excitation
+@njit(cache=True)
+def _band_gain(sos, zx, zd, x, d, energy, excitation, smooth, min_exc, valid):
+    """One period of a gain per excitation: ``x`` and the driver's torque ``d`` band-passed by
+    ``sos`` (the states ``zx``, ``zd`` carried, updated in place; scipy's sosfilt, operation
+    for operation), their mean squares smoothed by the factor ``smooth``; sqrt(E_x / E_driver),
+    NaN while the excitation is below ``min_exc`` or not ``valid``. Returns (gain, energy,
+    excitation)."""
+    n = x.size
+    acc = 0.0
+    accd = 0.0
+    for i in range(n):
+        for which in range(2):
+            z = zx if which == 0 else zd
+            cur = x[i] if which == 0 else d[i]
+            for s in range(sos.shape[0]):
+                y = sos[s, 0] * cur + z[s, 0]
+                z[s, 0] = sos[s, 1] * cur - sos[s, 4] * y + z[s, 1]
+                z[s, 1] = sos[s, 2] * cur - sos[s, 5] * y
+                cur = y
+            if which == 0:
+                acc += cur * cur
+            else:
+                accd += cur * cur
+    ms = acc / n if n else 0.0
+    if math.isfinite(ms):
+        energy = smooth * energy + (1.0 - smooth) * ms
+    excitation = smooth * excitation + (1.0 - smooth) * (accd / n if n else 0.0)
+    gain = math.sqrt(energy / excitation) if valid and excitation > min_exc * min_exc else np.nan
+    return gain, energy, excitation
 
 
-def _learn(total: tuple[float, float], gain: float, n: int, baseline: float, due: bool) -> tuple[tuple[float, float], float]:
+@njit(cache=True, inline="always")
+def _learn(X, i_sum, i_w, i_base, gain, n, due):
     """The running sum of a gain weighted by ticks since the last reset, and its baseline: the
     mean so far, fixed once ``due`` (long enough after the reset) if not learnt yet."""
-    s, w = total
     if math.isfinite(gain):
-        s, w = s + gain * n, w + n
-    if not math.isfinite(baseline) and due and w > 0:
-        baseline = max(s / w, 1e-12)
-    return (s, w), baseline
+        X[i_sum] += gain * n
+        X[i_w] += n
+    if not math.isfinite(X[i_base]) and due and X[i_w] > 0:
+        X[i_base] = max(X[i_sum] / X[i_w], 1e-12)
+
+
+@njit(cache=True, inline="always")
+def _run(values, valid, use_valid, last, run):
+    """Length of the run of exactly equal values at the end of ``values`` (those not ``valid``
+    count as NaN when ``use_valid``), continuing the run of ``last`` from the previous period;
+    returns (last value, run)."""
+    n = values.size
+    if n == 0:
+        return last, run
+    v = values[n - 1] if (not use_valid or valid[n - 1]) else np.nan
+    i = n - 1
+    while i >= 0:
+        u = values[i] if (not use_valid or valid[i]) else np.nan
+        if u != v:
+            return v, n - 1 - i
+        i -= 1
+    return v, (run + n if v == last else n)
+
+
+@njit(cache=True)
+def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e, has_tref, c0, c1, c2, out):
+    """One period of the monitor (see the module docstring), compiled: ``cv`` the configuration
+    (:data:`_CV`), ``X`` and ``Z`` the state (updated in place), the period's signals, the
+    real-time layer's counter totals ``c0..c2`` (bad inputs, bad states, saturated ticks);
+    writes :data:`OUT_FIELDS` to ``out``."""
+    n = w1.size
+    ts = cv[TS]
+    faults = 0
+    valid = np.empty(n, dtype=np.bool_)
+    fin = np.empty(n, dtype=np.bool_)
+    x = np.empty(n)
+    d = np.empty(n)
+    all_fin = True
+    w2_bad = False
+    for i in range(n):
+        valid[i] = w2v[i] > 0.5
+        fin[i] = math.isfinite(w1[i]) and math.isfinite(Tm[i])
+        all_fin = all_fin and fin[i]
+        w2_bad = w2_bad or (valid[i] and not math.isfinite(w2[i]))
+        x[i] = w1[i] if fin[i] else 0.0
+        d[i] = _finite0(Td[i])
+    if not all_fin or c0 > X[C0] or w2_bad:
+        faults |= 1
+    # oscillation energy of w1 around the first mode, per driver excitation there
+    a = math.exp(-n * ts / cv[TAU_E])
+    gain, X[E], X[EXC] = _band_gain(sos, Z[ZX], Z[ZD], x, d, X[E], X[EXC], a, cv[MIN_EXC], True)
+    X[SINCE] += n
+    _learn(X, GS, GW, BASE, gain, n, X[SINCE] * ts >= cv[BASE_AFTER])
+    if math.isfinite(gain):
+        r = math.exp(-n * ts / cv[TAU_R])
+        X[RECENT] = gain if not math.isfinite(X[RECENT]) else r * X[RECENT] + (1.0 - r) * gain
+    # model drift: the innovation over the wide band, per driver excitation there
+    drift_gain = np.nan
+    drifted = False
+    if has_e and n:
+        e_fin = True
+        for i in range(n):
+            ok = math.isfinite(e[i])
+            e_fin = e_fin and ok
+            x[i] = e[i] if ok else 0.0
+        b = math.exp(-n * ts / cv[TAU_D])
+        drift_gain, X[IE], X[EXW] = _band_gain(sosw, Z[ZE], Z[ZDW], x, d, X[IE], X[EXW], b, cv[MIN_EXC], e_fin)
+        _learn(X, DS, DW, DB, drift_gain, n, X[SINCE] * ts >= cv[DRIFT_BASE])
+        drifted = math.isfinite(X[DB]) and math.isfinite(drift_gain) and drift_gain > cv[DRIFT_F] * X[DB]
+    # CAN w2 lost: invalid while the motor turns
+    run = X[INV_RUN]
+    for i in range(n):
+        run = run + 1.0 if (not valid[i] and abs(_finite0(w1[i])) > cv[W2_MIN_SPEED]) else 0.0
+    X[INV_RUN] = run
+    if run >= cv[W2_LOST]:
+        faults |= 2
+    # frozen sensors: a value held exactly while the other speed runs away from it (a held
+    # value alone is no fault: a quantised speed holds at a steady speed)
+    w2_last, w2_run = _run(w2, valid, True, X[W2_LAST], X[W2_RUN])
+    # w1 averaged over the whole held run of w2 (a shaft oscillation averages out, a vehicle
+    # that keeps accelerating away from a frozen w2 does not)
+    if w2_run <= n:
+        s, c = 0.0, 0.0
+        for i in range(n - int(w2_run), n):
+            s += w1[i] if fin[i] else 0.0
+            c += 1.0 if fin[i] else 0.0
+    else:
+        s, c = X[W1R_SUM], X[W1R_N]
+        for i in range(n):
+            s += w1[i] if fin[i] else 0.0
+            c += 1.0 if fin[i] else 0.0
+    X[W1R_SUM], X[W1R_N] = s, c
+    slip = abs(s / c - w2_last) if c > 0 else np.nan
+    if w2_run >= cv[W2_STUCK] and math.isfinite(w2_last) and slip > cv[SLIP] and slip * w2_run * ts > cv[MAX_TWIST]:
+        faults |= 4
+    X[W2_LAST], X[W2_RUN] = w2_last, w2_run
+    w1_last, w1_run = _run(w1, valid, False, X[W1_LAST], X[W1_RUN])
+    X[W1_LAST], X[W1_RUN] = w1_last, w1_run
+    s, c = 0.0, 0.0
+    for i in range(n):
+        if valid[i] and math.isfinite(w2[i]):
+            s += w2[i]
+            c += 1.0
+    if w1_run >= cv[W1_STUCK] and c > 0 and abs(w1_last - s / c) > cv[SLIP]:
+        faults |= 8
+    if math.isfinite(cv[J1]) and w1_run >= cv[W1_STUCK]:
+        # the net torque on J1 over the run's ticks of this period would move w1 by this much
+        m = int(min(w1_run, n))
+        net = 0.0
+        for i in range(n - m, n):
+            v = Tm[i] - Tgh[i]
+            if v == v:
+                net += v
+        if abs(net) * ts / cv[J1] > 3.0 * max(cv[W1_Q], 0.05):
+            faults |= 8
+    # the T_mot estimate frozen while the torque reference is far from it
+    tm_last, tm_run = _run(Tm, valid, False, X[TM_LAST], X[TM_RUN])
+    X[TM_LAST], X[TM_RUN] = tm_last, tm_run
+    if has_tref and tm_run >= cv[TM_STUCK] and n:
+        s, c = 0.0, 0.0
+        for i in range(n):
+            v = abs(Tref[i] - tm_last)
+            if v == v:
+                s += v
+                c += 1.0
+        if c > 0 and s / c > cv[TM_STUCK_NM]:
+            faults |= 16
+    # observer divergence
+    big = c1 > X[C1]
+    for i in range(n):
+        big = big or not math.isfinite(Tgh[i]) or abs(Tgh[i]) > cv[MAX_GEAR]
+    if big:
+        faults |= 32
+    sat_share = (c2 - X[C2]) / max(n, 1)
+    X[C0], X[C1], X[C2] = c0, c1, c2
+    base = X[BASE]
+    degraded = (math.isfinite(base) and math.isfinite(gain) and gain > cv[DEG_F] * base) or sat_share > cv[MAX_SAT]
+    switch_ok = n > 0 and abs(Td[n - 1]) < cv[SWITCH_T] and abs(_finite0(Tgh[n - 1])) > cv[GAP_T]
+    out[0] = faults
+    out[1] = 1.0 if degraded else 0.0
+    out[2] = gain
+    out[3] = 1.0 if switch_ok else 0.0
+    out[4] = base
+    out[5] = 1.0 if drifted else 0.0
+    out[6] = drift_gain
+    out[7] = X[RECENT]
+
+
+@lru_cache(maxsize=64)
+def _fault_set(mask: int) -> frozenset:
+    return frozenset(name for i, name in enumerate(FAULT_NAMES) if mask >> i & 1)
+
+
+_EMPTY = np.empty(0)
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray], counters: dict[str, float]
                  ) -> tuple[MonitorState, Observation]:  # fmt: skip
     """One period: ``sig`` holds this period's ``w1_meas_rad_s``, ``w2_meas_rad_s``,
-    ``w2_valid``, ``T_mot_est_Nm``, ``T_driver_Nm``, ``T_gear_hat_Nm``; ``counters`` the real-time
-    layer's totals ``n_bad_input``, ``n_bad_state``, ``n_saturated``."""
-    w1 = np.asarray(sig["w1_meas_rad_s"], float)
-    Tm = np.asarray(sig["T_mot_est_Nm"], float)
-    n = w1.size
-    faults = set()
-    fin = np.isfinite(w1) & np.isfinite(Tm)
-    c = (counters.get("n_bad_input", 0.0), counters.get("n_bad_state", 0.0), counters.get("n_saturated", 0.0))
-    w2_bad = (np.asarray(sig["w2_valid"], float) > 0.5) & ~np.isfinite(np.asarray(sig["w2_meas_rad_s"], float))
-    if not fin.all() or c[0] > st.counters[0] or w2_bad.any():
-        faults.add("nonfinite_input")
-    # oscillation energy of w1 around the first mode, per driver excitation there
-    Td = np.asarray(sig["T_driver_Nm"], float)
-    a = math.exp(-n * cfg.ts / cfg.energy_tau_s)
-    gain, zi, zi_d, energy, exc = _band_gain(st.sos, np.where(fin, w1, 0.0), Td, st.zi, st.zi_d, st.energy,
-                                             st.excitation, a, cfg.min_excitation_Nm)  # fmt: skip
-    since = st.since_reset + n
-    (gs, gw), baseline = _learn(st.gain_sum, gain, n, st.baseline, since * cfg.ts >= cfg.baseline_after_s)
-    recent = st.recent_gain
-    if math.isfinite(gain):
-        r = math.exp(-n * cfg.ts / cfg.recent_tau_s)
-        recent = gain if not math.isfinite(recent) else r * recent + (1 - r) * gain
-    # model drift: the innovation over the wide band, per driver excitation there
-    drift_gain, drifted = math.nan, False
-    ie, exw, ds_, db = st.innovation_energy, st.excitation_wide, st.drift_sum, st.drift_baseline
-    zi_e, zi_dw = st.zi_e, st.zi_dw
-    if "w1_innovation_rad_s" in sig and n:
-        e = np.asarray(sig["w1_innovation_rad_s"], float)
-        b = math.exp(-n * cfg.ts / cfg.drift_tau_s)
-        drift_gain, zi_e, zi_dw, ie, exw = _band_gain(st.sos_wide, np.where(np.isfinite(e), e, 0.0), Td, zi_e, zi_dw,
-                                                      ie, exw, b, cfg.min_excitation_Nm, bool(np.isfinite(e).all()))  # fmt: skip
-        ds_, db = _learn(ds_, drift_gain, n, db, since * cfg.ts >= cfg.drift_baseline_s)
-        drifted = math.isfinite(db) and math.isfinite(drift_gain) and drift_gain > cfg.drift_factor * db
-    # CAN w2 lost
-    valid = np.asarray(sig["w2_valid"], float) > 0.5
-    moving = np.abs(np.nan_to_num(w1)) > cfg.w2_min_speed_rad_s
-    inv = ~valid & moving
-    run = st.invalid_run
-    for v in inv:  # short arrays (one period)
-        run = run + 1 if v else 0
-    if run >= cfg.w2_lost_ticks:
-        faults.add("w2_lost")
-    # frozen sensors: a value held exactly while the other speed runs away from it (a held
-    # value alone is no fault: a quantised speed holds at a steady speed)
-    w2 = np.asarray(sig["w2_meas_rad_s"], float)
-    w2_last, w2_run = _run(np.where(valid, w2, np.nan), st.w2_last, st.w2_run)
-    # w1 averaged over the whole held run of w2 (a shaft oscillation averages out, a vehicle
-    # that keeps accelerating away from a frozen w2 does not)
-    w1f = np.where(fin, w1, 0.0)
-    if w2_run <= n:
-        w1_run_sum, w1_run_n = float(np.sum(w1f[n - w2_run :])), int(np.sum(fin[n - w2_run :]))
-    else:
-        w1_run_sum, w1_run_n = st.w1_during_w2_run[0] + float(np.sum(w1f)), st.w1_during_w2_run[1] + int(np.sum(fin))
-    w1_mean = w1_run_sum / w1_run_n if w1_run_n else math.nan
-    slip = abs(w1_mean - w2_last)
-    if w2_run >= cfg.w2_stuck_ticks and math.isfinite(w2_last) and slip > cfg.plausible_slip_rad_s and \
-            slip * w2_run * cfg.ts > cfg.max_twist_rad:  # fmt: skip
-        faults.add("w2_stuck")
-    w1_last, w1_run = _run(w1, st.w1_last, st.w1_run)
-    w2_ok = w2[valid & np.isfinite(w2)]
-    if w1_run >= cfg.w1_stuck_ticks and w2_ok.size and abs(w1_last - float(np.mean(w2_ok))) > cfg.plausible_slip_rad_s:
-        faults.add("w1_stuck")
-    Tgh = np.asarray(sig["T_gear_hat_Nm"], float)
-    if cfg.J1_kgm2 is not None and w1_run >= cfg.w1_stuck_ticks:
-        # the net torque on J1 over the run's ticks of this period would move w1 by this much
-        m = min(w1_run, n)
-        dw = abs(float(np.nansum(Tm[n - m :] - Tgh[n - m :]))) * cfg.ts / cfg.J1_kgm2
-        if dw > 3.0 * max(cfg.w1_quantum_rad_s, 0.05):
-            faults.add("w1_stuck")
-    # the T_mot estimate frozen while the torque reference is far from it
-    tm_last, tm_run = _run(Tm, st.tm_last, st.tm_run)
-    Tref = np.asarray(sig["T_ref_Nm"], float) if "T_ref_Nm" in sig else None
-    if Tref is not None and tm_run >= cfg.T_mot_stuck_ticks and n and \
-            float(np.nanmean(np.abs(Tref - tm_last))) > cfg.T_mot_stuck_Nm:  # fmt: skip
-        faults.add("T_mot_stuck")
-    # observer divergence
-    if c[1] > st.counters[1] or not np.all(np.isfinite(Tgh)) or float(np.max(np.abs(np.nan_to_num(Tgh)))) > cfg.max_gear_torque_Nm:
-        faults.add("observer_divergence")
-    sat_share = (c[2] - st.counters[2]) / max(n, 1)
-    degraded = (math.isfinite(baseline) and math.isfinite(gain) and gain > cfg.degraded_factor * baseline) or \
-        sat_share > cfg.max_saturated_share  # fmt: skip
-    switch_ok = bool(n and abs(Td[-1]) < cfg.switch_torque_Nm and abs(np.nan_to_num(Tgh[-1])) > cfg.gap_torque_Nm)
-    new = replace(st, zi=zi, zi_d=zi_d, energy=energy, excitation=exc, gain_sum=(gs, gw), baseline=baseline, since_reset=since, invalid_run=run, w1_last=w1_last,
-                  w1_run=w1_run, w2_last=w2_last, w2_run=w2_run, tm_last=tm_last, tm_run=tm_run, counters=c,
-                  zi_e=zi_e, zi_dw=zi_dw, innovation_energy=ie, excitation_wide=exw, drift_sum=ds_, drift_baseline=db,
-                  recent_gain=recent, w1_during_w2_run=(w1_run_sum, w1_run_n))  # fmt: skip
-    return new, Observation(frozenset(faults), bool(degraded), gain, switch_ok, reference_gain=baseline,
-                            drifted=bool(drifted), model_error_gain=drift_gain, recent_gain=recent)
+    ``w2_valid``, ``T_mot_est_Nm``, ``T_driver_Nm``, ``T_gear_hat_Nm`` (and, when recorded,
+    ``T_ref_Nm`` and ``w1_innovation_rad_s``); ``counters`` the real-time layer's totals
+    ``n_bad_input``, ``n_bad_state``, ``n_saturated``. The given state is not modified."""
+    X, Z = st.x.copy(), st.z.copy()
+    out = np.empty(len(OUT_FIELDS))
+    e = sig.get("w1_innovation_rad_s")
+    Tref = sig.get("T_ref_Nm")
+    monitor_kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, _f64(sig["w1_meas_rad_s"]), _f64(sig["w2_meas_rad_s"]),
+                   _f64(sig["w2_valid"]), _f64(sig["T_mot_est_Nm"]), _f64(sig["T_driver_Nm"]), _f64(sig["T_gear_hat_Nm"]),
+                   _EMPTY if Tref is None else _f64(Tref), _EMPTY if e is None else _f64(e), e is not None,
+                   Tref is not None, float(counters.get("n_bad_input", 0.0)), float(counters.get("n_bad_state", 0.0)),
+                   float(counters.get("n_saturated", 0.0)), out)  # fmt: skip
+    obs = Observation(_fault_set(int(out[0])), bool(out[1]), float(out[2]), bool(out[3]), reference_gain=float(out[4]),
+                      drifted=bool(out[5]), model_error_gain=float(out[6]), recent_gain=float(out[7]))  # fmt: skip
+    return replace(st, x=X, z=Z), obs
 
 
 def innovations(layer, state, inputs: np.ndarray) -> np.ndarray:

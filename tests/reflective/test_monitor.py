@@ -1,0 +1,98 @@
+"""The compiled monitor: its band gains equal scipy's filters, each fault shows on the signal
+that has it and not on clean signals, and the state is explicit (inputs never modified)."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.signal import sosfilt
+
+from reflective.monitor import FAULT_NAMES, MonitorConfig, monitor_init, monitor_retune, monitor_step, reset_baseline
+
+TS = 0.001
+
+
+def _drive(n=4000, f=7.0, seed=0):
+    """A drive at 20 rad/s with a 7 Hz oscillation of w1 and an uneven driver torque."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * TS
+    Td = 40.0 + 10.0 * np.sin(2 * np.pi * f * t) + rng.normal(0, 1, n)
+    w1 = 20.0 + 0.5 * np.sin(2 * np.pi * f * t + 0.3)
+    w2 = 20.0 + 0.1 * np.sin(2 * np.pi * f * t)
+    return {"w1_meas_rad_s": w1, "w2_meas_rad_s": w2, "w2_valid": np.ones(n), "T_mot_est_Nm": Td + rng.normal(0, 0.1, n),
+            "T_driver_Nm": Td, "T_gear_hat_Nm": Td * 0.9, "T_ref_Nm": Td, "w1_innovation_rad_s": rng.normal(0, 0.01, n)}
+
+
+def _run(cfg, sig, period=10, st=None):
+    st = st or monitor_init(cfg, 20.0, 40.0)
+    cnt = {"n_bad_input": 0.0, "n_bad_state": 0.0, "n_saturated": 0.0}
+    obs = []
+    for k in range(0, sig["w1_meas_rad_s"].size, period):
+        st, o = monitor_step(cfg, st, {n: v[k : k + period] for n, v in sig.items()}, cnt)
+        obs.append(o)
+    return st, obs
+
+
+def test_band_gain_equals_scipy_filters():
+    cfg = MonitorConfig(ts=TS, f0_hz=7.0)
+    sig = _drive()
+    st0 = monitor_init(cfg, 20.0, 40.0)
+    st, obs = _run(cfg, sig, period=25)
+    # the same gain from scipy's sosfilt over the whole record with the same initial states
+    y, _ = sosfilt(st0.sos, sig["w1_meas_rad_s"], zi=st0.z[0])
+    yd, _ = sosfilt(st0.sos, sig["T_driver_Nm"], zi=st0.z[1])
+    a = math.exp(-25 * TS / cfg.energy_tau_s)
+    E = X = 0.0
+    for i, k in enumerate(range(0, y.size, 25)):
+        E = a * E + (1 - a) * np.mean(y[k : k + 25] ** 2)
+        X = a * X + (1 - a) * np.mean(yd[k : k + 25] ** 2)
+        ref = math.sqrt(E / X) if X > cfg.min_excitation_Nm**2 else math.nan
+        assert obs[i].oscillation_gain == pytest.approx(ref, rel=1e-12, nan_ok=True)
+    assert math.isfinite(st["baseline"])  # learnt after baseline_after_s
+
+
+def test_clean_drive_has_no_fault_and_inputs_are_not_modified():
+    cfg = MonitorConfig(ts=TS, f0_hz=7.0, J1_kgm2=0.1)
+    sig = _drive()
+    copy = {k: v.copy() for k, v in sig.items()}
+    st0 = monitor_init(cfg, 20.0, 40.0)
+    x0, z0 = st0.x.copy(), st0.z.copy()
+    _, obs = _run(cfg, sig, st=st0)
+    assert all(not o.faults and not o.drifted for o in obs)
+    assert all(np.array_equal(sig[k], copy[k]) for k in sig)
+    assert np.array_equal(st0.x, x0, equal_nan=True) and np.array_equal(st0.z, z0)
+
+
+@pytest.mark.parametrize("fault", FAULT_NAMES)
+def test_each_fault_is_seen_in_the_period_it_starts(fault):
+    cfg = MonitorConfig(ts=TS, f0_hz=7.0, J1_kgm2=0.1, w2_stuck_ticks=60, max_twist_rad=0.05)
+    sig = _drive()
+    t = np.arange(sig["w1_meas_rad_s"].size) * TS
+    a = 2000
+    if fault == "nonfinite_input":
+        sig["w1_meas_rad_s"][a] = np.nan
+    elif fault == "w2_lost":
+        sig["w2_valid"][a:] = 0.0
+    elif fault == "w2_stuck":  # w2 frozen while the vehicle accelerates away
+        sig["w1_meas_rad_s"][a:] += 300.0 * (t[a:] - t[a])
+        sig["w2_meas_rad_s"][a:] = sig["w2_meas_rad_s"][a]
+    elif fault == "w1_stuck":
+        sig["w1_meas_rad_s"][a:] = 60.0
+    elif fault == "T_mot_stuck":
+        sig["T_mot_est_Nm"][a:] = -30.0
+    elif fault == "observer_divergence":
+        sig["T_gear_hat_Nm"][a] = 1.0e4
+    _, obs = _run(cfg, sig)
+    first = next(i for i, o in enumerate(obs) if o.faults)
+    assert fault in obs[first].faults
+    assert a // 10 <= first <= a // 10 + 30  # within its persistence time (w2_stuck: 60 ticks)
+
+
+def test_reset_and_retune_keep_what_they_should():
+    cfg = MonitorConfig(ts=TS, f0_hz=7.0)
+    st, _ = _run(cfg, _drive())
+    r = reset_baseline(st)
+    assert math.isnan(r["baseline"]) and r["since_reset"] == 0 and r["w1_run"] == st["w1_run"]
+    moved = monitor_retune(MonitorConfig(ts=TS, f0_hz=10.0), st, 20.0, 40.0)
+    assert not np.array_equal(moved.sos, st.sos)
+    assert moved["n_saturated"] == st["n_saturated"] and math.isnan(moved["baseline"])
