@@ -30,13 +30,14 @@ from controller import rt
 from controller.params import Envelope, ParameterSet
 from ocm import loop as lp
 from reflective.gate import Analysis, Candidate
-from reflective.monitor import MonitorConfig, innovations, monitor_init, monitor_retune, monitor_step, reset_baseline
+from reflective.monitor import (MonitorConfig, innovations, monitor_init, monitor_restart, monitor_retune, monitor_step,
+                                reset_baseline)
 from reflective.supervisor import Observe, Propose, RequestReidentification, Supervisor, Swap, Mode
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.plant import effective_J2
 
 __all__ = ["OCM", "ParetoDesign", "CognitiveLayer", "JobResult", "Job", "Reidentify", "DesignMethod", "design_method", "DESIGN_METHODS",
-           "identified_plant", "run_layers", "WINDOW_SIGNALS"]  # fmt: skip
+           "identified_plant", "run_layers", "WINDOW_SIGNALS", "LayersState"]  # fmt: skip
 
 #: signals a cognitive job gets for its window (what the vehicle has, no true states)
 WINDOW_SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", "w2_valid")
@@ -311,11 +312,12 @@ class OCM:
     period_ticks: int = 10
 
     def run(self, plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, drive: DriveConfig, *,
-            injections=(), plant_changes=(), seed: int = 0, enabled: bool = True, progress=None):  # fmt: skip
-        """The drive with the OCM in the loop; returns :class:`ocm.supervised.SupervisedRun`."""
+            injections=(), plant_changes=(), seed: int = 0, enabled: bool = True, progress=None, start=None):  # fmt: skip
+        """The drive with the OCM in the loop; returns :class:`ocm.supervised.SupervisedRun`.
+        ``start``: the ``end`` of the vehicle's previous drive (:class:`LayersState`)."""
         return run_layers(plant, sensors, timing, drive, self.initial, self.supervisor, self.monitor,
                           injections=injections, period_ticks=self.period_ticks, seed=seed, enabled=enabled,
-                          plant_changes=plant_changes, cognitive=self.cognitive, progress=progress)  # fmt: skip
+                          plant_changes=plant_changes, cognitive=self.cognitive, progress=progress, start=start)  # fmt: skip
 
 
 def loop_params_observer(loop: lp.ClosedLoop, slot: int) -> tuple[float, float]:
@@ -378,6 +380,28 @@ def _warm_replay(loop: lp.ClosedLoop, state: lp.LoopState, ps: ParameterSet):
     return layer, st
 
 
+@dataclass(frozen=True)
+class LayersState:
+    """What carries over from one drive of a vehicle to its next (the epochs of a life): the
+    supervisor (with the analysis of the last job) and its state, the monitor's configuration
+    and state (baselines kept; its filters restart with the drive), the first modes of the
+    sets, proposals scheduled, a cognitive job waiting for its window (it records again from
+    the next drive's start), the monitor's band state, and the ticks driven so far (the
+    supervisor's clock runs on over the life)."""
+
+    supervisor: Supervisor
+    sst: object
+    monitor: MonitorConfig  # the base configuration (the active set's band)
+    monitor_now: MonitorConfig  # as it is (a band widened for a candidate)
+    mst: object
+    f0_of: dict
+    pending: tuple = ()
+    job: Job | None = None
+    widened: bool = False
+    recentre: tuple | None = None
+    tick: int = 0
+
+
 def run_layers(
     plant: PlantConfig,
     sensors: SensorConfig,
@@ -394,6 +418,7 @@ def run_layers(
     plant_changes=(),
     cognitive: CognitiveLayer | None = None,
     progress=None,
+    start: LayersState | None = None,
 ):
     """The three layers on one clock over ``drive``; returns :class:`ocm.supervised.SupervisedRun`.
 
@@ -406,34 +431,46 @@ def run_layers(
     simulated truth from the first period boundary at or after then (a drift; the controller
     is not told). ``cognitive``: a :class:`CognitiveLayer` that answers re-identification
     requests with candidates. ``enabled=False``: the supervisor starts OFF (damping off).
-    ``progress``: a callable taking the number of ticks advanced (a tqdm bar's ``update``)."""
+    ``progress``: a callable taking the number of ticks advanced (a tqdm bar's ``update``).
+    ``start``: the layers as the vehicle's last drive left them (:class:`LayersState`, the
+    run's ``end``); the drive starts at rest with the active set of then (``initial``,
+    ``supervisor`` and ``monitor`` are not used), and the supervisor's ticks continue from
+    ``start.tick`` (the run's transitions and jobs are on that clock)."""
     from ocm.supervised import FAULTS, SupervisedRun
 
     if period_ticks < 1:
         raise ValueError(f"period_ticks must be >= 1, got {period_ticks}")
     ts = timing.sample_time_s
-    loop = lp.make_closed_loop(plant, sensors, timing, drive, initial, seed=seed,
+    if start is None:
+        sst = supervisor.initial(initial, enabled)
+        tick0, mcfg, mst, f0_of = 0, monitor, monitor_init(monitor), {initial.id: monitor.f0_hz}
+        job, widened, recentre, pending = None, False, None, []
+    else:
+        supervisor, sst, tick0, monitor, mcfg = start.supervisor, start.sst, start.tick, start.monitor, start.monitor_now
+        mst = monitor_restart(start.mst, 0.0, 0.0)  # a drive starts at rest, like a fresh monitor
+        f0_of, job, widened, recentre = dict(start.f0_of), start.job, start.widened, start.recentre
+        pending = list(start.pending)
+    n_log = len(sst.log)  # this drive's transitions are the log's from here
+    loop = lp.make_closed_loop(plant, sensors, timing, drive, sst.active if start is not None else initial, seed=seed,
                                observer_delay_samples=initial.observer.delay_samples)  # fmt: skip
     state = lp.initial_state(loop)
-    sst = supervisor.initial(initial, enabled)
-    if not enabled:
+    if start is None and not enabled:
         loop, state = lp.swap_parameters(loop, state, sst.active)
-    mcfg = monitor
     dynamic = supervisor.dynamic if supervisor.analysis is not None else True  # for the jobs' analyses
-    f0_of = {initial.id: monitor.f0_hz}
-    mst = monitor_init(mcfg)
-    props = sorted((int(round(j.time_s / ts)), i, j.candidate) for i, j in enumerate(injections) if j.candidate is not None)
-    props = [(k, i, c, None) for k, i, c in props]  # (tick, order, candidate, job result)
+    # proposals on the supervisor's clock: injections at the drive's times, jobs' results
+    props = sorted((tick0 + int(round(j.time_s / ts)), i, j.candidate) for i, j in enumerate(injections)
+                   if j.candidate is not None)  # fmt: skip
+    props = sorted([(k, i, c, None) for k, i, c in props] + pending, key=lambda x: x[:2])  # (tick, order, candidate, job result)
     faults = sorted((int(round(j.time_s / ts)), int(round((j.time_s + j.duration_s) / ts)), j.fault, j.value)
                     for j in injections if j.fault is not None)  # fmt: skip
     changes = sorted(((int(round(t / ts)), i, p) for i, (t, p) in enumerate(plant_changes)), key=lambda x: x[:2])
     parts: dict[str, list] = {k: [] for k in RECORD}
     active_ids, reid, jobs = [], [], []
-    job: Job | None = None  # the job recording its window or waiting for its latency
-    window: dict[str, list] = {}
+    # job: the job recording its window or waiting for its latency
+    window: dict[str, list] = {n: [] for n in WINDOW_SIGNALS} if job is not None else {}
     shadow = None  # the candidate's replayed real-time layer and its state
-    recentre = None  # (set id, its first mode, tick): re-centre the monitor on the set's mode
-    widened = False  # the monitor's band holds the active and the candidate's modes
+    # recentre: (set id, its first mode, tick): re-centre the monitor on the set's mode
+    # widened: the monitor's band holds the active and the candidate's modes
     on: dict[str, tuple[int, int]] = {}
     last_sig = None
     n_total = loop.n_ticks
@@ -455,12 +492,12 @@ def run_layers(
             elif name in on and k >= b and on[name] == (a, b):
                 loop = lp.inject_sensor_fault(loop, sensor, None)
                 del on[name]
-        while props and props[0][0] <= k:
+        while props and props[0][0] <= tick0 + k:
             _, _, cand, jr = props.pop(0)
             if jr is not None and jr.analysis is not None:  # validate with the model the job identified
                 supervisor = Supervisor(supervisor.cfg, jr.analysis, dynamic)
                 f0_of[cand.id] = jr.f0_hz
-            sst, _ = supervisor.handle(sst, Propose(k, cand))
+            sst, _ = supervisor.handle(sst, Propose(tick0 + k, cand))
             f_c = f0_of.get(cand.id, math.nan)
             if sst.mode == Mode.CANDIDATE_VALIDATION and sst.candidate_raw.id == cand.id and f_c == f_c and \
                     abs(f_c / mcfg.f0_hz - 1.0) > 0.05:  # fmt: skip
@@ -472,6 +509,7 @@ def run_layers(
                 widened = True
         m = min(period_ticks, n_total - k)
         state, rec = lp.advance(loop, state, m, record=RECORD)
+        g = tick0 + state.k  # the supervisor's clock
         sig = {name: rec[name][:, 0].copy() for name in RECORD}
         for name in RECORD:
             parts[name].append(sig[name])
@@ -483,10 +521,10 @@ def run_layers(
             for name in WINDOW_SIGNALS:
                 window[name].append(sig[name])
             if sum(a.size for a in window["w1_meas_rad_s"]) >= cognitive.window_ticks:
-                jr = cognitive.job(state.k, {n: np.concatenate(v) for n, v in window.items()}, sst.active)
-                job = dataclasses.replace(job, done=state.k, info=jr.info)
+                jr = cognitive.job(g, {n: np.concatenate(v) for n, v in window.items()}, sst.active)
+                job = dataclasses.replace(job, done=g, info=jr.info)
                 if jr.candidate is not None:
-                    at = state.k + cognitive.latency_ticks
+                    at = g + cognitive.latency_ticks
                     props.append((at, len(injections) + len(jobs), jr.candidate, jr))
                     props.sort(key=lambda x: x[:2])
                     job = dataclasses.replace(job, proposed=at, candidate_id=jr.candidate.id)
@@ -514,7 +552,7 @@ def run_layers(
                                       innovation_candidate=rms_c)  # fmt: skip
         else:
             shadow = None
-        sst, actions = supervisor.handle(sst, Observe(state.k, obs))
+        sst, actions = supervisor.handle(sst, Observe(g, obs))
         for act in actions:
             if isinstance(act, Swap):
                 if lp.crossfade_running(loop, state)[0]:
@@ -526,14 +564,14 @@ def run_layers(
                     # (the rollback check compares gains in the band the previous set was judged in)
                     f0 = f0_of.get(act.ps.id, mcfg.f0_hz)
                     c = supervisor.cfg
-                    recentre = (act.ps.id, f0, state.k + c.crossfade_ticks + c.rollback_settle_ticks
+                    recentre = (act.ps.id, f0, g + c.crossfade_ticks + c.rollback_settle_ticks
                                 + c.rollback_window_ticks) if act.reason.startswith("switch") and widened else None
             elif isinstance(act, RequestReidentification):
-                reid.append(state.k)
+                reid.append(g)
                 if cognitive is not None and job is None and not any(p[3] is not None for p in props):
-                    job = Job(act.reason, state.k, state.k)
+                    job = Job(act.reason, g, g)
                     window = {n: [] for n in WINDOW_SIGNALS}
-        if recentre is not None and state.k > recentre[2]:
+        if recentre is not None and g > recentre[2]:
             if sst.active.id == recentre[0] and sst.mode == Mode.NOMINAL:
                 mcfg = dataclasses.replace(mcfg, f0_hz=recentre[1], band_ratio=monitor.band_ratio)
                 mst = monitor_retune(mcfg, mst, *_last_levels(sig))
@@ -548,6 +586,7 @@ def run_layers(
     signals = {name: np.concatenate(v) for name, v in parts.items()}
     t = np.arange(signals["T_ref_Nm"].size) * ts
     cnt = {name: float(v[0]) for name, v in lp.rt_counters(loop, state).items()}
-    return SupervisedRun(sst.log, signals, t, sst.mode, tuple(active_ids), period_ticks, cnt, sst.rejected,
+    end = LayersState(supervisor, sst, monitor, mcfg, mst, f0_of, tuple(props), job, widened, recentre, tick0 + state.k)
+    return SupervisedRun(sst.log[n_log:], signals, t, sst.mode, tuple(active_ids), period_ticks, cnt, sst.rejected,
                          sst.validated, tuple(reid), tuple((f[2], f[0], f[1]) for f in faults), sst.ignored,
-                         tuple(jobs) + ((job,) if job is not None else ()))  # fmt: skip
+                         tuple(jobs) + ((job,) if job is not None else ()), end)  # fmt: skip

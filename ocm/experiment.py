@@ -31,7 +31,7 @@ from reflective.supervisor import Supervisor, SupervisorConfig
 from sim.config import PlantConfig
 from sim.plant import effective_J2
 
-__all__ = ["run", "Results", "ScenarioResult", "TIMESERIES_COLUMNS", "ResultsFolderError"]
+__all__ = ["run", "setup", "Setup", "Results", "ScenarioResult", "TIMESERIES_COLUMNS", "ResultsFolderError"]
 
 #: columns of timeseries/<scenario>.parquet: the time and what the OCM's loop records
 TIMESERIES_COLUMNS = ("t_s", *RECORD)
@@ -241,46 +241,15 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             raise ResultsFolderError(f"{out} exists and is not empty; pass --overwrite to write into it")
     ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
     oc = cfg.ocm
-    timings: dict[str, float] = {}
     # candidate files are read before anything is computed: a bad one fails at once
     files = {(i, j): _file_candidate(_resolve(Path(c.path), source)) for i, sc in enumerate(cfg.scenario)
              for j, c in enumerate(sc.candidates) if c.kind == "file"}  # fmt: skip
-    env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
-    from cognitive.pareto import TargetVector
-
-    target = TargetVector(**oc.target.model_dump())
-    design = design_method(oc.design, target)
-    believed = cfg.nominal_plant
-    ident = None
-    ident_doc = None
-    if cfg.identification is not None:
-        t0 = time.perf_counter()
-        ident, ident_doc, believed = _identify(cfg, believed)
-        timings["identification"] = time.perf_counter() - t0
-    model = believed if oc.mode == "adaptive" else cfg.nominal_plant
-    nominal = ds.NominalPlant.from_plant(model)
-    psets: dict[str, ParameterSet] = {}
-    rep = None
-    t0 = time.perf_counter()
-    if oc.mode != "off" or any(s.candidates for s in cfg.scenario):
-        ps0, rep = design(nominal, ts, N, env)
-    else:  # damping off throughout: the default observer and no controller
-        ps0 = _template(nominal, ts, N, env)
-    psets[ps0.id] = ps0
-    pareto = getattr(design, "last", None)  # the initial design's Pareto set (design = "pareto")
-    used = None  # the objectives of the design used, when it is not one of the Pareto set's
-    if pareto is None and oc.pareto_report and oc.mode != "off":
-        pareto, used, timings["pareto_report"] = _pareto_beside(nominal, ts, N, env, ps0, target)
+    su = setup(cfg)
+    timings = dict(su.timings)
+    ps0, rep, nominal, env, design = su.ps0, su.report, su.nominal, su.envelope, su.design
+    ident, ident_doc, pareto, used = su.identification, su.identification_doc, su.pareto, su.pareto_used
+    psets: dict[str, ParameterSet] = {ps0.id: ps0}
     f0 = nominal.f0_hz
-    limits = GateLimits(sample_time_s=ts, delay_samples=N, max_T_ctrl_Nm=oc.T_ctrl_max_Nm,
-                        max_rate_Nm_per_s=oc.rate_limit_Nm_per_s, shadow_ticks=max(1, round(oc.shadow_s / ts)),
-                        max_innovation_ratio=oc.shadow_innovation_ratio)  # fmt: skip
-    scfg = SupervisorConfig(limits=limits, crossfade_ticks=round(oc.crossfade_s / ts), min_dwell_ticks=round(oc.min_dwell_s / ts),
-                            reidentify_interval_ticks=max(1, round(oc.reidentify_interval_s / ts)),
-                            rollback_settle_ticks=round(2.0 * MonitorConfig.energy_tau_s / ts))  # fmt: skip
-    analysis = ModelAnalysis(nominal, model, cfg.sensors, cfg.timing, spread=oc.uncertainty_spread)
-    mon = MonitorConfig(ts=ts, f0_hz=f0, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg),
-                        max_twist_rad=_max_twist(cfg, nominal))
     from ocm.paper import mode_hz
 
     results: dict[str, ScenarioResult] = {}
@@ -301,7 +270,6 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
 
         bar = tqdm(total=total, unit="tick", unit_scale=True, desc="ocm run")
     upd = bar.update if bar is not None else None
-    timings["design"] = time.perf_counter() - t0 - timings.get("pareto_report", 0.0)
     for i_sc, sc in enumerate(cfg.scenario):
         t0 = time.perf_counter()
         injections = [Injection(f.time_s, fault=f.kind, duration_s=f.duration_s, value=f.value) for f in sc.faults]
@@ -315,7 +283,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
             injections.append(Injection(c.time_s, candidate=cand))
         changes = tuple((d.time_s, _drifted(cfg.plant, d)) for d in sc.drift)
         common = dict(seed=cfg.seed, plant_changes=changes, progress=upd)
-        fixed_ocm = OCM(ps0, Supervisor(scfg, analysis), mon, None, oc.supervisor_period_samples)
+        fixed_ocm = su.fixed_ocm()
         off = uncontrolled(cfg, sc, ps0, changes, upd)
         fixed_run = cog = None
         if oc.mode == "off":  # the supervisor runs, OFF throughout (faults and candidates are logged)
@@ -323,9 +291,7 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                                  **common)  # fmt: skip
         else:
             if oc.mode == "adaptive":
-                cog = Reidentify(model, cfg.sensors, cfg.timing, design, env, window_s=oc.identification_window_s,
-                                 latency_s=oc.decision_latency_s, spread=oc.uncertainty_spread)  # fmt: skip
-                cog.designs[ps0.id] = (ps0, rep, model)
+                cog = su.cognitive()
             main = dataclasses.replace(fixed_ocm, cognitive=cog).run(cfg.plant, cfg.sensors, cfg.timing, sc,
                                                                      injections=tuple(injections), **common)  # fmt: skip
             if cog is not None:
@@ -394,6 +360,88 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
 
         write_results(res, out, ident_doc, figures=figures)
     return res
+
+
+@dataclass(frozen=True)
+class Setup:
+    """What an experiment builds before it drives: the identification test drive, the first
+    design, and the OCM's parts (:func:`setup`)."""
+
+    config: ExperimentConfig
+    ps0: ParameterSet
+    report: object  # the design report (None in mode off)
+    model: PlantConfig  # the plant the first design is for
+    nominal: ds.NominalPlant
+    envelope: Envelope
+    design: object  # the design method (ocm.core.DesignMethod)
+    supervisor_config: SupervisorConfig
+    analysis: ModelAnalysis
+    monitor: MonitorConfig
+    identification: object = None
+    identification_doc: dict | None = None
+    pareto: object = None
+    pareto_used: list | None = None
+    timings: dict = dataclasses.field(default_factory=dict)
+
+    def fixed_ocm(self) -> OCM:
+        """The OCM with the first design and no cognitive layer (mode ``fixed``)."""
+        return OCM(self.ps0, Supervisor(self.supervisor_config, self.analysis), self.monitor, None,
+                   self.config.ocm.supervisor_period_samples)  # fmt: skip
+
+    def cognitive(self) -> Reidentify:
+        """A fresh cognitive layer (mode ``adaptive``) that knows the first design's model."""
+        oc = self.config.ocm
+        cog = Reidentify(self.model, self.config.sensors, self.config.timing, self.design, self.envelope,
+                         window_s=oc.identification_window_s, latency_s=oc.decision_latency_s,
+                         spread=oc.uncertainty_spread)  # fmt: skip
+        cog.designs[self.ps0.id] = (self.ps0, self.report, self.model)
+        return cog
+
+    def adaptive_ocm(self) -> OCM:
+        return dataclasses.replace(self.fixed_ocm(), cognitive=self.cognitive())
+
+
+def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None) -> Setup:
+    """The identification test drive on ``truth`` (default [plant]), the first design (mode
+    ``off``: none, unless a scenario injects candidates; ``fixed``: on [nominal]; ``adaptive``:
+    on the identified model, else [nominal]), the supervisor's and the monitor's configuration."""
+    ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
+    oc = cfg.ocm
+    timings: dict[str, float] = {}
+    env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
+    from cognitive.pareto import TargetVector
+
+    target = TargetVector(**oc.target.model_dump())
+    design = design_method(oc.design, target)
+    believed = cfg.nominal_plant
+    ident = ident_doc = None
+    if cfg.identification is not None:
+        t0 = time.perf_counter()
+        ident, ident_doc, believed = _identify(cfg, believed, truth or cfg.plant)
+        timings["identification"] = time.perf_counter() - t0
+    model = believed if oc.mode == "adaptive" else cfg.nominal_plant
+    nominal = ds.NominalPlant.from_plant(model)
+    rep = None
+    t0 = time.perf_counter()
+    if oc.mode != "off" or any(s.candidates for s in cfg.scenario):
+        ps0, rep = design(nominal, ts, N, env)
+    else:  # damping off throughout: the default observer and no controller
+        ps0 = _template(nominal, ts, N, env)
+    pareto = getattr(design, "last", None)  # the initial design's Pareto set (design = "pareto")
+    used = None  # the objectives of the design used, when it is not one of the Pareto set's
+    if pareto is None and oc.pareto_report and oc.mode != "off":
+        pareto, used, timings["pareto_report"] = _pareto_beside(nominal, ts, N, env, ps0, target)
+    timings["design"] = time.perf_counter() - t0 - timings.get("pareto_report", 0.0)
+    limits = GateLimits(sample_time_s=ts, delay_samples=N, max_T_ctrl_Nm=oc.T_ctrl_max_Nm,
+                        max_rate_Nm_per_s=oc.rate_limit_Nm_per_s, shadow_ticks=max(1, round(oc.shadow_s / ts)),
+                        max_innovation_ratio=oc.shadow_innovation_ratio)  # fmt: skip
+    scfg = SupervisorConfig(limits=limits, crossfade_ticks=round(oc.crossfade_s / ts), min_dwell_ticks=round(oc.min_dwell_s / ts),
+                            reidentify_interval_ticks=max(1, round(oc.reidentify_interval_s / ts)),
+                            rollback_settle_ticks=round(2.0 * MonitorConfig.energy_tau_s / ts))  # fmt: skip
+    analysis = ModelAnalysis(nominal, model, cfg.sensors, cfg.timing, spread=oc.uncertainty_spread)
+    mon = MonitorConfig(ts=ts, f0_hz=nominal.f0_hz, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg),
+                        max_twist_rad=_max_twist(cfg, nominal))  # fmt: skip
+    return Setup(cfg, ps0, rep, model, nominal, env, design, scfg, analysis, mon, ident, ident_doc, pareto, used, timings)
 
 
 def _pareto_beside(nominal, ts, N, env, ps0, target):
@@ -480,8 +528,9 @@ def _events(name: str, r, ts: float) -> list[dict]:
     return sorted(ev, key=lambda e: (e["tick"], e["kind"]))
 
 
-def _identify(cfg: ExperimentConfig, believed: PlantConfig):
-    """The test drive and its identification; returns (result, JSON document, the model to believe)."""
+def _identify(cfg: ExperimentConfig, believed: PlantConfig, truth: PlantConfig):
+    """The test drive on ``truth`` and its identification; returns (result, JSON document, the
+    model to believe)."""
     from cognitive.identify import Record, design_prbs, identify
     from ocm.identification import simulated_record
     from sim.config import DriveConfig
@@ -490,7 +539,7 @@ def _identify(cfg: ExperimentConfig, believed: PlantConfig):
     ts = cfg.timing.sample_time_s
     drive = DriveConfig(duration_s=ic.duration_s, driver=ic.driver, seed=cfg.seed) if ic.driver is not None else \
         design_prbs(believed, ts, ic.duration_s, seed=cfg.seed)  # fmt: skip
-    cols = simulated_record(cfg.plant, cfg.sensors, cfg.timing, drive, seed=cfg.seed)
+    cols = simulated_record(truth, cfg.sensors, cfg.timing, drive, seed=cfg.seed)
     rec = Record.from_columns(cols, ts)
     res = identify(rec, believed, cfg.sensors, cfg.timing, estimate=tuple(ic.estimate), horizon_s=ic.horizon_s,
                    load="measured")  # fmt: skip

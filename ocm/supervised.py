@@ -126,6 +126,7 @@ class SupervisedRun:
     faults: tuple[tuple[str, int, int], ...] = field(default_factory=tuple)  # (name, first tick, end tick)
     ignored: tuple[tuple[int, str, str], ...] = field(default_factory=tuple)  # proposals not taken: (tick, id, why)
     jobs: tuple = field(default_factory=tuple)  # the cognitive layer's jobs (ocm.core.Job)
+    end: object = None  # ocm.core.LayersState: where the next drive of the vehicle starts
 
 
 #: the supervised loop (with ``cognitive``, the whole OCM); see :func:`ocm.core.run_layers`

@@ -51,7 +51,7 @@ from scipy.signal import butter, sosfilt_zi
 import controller  # noqa: F401  (sets numba's cache folder before the first cached kernel)
 from reflective.supervisor import Observation
 
-__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovations",
+__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovations", "monitor_restart",
            "FAULT_NAMES"]  # fmt: skip
 
 
@@ -160,6 +160,21 @@ def monitor_retune(cfg: MonitorConfig, st: MonitorState, w1_rad_s: float, T_driv
     new = monitor_init(cfg, w1_rad_s, T_driver_Nm)
     new.x[_KEEP] = st.x[_KEEP]
     return new
+
+
+def monitor_restart(st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> MonitorState:
+    """The monitor at the start of a new drive of the same vehicle: its filters in steady state
+    for ``w1_rad_s`` and ``T_driver_Nm`` (energies and runs from rest), the baselines, their
+    sums and the counters' totals kept (the counters restart with the real-time layer)."""
+    z = np.zeros_like(st.z)
+    w1 = w1_rad_s if math.isfinite(w1_rad_s) else 0.0
+    Td = T_driver_Nm if math.isfinite(T_driver_Nm) else 0.0
+    zi, ziw = sosfilt_zi(st.sos), sosfilt_zi(st.sos_wide)
+    z[ZX], z[ZD], z[ZDW] = zi * w1, zi * Td, ziw * Td
+    x = st.x.copy()
+    x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N]] = 0.0
+    x[[W1_LAST, W2_LAST, TM_LAST]] = math.nan
+    return replace(st, x=x, z=z)
 
 
 def reset_baseline(st: MonitorState) -> MonitorState:
