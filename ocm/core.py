@@ -540,13 +540,13 @@ def run_layers(
             U = np.column_stack([sig[c] for c in _RT_IN])
             if shadow is None:  # the candidate's observer, started from the live one's state
                 zi = sosfilt_zi(mst.sos_wide) * 0.0
-                shadow = (*_warm_replay(loop, state, sst.candidate), zi, zi.copy())
-            layer, rst, zi_a, zi_c = shadow
+                shadow = (*_warm_replay(loop, state, sst.candidate), zi, zi.copy(), sst.candidate.id)
+            layer, rst, zi_a, zi_c, sid = shadow
             e_c = innovations(layer, rst, U)
             e_a = sig["w1_innovation_rad_s"]
             ya, zi_a = sosfilt(mst.sos_wide, np.where(np.isfinite(e_a), e_a, 0.0), zi=zi_a)
             yc, zi_c = sosfilt(mst.sos_wide, np.where(np.isfinite(e_c), e_c, 0.0), zi=zi_c)
-            shadow = (layer, rst, zi_a, zi_c)
+            shadow = (layer, rst, zi_a, zi_c, sid)
             rms_c = float(np.sqrt(np.mean(yc * yc))) if np.isfinite(e_c).all() else math.nan
             obs = dataclasses.replace(obs, innovation_active=float(np.sqrt(np.mean(ya * ya))),
                                       innovation_candidate=rms_c)  # fmt: skip
@@ -558,6 +558,11 @@ def run_layers(
                 if lp.crossfade_running(loop, state)[0]:
                     state = lp.abort_crossfade(loop, state)
                 loop, state = lp.swap_parameters(loop, state, act.ps, crossfade_s=act.crossfade_ticks * ts)
+                if shadow is not None and act.crossfade_ticks > 0 and shadow[4] == act.ps.id:
+                    # the incoming set starts where its shadow run is: its observer has followed the
+                    # live signals with its own model (the outgoing set's state would start it off)
+                    rst = shadow[1]
+                    state = lp.start_fading_slot(loop, state, rst.S[: rt.NRS], rst.R[: max(int(loop.ints[lp.I_NOBS]), 1)])
                 if act.reason.startswith(("switch", "rollback", "recovered")):
                     mst = reset_baseline(mst)
                     # the monitor moves to the new set's mode once the set has proved itself

@@ -633,6 +633,33 @@ def crossfade_running(loop: ClosedLoop, state: LoopState) -> np.ndarray:
     return lane_values(loop, state, "rtx")[:, RT_XFADE_STATE.index("lam_step")] > 0.0
 
 
+def start_fading_slot(loop: ClosedLoop, state: LoopState, slot_state: np.ndarray, ring: np.ndarray,
+                      vehicles: Sequence[int] | None = None) -> LoopState:  # fmt: skip
+    """During a cross-fade just begun: the incoming slot's dynamic state (observer, controller,
+    output, fade: :data:`controller.rt.RT_SLOT_STATE` up to the counters) and its delay ring set
+    to ``slot_state`` / ``ring``, e.g. those of the candidate's shadow run, which has followed
+    the live signals with the candidate's own model (a copy of the outgoing set's state would
+    start the new observer off by the models' difference). The given state is kept."""
+    from controller.rt import NSAT
+
+    if not crossfade_running(loop, state)[_lanes(loop, vehicles)].all():
+        raise ValueError("no cross-fade is running: the incoming slot is the active one")
+    B, W = loop.n_lanes, loop.W
+    S = unpack_lanes(state.S, NS, W, B)
+    n = max(int(loop.ints[I_NOBS]), 1)
+    CR = state.CR.copy().reshape(-1, 2, n, W)
+    x = np.asarray(slot_state, dtype=np.float64)
+    r = np.asarray(ring, dtype=np.float64)
+    if x.shape[0] < NSAT or r.shape != (n,) or not (np.isfinite(x[:NSAT]).all() and np.isfinite(r).all()):
+        raise ValueError(f"slot_state needs {NSAT} finite values and ring shape ({n},), got {x.shape} and {r.shape}")
+    for v in _lanes(loop, vehicles):
+        o = 1 - int(S[v, OS_RTX + RT_XFADE_STATE.index("active")])
+        off = OS_RT1 if o else OS_RT0
+        S[v, off : off + NSAT] = x[:NSAT]
+        CR[v // W, o, :, v % W] = r
+    return LoopState(state.k, pack_lanes(S, W), state.SR.copy(), CR.ravel())
+
+
 def abort_crossfade(loop: ClosedLoop, state: LoopState, vehicles: Sequence[int] | None = None) -> LoopState:
     """Stop a running cross-fade at this tick boundary: the active slot stays active alone (its
     output was never switched off), the other slot's set is dropped. The given state is kept."""

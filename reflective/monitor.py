@@ -80,7 +80,7 @@ class MonitorConfig:
     gap_torque_Nm: float = 5.0
     drift_factor: float = 2.0
     recent_tau_s: float = 5.0  # smoothing of the recent oscillation gain (the rollback's reference)
-    drift_tau_s: float = 2.0  # smoothing of the innovation and excitation energies
+    drift_tau_s: float = 8.0  # smoothing of the innovation and excitation energies (a drive's tip-ins average out)
     drift_baseline_s: float = 8.0  # the baseline is the mean gain over this long after a reset
 
 
