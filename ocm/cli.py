@@ -90,21 +90,64 @@ def simulate(
 
 @app.command()
 def run(
-    config: Path = typer.Argument(..., help="experiment config (TOML)"),
-    out: Path = typer.Option(..., "--out", help="results folder"),
+    config: Optional[Path] = typer.Argument(None, help="experiment config (TOML); with --resume, optional"),
+    out: Optional[Path] = typer.Option(None, "--out", help="results folder"),
     overwrite: bool = typer.Option(False, "--overwrite", help="allow writing into an existing, non-empty folder"),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="continue the life run (or fleet) in this folder "
+                                          "from its last committed epoch"),  # fmt: skip
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="fleets: local Dask workers (default: cores)"),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="fleets: address of a Dask scheduler "
+                                            "(default: $DASK_SCHEDULER_ADDRESS, else a local cluster)"),  # fmt: skip
     no_figures: bool = typer.Option(False, "--no-figures", help="skip the figures (faster)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar, no summary table"),
 ) -> None:
     """Run an experiment: identification, design, every scenario without and with the OCM;
-    writes the results folder (summary.json, timeseries/, events.parquet, figures/, report.html)."""
+    writes the results folder (summary.json, timeseries/, events.parquet, figures/, report.html).
+    With [aging]: a vehicle's life in epochs (epochs/*.parquet, timeseries.zarr, manifest.json;
+    --resume DIR continues a killed run). With [sweep] or [monte_carlo]: a fleet of runs on
+    dask.distributed (runs/<id>/, fleet.json, summary.json, report.html)."""
     from ocm.config import ConfigError, load_config
     from ocm.experiment import ResultsFolderError, run as run_experiment, summary_table
+    from ocm.life import ResumeError
 
+    if resume is not None and out is not None and out != resume:
+        _fail_input(f"--out {out} and --resume {resume} name different folders; give one")
+    out = resume if resume is not None else out
+    if out is None:
+        _fail_input("give the results folder: --out DIR (or --resume DIR to continue a run)")
+    if config is None and resume is None:
+        _fail_input("give the experiment config (or --resume DIR to continue a run from its folder)")
     try:
-        cfg = load_config(config)
+        cfg = load_config(config) if config is not None else None
+        if cfg is None:  # resume from the folder's own config
+            from ocm.config import ExperimentConfig
+
+            cfg_file = resume / "config.json"
+            if not cfg_file.is_file():
+                _fail_input(f"{resume} holds no config.json: not a results folder of ocm run")
+            cfg = ExperimentConfig.model_validate_json(cfg_file.read_bytes())
+        if cfg.is_fleet:
+            from ocm.fleet import run_fleet
+
+            res = run_fleet(cfg, out, workers=workers, scheduler=scheduler, overwrite=overwrite, resume=resume is not None,
+                            progress=not quiet, figures=not no_figures)  # fmt: skip
+            if not quiet:
+                typer.echo(json.dumps({k: v for k, v in res.summary.items() if k != "scenarios"}, indent=1))
+                typer.echo(f"results in {out}/ (open {out}/report.html)")
+            return
+        if cfg.aging is not None:
+            from ocm.life import run_life
+
+            res = run_life(cfg if config is not None else None, out, overwrite=overwrite, resume=resume is not None,
+                           progress=not quiet, figures=not no_figures)  # fmt: skip
+            if not quiet:
+                typer.echo(life_table(res.summary))
+                typer.echo(f"results in {out}/ (open {out}/report.html)")
+            return
+        if resume is not None:
+            _fail_input(f"--resume continues a life run ([aging]) or a fleet; {config or resume} is a single experiment")
         res = run_experiment(cfg, out, overwrite=overwrite, progress=not quiet, figures=not no_figures, source=config)
-    except (ConfigError, ResultsFolderError) as e:
+    except (ConfigError, ResultsFolderError, ResumeError) as e:
         _fail_input(str(e))
     if not quiet:
         typer.echo(summary_table(res.summary))
@@ -198,3 +241,19 @@ def main() -> None:
 
 if __name__ == "__main__":  # pragma: no cover
     main()
+
+
+def life_table(summary: dict) -> str:
+    """The life's summary per mode, as a table for the terminal."""
+    head = f"{'mode':<10}{'peak red. start':>17}{'end [dB]':>10}{'kept':>7}{'residual end [Nm]':>19}{'damage':>10}{'re-ident.':>11}{'switches':>10}"
+    lines = [head, "-" * len(head)]
+    for m, d in summary["modes"].items():
+        def f(v, fmt):
+            return format(v, fmt) if v is not None else "-"
+        lines.append(f"{m:<10}{f(d['peak_reduction_start_db'], '17.1f')}{f(d['peak_reduction_end_db'], '10.1f')}"
+                     f"{f(d['peak_reduction_kept'], '7.2f')}{f(d['residual_oscillation_end_Nm'], '19.2f')}"
+                     f"{d['damage_total']:10.3g}{d['reidentifications']:11d}{d['switches']:10d}")  # fmt: skip
+    dt = summary.get("drive_train", {})
+    if dt:
+        lines.append("drive train: " + ", ".join(f"{k} {v['start']:.4g} -> {v['end']:.4g}" for k, v in dt.items()))
+    return "\n".join(lines)

@@ -16,10 +16,12 @@ from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
+from sim.aging import AgingConfig
 from sim.config import DriveConfig, Model, PlantConfig, PRBSProfile, SensorConfig, TimingConfig
 
 __all__ = ["ScenarioConfig", "ExperimentConfig", "OCMConfig", "IdentificationConfig", "FaultInjection",
-           "CandidateInjection", "PlantDrift", "ConfigError", "load_config", "parse_config", "format_validation_error"]  # fmt: skip
+           "CandidateInjection", "PlantDrift", "ConfigError", "load_config", "parse_config", "format_validation_error",
+           "LifeConfig", "FatigueConfig", "MonteCarloConfig", "Distribution", "LIFE_SIGNALS"]  # fmt: skip
 
 #: the built-in design methods of ocm.core.DESIGN_METHODS
 BUILTIN_DESIGNS = ("convex", "evolution", "best", "pareto")
@@ -126,6 +128,69 @@ class IdentificationConfig(Model):
     horizon_s: float = Field(0.2, ge=0.005, le=10.0)
 
 
+#: signals a life can store decimated in its Zarr time series (the loop's record)
+LIFE_SIGNALS = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm", "w1_rad_s",
+                "w2_rad_s", "w2_meas_rad_s")  # fmt: skip
+
+
+class FatigueConfig(Model):
+    """The shaft's S-N curve (Basquin): ``reference_cycles`` at the torque amplitude
+    ``reference_amplitude_Nm``, N = N_ref (S_ref / S)^m; damage by Miner's rule over the
+    rainflow cycles of T_gear."""
+
+    sn_exponent: float = Field(5.0, gt=1.0, le=30.0)
+    reference_amplitude_Nm: float = Field(200.0, gt=0.0, le=1.0e6)
+    reference_cycles: float = Field(1.0e6, gt=0.0, le=1.0e15)
+
+
+class LifeConfig(AgingConfig):
+    """``[aging]``: a vehicle's life (see :class:`sim.aging.AgingConfig`), each epoch one drive
+    of the experiment's single ``[[scenario]]`` (its seed changes per epoch), run in each of
+    ``modes`` on the same aged drive train: ``off`` (no damping), ``fixed`` (the start-of-life
+    design kept, supervised), ``adaptive`` (the OCM re-identifies when its monitor asks)."""
+
+    modes: list[Literal["off", "fixed", "adaptive"]] = Field(default_factory=lambda: ["off", "fixed", "adaptive"], min_length=1)
+    fatigue: FatigueConfig = FatigueConfig()
+    timeseries_decimation: int = Field(10, ge=1, le=100000, strict=True, description="ticks per stored sample")
+    timeseries_signals: list[Literal[LIFE_SIGNALS]] = Field(default_factory=lambda: ["T_gear_Nm", "T_ctrl_Nm", "w1_rad_s"])  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _unique_modes(self) -> "LifeConfig":
+        if len(set(self.modes)) != len(self.modes):
+            raise ValueError(f"modes must be unique, got {self.modes}")
+        return self
+
+
+class Distribution(Model):
+    """A random factor or value of a Monte Carlo fleet: ``normal`` (mean, std), ``uniform``
+    (low, high) or ``lognormal`` (median 1 times ``scale``, relative std ``rel_std``); with
+    ``relative = true`` the drawn number multiplies the configured value."""
+
+    kind: Literal["normal", "uniform", "lognormal"]
+    mean: float = Field(1.0, ge=-1.0e9, le=1.0e9)
+    std: float = Field(0.0, ge=0.0, le=1.0e9)
+    low: float = Field(0.0, ge=-1.0e9, le=1.0e9)
+    high: float = Field(1.0, ge=-1.0e9, le=1.0e9)
+    rel_std: float = Field(0.1, ge=0.0, le=10.0)
+    scale: float = Field(1.0, gt=0.0, le=1.0e9)
+    relative: bool = True
+
+    @model_validator(mode="after")
+    def _order(self) -> "Distribution":
+        if self.kind == "uniform" and not self.low < self.high:
+            raise ValueError(f"uniform needs low < high, got low = {self.low}, high = {self.high}")
+        return self
+
+
+class MonteCarloConfig(Model):
+    """``[monte_carlo]``: ``vehicles`` runs of the experiment, vehicle i with its own seed
+    (from the experiment's seed) and, per dotted config path in ``parameters``, a value drawn
+    from its distribution (on top of ``[aging.spread]``, the manufacturing spread)."""
+
+    vehicles: int = Field(10, ge=1, le=1000000, strict=True)
+    parameters: dict[str, Distribution] = Field(default_factory=dict)
+
+
 class ConfigError(ValueError):
     """A configuration that cannot be used; the message names what is wrong."""
 
@@ -157,6 +222,9 @@ class ExperimentConfig(Model):
     scenario: list[ScenarioConfig] = Field(default_factory=lambda: [ScenarioConfig(name="default")], min_length=1)
     ocm: OCMConfig = OCMConfig()
     identification: IdentificationConfig | None = None
+    aging: LifeConfig | None = Field(None, description="a vehicle's life in epochs (a long run, resumable)")
+    sweep: dict[str, list[Any]] | None = Field(None, description="grid over dotted config paths: a run per combination")
+    monte_carlo: MonteCarloConfig | None = None
     seed: int = Field(0, ge=0, le=2**63 - 1, strict=True, description="seed of the sensor noise")
 
     @model_validator(mode="after")
@@ -166,6 +234,31 @@ class ExperimentConfig(Model):
         if dup:
             raise ValueError(f"scenario names must be unique, used twice: {dup}")
         return self
+
+    @model_validator(mode="after")
+    def _life(self) -> "ExperimentConfig":
+        if self.aging is None:
+            return self
+        if len(self.scenario) != 1:
+            raise ValueError(f"with [aging] every epoch drives the one [[scenario]]; {len(self.scenario)} are given")
+        sc = self.scenario[0]
+        if sc.faults or sc.candidates or sc.drift:
+            raise ValueError("with [aging] the scenario takes no faults, candidates or drift (the aging laws move the drive train)")
+        return self
+
+    @model_validator(mode="after")
+    def _sweep_paths(self) -> "ExperimentConfig":
+        for path, values in {**(self.sweep or {}), **(self.monte_carlo.parameters if self.monte_carlo else {})}.items():
+            if path.split(".")[0] in ("sweep", "monte_carlo"):
+                raise ValueError(f"{path}: a sweep or Monte Carlo path cannot point into [sweep] or [monte_carlo]")
+            if isinstance(values, list) and not values:
+                raise ValueError(f"sweep.{path}: give at least one value")
+        return self
+
+    @property
+    def is_fleet(self) -> bool:
+        """A sweep or a Monte Carlo fleet: several runs."""
+        return bool(self.sweep) or self.monte_carlo is not None
 
     @property
     def nominal_plant(self) -> PlantConfig:

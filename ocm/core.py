@@ -176,9 +176,10 @@ class Reidentify:
     design model (the drive train did not drift), or when no re-design beats the active set on
     the identified model (:meth:`score`, :meth:`choose`: the settling after a tip-in on the
     nonlinear model with backlash, at a modulus margin and no worse at zero crossings): then the
-    model is accepted and the monitor learns its baselines again. The re-designs: ``design``
-    from scratch, and the active controller improved by the
-    convex iteration started from it (a local method keeps what it has)."""
+    model is accepted and the monitor learns its baselines again. The re-designs: the active
+    controller improved by the convex iteration started from it (a local method keeps what it
+    has), and, when the active set does not hold its modulus margin on the identified model,
+    also ``design`` from scratch."""
 
     def __init__(self, nominal: PlantConfig, sensors: SensorConfig, timing: TimingConfig, design: DesignMethod,
                  envelope: Envelope, *, window_s: float = 10.0, latency_s: float = 0.5, min_change: float = 0.05,
@@ -208,6 +209,15 @@ class Reidentify:
                 "tip_in_settling_time_s": k["settling_time_s"], "crossing_growth": float(g.max()) if g.size else math.nan,
                 "stationary_torque_change": k["stationary_torque_change"], "rise_time_s": rise}
 
+    @staticmethod
+    def _complete(v: dict) -> bool:
+        return all(math.isfinite(v[k]) for k in ("modulus_margin", "tip_in_settling_time_s", "crossing_growth",
+                                                 "stationary_torque_change", "rise_time_s"))
+
+    def healthy(self, score: dict) -> bool:
+        """A set's :meth:`score` on the identified model holds the modulus margin ``min_margin``."""
+        return self._complete(score) and score["modulus_margin"] >= self.min_margin
+
     def choose(self, scores: dict[str, dict]) -> str | None:
         """The option with the shortest tip-in settling among those with the modulus margin
         ``min_margin`` and a stationary torque change (the mean T_ctrl over the steady drive
@@ -217,12 +227,9 @@ class Reidentify:
         rise time of the shaft torque after the tip-in at most 1.25 times its own (damping must
         not cost the response to the driver), and it stays unless the best beats its settling
         by ``min_improvement`` (relative). None: no option qualifies."""
-        def ok(v):
-            return all(math.isfinite(v[k]) for k in ("modulus_margin", "tip_in_settling_time_s", "crossing_growth",
-                                                     "stationary_torque_change", "rise_time_s"))
-
+        ok = self._complete
         act = scores.get("active")
-        healthy = act is not None and ok(act) and act["modulus_margin"] >= self.min_margin
+        healthy = act is not None and self.healthy(act)
         # while the active set is healthy, an option must not be worse than it at zero crossings
         # (10 % slack) or in its response to the driver (the rise time of the shaft torque after
         # the tip-in, 25 %): damping must not cost drivability. An active set out of its margin
@@ -273,18 +280,24 @@ class Reidentify:
         N = self.sensors.w2_delay_samples
         self.model = model
         plants = ds.with_corners(nominal, self.spread, "identified")
-        options = [("design", *self.design(nominal, ts, N, self.envelope))]
+        options = {}
         if active.id != "off":
             ps_s, rep_s, _ = ds.design_convex(nominal, ts, N, start=active.controller, zeta_ref=1.0, envelope=self.envelope)
-            options.append(("from_active", ps_s, rep_s))
-            options.append(("active", active, ds.design_report(active, plants)))
-        scores = {name: self.score(ps_, rep_, model, nominal.f0_hz) for name, ps_, rep_ in options}
+            options["from_active"] = (ps_s, rep_s)
+            options["active"] = (active, ds.design_report(active, plants))
+        scores = {name: self.score(ps_, rep_, model, nominal.f0_hz) for name, (ps_, rep_) in options.items()}
+        if "active" not in scores or not self.healthy(scores["active"]):
+            # a design from scratch only when the active set is out of its margin on the identified
+            # model: while it holds it, improving it locally is enough (and a fresh design costs seconds)
+            options["design"] = self.design(nominal, ts, N, self.envelope)
+            scores["design"] = self.score(*options["design"], model, nominal.f0_hz)
+        scores = {n: scores[n] for n in ("design", "from_active", "active") if n in scores}
         info["options"] = scores
         name = self.choose(scores)
         if name == "active" or name is None:
             return JobResult(None, info=info | {"outcome": "the active set stays: no re-design does better on the "
                                                 "identified model"}, accept_model=True)  # fmt: skip
-        _, ps, rep = next(o for o in options if o[0] == name)
+        ps, rep = options[name]
         info |= {"chosen": name, "design_damping_ratio": rep.drive_train_damping[0],
                  "design_modulus_margin": rep.modulus_margin[0]}  # fmt: skip
         self.designs[ps.id] = (ps, rep, model)
@@ -510,7 +523,7 @@ def run_layers(
         m = min(period_ticks, n_total - k)
         state, rec = lp.advance(loop, state, m, record=RECORD)
         g = tick0 + state.k  # the supervisor's clock
-        sig = {name: rec[name][:, 0].copy() for name in RECORD}
+        sig = {name: rec[name][:, 0] for name in RECORD}  # fresh arrays of this call, one vehicle
         for name in RECORD:
             parts[name].append(sig[name])
         last_sig = sig

@@ -13,7 +13,8 @@ import numpy as np  # noqa: E402
 
 from ocm.kpi import band_of, spectrum  # noqa: E402
 
-__all__ = ["plot_time_series", "plot_spectrum", "plot_root_locus", "plot_identification"]
+__all__ = ["plot_time_series", "plot_spectrum", "plot_root_locus", "plot_identification", "plot_life_parameters",
+           "plot_life_kpis", "plot_life_damage", "plot_fleet"]
 
 
 def plot_time_series(off: dict, on: dict, path: Path, title: str = "") -> Path:
@@ -242,6 +243,120 @@ def plot_pareto(pareto, path: Path, used=None) -> Path:
     ax.set_ylabel("robustness (1 - smallest modulus margin)")
     ax.set_title("designs and their objectives; target " + ", ".join(f"{k} {v:.2f}" for k, v in w.items()), fontsize=9)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+_MODE_STYLE = {"off": dict(color="0.5", ls=":"), "fixed": dict(color="tab:orange"), "adaptive": dict(color="tab:blue")}
+
+
+def _by_mode(ep: dict, mode: str, col: str):
+    sel = ep["mode"] == mode
+    return ep["age_years"][sel], ep[col][sel]
+
+
+def plot_life_parameters(ep: dict, modes, path: Path) -> Path:
+    """The drive train over the life, true against what each mode's OCM believes (identified,
+    or the start-of-life design model when fixed): stiffness, backlash, first mode, ambient."""
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
+    first = ep["mode"] == modes[0]
+    age = ep["age_years"][first]
+    for ax, (true, ident, label) in zip(axes.flat, (
+            ("true_stiffness_Nm_per_rad", "identified_stiffness_Nm_per_rad", "stiffness [Nm/rad]"),
+            ("true_backlash_half_width_rad", "identified_backlash_half_width_rad", "backlash half width [rad]"),
+            ("true_f0_hz", None, "first mode [Hz]"), ("ambient_C", None, "ambient temperature [C]"))):  # fmt: skip
+        ax.plot(age, ep[true][first], color="k", lw=1.2, label="true")
+        if ident is not None:
+            for m in modes:
+                if m != "off":
+                    a, v = _by_mode(ep, m, ident)
+                    ax.plot(a, v, lw=1.0, drawstyle="steps-post", label=f"believed ({m})", **_MODE_STYLE[m])
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("age [years]")
+    fig.suptitle("drive train over the life: true and identified")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_life_kpis(ep: dict, modes, path: Path) -> Path:
+    """KPIs over the life per mode: peak reduction, residual oscillation, settling, effort."""
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
+    for ax, (col, label) in zip(axes.flat, (("peak_reduction_db", "peak reduction [dB]"),
+                                            ("residual_oscillation_Nm", "residual oscillation of T_gear [Nm RMS]"),
+                                            ("settling_time_s", "settling after tip-ins [s]"),
+                                            ("effort_rms_Nm", "effort: T_ctrl [Nm RMS]"))):  # fmt: skip
+        for m in modes:
+            a, v = _by_mode(ep, m, col)
+            if np.isfinite(v).any():
+                ax.plot(a, v, lw=1.0, label=m, **_MODE_STYLE[m])
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("age [years]")
+    fig.suptitle("damping over the life")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_life_damage(ep: dict, modes, path: Path) -> Path:
+    """Accumulated fatigue damage of the shaft (Miner's sum of the rainflow cycles) per mode."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for m in modes:
+        a, v = _by_mode(ep, m, "damage_total")
+        ax.plot(a, v, lw=1.2, label=m, **_MODE_STYLE[m])
+    ax.set_yscale("log")
+    ax.set_xlabel("age [years]")
+    ax.set_ylabel("damage (Miner's sum)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    ax.set_title("shaft fatigue damage over the life")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_fleet(lives: dict[str, dict], path: Path) -> Path:
+    """A fleet over the life: per mode the median and the 10-90 % band over vehicles of the
+    peak reduction and of the accumulated damage; beside it the spread of the end-of-life values."""
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    modes = [m for m in ("off", "fixed", "adaptive") if any(m in set(ep["mode"]) for ep in lives.values())]
+    for m in modes:
+        for ax, col in ((axes[0], "peak_reduction_db"), (axes[1], "damage_total")):
+            series = [_by_mode(ep, m, col) for ep in lives.values()]
+            n = min(s[0].size for s in series)
+            if n == 0:
+                continue
+            V = np.array([s[1][:n] for s in series])
+            if not np.isfinite(V).any():
+                continue
+            age = series[0][0][:n]
+            ax.plot(age, np.nanmedian(V, axis=0), label=m, **_MODE_STYLE[m])
+            ax.fill_between(age, np.nanpercentile(V, 10, axis=0), np.nanpercentile(V, 90, axis=0), alpha=0.2,
+                            color=_MODE_STYLE[m]["color"])  # fmt: skip
+    axes[0].set_ylabel("peak reduction [dB]")
+    axes[1].set_ylabel("damage (Miner's sum)")
+    axes[1].set_yscale("log")
+    for ax in axes[:2]:
+        ax.set_xlabel("age [years]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    ends = {m: [float(_by_mode(ep, m, "peak_reduction_db")[1][-1]) for ep in lives.values()] for m in modes if m != "off"}
+    if ends:
+        axes[2].boxplot(list(ends.values()), tick_labels=list(ends))
+    axes[2].set_ylabel("peak reduction at end of life [dB]")
+    axes[2].grid(alpha=0.3)
+    fig.suptitle(f"fleet of {len(lives)} runs: median and 10-90 % over vehicles")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

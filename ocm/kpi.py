@@ -25,7 +25,8 @@ from scipy.signal import welch
 
 from sim.analysis import band_envelope, mode_envelope
 
-__all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "stationary_torque_change", "quasi_static_gear_torque"]
+__all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "run_settling_times", "stationary_torque_change",
+           "quasi_static_gear_torque"]
 
 
 def spectrum(x: np.ndarray, ts: float, resolution_hz: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
@@ -136,15 +137,33 @@ def stationary_torque_change(T_ctrl: np.ndarray, T_driver: np.ndarray, ts: float
     return num / den if den > 0 else math.nan
 
 
+def run_settling_times(run: dict, ts: float, f0_hz: float, inertias_kgm2: tuple[float, float] | None = None,
+                       memo: dict | None = None) -> np.ndarray:
+    """:func:`settling_times` of a recorded run (``T_gear_Nm``, ``T_driver_Nm``; with the
+    inertias the quasi-static reference from ``T_mot_Nm`` and ``T_load_Nm``), kept in ``memo``."""
+    if memo is not None and "settling" in memo:
+        return memo["settling"]
+    ref = None if inertias_kgm2 is None else quasi_static_gear_torque(run["T_mot_Nm"], run["T_load_Nm"], *inertias_kgm2)
+    st = settling_times(run["T_gear_Nm"], run["T_driver_Nm"], ts, f0_hz, reference=ref)
+    if memo is not None:
+        memo["settling"] = st
+    return st
+
+
 def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float,
-                 inertias_kgm2: tuple[float, float] | None = None) -> dict:
+                 inertias_kgm2: tuple[float, float] | None = None, reference_memo: dict | None = None) -> dict:
     """KPIs of a run with control (``on``) against the same drive without (``off``).
 
     ``off``/``on`` map signal names (``T_gear_Nm``, ``T_driver_Nm``, ``T_ctrl_Nm``; with
     ``inertias_kgm2`` = (J1, J2) also ``T_mot_Nm`` and ``T_load_Nm``, for the quasi-static
-    reference of the settling time) to 1-D arrays.
+    reference of the settling time) to 1-D arrays. ``reference_memo``: a dict kept by the
+    caller to compute the ``off`` side once when several runs are compared with the same
+    reference (same ``off``, ``ts``, ``f0_hz`` and inertias).
     """
-    f, P_off = spectrum(off["T_gear_Nm"], ts)
+    memo = reference_memo if reference_memo is not None else {}
+    if "spectrum" not in memo:
+        memo["spectrum"] = spectrum(off["T_gear_Nm"], ts)
+    f, P_off = memo["spectrum"]
     _, P_on = spectrum(on["T_gear_Nm"], ts)
     lo, hi = band_of(f0_hz)
     band = (f >= lo) & (f <= hi)
@@ -153,13 +172,8 @@ def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float,
     i_peak = np.flatnonzero(band)[np.argmax(P_off[band])]
     outside = (f >= 1.0) & (f <= 40.0) & ~band
     rise = 10.0 * np.log10(np.maximum(P_on[outside], 1e-300) / np.maximum(P_off[outside], 1e-300))
-    def ref(s):
-        if inertias_kgm2 is None:
-            return None
-        return quasi_static_gear_torque(s["T_mot_Nm"], s["T_load_Nm"], *inertias_kgm2)
-
-    st_off = settling_times(off["T_gear_Nm"], off["T_driver_Nm"], ts, f0_hz, reference=ref(off))
-    st_on = settling_times(on["T_gear_Nm"], on["T_driver_Nm"], ts, f0_hz, reference=ref(on))
+    st_off = run_settling_times(off, ts, f0_hz, inertias_kgm2, memo)
+    st_on = run_settling_times(on, ts, f0_hz, inertias_kgm2)
     return {
         "f0_hz": f0_hz,
         "uncontrolled_peak_hz": float(f[i_peak]),

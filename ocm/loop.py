@@ -20,6 +20,7 @@ one chunk of tiles per thread.
 
 from __future__ import annotations
 
+import functools
 import math
 
 from dataclasses import dataclass, field, replace
@@ -529,6 +530,11 @@ def initial_state(loop: ClosedLoop, plant_state: np.ndarray | None = None) -> Lo
 
 
 def _signal_index(names: Sequence[str]) -> np.ndarray:
+    return _signal_index_of(tuple(names))
+
+
+@functools.lru_cache(maxsize=64)
+def _signal_index_of(names: tuple[str, ...]) -> np.ndarray:
     bad = [n for n in names if n not in SIGNALS]
     if bad:
         raise ValueError(f"unknown signal(s) {bad}; recordable signals are {list(SIGNALS)}")
@@ -723,7 +729,8 @@ def rt_counters(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:
     """Envelope interventions per vehicle (summed over both slots), swaps and the active slot."""
     from controller.rt import COUNTERS
 
-    s0, s1, sx = (lane_values(loop, state, n) for n in ("rt0", "rt1", "rtx"))
+    rows = unpack_lanes(state.S, NS, loop.W, loop.n_lanes)
+    s0, s1, sx = (rows[:, STATE_LAYOUT[n].offset : STATE_LAYOUT[n].offset + STATE_LAYOUT[n].size] for n in ("rt0", "rt1", "rtx"))
     out = {c: s0[:, RT_SLOT_STATE.index(c)] + s1[:, RT_SLOT_STATE.index(c)] for c in COUNTERS}
     out["n_swaps"] = sx[:, RT_XFADE_STATE.index("n_swaps")]
     out["active_slot"] = sx[:, RT_XFADE_STATE.index("active")]

@@ -13,8 +13,10 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
 - Model drift: the active observer's w1 innovation (``w1_innovation_rad_s``, w1 - w1_hat
   before the update) and the driver's torque, both band-passed over f0/2 .. 2 f0 (r sqrt 2; the mode of
   a drifted drive train moves), give a model-error gain sqrt(E_innovation / E_driver) the same
-  way; ``drifted`` when it exceeds ``drift_factor`` times its baseline (learnt after the last
-  reset, like the oscillation gain). A wrong stiffness or backlash in the observer's model
+  way, with the energies smoothed over ``drift_tau_s`` (long enough that a drive's tip-ins
+  average out); ``drifted`` when it exceeds ``drift_factor`` times its baseline (learnt after the last
+  reset, like the oscillation gain) and the drive has run ``drift_tau_s`` (at the start of a
+  drive the energies hold only its first tip-in; :func:`monitor_restart`). A wrong stiffness or backlash in the observer's model
   shows in the innovation long before the damping suffers (the design is robust): it is the
   trigger for re-identification, not a verdict on the objectives.
 - Faults, each detectable within one period of its onset (plus its own persistence time):
@@ -97,9 +99,9 @@ _CV = tuple(f.name for f in fields(MonitorConfig) if f.name not in ("f0_hz", "ba
 STATE_FIELDS = ("energy", "excitation", "gain_sum", "gain_weight", "baseline", "since_reset", "invalid_run", "w1_last",
                 "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "n_bad_input", "n_bad_state", "n_saturated",
                 "innovation_energy", "excitation_wide", "drift_sum", "drift_weight", "drift_baseline", "recent_gain",
-                "w1_run_sum", "w1_run_n")  # fmt: skip
+                "w1_run_sum", "w1_run_n", "since_start")  # fmt: skip
 (E, EXC, GS, GW, BASE, SINCE, INV_RUN, W1_LAST, W1_RUN, W2_LAST, W2_RUN, TM_LAST, TM_RUN, C0, C1, C2, IE, EXW, DS, DW, DB,
- RECENT, W1R_SUM, W1R_N) = range(len(STATE_FIELDS))  # fmt: skip
+ RECENT, W1R_SUM, W1R_N, SINCE_START) = range(len(STATE_FIELDS))  # fmt: skip
 _NAN_AT_REST = (BASE, W1_LAST, W2_LAST, TM_LAST, DB, RECENT)
 # the filter states: oscillation band (w1, driver), drift band (innovation, driver)
 ZX, ZD, ZE, ZDW = range(4)
@@ -172,7 +174,7 @@ def monitor_restart(st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> Mo
     zi, ziw = sosfilt_zi(st.sos), sosfilt_zi(st.sos_wide)
     z[ZX], z[ZD], z[ZDW] = zi * w1, zi * Td, ziw * Td
     x = st.x.copy()
-    x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N]] = 0.0
+    x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N, SINCE_START]] = 0.0
     x[[W1_LAST, W2_LAST, TM_LAST]] = math.nan
     return replace(st, x=x, z=z)
 
@@ -285,6 +287,7 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
     a = math.exp(-n * ts / cv[TAU_E])
     gain, X[E], X[EXC] = _band_gain(sos, Z[ZX], Z[ZD], x, d, X[E], X[EXC], a, cv[MIN_EXC], True)
     X[SINCE] += n
+    X[SINCE_START] += n
     _learn(X, GS, GW, BASE, gain, n, X[SINCE] * ts >= cv[BASE_AFTER])
     if math.isfinite(gain):
         r = math.exp(-n * ts / cv[TAU_R])
@@ -301,7 +304,9 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
         b = math.exp(-n * ts / cv[TAU_D])
         drift_gain, X[IE], X[EXW] = _band_gain(sosw, Z[ZE], Z[ZDW], x, d, X[IE], X[EXW], b, cv[MIN_EXC], e_fin)
         _learn(X, DS, DW, DB, drift_gain, n, X[SINCE] * ts >= cv[DRIFT_BASE])
-        drifted = math.isfinite(X[DB]) and math.isfinite(drift_gain) and drift_gain > cv[DRIFT_F] * X[DB]
+        # (not before the energies have settled since the drive started: its first tip-in is all they hold)
+        drifted = math.isfinite(X[DB]) and math.isfinite(drift_gain) and drift_gain > cv[DRIFT_F] * X[DB] and \
+            X[SINCE_START] * ts >= cv[TAU_D]  # fmt: skip
     # CAN w2 lost: invalid while the motor turns
     run = X[INV_RUN]
     for i in range(n):

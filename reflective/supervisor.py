@@ -317,7 +317,8 @@ class Supervisor:
                 actions.append(RequestReidentification("objectives degraded"))
         else:
             clear = tick if st.clear_since is None else st.clear_since
-            st = replace(st, clear_since=clear, bad_since=None)
+            if st.clear_since != clear or st.bad_since is not None:  # (a copy of the state only when it changes)
+                st = replace(st, clear_since=clear, bad_since=None)
             if st.mode == M.DEGRADED and tick - clear >= cfg.recover_ticks:
                 st = self._go(st, tick, M.NOMINAL, "objectives recovered")
         # model drift: ask the cognitive layer, at most once per interval (the mode stays)
@@ -328,7 +329,7 @@ class Supervisor:
                     tick - st.last_request >= cfg.reidentify_interval_ticks:  # fmt: skip
                 st = replace(st, last_request=tick)
                 actions.append(RequestReidentification(f"model drift (innovation gain {obs.model_error_gain:.3g})"))
-        else:
+        elif st.drift_since is not None:
             st = replace(st, drift_since=None)
         if st.mode == M.CANDIDATE_VALIDATION and tick - st.since >= cfg.validation_ticks:
             res = validate_static(st.candidate_raw, cfg.limits, self.analysis)

@@ -76,7 +76,7 @@ class AgingConfig(Model):
     shaft: ElastomerAging = ElastomerAging(hardening=0.1, temperature_coeff_per_K=0.002)
     mount: ElastomerAging = ElastomerAging(hardening=0.4, time_constant_years=6.0, temperature_coeff_per_K=0.006)
     mount_compliance_share: float = Field(0.3, ge=0.0, le=0.99, description="of the torsional compliance, at start of life")
-    backlash_wear_rad_per_MJ: float = Field(2.0e-7, ge=0.0, le=1.0, description="growth of the half width per MJ transmitted")
+    backlash_wear_rad_per_MJ: float = Field(4.0e-8, ge=0.0, le=1.0, description="growth of the half width per MJ transmitted")
     damping_change_per_year: float = Field(-0.02, ge=-0.2, le=10.0, description="relative, linear in age")
     spread: ManufacturingSpread = ManufacturingSpread()
 
