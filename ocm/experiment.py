@@ -21,7 +21,7 @@ import numpy as np
 
 from cognitive import design as ds
 from controller.params import Envelope, ParameterSet
-from ocm.config import ExperimentConfig, load_config
+from ocm.config import BUILTIN_DESIGNS, ExperimentConfig, load_config
 from ocm.core import OCM, RECORD, Reidentify, design_method, identified_plant
 from ocm.kpi import damping_kpis
 from ocm.supervised import Injection, ModelAnalysis
@@ -424,7 +424,7 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None) -> Setup:
     rep = None
     t0 = time.perf_counter()
     if oc.mode != "off" or any(s.candidates for s in cfg.scenario):
-        ps0, rep = design(nominal, ts, N, env)
+        ps0, rep = _first_design(oc.design, design, nominal, ts, N, env)
     else:  # damping off throughout: the default observer and no controller
         ps0 = _template(nominal, ts, N, env)
     pareto = getattr(design, "last", None)  # the initial design's Pareto set (design = "pareto")
@@ -442,6 +442,23 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None) -> Setup:
     mon = MonitorConfig(ts=ts, f0_hz=nominal.f0_hz, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg),
                         max_twist_rad=_max_twist(cfg, nominal))  # fmt: skip
     return Setup(cfg, ps0, rep, model, nominal, env, design, scfg, analysis, mon, ident, ident_doc, pareto, used, timings)
+
+
+_FIRST_DESIGNS: dict = {}
+
+
+def _first_design(name: str, design, nominal: ds.NominalPlant, ts: float, N: int, env: Envelope):
+    """A built-in method's first design, kept per process: the built-in designs are
+    deterministic (the same inputs give the same set, tested), so the runs of a fleet on the
+    same design model share it. User methods (``module:function``) are always called."""
+    if name not in BUILTIN_DESIGNS or name == "pareto":  # pareto: its Pareto set is kept on the method
+        return design(nominal, ts, N, env)
+    key = (name, nominal, ts, N, env)
+    if key not in _FIRST_DESIGNS:
+        if len(_FIRST_DESIGNS) > 64:
+            _FIRST_DESIGNS.clear()
+        _FIRST_DESIGNS[key] = design(nominal, ts, N, env)
+    return _FIRST_DESIGNS[key]
 
 
 def _pareto_beside(nominal, ts, N, env, ps0, target):

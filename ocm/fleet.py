@@ -140,12 +140,11 @@ def _run_one(run_id: str, config_json: str, out: str, resume: bool) -> dict:
     out_p = Path(out)
     t0 = time.perf_counter()
     if cfg.aging is not None:
-        man = _read_manifest(out_p) if out_p.exists() else None
+        man = _read_manifest(out_p) if resume and out_p.exists() else None
         if man is not None and man.get("complete") and (out_p / "summary.json").exists():
             summary = json.loads((out_p / "summary.json").read_text())
-        else:
-            res = run_life(cfg, out_p, resume=man is not None, overwrite=True, figures=False)
-            summary = res.summary
+        else:  # fresh, or resumed from its last committed epoch
+            summary = run_life(cfg, out_p, resume=man is not None, overwrite=True, figures=False).summary
     else:
         from ocm.experiment import run
 

@@ -1,0 +1,91 @@
+"""Sweeps and fleets: the expansion into runs (ids from the resolved config, draws from the
+seed), bad paths and values named, and a fleet on dask.distributed giving the same bytes on
+one worker and on two."""
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from ocm.cli import app
+from ocm.config import ConfigError, load_config, parse_config
+from ocm.fleet import expand, get_path, run_fleet
+from sim.config import StepsProfile
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _base(**extra) -> dict:
+    return {"scenario": [{"name": "a", "duration_s": 2.0}], **extra}
+
+
+def test_sweep_times_vehicles_with_ids_from_the_resolved_config():
+    cfg = parse_config(_base(sweep={"plant.stiffness_Nm_per_rad": [120.0, 180.0], "sensors.w2_delay_samples": [5, 10]},
+                             monte_carlo={"vehicles": 3, "parameters": {
+                                 "plant.J2_kgm2": {"kind": "lognormal", "rel_std": 0.1},
+                                 "plant.damping_Nms_per_rad": {"kind": "uniform", "low": 0.01, "high": 0.1,
+                                                               "relative": False}}}))  # fmt: skip
+    runs = expand(cfg)
+    assert len(runs) == 12
+    assert [r.id for r in runs] == [r.id for r in expand(cfg)]  # deterministic
+    assert len({r.id for r in runs}) == 12
+    for r in runs:
+        assert r.config.sweep is None and r.config.monte_carlo is None
+        assert r.config.plant.stiffness_Nm_per_rad == r.labels["sweep"]["plant.stiffness_Nm_per_rad"]
+        assert 0.01 <= r.config.plant.damping_Nms_per_rad <= 0.1
+    # vehicle i has the same seed and draws at every grid point, and differs from vehicle j
+    by_vehicle = {}
+    for r in runs:
+        by_vehicle.setdefault(r.labels["vehicle"], set()).add((r.config.seed, r.config.plant.J2_kgm2))
+    assert all(len(v) == 1 for v in by_vehicle.values())
+    assert len({next(iter(v)) for v in by_vehicle.values()}) == 3
+
+
+def test_bad_sweeps_are_named():
+    with pytest.raises(ConfigError, match="plant.stiffnes_Nm_per_rad"):
+        expand(parse_config(_base(sweep={"plant.stiffnes_Nm_per_rad": [1.0]})))
+    with pytest.raises(ConfigError, match="stiffness_Nm_per_rad"):  # the value the sweep sets is out of range
+        expand(parse_config(_base(sweep={"plant.stiffness_Nm_per_rad": [100.0, -5.0]})))
+    with pytest.raises(ConfigError, match="relative distribution needs a number"):
+        expand(parse_config(_base(monte_carlo={"vehicles": 2, "parameters": {"plant.model": {"kind": "normal"}}})))
+    with pytest.raises(ConfigError, match="at least one value"):
+        parse_config(_base(sweep={"plant.J1_kgm2": []}))
+    with pytest.raises(ConfigError, match="identical runs"):
+        expand(parse_config(_base(sweep={"plant.J1_kgm2": [0.1, 0.1]})))
+    assert get_path({"a": [{"b": 3}]}, "a.0.b") == 3
+
+
+def test_cli_rejects_a_bad_sweep_with_exit_2(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('[sweep]\n"plant.nonsense" = [1.0, 2.0]\n')
+    r = CliRunner().invoke(app, ["run", str(p), "--out", str(tmp_path / "o"), "--quiet"])
+    assert r.exit_code == 2 and "plant.nonsense" in r.output
+
+
+def _tiny_fleet():
+    cfg = load_config(ROOT / "examples" / "fleet.toml")
+    sc = cfg.scenario[0].model_copy(update={"duration_s": 3.0, "driver": StepsProfile(
+        points=[(0.0, 0.0), (0.5, 60.0), (1.5, -30.0), (2.2, 40.0)], ramp_s=0.04)})  # fmt: skip
+    return cfg.model_copy(update={"identification": None, "scenario": [sc],
+                                  "aging": cfg.aging.model_copy(update={"epochs": 2, "modes": ["off", "fixed"]}),
+                                  "monte_carlo": cfg.monte_carlo.model_copy(update={"vehicles": 3})})  # fmt: skip
+
+
+def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
+    cfg = _tiny_fleet()
+    r1 = run_fleet(cfg, tmp_path / "w1", workers=1)
+    r2 = run_fleet(cfg, tmp_path / "w2", workers=2)
+    assert [r.id for r in r1.runs] == [r.id for r in r2.runs]
+    for r in r1.runs:
+        a = sorted((tmp_path / "w1" / "runs" / r.id / "epochs").glob("*.parquet"))
+        b = sorted((tmp_path / "w2" / "runs" / r.id / "epochs").glob("*.parquet"))
+        assert len(a) == 2 and [x.read_bytes() for x in a] == [x.read_bytes() for x in b]
+    s1, s2 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("w1", "w2"))
+    for s in (s1, s2):
+        s.pop("wall_s"), s.pop("run_wall_s_total")
+    assert s1 == s2 and s1["runs"] == 3
+    assert s1["life"]["fixed"]["peak_reduction_start_db"]["median"] > 10.0
+    assert (tmp_path / "w1" / "report.html").is_file() and (tmp_path / "w1" / "figures" / "fleet.png").is_file()
+    fleet = json.loads((tmp_path / "w1" / "fleet.json").read_text())
+    assert [f["vehicle"] for f in fleet] == [0, 1, 2]
