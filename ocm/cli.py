@@ -61,9 +61,21 @@ def validate(config: Path = typer.Argument(..., help="experiment config (TOML)")
         _fail_input(str(e))
     from sim.plant import first_mode_hz
 
+    what = ""
+    if cfg.is_fleet:
+        from ocm.fleet import expand
+
+        try:
+            runs = expand(cfg)
+        except ConfigError as e:
+            _fail_input(str(e))
+        what = f"; a fleet of {len(runs)} run(s)"
+    if cfg.aging is not None:
+        a = cfg.aging
+        what += f"; a life of {a.years:g} years, {a.km:,.0f} km in {a.epochs} epochs, modes {', '.join(a.modes)}"
     typer.echo(
         f"{config}: valid; plant {cfg.plant.model}, first mode {first_mode_hz(cfg.plant):.3f} Hz, "
-        f"{len(cfg.scenario)} scenario(s): {', '.join(s.name for s in cfg.scenario)}"
+        f"{len(cfg.scenario)} scenario(s): {', '.join(s.name for s in cfg.scenario)}{what}"
     )
 
 

@@ -16,7 +16,8 @@ identical and only the damping differs. The OCM of each mode carries over from e
 The folder (``ocm run CONFIG --out DIR``):
 
 - ``epochs/epoch_NNNNN.parquet``: one row per mode (:data:`EPOCH_COLUMNS`);
-- ``timeseries.zarr``: per mode and signal an array (epochs x samples), the drive decimated;
+- ``timeseries.zarr``: per mode an array (epoch x signal x sample), the drive decimated (the
+  group's attributes name the signals and the sample time);
 - ``state/``: the setup (first design, OCM parts) and the checkpoint of the last committed epoch;
 - ``manifest.json``: committed last in each epoch (written to a temporary file, flushed and
   renamed): what is in it is complete. ``ocm run --resume DIR`` continues after its last epoch;
@@ -255,9 +256,11 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
     import zarr
 
     zg = zarr.open_group(str(out / "timeseries.zarr"), mode="a")
-    arrays = {(m, s): zg.require_array(f"{m}/{s}", shape=(ag.epochs, n_dec), chunks=(1, n_dec), dtype="float32",
-                                       fill_value=np.nan) for m in modes for s in ag.timeseries_signals}  # fmt: skip
-    zg.attrs.update({"sample_time_s": ts * ag.timeseries_decimation, "decimation": ag.timeseries_decimation})
+    n_sig = len(ag.timeseries_signals)
+    arrays = {m: zg.require_array(m, shape=(ag.epochs, n_sig, n_dec), chunks=(1, n_sig, n_dec), dtype="float32",
+                                  fill_value=np.nan) for m in modes}  # fmt: skip
+    zg.attrs.update({"sample_time_s": ts * ag.timeseries_decimation, "decimation": ag.timeseries_decimation,
+                     "signals": list(ag.timeseries_signals), "dims": ["epoch", "signal", "sample"]})  # fmt: skip
     bar = None
     if progress:
         from tqdm import tqdm
@@ -373,12 +376,12 @@ def _epoch(cfg: ExperimentConfig, su, e: int, age: float, transmitted: float, ve
         st.damage += dmg
         row["damage_epoch"], row["damage_total"] = dmg, st.damage
         rows.append(row)
-        for (m, s), arr in arrays.items():
-            if m == mode:
-                x = np.asarray(on[s][:: ag.timeseries_decimation], dtype=np.float32)
-                buf = np.full(n_dec, np.nan, dtype=np.float32)
-                buf[: x.size] = x[:n_dec]
-                arr[e, :] = buf
+        if mode in arrays:  # one chunk per mode and epoch: the stored signals decimated
+            buf = np.full((len(ag.timeseries_signals), n_dec), np.nan, dtype=np.float32)
+            for i, name in enumerate(ag.timeseries_signals):
+                x = np.asarray(on[name][:: ag.timeseries_decimation], dtype=np.float32)[:n_dec]
+                buf[i, : x.size] = x
+            arrays[mode][e] = buf
     return rows, transmitted + work
 
 

@@ -74,9 +74,15 @@ def test_zarr_time_series_hold_the_decimated_drive(straight):
 
     out, _ = straight
     g = zarr.open_group(str(out / "timeseries.zarr"), mode="r")
-    a = g["adaptive/T_gear_Nm"][:]
-    assert a.shape == (3, 600) and np.isfinite(a).all()  # 6 s at 1 kHz, every 10th tick
-    assert g.attrs["decimation"] == 10
+    a = g["adaptive"][:]
+    sig = g.attrs["signals"]
+    assert a.shape == (3, len(sig), 600) and np.isfinite(a).all()  # 6 s at 1 kHz, every 10th tick
+    assert g.attrs["decimation"] == 10 and "T_gear_Nm" in sig
+    ep = read_epochs(out)
+    off = ep["mode"] == "off"
+    # the stored drive is the one the epoch's KPIs come from: its oscillation shows in the band
+    assert np.all(np.std(g["off"][:, sig.index("T_gear_Nm")], axis=1) > 0)
+    assert ep["epoch"][off].tolist() == [0, 1, 2]
 
 
 @pytest.mark.parametrize("phase", ["data", "timeseries", "checkpoint", "manifest"])

@@ -1,0 +1,129 @@
+"""Long-duration benchmarks of issue 7: a vehicle's life and a fleet.
+
+1. One vehicle, 15 years, 300 epochs of 60 s at 1 kHz (18 M ticks), adaptive OCM only
+   (examples/aging.toml with 300 epochs): wall clock, target <= 60 s. Cold JIT caches are not
+   included (the caches are warm after the first run of the tool).
+2. The same life in the three modes (off, fixed, adaptive): the peak reduction kept at the end
+   of life (adaptive target >= 90 %), the fixed design's loss beside it, the shaft's damage.
+3. kill -9 at a random point of a life run through the CLI, then ``--resume``: every committed
+   epoch kept and the epoch tables and Zarr chunks byte-identical to a run straight through.
+4. A 100-vehicle fleet (examples/fleet.toml, 100 vehicles, 10 epochs each, no end-of-line
+   test drive) on 1 and on 2 local Dask workers: parallel efficiency (target >= 80 %) and
+   identical results.
+
+Prints JSON and writes benchmarks/results/life-<date>.json. About 15 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _life_cfg(epochs: int, modes: list[str]):
+    from ocm.config import load_config
+
+    cfg = load_config(ROOT / "examples" / "aging.toml")
+    return cfg.model_copy(update={"aging": cfg.aging.model_copy(update={"epochs": epochs, "modes": modes})})
+
+
+def _files(out: Path) -> dict[str, bytes]:
+    fs = sorted((out / "epochs").glob("*.parquet")) + sorted(p for p in (out / "timeseries.zarr").rglob("*") if p.is_file())
+    return {str(p.relative_to(out)): p.read_bytes() for p in fs}
+
+
+def bench_life(tmp: Path) -> dict:
+    from ocm.life import run_life
+
+    out: dict = {}
+    t = time.perf_counter()
+    r = run_life(_life_cfg(300, ["adaptive"]), tmp / "adaptive", figures=False)
+    out["adaptive_only"] = {"epochs": 300, "ticks": 300 * 60000, "wall_s": time.perf_counter() - t,
+                            "target_wall_s": 60.0, "summary": r.summary["modes"]["adaptive"]}  # fmt: skip
+    t = time.perf_counter()
+    r = run_life(_life_cfg(300, ["off", "fixed", "adaptive"]), tmp / "three", figures=True)
+    m = r.summary["modes"]
+    out["three_modes"] = {"wall_s": time.perf_counter() - t, "drive_train": r.summary["drive_train"],
+                          "adaptive_kept": m["adaptive"]["peak_reduction_kept"],
+                          "fixed_kept": m["fixed"]["peak_reduction_kept"], "target_adaptive_kept": 0.9,
+                          "modes": m}  # fmt: skip
+    return out
+
+
+def bench_kill(tmp: Path, repeats: int = 3, epochs: int = 40) -> dict:
+    cfg = _life_cfg(epochs, ["fixed", "adaptive"])
+    cfg_path = tmp / "kill.json"
+    cfg_path.write_text(cfg.model_dump_json())
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    base = [sys.executable, "-m", "ocm.cli", "run"]
+    t = time.perf_counter()
+    subprocess.run(base + [str(cfg_path), "--out", str(tmp / "straight"), "--quiet", "--no-figures"], env=env, check=True)
+    straight_s = time.perf_counter() - t
+    ref = _files(tmp / "straight")
+    rng = random.Random(0)
+    trials = []
+    for i in range(repeats):
+        out = tmp / f"killed{i}"
+        at = rng.uniform(0.15, 0.9) * straight_s
+        p = subprocess.Popen(base + [str(cfg_path), "--out", str(out), "--quiet", "--no-figures"], env=env)
+        time.sleep(at)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        man = out / "manifest.json"
+        committed = json.loads(man.read_text())["committed_epochs"] if man.exists() else 0
+        r = subprocess.run(base + ["--resume", str(out), "--quiet", "--no-figures"], env=env, capture_output=True, text=True)
+        trials.append({"killed_after_s": at, "committed_at_kill": committed, "resume_exit": r.returncode,
+                       "identical": r.returncode == 0 and _files(out) == ref})  # fmt: skip
+    return {"epochs": epochs, "straight_s": straight_s, "trials": trials, "all_identical": all(x["identical"] for x in trials)}
+
+
+def bench_fleet(tmp: Path, vehicles: int = 100) -> dict:
+    from ocm.config import load_config
+    from ocm.fleet import run_fleet
+
+    cfg = load_config(ROOT / "examples" / "fleet.toml")
+    cfg = cfg.model_copy(update={"identification": None,
+                                 "monte_carlo": cfg.monte_carlo.model_copy(update={"vehicles": vehicles})})  # fmt: skip
+    res = {}
+    for w in (1, 2):
+        t = time.perf_counter()
+        r = run_fleet(cfg, tmp / f"fleet{w}", workers=w, figures=(w == 2))
+        res[w] = (time.perf_counter() - t, r)
+    t1, t2 = res[1][0], res[2][0]
+    same = all((tmp / "fleet1" / "runs" / r.id / "epochs").is_dir() and
+               _files(tmp / "fleet1" / "runs" / r.id) == _files(tmp / "fleet2" / "runs" / r.id) for r in res[1][1].runs)  # fmt: skip
+    life = res[2][1].summary.get("life", {})
+    return {"vehicles": vehicles, "epochs_per_vehicle": cfg.aging.epochs, "wall_1_worker_s": t1, "wall_2_workers_s": t2,
+            "parallel_efficiency": t1 / (2.0 * t2), "target_efficiency": 0.8, "identical_on_1_and_2_workers": same,
+            "life": {m: {k: v for k, v in d.items() if k in ("peak_reduction_kept", "damage_total")} for m, d in life.items()}}  # fmt: skip
+
+
+def main() -> None:
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        out = {"date": datetime.date.today().isoformat(), "machine_cores": os.cpu_count()}
+        out["life"] = bench_life(tmp)
+        print(json.dumps(out["life"]["adaptive_only"] | {"summary": None}), flush=True)
+        out["kill_resume"] = bench_kill(tmp)
+        print(json.dumps(out["kill_resume"]), flush=True)
+        out["fleet"] = bench_fleet(tmp)
+        print(json.dumps(out["fleet"]), flush=True)
+    res_dir = ROOT / "benchmarks" / "results"
+    res_dir.mkdir(parents=True, exist_ok=True)
+    (res_dir / f"life-{out['date']}.json").write_text(json.dumps(out, indent=2))
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
