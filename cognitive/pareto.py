@@ -186,15 +186,19 @@ def pareto_front(F: np.ndarray) -> np.ndarray:
     return np.array(keep, dtype=int)
 
 
-def choose(F: np.ndarray, front: np.ndarray, target: TargetVector) -> int:
+def choose(F: np.ndarray, front: np.ndarray, target: TargetVector, extra_weights=()) -> int:
     """The row of ``front`` with the least weighted sum of objectives scaled to 0..1 over the
-    front (an objective equal on the whole front counts 0)."""
+    front (an objective equal on the whole front counts 0). ``extra_weights``: of the columns
+    after :data:`OBJECTIVES` (user objectives), weighed with the target's before normalising."""
     if front.size == 0:
         raise ValueError("the Pareto front is empty: no stable design")
     G = np.asarray(F, dtype=float)[front]
     lo, hi = G.min(axis=0), G.max(axis=0)
     span = np.where(hi > lo, hi - lo, 1.0)
-    score = ((G - lo) / span) @ target.as_array()
+    w = np.r_[target.as_array(normalise=False), np.asarray(extra_weights, dtype=float)]
+    if w.size != G.shape[1]:
+        raise ValueError(f"{G.shape[1]} objectives but {w.size} weights")
+    score = ((G - lo) / span) @ (w / w.sum())
     return int(front[int(np.argmin(score))])
 
 
@@ -211,6 +215,8 @@ class ParetoSet:
     chosen: int
     target: TargetVector
     rules: tuple[str, ...] = field(default_factory=tuple)
+    names: tuple[str, ...] = OBJECTIVES  # the columns of F: OBJECTIVES, then the user objectives
+    extra_weights: tuple[float, ...] = ()
 
     @property
     def best(self) -> ParameterSet:
@@ -218,7 +224,8 @@ class ParetoSet:
 
     def as_dict(self) -> dict:
         return {
-            "objectives": list(OBJECTIVES),
+            "objectives": list(self.names),
+            "user_objective_weights": dict(zip(self.names[len(OBJECTIVES):], self.extra_weights)),
             "designs": [{"id": s.id, "settings": st, **d} for s, st, d in zip(self.sets, self.settings, self.details)],
             "front": self.front.tolist(),
             "chosen": self.chosen,
@@ -239,12 +246,15 @@ def design_pareto(
     effort_gains: tuple[float | None, ...] = (None,),
     designer=None,
     envelope=None,
+    objectives: dict | None = None,
 ) -> ParetoSet:
     """Convex designs (:func:`cognitive.design.design_convex`) over a grid of settings: the
     modulus margin held on the nominal plant (the corners' is 0.05 less), the damping of the
     reference mode and the bound on |G_c S| at high frequency; their objectives over the nominal
     plant and the uncertainty corners; the Pareto front; the design the target vector (adapted
-    to ``conditions`` by :func:`adapt_target`, if given) picks."""
+    to ``conditions`` by :func:`adapt_target`, if given) picks. ``objectives``: user objectives,
+    name -> (function, weight), ``function(ps, plants) -> float`` minimised (see
+    :mod:`ocm.plugins`); a non-finite value leaves the design out of the front."""
     from cognitive.convex import ConvexTargets, designer_for
 
     rules: tuple[str, ...] = ()
@@ -261,12 +271,19 @@ def design_pareto(
                 ps, _, res = ds.design_convex(nominal, ts, delay_samples, L=L, designer=designer, targets=t,
                                               zeta_ref=zr, envelope=envelope)  # fmt: skip
                 ev = evaluate(ps, plants)
+                for name, (fn, _) in (objectives or {}).items():
+                    try:
+                        ev[name] = float(fn(ps, plants))
+                    except Exception as e:  # a user's function: say which one failed and how
+                        raise ValueError(f"objective {name!r} failed on design {ps.id}: {type(e).__name__}: {e}") from e
                 sets.append(ps)
                 settings.append({"min_modulus_margin": m, "zeta_ref": zr, "max_effort_gain": eg})
-                rows.append([ev[k] for k in OBJECTIVES])
+                rows.append([ev[k] for k in OBJECTIVES] + [ev[k] for k in (objectives or {})])
                 details.append(ev)
     F = np.array(rows)
     front = pareto_front(F)
-    chosen = choose(F, front, target)
-    return ParetoSet(tuple(sets), tuple(settings), F, tuple(details), front, chosen, target, rules)
+    extra = tuple(float(w) for _, w in (objectives or {}).values())
+    chosen = choose(F, front, target, extra)
+    return ParetoSet(tuple(sets), tuple(settings), F, tuple(details), front, chosen, target, rules,
+                     OBJECTIVES + tuple(objectives or {}), extra)  # fmt: skip
 

@@ -121,6 +121,7 @@ def run(
     from ocm.config import ConfigError, load_config
     from ocm.experiment import ResultsFolderError, run as run_experiment, summary_table
     from ocm.life import ResumeError
+    from ocm.plugins import PluginError
 
     if resume is not None and out is not None and out != resume:
         _fail_input(f"--out {out} and --resume {resume} name different folders; give one")
@@ -159,7 +160,7 @@ def run(
         if resume is not None:
             _fail_input(f"--resume continues a life run ([aging]) or a fleet; {config or resume} is a single experiment")
         res = run_experiment(cfg, out, overwrite=overwrite, progress=not quiet, figures=not no_figures, source=config)
-    except (ConfigError, ResultsFolderError, ResumeError) as e:
+    except (ConfigError, ResultsFolderError, ResumeError, PluginError) as e:
         _fail_input(str(e))
     if not quiet:
         typer.echo(summary_table(res.summary))

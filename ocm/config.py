@@ -21,7 +21,7 @@ from sim.config import DriveConfig, Model, PlantConfig, PRBSProfile, SensorConfi
 
 __all__ = ["ScenarioConfig", "ExperimentConfig", "OCMConfig", "IdentificationConfig", "FaultInjection",
            "CandidateInjection", "PlantDrift", "ConfigError", "load_config", "parse_config", "format_validation_error",
-           "LifeConfig", "FatigueConfig", "MonteCarloConfig", "Distribution", "LIFE_SIGNALS"]  # fmt: skip
+           "LifeConfig", "FatigueConfig", "ObjectiveConfig", "MonteCarloConfig", "Distribution", "LIFE_SIGNALS"]  # fmt: skip
 
 #: the built-in design methods of ocm.core.DESIGN_METHODS
 BUILTIN_DESIGNS = ("convex", "evolution", "best", "pareto")
@@ -85,6 +85,18 @@ class TargetConfig(Model):
         return self
 
 
+_PLUGIN = r"^[A-Za-z_][A-Za-z0-9_.]*:[A-Za-z_][A-Za-z0-9_]*$"
+
+
+class ObjectiveConfig(Model):
+    """A user objective of the Pareto design (see :mod:`ocm.plugins`): ``function`` =
+    ``"package.module:function"``, ``f(ps, plants) -> float`` minimised, weighed with ``weight``
+    beside the target vector's."""
+
+    function: str = Field(pattern=_PLUGIN)
+    weight: float = Field(0.1, ge=0.0, le=1.0e3)
+
+
 class OCMConfig(Model):
     """The operator-controller module. ``mode``: ``off`` (no damping), ``fixed`` (designed once
     on [nominal], supervised), ``adaptive`` (designed on the model identified from the
@@ -107,11 +119,17 @@ class OCMConfig(Model):
     reidentify_interval_s: float = Field(20.0, gt=0.0, le=1.0e6)
     min_dwell_s: float = Field(2.0, ge=0.0, le=1.0e6)
     uncertainty_spread: float = Field(0.3, ge=0.0, lt=1.0, description="J2 and stiffness corners of the gate, relative")
+    objectives: dict[str, ObjectiveConfig] = Field(default_factory=dict, description="user objectives of the Pareto design")
 
     @model_validator(mode="after")
     def _design_name(self) -> "OCMConfig":
         if self.design not in BUILTIN_DESIGNS and ":" not in self.design:
             raise ValueError(f"design must be one of {list(BUILTIN_DESIGNS)} or 'module:function', got {self.design!r}")
+        if self.objectives and self.design != "pareto" and not self.pareto_report:
+            raise ValueError("objectives are objectives of the Pareto design: set design = 'pareto' or pareto_report = true")
+        clash = sorted(set(self.objectives) & {"comfort", "robustness", "effort", "stress"})
+        if clash:
+            raise ValueError(f"objectives {clash} are built in; give the user objectives other names")
         return self
 
 
@@ -150,6 +168,8 @@ class LifeConfig(AgingConfig):
     design kept, supervised), ``adaptive`` (the OCM re-identifies when its monitor asks)."""
 
     modes: list[Literal["off", "fixed", "adaptive"]] = Field(default_factory=lambda: ["off", "fixed", "adaptive"], min_length=1)
+    law: str | None = Field(None, pattern=_PLUGIN, description="'package.module:function' with the signature of "
+                            "sim.aging.plant_at; default: sim.aging.plant_at")  # fmt: skip
     fatigue: FatigueConfig = FatigueConfig()
     timeseries_decimation: int = Field(10, ge=1, le=100000, strict=True, description="ticks per stored sample")
     timeseries_signals: list[Literal[LIFE_SIGNALS]] = Field(default_factory=lambda: ["T_gear_Nm", "T_ctrl_Nm", "w1_rad_s"])  # type: ignore[valid-type]

@@ -17,7 +17,6 @@ designed for a model; :func:`design_method` resolves built-in names and ``module
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import math
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
@@ -66,18 +65,19 @@ class ParetoDesign:
     the design ``target`` picks. The last :class:`cognitive.pareto.ParetoSet` is kept for the
     report."""
 
-    def __init__(self, target=None, margins=(0.45, 0.6), zeta_refs=(0.7, 1.4)):
+    def __init__(self, target=None, margins=(0.45, 0.6), zeta_refs=(0.7, 1.4), objectives=None):
         from cognitive.pareto import TargetVector
 
         self.target = target or TargetVector()
         self.margins, self.zeta_refs = margins, zeta_refs
+        self.objectives = dict(objectives or {})  # name -> (function, weight): user objectives
         self.last = None
 
     def __call__(self, nominal, ts, N, envelope):
         from cognitive.pareto import design_pareto
 
         self.last = design_pareto(nominal, ts, N, target=self.target, margins=self.margins, zeta_refs=self.zeta_refs,
-                                  envelope=envelope)  # fmt: skip
+                                  envelope=envelope, objectives=self.objectives)  # fmt: skip
         ps = self.last.best
         return ps, ds.design_report(ps, ds.with_corners(nominal))
 
@@ -87,24 +87,20 @@ DESIGN_METHODS: dict[str, DesignMethod] = {"convex": _convex, "evolution": _evol
                                            "pareto": ParetoDesign()}  # fmt: skip
 
 
-def design_method(name: str, target=None) -> DesignMethod:
+def design_method(name: str, target=None, objectives=None) -> DesignMethod:
     """A built-in method (:data:`DESIGN_METHODS`; ``pareto`` picks with ``target``, a
-    :class:`cognitive.pareto.TargetVector`) or ``package.module:function`` with the signature
-    of :data:`DesignMethod`."""
+    :class:`cognitive.pareto.TargetVector`, and the extra ``objectives``, name -> (function,
+    weight), see :mod:`ocm.plugins`) or ``package.module:function`` with the signature of
+    :data:`DesignMethod`."""
+    from ocm.plugins import load_callable
+
     if name == "pareto":
-        return ParetoDesign(target)
+        return ParetoDesign(target, objectives=objectives)
     if name in DESIGN_METHODS:
         return DESIGN_METHODS[name]
     if ":" not in name:
         raise ValueError(f"design method must be one of {sorted(DESIGN_METHODS)} or 'module:function', got {name!r}")
-    mod, _, fn = name.partition(":")
-    try:
-        f = getattr(importlib.import_module(mod), fn)
-    except (ImportError, AttributeError) as e:
-        raise ValueError(f"design method {name!r} cannot be imported: {e}") from None
-    if not callable(f):
-        raise ValueError(f"design method {name!r} is not callable")
-    return f
+    return load_callable(name, "design method")
 
 
 def identified_plant(base: PlantConfig, params: dict) -> PlantConfig:

@@ -412,7 +412,8 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None) -> Setup:
     from cognitive.pareto import TargetVector
 
     target = TargetVector(**oc.target.model_dump())
-    design = design_method(oc.design, target)
+    objectives = user_objectives(cfg)
+    design = design_method(oc.design, target, objectives)
     believed = cfg.nominal_plant
     ident = ident_doc = None
     if cfg.identification is not None:
@@ -430,7 +431,7 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None) -> Setup:
     pareto = getattr(design, "last", None)  # the initial design's Pareto set (design = "pareto")
     used = None  # the objectives of the design used, when it is not one of the Pareto set's
     if pareto is None and oc.pareto_report and oc.mode != "off":
-        pareto, used, timings["pareto_report"] = _pareto_beside(nominal, ts, N, env, ps0, target)
+        pareto, used, timings["pareto_report"] = _pareto_beside(nominal, ts, N, env, ps0, target, objectives)
     timings["design"] = time.perf_counter() - t0 - timings.get("pareto_report", 0.0)
     limits = GateLimits(sample_time_s=ts, delay_samples=N, max_T_ctrl_Nm=oc.T_ctrl_max_Nm,
                         max_rate_Nm_per_s=oc.rate_limit_Nm_per_s, shadow_ticks=max(1, round(oc.shadow_s / ts)),
@@ -442,6 +443,13 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None) -> Setup:
     mon = MonitorConfig(ts=ts, f0_hz=nominal.f0_hz, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg),
                         max_twist_rad=_max_twist(cfg, nominal))  # fmt: skip
     return Setup(cfg, ps0, rep, model, nominal, env, design, scfg, analysis, mon, ident, ident_doc, pareto, used, timings)
+
+
+def user_objectives(cfg: ExperimentConfig) -> dict:
+    """The config's user objectives of the Pareto design, name -> (function, weight)."""
+    from ocm.plugins import load_callable
+
+    return {n: (load_callable(o.function, f"objective {n!r}"), o.weight) for n, o in cfg.ocm.objectives.items()}
 
 
 _FIRST_DESIGNS: dict = {}
@@ -461,21 +469,23 @@ def _first_design(name: str, design, nominal: ds.NominalPlant, ts: float, N: int
     return _FIRST_DESIGNS[key]
 
 
-def _pareto_beside(nominal, ts, N, env, ps0, target):
+def _pareto_beside(nominal, ts, N, env, ps0, target, objectives=None):
     """The Pareto set of convex designs for the report, the objectives of ``ps0``, the time taken."""
     from cognitive.pareto import OBJECTIVES, design_pareto, evaluate
 
     t0 = time.perf_counter()
     plants = ds.with_corners(nominal)
-    pareto = design_pareto(nominal, ts, N, target=target, margins=(0.45, 0.6), zeta_refs=(0.7, 1.4), envelope=env)
+    pareto = design_pareto(nominal, ts, N, target=target, margins=(0.45, 0.6), zeta_refs=(0.7, 1.4), envelope=env,
+                           objectives=objectives)  # fmt: skip
     ev = evaluate(ps0, plants)
-    return pareto, [ev[k] for k in OBJECTIVES], time.perf_counter() - t0
+    used = [ev[k] for k in OBJECTIVES] + [float(fn(ps0, plants)) for fn, _ in (objectives or {}).values()]
+    return pareto, used, time.perf_counter() - t0
 
 
 def _pareto_summary(summary: dict, pareto, ps0: ParameterSet, used) -> None:
     from cognitive.pareto import OBJECTIVES
 
-    summary["pareto"] = {"objectives": list(OBJECTIVES), "settings": list(pareto.settings), "F": pareto.F.tolist(),
+    summary["pareto"] = {"objectives": list(pareto.names), "settings": list(pareto.settings), "F": pareto.F.tolist(),
                          "front": pareto.front.tolist(), "chosen": int(pareto.chosen),
                          "target": dict(zip(OBJECTIVES, pareto.target.as_array().tolist())),
                          "sets": [p.id for p in pareto.sets], "design_used": ps0.id, "design_used_objectives": used}  # fmt: skip

@@ -226,6 +226,7 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
     from sim.aging import plant_at, vehicle_spread
 
     ag = cfg.aging
+    _aging_law(ag)  # a plug-in law that cannot be loaded fails here, before anything runs
     for d in ("epochs", "state"):
         (out / d).mkdir(parents=True, exist_ok=True)
     cfg_bytes = _config_bytes(cfg)
@@ -304,6 +305,17 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
     return LifeResults(cfg, summary, epochs, out)
 
 
+def _aging_law(ag):
+    """The aging law: :func:`sim.aging.plant_at` or the plug-in ``[aging] law`` names."""
+    from sim.aging import plant_at
+
+    if ag.law is None:
+        return plant_at
+    from ocm.plugins import load_callable
+
+    return load_callable(ag.law, "aging law")
+
+
 def _unpickle(path: Path):
     try:
         return pickle.loads(path.read_bytes())
@@ -318,12 +330,17 @@ def _epoch(cfg: ExperimentConfig, su, e: int, age: float, transmitted: float, ve
     from ocm.experiment import _columns, uncontrolled
     from ocm.kpi import damping_kpis, run_settling_times
     from ocm.paper import mode_hz
-    from sim.aging import ambient_temperature_C, plant_at
+    from sim.aging import ambient_temperature_C
+    from sim.config import PlantConfig
     from sim.plant import effective_J2
 
     ag = cfg.aging
     ts = cfg.timing.sample_time_s
-    plant = plant_at(cfg.plant, ag, vehicle, age, transmitted)
+    plant = _aging_law(ag)(cfg.plant, ag, vehicle, age, transmitted)
+    if not isinstance(plant, PlantConfig):
+        from ocm.plugins import PluginError
+
+        raise PluginError(f"aging law {ag.law!r} returned {type(plant).__name__}, not a sim.config.PlantConfig")
     seed = _epoch_seed(cfg.seed, e)
     sc = cfg.scenario[0].model_copy(update={"seed": seed})
     cfg_e = cfg.model_copy(update={"plant": plant, "seed": seed})

@@ -322,8 +322,10 @@ def _run_batch(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
             )  # fmt: skip
 
 
-def _call_specialised(dispatcher, literals: tuple, args: tuple):
+def _call_specialised(dispatcher, literals: tuple, args: tuple, typed: tuple | None = None):
     """Call ``dispatcher(*literals, *args)`` with ``literals`` as compile-time constants.
+    ``typed``: the arguments whose types can vary between calls (the caller guarantees the
+    types of the others: arrays it allocated itself); default all.
 
     numba's ``literally`` re-runs type inference on every call (about a second); once the
     specialisation exists, its compiled entry point is called directly instead.
@@ -332,9 +334,9 @@ def _call_specialised(dispatcher, literals: tuple, args: tuple):
         return dispatcher(*literals, *args)
     # numba.typeof of every argument costs more than a short run: the entry point is looked up
     # by a cheap key of the argument types (dtype, dimensions, layout, writability of arrays)
-    key = (id(dispatcher), literals) + tuple(
+    key = (id(dispatcher), literals, len(args)) + tuple(
         (a.dtype.num, a.ndim, a.flags.c_contiguous, a.flags.writeable) if isinstance(a, np.ndarray) else type(a)
-        for a in args)  # fmt: skip
+        for a in (args if typed is None else typed))  # fmt: skip
     entry = _ENTRY_POINTS.get(key)
     if entry is None:
         sig = tuple(numba.types.literal(v) for v in literals) + tuple(numba.typeof(a) for a in args)
@@ -580,10 +582,11 @@ def advance(
     rec_every = decimation if sel.size else 0
     args = (WS, SR, CR, loop.drive.record, k0, n, loop.ints, loop.ts, REC, sel, rec_every, first)
     literals = (loop.W, loop.model, loop.ctrl, loop.features)
+    typed = (loop.drive.record, loop.ints, sel, k0, n)  # the rest: float64 arrays made here, ts a float
     if loop.n_threads > 1:
-        _call_specialised(_run_batch, literals, args + (loop.n_threads,))
+        _call_specialised(_run_batch, literals, args + (loop.n_threads,), typed)
     else:
-        _call_specialised(_run_tiles, literals, args + (0,))
+        _call_specialised(_run_tiles, literals, args + (0,), typed)
     S = np.ascontiguousarray(tiles[:, NP:, :]).ravel()
     return LoopState(k0 + n, S, SR, CR), {name: REC[r] for r, name in enumerate(record)}
 
@@ -725,15 +728,24 @@ def set_plant(loop: ClosedLoop, plant: PlantConfig, timing: TimingConfig,
     return _with_params(loop, P)
 
 
-def rt_counters(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:
-    """Envelope interventions per vehicle (summed over both slots), swaps and the active slot."""
+def _counter_columns():
     from controller.rt import COUNTERS
 
+    r0, r1, rx = (STATE_LAYOUT[n].offset for n in ("rt0", "rt1", "rtx"))
+    cols = tuple((c, r0 + RT_SLOT_STATE.index(c), r1 + RT_SLOT_STATE.index(c)) for c in COUNTERS)
+    return cols, rx + RT_XFADE_STATE.index("n_swaps"), rx + RT_XFADE_STATE.index("active")
+
+
+# the state columns of the envelope counters (both slots), the swap count and the active slot
+_COUNTER_COLUMNS, _SWAPS_COLUMN, _ACTIVE_COLUMN = _counter_columns()
+
+
+def rt_counters(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:
+    """Envelope interventions per vehicle (summed over both slots), swaps and the active slot."""
     rows = unpack_lanes(state.S, NS, loop.W, loop.n_lanes)
-    s0, s1, sx = (rows[:, STATE_LAYOUT[n].offset : STATE_LAYOUT[n].offset + STATE_LAYOUT[n].size] for n in ("rt0", "rt1", "rtx"))
-    out = {c: s0[:, RT_SLOT_STATE.index(c)] + s1[:, RT_SLOT_STATE.index(c)] for c in COUNTERS}
-    out["n_swaps"] = sx[:, RT_XFADE_STATE.index("n_swaps")]
-    out["active_slot"] = sx[:, RT_XFADE_STATE.index("active")]
+    out = {c: rows[:, i0] + rows[:, i1] for c, i0, i1 in _COUNTER_COLUMNS}
+    out["n_swaps"] = rows[:, _SWAPS_COLUMN]
+    out["active_slot"] = rows[:, _ACTIVE_COLUMN]
     return out
 
 

@@ -46,6 +46,7 @@ import math
 from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 
+import numba
 import numpy as np
 from numba import njit
 from scipy.signal import butter, sosfilt_zi
@@ -395,7 +396,24 @@ _EMPTY = np.empty(0)
 
 
 def _f64(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64)
+    """A C-contiguous, writeable float64 array (one signature of the kernel for every call)."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
+_ENTRY = None  # the kernel's compiled entry point once its one signature exists
+
+
+def _kernel(*args) -> None:
+    """``monitor_kernel(*args)``; numba's dispatch types 19 arguments per call, which costs more
+    than the kernel: the arguments always have the same types (``monitor_step`` makes them
+    so), so after the first call its compiled entry point is called directly."""
+    global _ENTRY
+    if _ENTRY is not None:
+        return _ENTRY(*args)
+    monitor_kernel(*args)
+    if not numba.config.DISABLE_JIT and len(monitor_kernel.overloads) == 1:
+        _ENTRY = next(iter(monitor_kernel.overloads.values())).entry_point
 
 
 def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray], counters: dict[str, float]
@@ -408,7 +426,7 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     out = np.empty(len(OUT_FIELDS))
     e = sig.get("w1_innovation_rad_s")
     Tref = sig.get("T_ref_Nm")
-    monitor_kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, _f64(sig["w1_meas_rad_s"]), _f64(sig["w2_meas_rad_s"]),
+    _kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, _f64(sig["w1_meas_rad_s"]), _f64(sig["w2_meas_rad_s"]),
                    _f64(sig["w2_valid"]), _f64(sig["T_mot_est_Nm"]), _f64(sig["T_driver_Nm"]), _f64(sig["T_gear_hat_Nm"]),
                    _EMPTY if Tref is None else _f64(Tref), _EMPTY if e is None else _f64(e), e is not None,
                    Tref is not None, float(counters.get("n_bad_input", 0.0)), float(counters.get("n_bad_state", 0.0)),

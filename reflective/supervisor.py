@@ -204,7 +204,6 @@ class SupervisorState:
     log: tuple[Transition, ...] = field(default_factory=tuple)
     #: proposals not taken, with the reason (busy, rejected before, within the dwell time)
     ignored: tuple[tuple[int, str, str], ...] = field(default_factory=tuple)
-    gain: float = float("nan")  # the last oscillation gain seen
     drift_since: int | None = None  # first tick of the current run of drifted periods
     last_request: int = -(10**12)  # tick of the last re-identification request
 
@@ -275,7 +274,6 @@ class Supervisor:
     def _observe(self, st: SupervisorState, tick: int, obs: Observation):
         cfg = self.cfg
         actions: list = []
-        st = replace(st, gain=obs.oscillation_gain)
         # faults first, from every mode but OFF
         if obs.faults and st.mode != M.OFF:
             st = replace(st, clear_since=None)
