@@ -11,7 +11,8 @@
    test drive) on 1 and on 2 local Dask workers: parallel efficiency (target >= 80 %) and
    identical results.
 
-Prints JSON and writes benchmarks/results/life-<date>.json. About 15 minutes on 2 cores.
+Prints JSON and writes benchmarks/results/life-<date>.json (``--parts`` runs some of them).
+About 35 minutes on 2 cores, most of it the fleet on one worker.
 """
 
 from __future__ import annotations
@@ -110,18 +111,24 @@ def bench_fleet(tmp: Path, vehicles: int = 100) -> dict:
 
 
 def main() -> None:
-    with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
-        out = {"date": datetime.date.today().isoformat(), "machine_cores": os.cpu_count()}
-        out["life"] = bench_life(tmp)
-        print(json.dumps(out["life"]["adaptive_only"] | {"summary": None}), flush=True)
-        out["kill_resume"] = bench_kill(tmp)
-        print(json.dumps(out["kill_resume"]), flush=True)
-        out["fleet"] = bench_fleet(tmp)
-        print(json.dumps(out["fleet"]), flush=True)
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--parts", default="life,kill_resume,fleet", help="comma-separated: life, kill_resume, fleet; "
+                    "the parts run replace theirs in today's results file")  # fmt: skip
+    parts = ap.parse_args().parts.split(",")
     res_dir = ROOT / "benchmarks" / "results"
     res_dir.mkdir(parents=True, exist_ok=True)
-    (res_dir / f"life-{out['date']}.json").write_text(json.dumps(out, indent=2))
+    path = res_dir / f"life-{datetime.date.today().isoformat()}.json"
+    out = json.loads(path.read_text()) if path.exists() else {}
+    out |= {"date": datetime.date.today().isoformat(), "machine_cores": os.cpu_count()}
+    benches = {"life": bench_life, "kill_resume": bench_kill, "fleet": bench_fleet}
+    with tempfile.TemporaryDirectory() as d:
+        for part in parts:
+            out[part] = benches[part](Path(d))
+            out.setdefault("measured_at", {})[part] = datetime.datetime.now().isoformat(timespec="seconds")
+            print(json.dumps({part: out[part]}, default=str)[:2000], flush=True)
+    path.write_text(json.dumps(out, indent=2))
     print(json.dumps(out, indent=2))
 
 
