@@ -460,7 +460,11 @@ def run_layers(
         f0_of, job, widened, recentre = dict(start.f0_of), start.job, start.widened, start.recentre
         pending = list(start.pending)
     n_log = len(sst.log)  # this drive's transitions are the log's from here
-    loop = lp.make_closed_loop(plant, sensors, timing, drive, sst.active if start is not None else initial, seed=seed,
+    first = initial
+    if start is not None:  # the set in the loop: the active one, or the one a cross-fade was fading in
+        fading = sst.mode == Mode.CROSSFADE and sst.candidate is not None  # (it is complete when the drive starts)
+        first = sst.candidate if fading else sst.active
+    loop = lp.make_closed_loop(plant, sensors, timing, drive, first, seed=seed,
                                observer_delay_samples=initial.observer.delay_samples)  # fmt: skip
     state = lp.initial_state(loop)
     if start is None and not enabled:

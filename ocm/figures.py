@@ -257,6 +257,20 @@ def _by_mode(ep: dict, mode: str, col: str):
     return ep["age_years"][sel], ep[col][sel]
 
 
+def _save_life_grid(fig, axes, title: str, path: Path) -> Path:
+    """A 2 x 2 grid over the age: grids, legends, the age axis below, the title; saved."""
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("age [years]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_life_parameters(ep: dict, modes, path: Path) -> Path:
     """The drive train over the life, true against what each mode's OCM believes (identified,
     or the start-of-life design model when fixed): stiffness, backlash, first mode, ambient."""
@@ -274,15 +288,7 @@ def plot_life_parameters(ep: dict, modes, path: Path) -> Path:
                     a, v = _by_mode(ep, m, ident)
                     ax.plot(a, v, lw=1.0, drawstyle="steps-post", label=f"believed ({m})", **_MODE_STYLE[m])
         ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    for ax in axes[1]:
-        ax.set_xlabel("age [years]")
-    fig.suptitle("drive train over the life: true and identified")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_life_grid(fig, axes, "drive train over the life: true and identified", path)
 
 
 def plot_life_kpis(ep: dict, modes, path: Path) -> Path:
@@ -297,15 +303,7 @@ def plot_life_kpis(ep: dict, modes, path: Path) -> Path:
             if np.isfinite(v).any():
                 ax.plot(a, v, lw=1.0, label=m, **_MODE_STYLE[m])
         ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    for ax in axes[1]:
-        ax.set_xlabel("age [years]")
-    fig.suptitle("damping over the life")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_life_grid(fig, axes, "damping over the life", path)
 
 
 def plot_life_damage(ep: dict, modes, path: Path) -> Path:

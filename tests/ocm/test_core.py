@@ -59,3 +59,51 @@ def test_identified_plant_keeps_the_vehicle():
     # an inertia below the vehicle's own contradicts the vehicle data: the load-free model, J2 as estimated
     low = identified_plant(plant, {"J2_kgm2": 0.5 * (eff - plant.J2_kgm2)})
     assert low.load.kind == "coefficients" and low.J2_kgm2 == pytest.approx(0.5 * (eff - plant.J2_kgm2))
+
+
+def test_a_vehicle_drive_continues_where_the_last_left_the_layers():
+    """run_layers(start=end): the supervisor's clock runs on, the monitor keeps its baselines,
+    a set switched to stays active in the next drive, and a cross-fade under way at the end of
+    a drive is complete when the next starts."""
+
+    import dataclasses
+
+    import numpy as np
+
+    from ocm.config import parse_config
+    from ocm.experiment import setup
+    from ocm.supervised import Injection
+    from reflective.supervisor import Mode
+
+    cfg = parse_config({"plant": {"stiffness_Nm_per_rad": 183.08, "load": {"kind": "road"}}, "ocm": {"mode": "fixed"},
+                        "scenario": [{"name": "d", "duration_s": 12.0, "driver": {"kind": "steps", "ramp_s": 0.04,
+                                      "points": [[0.0, 0.0], [1.0, 60.0], [4.0, 20.0], [7.0, 80.0], [10.0, 20.0]]}}]})  # fmt: skip
+    su = setup(cfg)
+    ocm_ = su.fixed_ocm()
+    sc = cfg.scenario[0]
+    first = ocm_.run(cfg.plant, cfg.sensors, cfg.timing, sc)
+    n = first.signals["T_ref_Nm"].size
+    assert first.end.tick == n
+    base = first.end.mst["drift_baseline"]
+    assert math.isfinite(base)
+    second = ocm_.run(cfg.plant, cfg.sensors, cfg.timing, sc, start=first.end)
+    assert second.end.tick == 2 * n
+    assert second.end.mst["drift_baseline"] == base  # learnt once, kept
+    assert second.transitions == ()  # nothing happened in the second drive: none of the first's is repeated
+    # a redesign proposed late in the first drive: the cross-fade may run into the next one
+    half = su.ps0.controller.model_copy(update={"num": tuple(0.5 * x for x in su.ps0.controller.num)})
+    cand = su.ps0.model_copy(update={"id": "ps-test-redesign", "controller": half})  # half the gain
+    from reflective.gate import Candidate
+
+    # proposed 0.6 s before the end: validation, 0.5 s of shadow, then the 0.2 s cross-fade
+    # starts at a low-torque moment and is still running when the drive ends
+    late = (Injection(sc.duration_s - 0.6, candidate=Candidate.from_parameter_set(cand)),)
+    r1 = ocm_.run(cfg.plant, cfg.sensors, cfg.timing, sc, injections=late)
+    assert r1.end.sst.mode == Mode.CROSSFADE
+    r2 = ocm_.run(cfg.plant, cfg.sensors, cfg.timing, sc, start=r1.end)
+    assert r2.end.sst.mode == Mode.NOMINAL and r2.end.sst.active.id == "ps-test-redesign"
+    assert [t.dst for t in r2.transitions] == ["NOMINAL"] and r2.transitions[0].tick >= n  # on the life's clock
+    # the loop ran the new set from the drive's start: as a drive that starts with it
+    fresh = dataclasses.replace(ocm_, initial=cand).run(cfg.plant, cfg.sensors, cfg.timing, sc)
+    assert np.array_equal(r2.signals["T_ctrl_Nm"], fresh.signals["T_ctrl_Nm"])
+    assert not np.array_equal(r2.signals["T_ctrl_Nm"], second.signals["T_ctrl_Nm"])
