@@ -89,3 +89,31 @@ def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
     assert (tmp_path / "w1" / "report.html").is_file() and (tmp_path / "w1" / "figures" / "fleet.png").is_file()
     fleet = json.loads((tmp_path / "w1" / "fleet.json").read_text())
     assert [f["vehicle"] for f in fleet] == [0, 1, 2]
+
+
+def test_fleet_on_a_scheduler_address_and_resumed(tmp_path):
+    """The same code on a scheduler given by address (a cluster started here, as a real one
+    would be), and --resume: complete runs are kept, a lost run is done again, the same bytes."""
+    import shutil
+
+    from distributed import LocalCluster
+
+    cfg = _tiny_fleet().model_copy(update={"monte_carlo": _tiny_fleet().monte_carlo.model_copy(update={"vehicles": 2})})
+    ref = run_fleet(cfg, tmp_path / "local", workers=1, figures=False)
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None) as cluster:
+        r = run_fleet(cfg, tmp_path / "remote", scheduler=cluster.scheduler_address, figures=False)
+        assert [x.id for x in r.runs] == [x.id for x in ref.runs]
+        lost = r.runs[1].id
+        shutil.rmtree(tmp_path / "remote" / "runs" / lost)
+        again = run_fleet(cfg, tmp_path / "remote", scheduler=cluster.scheduler_address, resume=True, figures=False)
+    for x in ref.runs:
+        a = sorted((tmp_path / "local" / "runs" / x.id / "epochs").glob("*.parquet"))
+        b = sorted((tmp_path / "remote" / "runs" / x.id / "epochs").glob("*.parquet"))
+        assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
+
+    def steady(summaries):  # the wall clock of a run is the one thing that may differ
+        return {k: {n: v for n, v in d.items() if n != "wall_s_this_session"} for k, d in summaries.items()}
+
+    assert steady(again.summaries) == steady(r.summaries)
+    with pytest.raises(Exception, match="--resume"):
+        run_fleet(cfg, tmp_path / "remote", workers=1)  # a non-empty folder without --overwrite or --resume
