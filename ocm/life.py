@@ -200,9 +200,14 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
     out = Path(out)
     if resume:
         man = _read_manifest(out)
-        if man is None:
+        if man is None and not (out / "config.json").is_file():
             raise ResumeError(f"{out}: no {MANIFEST}; nothing to resume (start it with ocm run CONFIG --out {out})")
-        stored = ExperimentConfig.model_validate_json((out / "config.json").read_bytes())
+        # no manifest but the run's config: it was stopped before its first epoch was committed,
+        # so it starts again from the beginning (nothing committed is lost)
+        try:
+            stored = ExperimentConfig.model_validate_json((out / "config.json").read_bytes())
+        except ValueError as e:  # pydantic's ValidationError is one
+            raise ResumeError(f"{out}/config.json is not a valid configuration of this version: {e}") from None
         if config is not None:
             cfg = config if isinstance(config, ExperimentConfig) else load_config(config)
             if _config_bytes(cfg) != _config_bytes(stored):

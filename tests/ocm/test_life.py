@@ -133,6 +133,27 @@ def test_kill_9_and_resume_through_the_cli(straight, tmp_path):
     assert _files(out) == _files(out0)
 
 
+def test_resume_before_the_first_commit_starts_again(straight, tmp_path):
+    out0, _ = straight
+
+    class Killed(Exception):
+        pass
+
+    def hook(epoch, ph):
+        raise Killed
+
+    out = tmp_path / "early"
+    life._commit_hook = hook
+    try:
+        with pytest.raises(Killed):
+            run_life(tiny(), out, figures=False)
+    finally:
+        life._commit_hook = None
+    assert not (out / "manifest.json").exists()
+    run_life(None, out, resume=True, figures=False)
+    assert _files(out) == _files(out0)
+
+
 def test_resume_refuses_what_it_cannot_continue(straight, tmp_path):
     out0, _ = straight
     with pytest.raises(ResumeError, match="another configuration"):
