@@ -111,7 +111,7 @@ def expand(cfg: ExperimentConfig) -> list[Run]:
             if i is not None:
                 d["seed"] = _vehicle_seed(cfg.seed, i)
                 rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), 0xD157, i]))
-                for p, dist in mc.parameters.items():  # dict order: the config's
+                for p, dist in sorted(mc.parameters.items()):  # by path: the same draws whatever the file's order
                     try:
                         set_path(d, p, _draw(dist, rng, get_path(d, p)))
                     except ConfigError as e:
@@ -264,7 +264,7 @@ def _fleet_report(out: Path, runs: list[Run], summary: dict) -> None:
     fig.mkdir(exist_ok=True)
     lives = {}
     for r in runs:
-        if r.config.aging is not None:
+        if r.config.aging is not None and (out / "runs" / r.id / "manifest.json").is_file():
             from ocm.life import read_epochs
 
             lives[r.id] = read_epochs(out / "runs" / r.id)

@@ -143,8 +143,12 @@ def _img(fig: Path, name: str, caption: str) -> str:
 
 def write_report(out: Path) -> Path:
     """Build ``out/report.html`` from the folder's summary.json, config.json, events.parquet,
-    identification.json and figures."""
+    identification.json and figures. A life's folder (``manifest.json``): from its committed
+    epochs (a run still going or killed gets the report of what it has); a fleet's
+    (``fleet.json``): from its summary and its runs' epoch tables."""
     out = Path(out)
+    if (out / "manifest.json").is_file() or (out / "fleet.json").is_file():
+        return _report_long_run(out)
     need = [n for n in ("summary.json", "config.json") if not (out / n).is_file()]
     if need:
         raise ReportError(f"{out} is not a results folder of `ocm run`: missing {', '.join(need)}")
@@ -300,3 +304,33 @@ def write_life_report(out: Path, cfg, summary: dict, epochs: dict) -> Path:
              _img(fig, "life_damage.png", "accumulated fatigue damage of the shaft"), "</body></html>"]  # fmt: skip
     _write_text(out / "report.html", "\n".join(parts))
     return out / "report.html"
+
+
+def _report_long_run(out: Path) -> Path:
+    from ocm.config import ExperimentConfig
+
+    try:
+        cfg = ExperimentConfig.model_validate_json((out / "config.json").read_bytes())
+    except (OSError, ValueError) as e:
+        raise ReportError(f"{out}: config.json cannot be read as this version's configuration: {e}") from None
+    if (out / "fleet.json").is_file():
+        from ocm.fleet import Run, _fleet_report
+
+        try:
+            summary = json.loads((out / "summary.json").read_text())
+            runs = [Run(r["id"], ExperimentConfig.model_validate_json((out / "runs" / r["id"] / "config.json").read_bytes()),
+                        {k: v for k, v in r.items() if k != "id"}) for r in json.loads((out / "fleet.json").read_text())]  # fmt: skip
+        except (OSError, ValueError) as e:
+            raise ReportError(f"{out}: the fleet's summary or a run's config cannot be read ({e}); "
+                              "complete it with ocm run --resume") from None  # fmt: skip
+        _fleet_report(out, runs, summary)
+        return out / "report.html"
+    from ocm.life import ResumeError, life_summary, read_epochs
+
+    try:
+        epochs = read_epochs(out)
+    except ResumeError as e:
+        raise ReportError(str(e)) from None
+    if not epochs["epoch"].size:
+        raise ReportError(f"{out}: no epoch committed yet")
+    return write_life_report(out, cfg, life_summary(cfg, epochs), epochs)

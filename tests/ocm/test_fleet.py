@@ -40,6 +40,12 @@ def test_sweep_times_vehicles_with_ids_from_the_resolved_config():
         by_vehicle.setdefault(r.labels["vehicle"], set()).add((r.config.seed, r.config.plant.J2_kgm2))
     assert all(len(v) == 1 for v in by_vehicle.values())
     assert len({next(iter(v)) for v in by_vehicle.values()}) == 3
+    # the ids depend on the resolved configs only: not on a JSON round trip or the order of the paths
+    again = parse_config(json.loads(json.dumps(cfg.model_dump(mode="json"), sort_keys=True)))
+    assert [r.id for r in expand(again)] == [r.id for r in runs]
+    params = dict(reversed(list(cfg.monte_carlo.parameters.items())))
+    flipped = cfg.model_copy(update={"monte_carlo": cfg.monte_carlo.model_copy(update={"parameters": params})})
+    assert [r.id for r in expand(flipped)] == [r.id for r in runs]
 
 
 def test_bad_sweeps_are_named():
@@ -89,6 +95,10 @@ def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
     assert (tmp_path / "w1" / "report.html").is_file() and (tmp_path / "w1" / "figures" / "fleet.png").is_file()
     fleet = json.loads((tmp_path / "w1" / "fleet.json").read_text())
     assert [f["vehicle"] for f in fleet] == [0, 1, 2]
+    from ocm.store import write_report
+
+    (tmp_path / "w1" / "report.html").unlink()
+    assert "Fleet" in write_report(tmp_path / "w1").read_text()  # ocm report DIR on a fleet
 
 
 def test_fleet_on_a_scheduler_address_and_resumed(tmp_path):

@@ -69,6 +69,19 @@ def test_life_tables_follow_the_aging_laws(straight):
         assert (out / f).is_file(), f
 
 
+def test_ocm_report_rebuilds_a_life_report(straight):
+    from typer.testing import CliRunner
+
+    from ocm.cli import app
+
+    out, _ = straight
+    (out / "report.html").unlink()
+    r = CliRunner().invoke(app, ["report", str(out)])
+    assert r.exit_code == 0, r.output
+    html = (out / "report.html").read_text()
+    assert "Vehicle life" in html and "life_kpis.png" in html
+
+
 def test_zarr_time_series_hold_the_decimated_drive(straight):
     import zarr
 
