@@ -397,9 +397,6 @@ class Setup:
         cog.designs[self.ps0.id] = (self.ps0, self.report, self.model)
         return cog
 
-    def adaptive_ocm(self) -> OCM:
-        return dataclasses.replace(self.fixed_ocm(), cognitive=self.cognitive())
-
 
 def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None) -> Setup:
     """The identification test drive on ``truth`` (default [plant]), the first design (mode

@@ -228,10 +228,10 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
         man = None
     if cfg.aging is None:
         raise ValueError("run_life needs an [aging] section")
-    from sim.aging import plant_at, vehicle_spread
+    from sim.aging import vehicle_spread
 
     ag = cfg.aging
-    _aging_law(ag)  # a plug-in law that cannot be loaded fails here, before anything runs
+    law = _aging_law(ag)  # a plug-in law that cannot be loaded fails here, before anything runs
     for d in ("epochs", "state"):
         (out / d).mkdir(parents=True, exist_ok=True)
     cfg_bytes = _config_bytes(cfg)
@@ -244,7 +244,7 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
     if man is not None and setup_path.exists():
         su = _unpickle(setup_path)
     else:
-        su = setup(cfg, truth=plant_at(base, ag, vehicle, 0.0, 0.0))
+        su = setup(cfg, truth=law(base, ag, vehicle, 0.0, 0.0))  # the end-of-line test drive on the new vehicle
         _write_atomic(setup_path, pickle.dumps(su, protocol=5))
     sc = cfg.scenario[0]
     ts = cfg.timing.sample_time_s
