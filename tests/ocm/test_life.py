@@ -98,24 +98,31 @@ def test_zarr_time_series_hold_the_decimated_drive(straight):
     assert ep["epoch"][off].tolist() == [0, 1, 2]
 
 
-@pytest.mark.parametrize("phase", ["data", "timeseries", "checkpoint", "manifest"])
-def test_stopped_at_any_commit_step_and_resumed_gives_the_same_bytes(straight, tmp_path, phase):
-    out0, _ = straight
+class Killed(Exception):
+    pass
 
-    class Killed(Exception):
-        pass
+
+def _stopped(out: Path, when) -> None:
+    """A tiny life into ``out`` stopped, as a kill would, at the first commit step (epoch,
+    phase) for which ``when`` is true."""
 
     def hook(epoch, ph):
-        if epoch == 1 and ph == phase:
+        if when(epoch, ph):
             raise Killed
 
-    out = tmp_path / "run"
     life._commit_hook = hook
     try:
         with pytest.raises(Killed):
             run_life(tiny(), out, figures=False)
     finally:
         life._commit_hook = None
+
+
+@pytest.mark.parametrize("phase", ["data", "timeseries", "checkpoint", "manifest"])
+def test_stopped_at_any_commit_step_and_resumed_gives_the_same_bytes(straight, tmp_path, phase):
+    out0, _ = straight
+    out = tmp_path / "run"
+    _stopped(out, lambda epoch, ph: epoch == 1 and ph == phase)
     man = json.loads((out / "manifest.json").read_text())
     assert man["committed_epochs"] == (2 if phase == "manifest" else 1)  # nothing committed is lost
     run_life(None, out, resume=True, figures=False)
@@ -148,20 +155,8 @@ def test_kill_9_and_resume_through_the_cli(straight, tmp_path):
 
 def test_resume_before_the_first_commit_starts_again(straight, tmp_path):
     out0, _ = straight
-
-    class Killed(Exception):
-        pass
-
-    def hook(epoch, ph):
-        raise Killed
-
     out = tmp_path / "early"
-    life._commit_hook = hook
-    try:
-        with pytest.raises(Killed):
-            run_life(tiny(), out, figures=False)
-    finally:
-        life._commit_hook = None
+    _stopped(out, lambda epoch, ph: True)
     assert not (out / "manifest.json").exists()
     run_life(None, out, resume=True, figures=False)
     assert _files(out) == _files(out0)
