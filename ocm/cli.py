@@ -261,8 +261,8 @@ def life_table(summary: dict) -> str:
     head = f"{'mode':<10}{'peak red. start':>17}{'end [dB]':>10}{'kept':>7}{'residual end [Nm]':>19}{'damage':>10}{'re-ident.':>11}{'switches':>10}"
     lines = [head, "-" * len(head)]
     for m, d in summary["modes"].items():
-        def f(v, fmt):
-            return format(v, fmt) if v is not None else "-"
+        def f(v, fmt):  # "-" for a KPI the mode has not (no reduction without damping), in the column's width
+            return format(v, fmt) if v is not None else "-".rjust(int(fmt.split(".")[0]))
         lines.append(f"{m:<10}{f(d['peak_reduction_start_db'], '17.1f')}{f(d['peak_reduction_end_db'], '10.1f')}"
                      f"{f(d['peak_reduction_kept'], '7.2f')}{f(d['residual_oscillation_end_Nm'], '19.2f')}"
                      f"{d['damage_total']:10.3g}{d['reidentifications']:11d}{d['switches']:10d}")  # fmt: skip
