@@ -138,7 +138,10 @@ def run(
             cfg_file = resume / "config.json"
             if not cfg_file.is_file():
                 _fail_input(f"{resume} holds no config.json: not a results folder of ocm run")
-            cfg = ExperimentConfig.model_validate_json(cfg_file.read_bytes())
+            try:
+                cfg = ExperimentConfig.model_validate_json(cfg_file.read_bytes())
+            except ValueError as e:  # pydantic's ValidationError is one
+                _fail_input(f"{cfg_file} is not a valid configuration of this version: {e}")
         if cfg.is_fleet:
             from ocm.fleet import run_fleet
 

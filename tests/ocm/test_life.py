@@ -172,6 +172,13 @@ def test_resume_refuses_what_it_cannot_continue(straight, tmp_path):
 
     with pytest.raises(ResultsFolderError, match="--resume"):
         run_life(tiny(), out0)
+    from typer.testing import CliRunner
+
+    from ocm.cli import app
+
+    (tmp_path / "config.json").write_text('{"plant": {"J1_kgm2": -1}}')
+    r = CliRunner().invoke(app, ["run", "--resume", str(tmp_path), "--quiet"])
+    assert r.exit_code == 2 and "not a valid configuration" in r.output
 
 
 def test_miners_rule_on_a_pure_cycle_load():
