@@ -24,10 +24,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import rainflow
 
 from cognitive import design as ds
 from cognitive import linear as lin
+from sim.analysis import miner_sum
 from controller.params import ParameterSet
 
 __all__ = [
@@ -132,11 +132,6 @@ class _TipIn:
         return float(np.sqrt(np.mean(np.real(np.fft.ifft(self.Gg * S * self.U * self.Bp)) ** 2)))
 
 
-def _damage(T: np.ndarray, exponent: float) -> float:
-    """Miner's sum of the rainflow cycles of T with an S-N curve N ~ range^-exponent (up to the
-    curve's constant, which the ratio to no control cancels)."""
-    return float(sum(count * rng**exponent for rng, count in rainflow.count_cycles(T)))
-
 
 def evaluate(ps: ParameterSet, plants: dict[str, ds.NominalPlant], w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
              sn_exponent: float = 5.0) -> dict[str, float]:
@@ -159,7 +154,7 @@ def evaluate(ps: ParameterSet, plants: dict[str, ds.NominalPlant], w2_noise_rad_
         S = 1.0 / (1.0 - Gc * Hz)
         S[0] = 1.0  # G_c(1) = 0 (the bin at z = 1, where H has the free-rolling pole)
         T_on, T_off = probe.gear_torque(S), probe.gear_torque(np.ones_like(S))
-        stress = max(stress, _damage(T_on, sn_exponent) / max(_damage(T_off, sn_exponent), 1e-300))
+        stress = max(stress, miner_sum(T_on, sn_exponent) / max(miner_sum(T_off, sn_exponent), 1e-300))
         peak = max(peak, float(np.max(np.abs(T_on))) / probe.step)
         margin = min(margin, float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol, ps)))))
         damping = min(damping, float(lin.damping_ratio(lin.drive_train_mode(p.linear(ts), ps, ol=ol), ts)))

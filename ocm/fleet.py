@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ocm.config import ConfigError, ExperimentConfig, format_validation_error
+from ocm.store import config_bytes, write_atomic
 
 __all__ = ["Run", "expand", "run_fleet", "FleetResults", "set_path", "get_path"]
 
@@ -192,8 +193,8 @@ def run_fleet(cfg: ExperimentConfig, out: str | Path, *, workers: int | None = N
         if stored != cfg.model_dump(mode="json"):
             raise ResultsFolderError(f"{out} holds a fleet of another configuration; start the new one in another folder")
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True))
-    (out / "fleet.json").write_text(json.dumps([{"id": r.id, **r.labels} for r in runs], indent=1))
+    write_atomic(out / "config.json", config_bytes(cfg))
+    write_atomic(out / "fleet.json", json.dumps([{"id": r.id, **r.labels} for r in runs], indent=1).encode())
     t0 = time.perf_counter()
     client, cluster = _client(workers, scheduler)
     summaries: dict[str, dict] = {}

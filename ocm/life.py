@@ -31,7 +31,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import pickle
 import shutil
 import time
@@ -41,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ocm.config import ExperimentConfig, load_config
+from ocm.store import config_bytes, write_atomic
 
 __all__ = ["run_life", "LifeResults", "EPOCH_COLUMNS", "read_epochs", "fatigue_damage", "ResumeError", "MANIFEST"]
 
@@ -80,10 +80,10 @@ class _ModeState:
 
 
 def fatigue_damage(T_gear: np.ndarray, fatigue, repetitions: float = 1.0) -> float:
-    """Miner's sum over the rainflow cycles of ``T_gear`` (the ``rainflow`` package, on the
-    signal's turning points) with the Basquin S-N curve of ``fatigue``
+    """Miner's sum over the rainflow cycles of ``T_gear`` (:func:`sim.analysis.miner_sum`, on
+    the signal's turning points) with the Basquin S-N curve of ``fatigue``
     (:class:`ocm.config.FatigueConfig`), times ``repetitions``."""
-    import rainflow
+    from sim.analysis import miner_sum
 
     x = np.asarray(T_gear, dtype=float)
     if x.size < 3:
@@ -95,11 +95,8 @@ def fatigue_damage(T_gear: np.ndarray, fatigue, repetitions: float = 1.0) -> flo
     s = np.sign(d[keep])
     turn = keep[1:][s[1:] != s[:-1]]
     pts = np.concatenate(([x[0]], x[turn], [x[-1]]))
-    total = 0.0
     m, S, N = fatigue.sn_exponent, fatigue.reference_amplitude_Nm, fatigue.reference_cycles
-    for rng, count in rainflow.count_cycles(pts):
-        total += count * (0.5 * rng / S) ** m
-    return total / N * repetitions
+    return miner_sum(pts, m) * (0.5 / S) ** m / N * repetitions  # amplitude = range / 2
 
 
 def _epoch_seed(seed: int, epoch: int) -> int:
@@ -116,24 +113,6 @@ def _band_rms(T_gear: np.ndarray, ts: float, f0: float) -> float:
     sos = butter(2, [lo, min(hi, 0.45 / ts)], btype="band", fs=1.0 / ts, output="sos")
     y = sosfiltfilt(sos, np.asarray(T_gear, float) - float(np.mean(T_gear)))
     return float(np.sqrt(np.mean(y * y)))
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write to a temporary file in the same folder, flush it to disk, rename over ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    try:  # the rename itself to disk
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
 
 
 def _table_bytes(rows: list[dict]) -> bytes:
@@ -176,10 +155,6 @@ def _read_manifest(out: Path) -> dict | None:
     return man
 
 
-def _config_bytes(cfg: ExperimentConfig) -> bytes:
-    return json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True).encode()
-
-
 #: a hook for tests: called with (epoch, phase) at each step of the commit; may raise to stop
 #: the run there as a kill would (phases: "data", "timeseries", "checkpoint", "manifest")
 _commit_hook = None
@@ -210,7 +185,7 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
             raise ResumeError(f"{out}/config.json is not a valid configuration of this version: {e}") from None
         if config is not None:
             cfg = config if isinstance(config, ExperimentConfig) else load_config(config)
-            if _config_bytes(cfg) != _config_bytes(stored):
+            if config_bytes(cfg) != config_bytes(stored):
                 raise ResumeError(f"{out} holds a run of another configuration; resume it without a config, "
                                   "or start the new one in another folder")  # fmt: skip
         cfg = stored
@@ -234,9 +209,9 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
     law = _aging_law(ag)  # a plug-in law that cannot be loaded fails here, before anything runs
     for d in ("epochs", "state"):
         (out / d).mkdir(parents=True, exist_ok=True)
-    cfg_bytes = _config_bytes(cfg)
+    cfg_bytes = config_bytes(cfg)
     if man is None:
-        _write_atomic(out / "config.json", cfg_bytes)
+        write_atomic(out / "config.json", cfg_bytes)
     vehicle = vehicle_spread(ag.spread, cfg.seed)
     base = cfg.plant
     t_wall = time.perf_counter()
@@ -245,7 +220,7 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
         su = _unpickle(setup_path)
     else:
         su = setup(cfg, truth=law(base, ag, vehicle, 0.0, 0.0))  # the end-of-line test drive on the new vehicle
-        _write_atomic(setup_path, pickle.dumps(su, protocol=5))
+        write_atomic(setup_path, pickle.dumps(su, protocol=5))
     sc = cfg.scenario[0]
     ts = cfg.timing.sample_time_s
     n_ticks = int(round(sc.duration_s / ts))
@@ -277,12 +252,12 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
     for e in range(first, ag.epochs):
         rows, transmitted = _epoch(cfg, su, e, float(ages[e]), transmitted, vehicle, states, reps, arrays, n_dec)
         name = f"epochs/epoch_{e:05d}.parquet"
-        _write_atomic(out / name, _table_bytes(rows))
+        write_atomic(out / name, _table_bytes(rows))
         _phase(e, "data")
         # the decimated drive of each mode was written into the Zarr arrays by _epoch
         _phase(e, "timeseries")
         ck_name = f"state/epoch_{e:05d}.pkl"
-        _write_atomic(out / ck_name, pickle.dumps({"next_epoch": e + 1, "transmitted_MJ": transmitted, "modes": states},
+        write_atomic(out / ck_name, pickle.dumps({"next_epoch": e + 1, "transmitted_MJ": transmitted, "modes": states},
                                                   protocol=5))  # fmt: skip
         _phase(e, "checkpoint")
         if name not in epoch_files:
@@ -290,7 +265,7 @@ def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrit
         man_new = {"format": FORMAT, "config_sha256": hashlib.sha256(cfg_bytes).hexdigest(), "epochs": ag.epochs,
                    "committed_epochs": e + 1, "checkpoint": ck_name, "epoch_files": epoch_files,
                    "complete": e + 1 == ag.epochs}  # fmt: skip
-        _write_atomic(out / MANIFEST, json.dumps(man_new, indent=1).encode())
+        write_atomic(out / MANIFEST, json.dumps(man_new, indent=1).encode())
         _phase(e, "manifest")
         for old in (out / "state").glob("epoch_*.pkl"):  # older checkpoints are no longer needed
             if old.name != Path(ck_name).name:

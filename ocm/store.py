@@ -29,12 +29,33 @@ class ReportError(ValueError):
     """A folder that is not a results folder (the message says what is missing)."""
 
 
-def _write_text(path: Path, text: str) -> None:
-    """Write atomically: a temporary file in the same folder, then rename."""
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write atomically and durably: a temporary file in the same folder, flushed to disk,
+    renamed over ``path``, the rename flushed too. A reader sees the old file or the new one."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+    try:  # the rename itself to disk
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+def _write_text(path: Path, text: str) -> None:
+    write_atomic(path, text.encode())
+
+
+def config_bytes(cfg) -> bytes:
+    """The resolved config of a long run as ``config.json`` holds it (sorted keys: the bytes
+    a resume compares)."""
+    return json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True).encode()
 
 
 def write_events(path: Path, events: list[dict]) -> None:

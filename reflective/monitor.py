@@ -142,14 +142,20 @@ def monitor_init(cfg: MonitorConfig, w1_rad_s: float = 0.0, T_driver_Nm: float =
     wr = cfg.band_ratio * math.sqrt(2.0)  # the drift check's wider band
     sos = butter(2, [lo, hi], btype="band", fs=1.0 / cfg.ts, output="sos")
     wide = butter(2, [cfg.f0_hz / wr, min(cfg.f0_hz * wr, 0.95 * nyq)], btype="band", fs=1.0 / cfg.ts, output="sos")
-    w1 = w1_rad_s if math.isfinite(w1_rad_s) else 0.0
-    Td = T_driver_Nm if math.isfinite(T_driver_Nm) else 0.0
-    z = np.zeros((4,) + sosfilt_zi(sos).shape)
-    z[ZX], z[ZD] = sosfilt_zi(sos) * w1, sosfilt_zi(sos) * Td
-    z[ZDW] = sosfilt_zi(wide) * Td
     x = np.zeros(len(STATE_FIELDS))
     x[list(_NAN_AT_REST)] = math.nan
-    return MonitorState(sos, wide, x, z)
+    return MonitorState(sos, wide, x, _filters_at(sos, wide, w1_rad_s, T_driver_Nm))
+
+
+def _filters_at(sos: np.ndarray, wide: np.ndarray, w1_rad_s: float, T_driver_Nm: float) -> np.ndarray:
+    """The filter states (:data:`ZX` ..) in steady state for a constant w1 and driver torque
+    (the innovation's at 0); non-finite levels count as 0."""
+    w1 = w1_rad_s if math.isfinite(w1_rad_s) else 0.0
+    Td = T_driver_Nm if math.isfinite(T_driver_Nm) else 0.0
+    zi = sosfilt_zi(sos)
+    z = np.zeros((4,) + zi.shape)
+    z[ZX], z[ZD], z[ZDW] = zi * w1, zi * Td, sosfilt_zi(wide) * Td
+    return z
 
 
 #: what a retuned monitor keeps: the fault detectors' memory (runs, counters)
@@ -169,11 +175,7 @@ def monitor_restart(st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> Mo
     """The monitor at the start of a new drive of the same vehicle: its filters in steady state
     for ``w1_rad_s`` and ``T_driver_Nm`` (energies and runs from rest), the baselines, their
     sums and the counters' totals kept (the counters restart with the real-time layer)."""
-    z = np.zeros_like(st.z)
-    w1 = w1_rad_s if math.isfinite(w1_rad_s) else 0.0
-    Td = T_driver_Nm if math.isfinite(T_driver_Nm) else 0.0
-    zi, ziw = sosfilt_zi(st.sos), sosfilt_zi(st.sos_wide)
-    z[ZX], z[ZD], z[ZDW] = zi * w1, zi * Td, ziw * Td
+    z = _filters_at(st.sos, st.sos_wide, w1_rad_s, T_driver_Nm)
     x = st.x.copy()
     x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N, SINCE_START]] = 0.0
     x[[W1_LAST, W2_LAST, TM_LAST]] = math.nan

@@ -6,7 +6,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.signal import butter, hilbert, sosfiltfilt
 
-__all__ = ["oscillation", "oscillation_rms", "mode_envelope", "band_envelope", "dominant_frequency_hz"]
+__all__ = ["miner_sum", "oscillation", "oscillation_rms", "mode_envelope", "band_envelope", "dominant_frequency_hz"]
 
 
 def oscillation(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
@@ -66,3 +66,11 @@ def dominant_frequency_hz(x: np.ndarray, ts: float, f_lo: float = 0.0, f_hi: flo
         delta = 0.5 * (a - c) / (a - 2.0 * b + c)
         return float(f[j] + delta * (f[1] - f[0]))
     return float(f[j])
+
+
+def miner_sum(x: np.ndarray, exponent: float) -> float:
+    """Miner's sum over the rainflow cycles of ``x`` (the ``rainflow`` package) with an S-N
+    curve N ~ range^-exponent, up to the curve's constant: sum of count * range^exponent."""
+    import rainflow
+
+    return float(sum(count * rng**exponent for rng, count in rainflow.count_cycles(np.asarray(x, dtype=np.float64))))
