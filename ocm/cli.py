@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -21,6 +22,25 @@ app = typer.Typer(
 def _fail_input(msg: str) -> None:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(2)
+
+
+def _plugin_path(config: Path | None) -> None:
+    """Plug-ins named in a config (``"module:name"``) import from the config file's folder and
+    the current directory, in this process and in the Dask workers it starts (PYTHONPATH)."""
+    dirs = [str(Path(config).resolve().parent)] if config is not None else []
+    dirs.append(str(Path.cwd()))
+    for d in reversed(dirs):
+        if d not in sys.path:
+            sys.path.insert(0, d)
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(dirs + ([old] if old else []))
+
+
+def _load(config: Path):
+    from ocm.config import load_config
+
+    _plugin_path(config)
+    return load_config(config)
 
 
 @app.command()
@@ -53,14 +73,20 @@ def schema() -> None:
 @app.command()
 def validate(config: Path = typer.Argument(..., help="experiment config (TOML)")) -> None:
     """Check an experiment config without running it."""
-    from ocm.config import ConfigError, load_config
+    from ocm.config import ConfigError
+    from ocm.plugins import PluginError
 
     try:
-        cfg = load_config(config)
+        cfg = _load(config)
     except ConfigError as e:
         _fail_input(str(e))
-    from sim.plant import first_mode_hz
+    from sim.plant import first_mode_hz, plant_record
 
+    if cfg.plant.model == "user":  # the model imports, its parameters match, it evaluates
+        try:
+            plant_record(cfg.plant, cfg.timing)
+        except PluginError as e:
+            _fail_input(str(e))
     what = ""
     if cfg.is_fleet:
         from ocm.fleet import expand
@@ -87,16 +113,20 @@ def simulate(
     overwrite: bool = typer.Option(False, "--overwrite", help="allow writing into an existing folder"),
 ) -> None:
     """Simulate every scenario of a config open loop (no damping control) and summarise it."""
-    from ocm.config import ConfigError, load_config
+    from ocm.config import ConfigError
+    from ocm.plugins import PluginError
     from ocm.simulate import run_open_loop
 
     try:
-        cfg = load_config(config)
+        cfg = _load(config)
     except ConfigError as e:
         _fail_input(str(e))
     if out is not None and out.exists() and any(out.iterdir()) and not overwrite:
         _fail_input(f"{out} exists and is not empty; pass --overwrite to write into it")
-    summary = run_open_loop(cfg, out=out, decimation=decimation)
+    try:
+        summary = run_open_loop(cfg, out=out, decimation=decimation)
+    except PluginError as e:
+        _fail_input(str(e))
     typer.echo(json.dumps(summary, indent=2))
 
 
@@ -118,7 +148,7 @@ def run(
     With [aging]: a vehicle's life in epochs (epochs/*.parquet, timeseries.zarr, manifest.json;
     --resume DIR continues a killed run). With [sweep] or [monte_carlo]: a fleet of runs on
     dask.distributed (runs/<id>/, fleet.json, summary.json, report.html)."""
-    from ocm.config import ConfigError, load_config
+    from ocm.config import ConfigError
     from ocm.experiment import ResultsFolderError, run as run_experiment, summary_table
     from ocm.life import ResumeError
     from ocm.plugins import PluginError
@@ -131,8 +161,9 @@ def run(
     if config is None and resume is None:
         _fail_input("give the experiment config (or --resume DIR to continue a run from its folder)")
     try:
-        cfg = load_config(config) if config is not None else None
+        cfg = _load(config) if config is not None else None
         if cfg is None:  # resume from the folder's own config
+            _plugin_path(None)
             from ocm.config import ExperimentConfig
 
             cfg_file = resume / "config.json"
@@ -195,8 +226,9 @@ def identify(
 ) -> None:
     """Grey-box identification of the drive train from a recorded drive (seed Fig. 3)."""
     from cognitive.identify import ESTIMABLE, IdentificationError
-    from ocm.config import ConfigError, load_config
+    from ocm.config import ConfigError
     from ocm.identification import identify_file
+    from ocm.plugins import PluginError
     from ocm.records import RecordFileError
 
     names = tuple(e.strip() for e in estimate.split(",") if e.strip())
@@ -204,9 +236,9 @@ def identify(
     if bad or not names:
         _fail_input(f"--estimate: unknown parameter(s) {bad or names}; choose from {list(ESTIMABLE)}")
     try:
-        cfg = load_config(config)
+        cfg = _load(config)
         doc = identify_file(data, cfg, out, estimate=names, horizon_s=horizon_s)
-    except (ConfigError, RecordFileError, IdentificationError) as e:
+    except (ConfigError, RecordFileError, IdentificationError, PluginError) as e:
         _fail_input(str(e))
     typer.echo(json.dumps(doc, indent=2))
     if not doc["identifiable"]["value"]:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import math
+import types
 
 from dataclasses import dataclass, field, replace
 from typing import Sequence
@@ -176,6 +177,24 @@ def _ol_realtime_step(ctrl, P, S, CR, tb, rc0, rc1, W, i, oslot, nobs, w1m, w2m,
     return impl
 
 
+# A user plant's kernels (sim.userplant): the loop's code compiled again with these names bound
+# to the model's kernels (:func:`_user_runners`). The built-in models never reach them (the
+# branches on the literal ``model`` are pruned); the bodies here only keep the names typed.
+@njit(cache=True, no_cpython_wrapper=True)
+def _user_outputs(P, pb, X, xb, W, i, Tl, Tb):
+    return 0.0, 0.0, 0.0
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _user_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
+    pass
+
+
+@njit(cache=True, no_cpython_wrapper=True)
+def _user_recorded(X, xb, W, i):
+    return np.nan, np.nan
+
+
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, g0):
     """Run every tile of the workspace bank WS (per tile: the parameter fields, then the state
@@ -235,8 +254,10 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
                 Tl = P[at(pp, _C0, W, i)] + Tdist
                 if model == 0:
                     Tg, TL, Tm = two_mass_outputs(P, pp, S, sp, W, i, Tl, Tb, full)
-                else:
+                elif model == 1:
                     Tg, TL, Tm = _extended_outputs(P, pp, S, sp, W, i, Tl, Tb)
+                else:
+                    Tg, TL, Tm = _user_outputs(P, pp, S, sp, W, i, Tl, Tb)
                 w1 = S[at(sp, 0, W, i)]
                 w2 = S[at(sp, 1, W, i)]
                 w1m, w2m, w2v, tme, tlm, age = sense(P, ps, S, ss, W, i, kk, w1, Tm, TL, timeout, noise)
@@ -271,18 +292,25 @@ def _run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, se
                     S[at(sg, G_TLM, W, i)] = tlm
                     S[at(sg, G_TB, W, i)] = Tb
                     S[at(sg, G_TDIST, W, i)] = Tdist
-                    S[at(sg, G_DPHI, W, i)] = S[at(sp, 2, W, i)]
                     S[at(sg, G_W1M, W, i)] = w1m
                     S[at(sg, G_AGE, W, i)] = age
-                    S[at(sg, G_W3, W, i)] = S[at(sp, 5, W, i)]
+                    if model == 2:
+                        dph, w3 = _user_recorded(S, sp, W, i)
+                        S[at(sg, G_DPHI, W, i)] = dph
+                        S[at(sg, G_W3, W, i)] = w3
+                    else:
+                        S[at(sg, G_DPHI, W, i)] = S[at(sp, 2, W, i)]
+                        S[at(sg, G_W3, W, i)] = S[at(sp, 5, W, i)]
             for _ in range(nsub):
                 for i in range(W):
                     Tl = P[at(pp, _C0, W, i)] + Tdist
                     Tref = S[at(sg, G_TREF, W, i)]
                     if model == 0:
                         two_mass_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h, full)
-                    else:
+                    elif model == 1:
                         _extended_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h)
+                    else:
+                        _user_step(P, pp, S, sp, W, i, Tref, Tl, Tb, h)
             if rec_now:
                 for i in range(W):
                     g = g0 + t * W + i
@@ -351,6 +379,32 @@ def _call_specialised(dispatcher, literals: tuple, args: tuple, typed: tuple | N
 _ENTRY_POINTS: dict[tuple, object] = {}
 
 
+def _user_runners(model) -> tuple:
+    """(run_tiles, run_batch) for a user plant: the same code as :func:`_run_tiles` and
+    :func:`_run_batch`, its plant names bound to the model's kernels. Compiled once per model
+    and process (numba cannot cache a function that calls a user's function)."""
+    hit = _USER_RUNNERS.get(id(model))
+    if hit is not None and hit[0] is model:
+        return hit[1]
+    from sim.userplant import kernels
+
+    k = kernels(model)
+
+    def rebind(f, **names):
+        g = dict(f.py_func.__globals__, **names)
+        return types.FunctionType(f.py_func.__code__, g, f.py_func.__name__, f.py_func.__defaults__)
+
+    tiles = njit(error_model="numpy", _nrt=False)(
+        rebind(_run_tiles, _user_outputs=k.outputs, _user_step=k.step, _user_recorded=k.recorded)
+    )
+    batch = njit(parallel=True, error_model="numpy")(rebind(_run_batch, _run_tiles=tiles))
+    _USER_RUNNERS[id(model)] = (model, (tiles, batch))
+    return tiles, batch
+
+
+_USER_RUNNERS: dict[int, tuple] = {}
+
+
 # ---------------------------------------------------------------------------------------------
 # Python API
 # ---------------------------------------------------------------------------------------------
@@ -374,6 +428,8 @@ class ClosedLoop:
     ts: float
     drive: Drive
     n_threads: int
+    #: a user plant's :class:`sim.userplant.PlantModel` (model "user"), else None
+    plant_model: object = None
 
     @property
     def n_ticks(self) -> int:
@@ -383,6 +439,11 @@ class ClosedLoop:
     @property
     def model_name(self) -> str:
         return next(m for m, c in MODELS.items() if c == self.model)
+
+    @property
+    def state_fields(self) -> tuple[str, ...]:
+        """Names of the plant state of the loop's model."""
+        return self.plant_model.state_fields if self.plant_model is not None else STATE_FIELDS[self.model_name]
 
 
 @dataclass(frozen=True)
@@ -436,6 +497,14 @@ def make_closed_loop(
     if len(models) != 1:
         raise ValueError(f"all vehicles of a batch must use the same plant model, got {sorted(models)}")
     model = MODELS[models.pop()]
+    plant_model = None
+    if model == MODELS["user"]:
+        from sim.userplant import resolve
+
+        specs = {p.user.model for p in plants}
+        if len(specs) != 1:
+            raise ValueError(f"all vehicles of a batch must use the same user plant model, got {sorted(specs)}")
+        plant_model = resolve(plants[0])
     W = 1 if B == 1 else BATCH_TILE
     ctrl_recs = _as_list(controller, B, "controller") if controller is not None else [None] * B
     kinds = {type(c) for c in ctrl_recs}
@@ -504,16 +573,16 @@ def make_closed_loop(
         ts=timing.sample_time_s,
         drive=drv,
         n_threads=max(1, min(threads, n_tiles(B, W))),
+        plant_model=plant_model,
     )
 
 
 def initial_state(loop: ClosedLoop, plant_state: np.ndarray | None = None) -> LoopState:
     """State at tick 0: empty delay lines, observer and controller at 0, the plants at rest or at
     ``plant_state`` (shape (n_state,) for all vehicles or (n_vehicles, n_state); fields
-    :data:`sim.plant.STATE_FIELDS` of the loop's model, see also
-    :func:`sim.plant.initial_plant_state`)."""
+    :attr:`ClosedLoop.state_fields`, see also :func:`sim.plant.initial_plant_state`)."""
     B = loop.n_lanes
-    n_x = len(STATE_FIELDS[loop.model_name])
+    n_x = len(loop.state_fields)
     rows = np.zeros((B, NS))
     if plant_state is not None:
         x = np.asarray(plant_state, dtype=np.float64)
@@ -583,10 +652,11 @@ def advance(
     args = (WS, SR, CR, loop.drive.record, k0, n, loop.ints, loop.ts, REC, sel, rec_every, first)
     literals = (loop.W, loop.model, loop.ctrl, loop.features)
     typed = (loop.drive.record, loop.ints, sel, k0, n)  # the rest: float64 arrays made here, ts a float
+    run_tiles, run_batch = (_run_tiles, _run_batch) if loop.plant_model is None else _user_runners(loop.plant_model)
     if loop.n_threads > 1:
-        _call_specialised(_run_batch, literals, args + (loop.n_threads,), typed)
+        _call_specialised(run_batch, literals, args + (loop.n_threads,), typed)
     else:
-        _call_specialised(_run_tiles, literals, args + (0,), typed)
+        _call_specialised(run_tiles, literals, args + (0,), typed)
     S = np.ascontiguousarray(tiles[:, NP:, :]).ravel()
     return LoopState(k0 + n, S, SR, CR), {name: REC[r] for r, name in enumerate(record)}
 
@@ -714,6 +784,11 @@ def set_plant(loop: ClosedLoop, plant: PlantConfig, timing: TimingConfig,
     The given loop is kept."""
     if plant.model != loop.model_name:
         raise ValueError(f"the loop runs the {loop.model_name} model; cannot switch to {plant.model}")
+    if loop.plant_model is not None:
+        from sim.userplant import resolve
+
+        if resolve(plant) is not loop.plant_model:
+            raise ValueError(f"the loop runs the user plant {loop.plant_model.name!r}; cannot switch to {plant.user.model!r}")
     if abs(timing.sample_time_s - loop.ts) > 0:
         raise ValueError(f"the loop runs a sample time of {loop.ts} s, got {timing.sample_time_s}")
     rec = plant_record(plant, timing)
@@ -765,7 +840,7 @@ def lane_values_params(loop: ClosedLoop, section: str) -> np.ndarray:
 
 def plant_state(loop: ClosedLoop, state: LoopState) -> np.ndarray:
     """Plant states (n_vehicles, n_state) of the loop's model."""
-    return lane_values(loop, state, "plant")[:, : len(STATE_FIELDS[loop.model_name])]
+    return lane_values(loop, state, "plant")[:, : len(loop.state_fields)]
 
 
 def stats(loop: ClosedLoop, state: LoopState) -> dict[str, np.ndarray]:

@@ -127,14 +127,18 @@ def crossing_growth(off: dict, on: dict, ts: float, f0_hz: float, window_s: floa
 
 def mode_hz(plant: PlantConfig, T_gear_uncontrolled=None, ts: float = 0.001) -> float:
     """The first mode the KPIs look at: the two-mass model's eigenfrequency, or for the
-    extended model (tyre, vehicle, progressive stiffness) the dominant frequency of the
-    uncontrolled shaft torque within an octave of the lumped two-mass model's (vehicle in J2)."""
+    extended model (tyre, vehicle, progressive stiffness) and a user plant the dominant
+    frequency of the uncontrolled shaft torque within an octave of the two-mass model's (the
+    extended model's with the vehicle lumped into J2, a user plant's two-mass keys)."""
     if plant.model == "two_mass" or T_gear_uncontrolled is None:
         return first_mode_hz(plant)
     from sim.analysis import dominant_frequency_hz
 
-    J2 = plant.J2_kgm2 + vehicle_inertia_kgm2(plant.load)
-    f = math.sqrt(plant.stiffness_Nm_per_rad * (1.0 / plant.J1_kgm2 + 1.0 / J2)) / (2.0 * math.pi)
+    if plant.model == "user":
+        f = first_mode_hz(plant)
+    else:
+        J2 = plant.J2_kgm2 + vehicle_inertia_kgm2(plant.load)
+        f = math.sqrt(plant.stiffness_Nm_per_rad * (1.0 / plant.J1_kgm2 + 1.0 / J2)) / (2.0 * math.pi)
     x = np.asarray(T_gear_uncontrolled, dtype=float)
     return dominant_frequency_hz(x - np.convolve(x, np.ones(51) / 51, mode="same"), ts, 0.5 * f, 2.0 * f)
 

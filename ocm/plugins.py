@@ -11,31 +11,13 @@ that plugs in without editing this package.
   the Pareto design, ``f(ps: ParameterSet, plants: dict[str, NominalPlant]) -> float``,
   minimised (the plants are the design model and its uncertainty corners); non-finite: the
   design is left out of the front;
-- cognitive layer (Python API): :class:`ocm.core.CognitiveLayer`.
+- cognitive layer (Python API): :class:`ocm.core.CognitiveLayer`;
+- plant dynamics (``[plant] model = "user"``, ``[plant.user] model``): a
+  :class:`sim.userplant.PlantModel` (compiled right-hand side and outputs, parameters by name).
 """
 
 from __future__ import annotations
 
-import importlib
-from typing import Callable
+from sim.plugins import PluginError, load_callable, load_object
 
-__all__ = ["load_callable", "PluginError"]
-
-
-class PluginError(ValueError):
-    """A plug-in named in the config cannot be used."""
-
-
-def load_callable(spec: str, what: str) -> Callable:
-    """The callable ``spec`` (``package.module:function``) names; ``what`` says what it is for
-    in the error message."""
-    mod, sep, fn = spec.partition(":")
-    if not sep or not mod or not fn:
-        raise PluginError(f"{what} {spec!r}: expected 'package.module:function'")
-    try:
-        f = getattr(importlib.import_module(mod), fn)
-    except (ImportError, AttributeError) as e:
-        raise PluginError(f"{what} {spec!r} cannot be imported: {e}") from None
-    if not callable(f):
-        raise PluginError(f"{what} {spec!r} is not callable")
-    return f
+__all__ = ["load_callable", "load_object", "PluginError"]

@@ -18,6 +18,7 @@ __all__ = [
     "CoefficientLoadConfig",
     "RoadLoadConfig",
     "ExtendedConfig",
+    "UserPlantConfig",
     "PlantConfig",
     "SensorConfig",
     "TimingConfig",
@@ -85,7 +86,7 @@ class RoadLoadConfig(Model):
     driveline_loss_Nms_per_rad: float = Field(0.0, ge=0.0, le=1.0e4, description="viscous loss, motor-referred")
     lump_vehicle_into_J2: bool = Field(
         True,
-        description="two_mass model only: add the vehicle's motor-referred inertia m*(r/i)^2 to J2",
+        description="two_mass model (and a user plant's two-mass keys): add the vehicle's motor-referred inertia m*(r/i)^2 to J2",
     )
 
 
@@ -105,10 +106,26 @@ class ExtendedConfig(Model):
     ripple_order: int = _int(6, ge=0, le=100, description="ripple periods per motor revolution")
 
 
-class PlantConfig(Model):
-    """The simulated drive train (the truth in a simulation); motor-referred SI quantities."""
+class UserPlantConfig(Model):
+    """A user-supplied plant model (``model = "user"``): a :class:`sim.userplant.PlantModel`
+    named as ``"package.module:name"`` (the object, or a function of no arguments returning
+    it), and its parameters by name."""
 
-    model: Literal["two_mass", "extended"] = "two_mass"
+    model: str = Field(
+        ..., pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$", description="'package.module:name' of a sim.userplant.PlantModel"
+    )
+    params: dict[str, float] = Field(
+        default_factory=dict, description="the model's parameters by name (finite numbers; see its param_fields)"
+    )
+
+
+class PlantConfig(Model):
+    """The simulated drive train (the truth in a simulation); motor-referred SI quantities.
+
+    With ``model = "user"`` the dynamics are the user's (``[plant.user]``); the two-mass keys
+    stay what the design, the analysis and an unset ``[nominal]`` take for this drive train."""
+
+    model: Literal["two_mass", "extended", "user"] = "two_mass"
     J1_kgm2: float = Field(0.1, gt=0.0, le=1.0e3, description="motor-side inertia")
     J2_kgm2: float = Field(
         0.35, gt=0.0, le=1.0e4, description="wheel-side inertia (without the vehicle when a road load lumps it)"
@@ -121,6 +138,15 @@ class PlantConfig(Model):
         CoefficientLoadConfig()
     )
     extended: ExtendedConfig = ExtendedConfig()
+    user: UserPlantConfig | None = None
+
+    @model_validator(mode="after")
+    def _user_section(self) -> "PlantConfig":
+        if self.model == "user" and self.user is None:
+            raise ValueError('model = "user" needs a [plant.user] section with model = "package.module:name"')
+        if self.model != "user" and self.user is not None:
+            raise ValueError(f'[plant.user] is given, but model = "{self.model}"; set model = "user" to use it')
+        return self
 
     @model_validator(mode="after")
     def _extended_needs_vehicle(self) -> "PlantConfig":

@@ -36,6 +36,7 @@ __all__ = [
     "vehicle_inertia_kgm2",
     "first_mode_hz",
     "initial_plant_state",
+    "state_fields",
     "gear_torque",
     "two_mass_step",
     "two_mass_outputs",
@@ -47,7 +48,7 @@ __all__ = [
 G_M_PER_S2 = 9.80665
 
 #: model name -> kernel code used by the runners
-MODELS = {"two_mass": 0, "extended": 1}
+MODELS = {"two_mass": 0, "extended": 1, "user": 2}
 
 #: fields of the plant parameter record (one layout for both models)
 PLANT_FIELDS = (
@@ -107,7 +108,7 @@ def vehicle_inertia_kgm2(load) -> float:
 def effective_J2(cfg: PlantConfig) -> float:
     """Wheel-side inertia the two-mass model uses: J2 plus the lumped vehicle if so configured."""
     load = cfg.load
-    if cfg.model == "two_mass" and load.kind == "road" and load.lump_vehicle_into_J2:
+    if cfg.model != "extended" and load.kind == "road" and load.lump_vehicle_into_J2:
         return cfg.J2_kgm2 + vehicle_inertia_kgm2(load)
     return cfg.J2_kgm2
 
@@ -144,7 +145,7 @@ def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:
         rolling = weight * math.cos(theta) * load.rolling_resistance_coeff * ri
         aero = 0.5 * load.air_density_kg_per_m3 * load.drag_area_m2 * ri**3
         rec["c1"] = load.driveline_loss_Nms_per_rad
-        if cfg.model == "two_mass":
+        if cfg.model != "extended":
             rec.update(c0=grade, c2=aero, cc2=rolling)
         else:
             ext = cfg.extended
@@ -168,12 +169,31 @@ def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:
                 ripN=float(ext.ripple_order),
             )
     out = np.array([rec[n] for n in PLANT_FIELDS], dtype=np.float64)
+    if cfg.model == "user":  # the two-mass fields stay (the constant load), then the user's
+        from sim.userplant import N_BASE, user_parameters
+
+        p = user_parameters(cfg, timing)
+        out[N_BASE:] = 0.0
+        out[N_BASE : N_BASE + p.size] = p
     out.flags.writeable = False
     return out
 
 
+def state_fields(cfg: PlantConfig) -> tuple[str, ...]:
+    """Names of the plant state of ``cfg``'s model."""
+    if cfg.model == "user":
+        from sim.userplant import resolve
+
+        return resolve(cfg).state_fields
+    return STATE_FIELDS[cfg.model]
+
+
 def initial_plant_state(cfg: PlantConfig, speed_rad_s: float = 0.0) -> np.ndarray:
     """State at rest or rolling at ``speed_rad_s`` (motor side), shaft untwisted, no torque."""
+    if cfg.model == "user":
+        from sim.userplant import user_initial_state
+
+        return user_initial_state(cfg, speed_rad_s)
     x = np.zeros(len(STATE_FIELDS[cfg.model]))
     x[W1] = x[W2] = speed_rad_s
     if cfg.model == "extended":
