@@ -10,8 +10,12 @@ Usage: python benchmarks/closed_loop.py [--quick]
 
 import json
 import sys
+from pathlib import Path
 
-from ocm.bench import run_benchmark
+# the project first: this folder's cognitive.py and reflective.py would shadow the packages
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from ocm.bench import run_benchmark  # noqa: E402
 
 if __name__ == "__main__":
     print(json.dumps(run_benchmark(quick="--quick" in sys.argv)))
