@@ -78,7 +78,13 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
                    min_step_Nm: float = 5.0, reference: np.ndarray | None = None) -> np.ndarray:
     """For each driver step: time from its start until the envelope of the first mode's
     oscillation in T_gear stays below ``level`` times its first peak, up to one period before
-    the next step (the zero-phase filter sees a step half a period early).
+    the next step (the zero-phase filter sees a step half a period early) or two periods before
+    the record's end (where the envelope has edge transients).
+
+    The band-pass has a memory of its own, so a fast decay is measured longer than it is. A
+    7 Hz oscillation started abruptly and decaying at zeta = 0.2 is measured 22 % longer. At
+    zeta = 0.5 it is measured as 0.223 s against the envelope's 0.136 s. A smooth start (a
+    tip-in's ramp) rings the filter less.
 
     With ``reference`` (the quasi-static shaft torque, :func:`quasi_static_gear_torque`) the
     oscillation is T_gear - reference, band-passed from f0/2 to 2 f0, and the first peak is the
@@ -97,7 +103,10 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
     moving = _moving(Td, ts)
     out = []
     for j, s in enumerate(steps):
-        end = steps[j + 1] - period if j + 1 < steps.size else env.size
+        # the envelope is distorted near the record's end (the filter's and the analytic
+        # signal's edge: high-frequency content there, e.g. quantisation noise in T_ctrl, rings
+        # in the band), so the last step's window stops two periods short of it
+        end = steps[j + 1] - period if j + 1 < steps.size else env.size - 2 * period
         seg = env[s:end]
         ramp = 0
         while s + ramp < moving.size and moving[s + ramp]:

@@ -68,3 +68,21 @@ def test_stationary_torque_change():
     assert stationary_torque_change(np.full(n, 0.8), Td, TS) == pytest.approx(0.01)
     assert stationary_torque_change(np.zeros(n), Td, TS) == 0.0
     assert math.isnan(stationary_torque_change(np.zeros(500), np.zeros(500), TS))
+
+
+@pytest.mark.parametrize("n", [4000, 4003, 6000])
+def test_settling_does_not_see_the_envelope_edge_at_the_record_end(n):
+    """High-frequency content out of the band (the T_ctrl noise of a quantised w2) leaves the
+    envelope alone inside the record, but its edge transient at the end rose above 5 % of a
+    well-damped tip-in's first peak, and the settling time became the record's length."""
+    f0, zeta = 7.0, 0.2
+    wn = 2 * np.pi * f0
+    t = np.arange(n) * TS
+    tau = np.clip(t - 0.5, 0.0, None)
+    ref = 60.0 * (t >= 0.5)
+    x = ref + np.where(t >= 0.5, 10 * np.exp(-zeta * wn * tau) * np.sin(wn * tau), 0.0)
+    clean = settling_times(x, np.where(t >= 0.5, 60.0, 0.0), TS, f0, reference=ref)
+    tone = settling_times(x + np.sin(2 * np.pi * 101.0 * t + 0.3), np.where(t >= 0.5, 60.0, 0.0), TS, f0, reference=ref)
+    # the band-pass's own memory lengthens a fast decay (22 % at zeta = 0.2, see settling_times)
+    assert 1.0 < clean[0] / (math.log(20) / (zeta * wn)) < 1.3
+    assert tone[0] == pytest.approx(clean[0], abs=0.002)  # without the end margin: n ms
