@@ -41,16 +41,17 @@ from numba.core.registry import CPUDispatcher
 
 from sim.config import PlantConfig, TimingConfig
 from sim.layout import at
+from sim.plant import PLANT_FIELDS, STATE_FIELDS
 from sim.plugins import PluginError, load_object
 
 __all__ = ["PlantModel", "MAX_STATES", "MAX_PARAMS", "N_BASE", "resolve", "user_parameters", "user_initial_state"]
 
 #: state width of the loops' plant section (the widest built-in model)
-MAX_STATES = 8
+MAX_STATES = len(STATE_FIELDS["extended"])
 #: the parameter record keeps the two-mass fields first (the loop's constant load among them)
-N_BASE = 12
-#: the rest of the plant record (sim.plant.PLANT_FIELDS has 27 fields)
-MAX_PARAMS = 27 - N_BASE
+N_BASE = PLANT_FIELDS.index("slope2") + 1
+#: the rest of the plant record
+MAX_PARAMS = len(PLANT_FIELDS) - N_BASE
 
 
 def _is_jitted(f) -> bool:
