@@ -155,7 +155,7 @@ def test_set_plant_keeps_the_user_model_and_rejects_another(user_module):
 def _three_mass(backlash=0.02, **params):
     sys.path.insert(0, str(ROOT / "examples"))
     try:
-        import three_mass  # noqa: F401
+        import three_mass  # noqa: F401  (imported while examples/ is on the path; resolve() finds it later)
     finally:
         sys.path.remove(str(ROOT / "examples"))
     return PlantConfig(model="user", J1_kgm2=0.1, J2_kgm2=0.1, stiffness_Nm_per_rad=183.08, damping_Nms_per_rad=0.0,
