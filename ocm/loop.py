@@ -379,13 +379,11 @@ def _call_specialised(dispatcher, literals: tuple, args: tuple, typed: tuple | N
 _ENTRY_POINTS: dict[tuple, object] = {}
 
 
+@functools.cache  # per model object (sim.userplant.PlantModel hashes by identity)
 def _user_runners(model) -> tuple:
     """(run_tiles, run_batch) for a user plant: the same code as :func:`_run_tiles` and
     :func:`_run_batch`, its plant names bound to the model's kernels. Compiled once per model
     and process (numba cannot cache a function that calls a user's function)."""
-    hit = _USER_RUNNERS.get(id(model))
-    if hit is not None and hit[0] is model:
-        return hit[1]
     from sim.userplant import kernels
 
     k = kernels(model)
@@ -398,11 +396,7 @@ def _user_runners(model) -> tuple:
         rebind(_run_tiles, _user_outputs=k.outputs, _user_step=k.step, _user_recorded=k.recorded)
     )
     batch = njit(parallel=True, error_model="numpy")(rebind(_run_batch, _run_tiles=tiles))
-    _USER_RUNNERS[id(model)] = (model, (tiles, batch))
     return tiles, batch
-
-
-_USER_RUNNERS: dict[int, tuple] = {}
 
 
 # ---------------------------------------------------------------------------------------------

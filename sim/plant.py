@@ -36,7 +36,6 @@ __all__ = [
     "vehicle_inertia_kgm2",
     "first_mode_hz",
     "initial_plant_state",
-    "state_fields",
     "gear_torque",
     "two_mass_step",
     "two_mass_outputs",
@@ -177,15 +176,6 @@ def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:
         out[N_BASE : N_BASE + p.size] = p
     out.flags.writeable = False
     return out
-
-
-def state_fields(cfg: PlantConfig) -> tuple[str, ...]:
-    """Names of the plant state of ``cfg``'s model."""
-    if cfg.model == "user":
-        from sim.userplant import resolve
-
-        return resolve(cfg).state_fields
-    return STATE_FIELDS[cfg.model]
 
 
 def initial_plant_state(cfg: PlantConfig, speed_rad_s: float = 0.0) -> np.ndarray:

@@ -31,6 +31,7 @@ function that calls a user's function cannot be cached by numba).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
@@ -52,10 +53,6 @@ MAX_STATES = len(STATE_FIELDS["extended"])
 N_BASE = PLANT_FIELDS.index("slope2") + 1
 #: the rest of the plant record
 MAX_PARAMS = len(PLANT_FIELDS) - N_BASE
-
-
-def _is_jitted(f) -> bool:
-    return isinstance(f, CPUDispatcher)
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,7 +84,7 @@ class PlantModel:
         if not 1 <= len(pf) <= MAX_PARAMS:
             raise PluginError(f"{self.name}: param_fields must have 1 to {MAX_PARAMS} fields, got {len(pf)}")
         for what in ("derivatives", "outputs"):
-            if not _is_jitted(getattr(self, what)):
+            if not isinstance(getattr(self, what), CPUDispatcher):
                 raise PluginError(f"{self.name}: {what} must be a numba @njit function, got {getattr(self, what)!r}")
 
 
@@ -184,14 +181,9 @@ def _tuple(items: list[str]) -> str:
     return "(" + ", ".join(items) + ",)"
 
 
-_KERNELS: dict[int, tuple[PlantModel, Kernels]] = {}
-
-
+@functools.cache  # per model object (PlantModel hashes by identity)
 def kernels(m: PlantModel) -> Kernels:
     """The model's bank kernels (generated and compiled lazily, once per model and process)."""
-    hit = _KERNELS.get(id(m))
-    if hit is not None and hit[0] is m:
-        return hit[1]
     n, q = len(m.state_fields), len(m.param_fields)
     p = _tuple([f"P[at(pb, {N_BASE + j}, W, i)]" for j in range(q)])
     x = _tuple([f"X[at(xb, {j}, W, i)]" for j in range(n)])
@@ -230,6 +222,4 @@ def recorded(X, xb, W, i):
     ns: dict = {"at": at, "np": np, "deriv": m.derivatives, "outs": m.outputs}
     exec(compile(src, f"<sim.userplant kernels of {m.name}>", "exec"), ns)
     opts = dict(error_model="numpy", _nrt=False, no_cpython_wrapper=True)
-    k = Kernels(*(njit(**opts)(ns[f]) for f in ("step", "outputs", "recorded")))
-    _KERNELS[id(m)] = (m, k)
-    return k
+    return Kernels(*(njit(**opts)(ns[f]) for f in ("step", "outputs", "recorded")))

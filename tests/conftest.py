@@ -23,3 +23,15 @@ def ideal_sensors():
 @pytest.fixture
 def free_load():
     return CoefficientLoadConfig()
+
+
+def import_user_module(name: str, source: str, tmp_path, monkeypatch):
+    """A user's module ``name`` written from ``source`` into tmp_path and imported fresh (the
+    plug-in tests: the package imports it by its ``"name:function"`` like any user code)."""
+    import importlib
+    import sys
+
+    (tmp_path / f"{name}.py").write_text(source)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    sys.modules.pop(name, None)
+    return importlib.import_module(name)

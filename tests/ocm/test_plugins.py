@@ -2,7 +2,6 @@
 (``package.module:function``), used without editing the package; bad names are named."""
 
 import math
-import sys
 import textwrap
 
 import numpy as np
@@ -10,6 +9,7 @@ import pytest
 
 from ocm.config import ConfigError, parse_config
 from ocm.plugins import PluginError, load_callable
+from tests.conftest import import_user_module
 
 USER_MODULE = textwrap.dedent('''
     from cognitive import design as ds
@@ -37,12 +37,7 @@ USER_MODULE = textwrap.dedent('''
 
 @pytest.fixture()
 def user_module(tmp_path, monkeypatch):
-    (tmp_path / "my_study.py").write_text(USER_MODULE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    sys.modules.pop("my_study", None)
-    import my_study
-
-    return my_study
+    return import_user_module("my_study", USER_MODULE, tmp_path, monkeypatch)
 
 
 def test_user_design_method_is_called(user_module):

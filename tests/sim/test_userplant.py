@@ -15,6 +15,7 @@ from ocm import loop as lp
 from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
 from sim.plugins import PluginError
 from sim.userplant import PlantModel
+from tests.conftest import import_user_module
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -78,12 +79,7 @@ USER_MODULE = textwrap.dedent('''
 
 @pytest.fixture()
 def user_module(tmp_path, monkeypatch):
-    (tmp_path / "my_plants.py").write_text(USER_MODULE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    sys.modules.pop("my_plants", None)
-    import my_plants
-
-    return my_plants
+    return import_user_module("my_plants", USER_MODULE, tmp_path, monkeypatch)
 
 
 NOISY = SensorConfig(w2_delay_samples=7, w2_quantisation_rad_s=0.25, w1_noise_rad_s=0.05, w2_noise_rad_s=0.1,
