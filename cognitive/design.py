@@ -17,6 +17,7 @@ from scipy.optimize import differential_evolution, minimize
 from cognitive import linear as lin
 from controller.ekf import make_ekf
 from controller.params import DampingController, Envelope, ObserverParams, ParameterSet
+from sim.analysis import decay_time, mode_filter_sos, peak_envelope
 
 __all__ = [
     "NominalPlant",
@@ -367,8 +368,8 @@ class DesignTargets:
 
     ``max_settling_s`` bounds the settling time after a tip-in with a ramp of
     ``settling_ramp_s`` on the linear nominal loop, measured as :func:`ocm.kpi.settling_times`
-    measures it (the envelope of T_gear less its quasi-static value, band-passed around the
-    mode, until it stays below 5 % of its first peak); see :func:`linear_settling_time`.
+    measures it (the peak envelope of T_gear less its quasi-static value, low-passed at 3 f0,
+    until it stays below 5 % of its first peak), on the linear loop (:class:`_SettlingProbe`).
 
     ``observers`` restricts the observer to the seed's (no load estimate) or to one with a load
     estimate; ``observer_backlash = "model"`` puts the nominal backlash into the observer's model
@@ -414,7 +415,8 @@ def tip_in_grid(p: NominalPlant, ts: float, ramp_s: float, n: int) -> tuple[np.n
     """A tip-in on an FFT grid of n ticks: (z = e^{2 pi j k/n}, the spectrum of a driver torque
     pulse of 1 Nm, up at tick 100 and down at tick n/2 + 100 with ramps of ``ramp_s``, the power
     response |B|^2 of the band-pass f0/2 .. 2 f0 (2nd-order Butterworth applied forward and
-    backward: zero phase), the ramp in ticks)."""
+    backward: zero phase; the residual oscillation of :mod:`cognitive.pareto`), the ramp in
+    ticks)."""
     from scipy.signal import butter, sosfreqz
 
     z = np.exp(2j * np.pi * np.arange(n) / n)
@@ -429,29 +431,35 @@ def tip_in_grid(p: NominalPlant, ts: float, ramp_s: float, n: int) -> tuple[np.n
 class _SettlingProbe:
     """The linear nominal loop's tip-in response, computed on an FFT grid: a pulse of the
     driver torque (ramp up at tick 100, down at tick n/2 + 100), the shaft torque less its
-    quasi-static value (J2 T_mot + J1 T_load)/(J1 + J2), band-passed f0/2 .. 2 f0 with zero
-    phase, and the magnitude of its analytic signal, as :func:`ocm.kpi.settling_times` does
-    on a record; the settling time is read off the up-ramp half."""
+    quasi-static value (J2 T_mot + J1 T_load)/(J1 + J2), low-passed with zero phase by
+    :func:`sim.analysis.mode_filter_sos`, and its :func:`sim.analysis.peak_envelope`, as
+    :func:`ocm.kpi.settling_times` does on a record; the settling time is read off the up-ramp
+    half."""
 
     def __init__(self, p: NominalPlant, ts: float, ramp_s: float, n: int = 2048):
-        self.n, self.ts = n, ts
-        self.z, U, Bp, r = tip_in_grid(p, ts, ramp_s, n)
+        from scipy.signal import sosfreqz
+
+        self.n, self.ts, self.f0_hz = n, ts, p.f0_hz
+        self.z, U, _, r = tip_in_grid(p, ts, ramp_s, n)
+        _, Lf = sosfreqz(mode_filter_sos(ts, p.f0_hz), worN=2.0 * np.pi * np.arange(n) / n, whole=True)
         pl = p.linear(ts)
         J1, J2 = p.J1_kgm2, p.J2_kgm2
         Tm = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
         Tl = np.array([0.0, p.viscous_load_Nms_per_rad, 0.0, 0.0, 0.0])  # the viscous load
-        dev = lin._resolvent(pl.A, pl.B, _gear_torque_row(p) - (J2 * Tm + J1 * Tl) / (J1 + J2), self.z)
-        analytic = np.zeros(n)
-        analytic[1 : n // 2] = 2.0
-        self.base = dev * U * Bp * analytic
+        # the free-rolling pole at z = 1 cancels in the deviation (0 at DC), but the solve at
+        # z = 1 itself is singular: the DC bin from just beside it
+        zz = self.z.copy()
+        zz[0] = np.exp(1j * 1e-4 * 2.0 * np.pi / n)
+        dev = lin._resolvent(pl.A, pl.B, _gear_torque_row(p) - (J2 * Tm + J1 * Tl) / (J1 + J2), zz)
+        dev[0] = dev[0].real
+        self.base = dev * U * np.abs(Lf) ** 2
         self.start, self.ramp = 100, r
         self.period = max(1, int(round(1.0 / (p.f0_hz * ts))))
 
     def settling_s(self, S: np.ndarray) -> float:
-        env = np.abs(np.fft.ifft(self.base * S))[self.start : self.start + self.n // 2 - self.period]
-        first = env[: self.ramp + 2 * self.period].max()
-        above = np.flatnonzero(env > 0.05 * first)
-        return (above[-1] + 1) * self.ts if above.size else 0.0
+        x = np.real(np.fft.ifft(self.base * S))
+        env = peak_envelope(x, self.ts, self.f0_hz)[self.start : self.start + self.n // 2 - self.period]
+        return decay_time(env, self.ts, slice(0, self.ramp + 2 * self.period))
 
 
 def _candidate(L, plants, ts, delay_samples, w) -> _Candidate:

@@ -10,7 +10,8 @@
 - ``settling_time_s``: after each tip-in/out (a ramp of the demand faster than
   RAMP_RATE_NM_PER_S), until the envelope of T_gear's oscillation around the first mode
   (T_gear less the quasi-static shaft torque of the rigid drive train when the inertias are
-  given, band-passed f0/2 .. 2 f0) stays below 5 % of its first peak (the worst over the steps);
+  given, low-passed at 3 f0, its envelope through the peaks of its half-waves) stays below
+  5 % of its first peak (the worst over the steps);
 - ``stationary_torque_change``: |mean T_ctrl| over the second half of steady windows (no
   tip-in/out), relative to |mean T_driver| there;
 - ``max_abs_T_ctrl_Nm``.
@@ -23,7 +24,7 @@ import math
 import numpy as np
 from scipy.signal import welch
 
-from sim.analysis import band_envelope, mode_envelope
+from sim.analysis import decay_time, mode_lowpass, oscillation, peak_envelope
 
 __all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "run_settling_times", "stationary_torque_change",
            "quasi_static_gear_torque"]
@@ -78,34 +79,36 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
                    min_step_Nm: float = 5.0, reference: np.ndarray | None = None) -> np.ndarray:
     """For each driver step: time from its start until the envelope of the first mode's
     oscillation in T_gear stays below ``level`` times its first peak, up to one period before
-    the next step (the zero-phase filter sees a step half a period early) or two periods before
-    the record's end (where the envelope has edge transients).
+    the next step or two periods before the record's end (where the filter has edge
+    transients).
 
-    The band-pass has a memory of its own, so a fast decay is measured longer than it is. A
-    7 Hz oscillation started abruptly and decaying at zeta = 0.2 is measured 22 % longer. At
-    zeta = 0.5 it is measured as 0.223 s against the envelope's 0.136 s. A smooth start (a
-    tip-in's ramp) rings the filter less.
+    The oscillation is low-passed at 3 f0 (:func:`sim.analysis.mode_lowpass`, zero phase: sensor
+    noise and loop modes above the mode are not its oscillation) and its envelope is
+    :func:`sim.analysis.peak_envelope`, through the peaks of the half-waves. Neither has a
+    memory worth the name: an abrupt decay of known damping ratio is measured within 5 % from
+    2 to 40 Hz and zeta 0.05 to 0.7 (tests/ocm/test_kpi.py). (A band-pass f0/2 .. 2 f0 with
+    the magnitude of the analytic signal, the measure before, rang at its low edge and read a
+    decay at zeta = 0.5 as 1.6 times its length.)
 
     With ``reference`` (the quasi-static shaft torque, :func:`quasi_static_gear_torque`) the
-    oscillation is T_gear - reference, band-passed from f0/2 to 2 f0, and the first peak is the
-    largest envelope value up to two periods after the ramp. Without it, the oscillation is
-    :func:`sim.analysis.mode_envelope`'s (T_gear less its one-period moving mean, which smears the
-    step over a period), and the first peak is taken from one period after the ramp on."""
+    oscillation is T_gear - reference, and the first peak is the largest envelope value up to
+    two periods after the ramp. Without it, the oscillation is :func:`sim.analysis.oscillation`'s
+    (T_gear less its one-period moving mean, which smears the step over a period), and the
+    first peak is taken from one period after the ramp on."""
     period = max(1, int(round(1.0 / (f0_hz * ts))))
+    T_gear = np.asarray(T_gear, dtype=float)
     if reference is None:
-        env = mode_envelope(T_gear, ts, f0_hz)
+        x = oscillation(T_gear, ts, f0_hz)
         skip = period + 1
     else:
-        env = band_envelope(np.asarray(T_gear, dtype=float) - np.asarray(reference, dtype=float), ts, f0_hz)
+        x = T_gear - np.asarray(reference, dtype=float)
         skip = 0
+    env = peak_envelope(mode_lowpass(x, ts, f0_hz), ts, f0_hz)
     Td = np.asarray(T_driver, dtype=float)
     steps = _steps(Td, ts, min_step_Nm)
     moving = _moving(Td, ts)
     out = []
     for j, s in enumerate(steps):
-        # the envelope is distorted near the record's end (the filter's and the analytic
-        # signal's edge: high-frequency content there, e.g. quantisation noise in T_ctrl, rings
-        # in the band), so the last step's window stops two periods short of it
         end = steps[j + 1] - period if j + 1 < steps.size else env.size - 2 * period
         seg = env[s:end]
         ramp = 0
@@ -114,12 +117,10 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
         a = ramp + skip
         if seg.size < a + 3 * period:
             continue
-        first = seg[: a + 2 * period].max() if reference is not None else seg[a : a + 3 * period].max()
-        if first <= 0.0:
-            out.append(0.0)
-            continue
-        above = np.flatnonzero(seg > level * first)
-        out.append((above[-1] + 1) * ts if above.size else 0.0)
+        # with the reference the first peak is within two periods of the ramp; without, from
+        # one period after the ramp on (the moving mean's smear of the step before it)
+        first = slice(0, a + 2 * period) if reference is not None else slice(a, a + 3 * period)
+        out.append(decay_time(seg, ts, first, level))
     return np.asarray(out)
 
 

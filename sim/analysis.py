@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.ndimage import uniform_filter1d
-from scipy.signal import butter, hilbert, sosfiltfilt
+from scipy.signal import butter, find_peaks, sosfiltfilt
 
-__all__ = ["miner_sum", "oscillation", "oscillation_rms", "mode_envelope", "band_envelope", "dominant_frequency_hz"]
+__all__ = ["miner_sum", "oscillation", "oscillation_rms", "mode_filter_sos", "mode_lowpass", "peak_envelope", "decay_time",
+           "dominant_frequency_hz"]
 
 
 def oscillation(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
@@ -20,24 +21,63 @@ def oscillation(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
     return x - uniform_filter1d(x, size=width, mode="nearest")
 
 
-def mode_envelope(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
-    """Envelope of the oscillation of the mode at ``f0_hz`` in x: :func:`oscillation` (x less
-    its moving mean over one period, which takes out steps and ramps) band-passed from f0/2 to
-    2 f0 (2nd-order Butterworth, zero phase), and the magnitude of its analytic signal. It
-    leaves out sensor noise and loop modes far from the first mode. (Both steps check their
-    inputs.)"""
-    return band_envelope(oscillation(x, ts, f0_hz), ts, f0_hz)
+#: the low-pass before the envelope is read, in multiples of the mode's frequency
+MODE_LOWPASS_FACTOR = 3.0
 
 
-def band_envelope(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
-    """|analytic signal| of x band-passed from f0/2 to 2 f0 (2nd-order Butterworth, zero phase)."""
+def mode_filter_sos(ts: float, f0_hz: float) -> np.ndarray:
+    """The filter that takes noise above the mode out before its envelope is read: a
+    2nd-order Butterworth low-pass at 3 f0 (second-order sections), applied forward and
+    backward by :func:`mode_lowpass` (zero phase, |H|^2). A low-pass only: its edge far above
+    the mode has little memory there (a few ms at 7 Hz), where a band-pass's low edge (f0/2)
+    rings for a period and more after a fast transient. At 2 f0 it lowered the abrupt first
+    half-wave of a decay at zeta = 0.7 by a tenth. Its edge stays below 0.9 times the Nyquist
+    frequency (for a mode above 0.15 times the sampling rate)."""
+    nyquist = 0.5 / ts if ts > 0.0 else 0.0
+    if not (f0_hz > 0.0 and ts > 0.0 and f0_hz < 0.8 * nyquist):
+        raise ValueError(f"need 0 < f0_hz < 0.8 times the Nyquist frequency, got f0_hz={f0_hz}, ts={ts}")
+    return butter(2, min(MODE_LOWPASS_FACTOR * f0_hz, 0.9 * nyquist), btype="low", fs=1.0 / ts, output="sos")
+
+
+def mode_lowpass(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
+    """x filtered by :func:`mode_filter_sos` forward and backward (zero phase)."""
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 1:
         raise ValueError(f"x must be 1-D, got shape {x.shape}")
-    if not (f0_hz > 0.0 and ts > 0.0 and 2.0 * f0_hz < 0.5 / ts):
-        raise ValueError(f"need 0 < 2 f0_hz < the Nyquist frequency, got f0_hz={f0_hz}, ts={ts}")
-    sos = butter(2, [0.5 * f0_hz, 2.0 * f0_hz], btype="band", fs=1.0 / ts, output="sos")
-    return np.abs(hilbert(sosfiltfilt(sos, x - x.mean())))
+    return sosfiltfilt(mode_filter_sos(ts, f0_hz), x)
+
+
+def peak_envelope(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
+    """The upper envelope of |x| for an oscillation near ``f0_hz``: interpolated through the
+    local maxima of |x| (at least 0.4 of a period apart, so noise between two half-waves is
+    not a peak) linearly in the logarithm, which is exact for an exponential decay, and never
+    below |x| itself (before the first and after the last maximum it is |x|). It has no memory:
+    the envelope of a decay that starts abruptly starts with it."""
+    a = np.abs(np.asarray(x, dtype=np.float64))
+    if a.ndim != 1:
+        raise ValueError(f"x must be 1-D, got shape {a.shape}")
+    if not (f0_hz > 0.0 and ts > 0.0):
+        raise ValueError(f"need f0_hz > 0 and ts > 0, got f0_hz={f0_hz}, ts={ts}")
+    pk, _ = find_peaks(a, distance=max(1, int(0.4 / (f0_hz * ts))))
+    env = a.copy()
+    if pk.size >= 2:
+        i = np.arange(pk[0], pk[-1] + 1)
+        logv = np.log(np.maximum(a[pk], np.finfo(float).tiny))
+        env[i] = np.maximum(a[i], np.exp(np.interp(i, pk, logv)))
+    return env
+
+
+def decay_time(env: np.ndarray, ts: float, first: slice, level: float = 0.05) -> float:
+    """Time from the start of ``env`` (an envelope over a window) until it stays below
+    ``level`` times its first peak, the largest value of ``env[first]`` (the window's length
+    if it never does; 0 for an envelope without a peak)."""
+    env = np.asarray(env, dtype=np.float64)
+    head = env[first]
+    peak = head.max() if head.size else 0.0
+    if not peak > 0.0:
+        return 0.0
+    above = np.flatnonzero(env > level * peak)
+    return (above[-1] + 1) * ts if above.size else 0.0
 
 
 def oscillation_rms(x: np.ndarray, ts: float, f0_hz: float, t0_s: float = 0.0, t1_s: float | None = None) -> float:

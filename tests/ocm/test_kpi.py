@@ -46,13 +46,64 @@ def test_settling_time_of_a_decaying_oscillation_after_a_tip_in():
     slow = 100.0 * (t >= 1.0) + np.where(t >= 1.0, 30 * np.exp(-0.05 * wn * tau) * np.sin(wn * tau), 0.0)
     assert settling_times(slow, Td, TS, f0)[0] == pytest.approx(1.0 / f0 + 2 * math.log(20) / (zeta * wn), rel=0.05)
     # with the quasi-static reference the step leaves nothing behind: the envelope is measured
-    # from its first peak, right after the step (the band-pass smooths this synthetic
-    # oscillation's abrupt start, which lowers that peak by about a fifth: 10 % longer)
+    # from its first peak, right after the step (a quarter period in)
     ref = 100.0 * (t >= 1.0)
     st = settling_times(noisy, Td, TS, f0, reference=ref)
-    assert st[0] == pytest.approx(math.log(1 / 0.05) / (zeta * wn), rel=0.15)
+    t1 = math.atan2(math.sqrt(1 - zeta**2), zeta) / (wn * math.sqrt(1 - zeta**2))
+    assert st[0] == pytest.approx(t1 + math.log(1 / 0.05) / (zeta * wn), rel=0.03)
     slow = ref + np.where(t >= 1.0, 30 * np.exp(-0.05 * wn * tau) * np.sin(wn * tau), 0.0)
-    assert settling_times(slow, Td, TS, f0, reference=ref)[0] / st[0] == pytest.approx(2.0, rel=0.1)
+    assert settling_times(slow, Td, TS, f0, reference=ref)[0] / st[0] == pytest.approx(2.0, rel=0.05)
+
+
+def _decay(f0, zeta, n_lead=1000, amplitude=30.0):
+    """An oscillation of damping ratio zeta that starts abruptly at tick n_lead on top of a step
+    of 100 Nm (the reference), long enough to settle and leave six periods; with its settling
+    time: the first peak of |x| at t1, then e^{-zeta wn t} from there down to 5 %."""
+    wn = 2 * np.pi * f0
+    wd = wn * math.sqrt(1 - zeta**2)
+    n = n_lead + int(6 / (zeta * wn) / TS) + int(6 / (f0 * TS)) + 500
+    t = np.arange(n) * TS
+    tau = np.clip(t - n_lead * TS, 0.0, None)
+    ref = np.where(t >= n_lead * TS, 100.0, 0.0)
+    x = np.where(t >= n_lead * TS, amplitude * np.exp(-zeta * wn * tau) * np.sin(wd * tau), 0.0)
+    t1 = math.atan2(wd, zeta * wn) / wd
+    return t, ref, x, t1 + math.log(20) / (zeta * wn)
+
+
+@pytest.mark.parametrize("f0", [2.0, 7.0, 40.0])
+@pytest.mark.parametrize("zeta", [0.05, 0.2, 0.5, 0.7])
+def test_settling_time_of_known_decays_from_2_to_40_hz(f0, zeta):
+    """The measure has no memory of its own: a decay that starts abruptly is measured as its
+    envelope's settling time, from lightly to strongly damped, clean and with noise above the
+    mode (a tone at 5 f0 and uniform noise, 1 % of the amplitude each). The band-pass with
+    the analytic signal measured before read zeta = 0.5 at 7 Hz as 1.6 times its length. At
+    40 Hz a period is 25 ticks and the first peak 6 ticks in, so it is read within 8 %."""
+    t, ref, x, expected = _decay(f0, zeta)
+    rel = 0.03 if f0 <= 7.0 else 0.08
+    assert settling_times(ref + x, ref, TS, f0, reference=ref)[0] == pytest.approx(expected, rel=rel)
+    rng = np.random.default_rng(0)
+    noise = 0.3 * np.sin(2 * np.pi * 5 * f0 * t + 0.3) + 0.3 * rng.uniform(-1, 1, t.size)
+    noisy = settling_times(ref + x + noise, ref, TS, f0, reference=ref)[0]
+    # at zeta = 0.7 the second half-wave is 4.6 % of the first, and the noise can lift it over
+    # 5 %: then the settling ends one half-wave later, within a quarter period
+    assert noisy == pytest.approx(expected, rel=0.1) if zeta < 0.7 else abs(noisy - expected) < 0.25 / f0
+
+
+def test_peak_envelope_of_an_exponential_decay_is_the_exponential():
+    from sim.analysis import peak_envelope
+
+    f0, zeta = 7.0, 0.1
+    t, _, x, _ = _decay(f0, zeta, n_lead=0, amplitude=1.0)
+    env = peak_envelope(x, TS, f0)
+    wn = 2 * np.pi * f0
+    # the peaks of |e^{-s t} sin(wd t)| lie on c e^{-s t}, c = sqrt(1 - zeta^2): so does the
+    # envelope between them, above |x| everywhere, from the first peak to the last
+    c = math.sqrt(1 - zeta**2)
+    inner = slice(40, int(1.0 / TS))
+    assert np.allclose(env[inner], c * np.exp(-zeta * wn * t[inner]), rtol=1e-2)  # the peaks sampled to a tick
+    assert np.all(env >= np.abs(x))
+    with pytest.raises(ValueError, match="1-D"):
+        peak_envelope(np.zeros((3, 3)), TS, f0)
 
 
 def test_quasi_static_gear_torque_of_a_rigid_train():
@@ -83,6 +134,6 @@ def test_settling_does_not_see_the_envelope_edge_at_the_record_end(n):
     x = ref + np.where(t >= 0.5, 10 * np.exp(-zeta * wn * tau) * np.sin(wn * tau), 0.0)
     clean = settling_times(x, np.where(t >= 0.5, 60.0, 0.0), TS, f0, reference=ref)
     tone = settling_times(x + np.sin(2 * np.pi * 101.0 * t + 0.3), np.where(t >= 0.5, 60.0, 0.0), TS, f0, reference=ref)
-    # the band-pass's own memory lengthens a fast decay (22 % at zeta = 0.2, see settling_times)
-    assert 1.0 < clean[0] / (math.log(20) / (zeta * wn)) < 1.3
+    t1 = math.atan2(math.sqrt(1 - zeta**2), zeta) / (wn * math.sqrt(1 - zeta**2))
+    assert clean[0] == pytest.approx(t1 + math.log(20) / (zeta * wn), rel=0.03)
     assert tone[0] == pytest.approx(clean[0], abs=0.002)  # without the end margin: n ms
