@@ -10,7 +10,7 @@
 - ``settling_time_s``: after each tip-in/out (a ramp of the demand faster than
   RAMP_RATE_NM_PER_S), until the envelope of T_gear's oscillation around the first mode
   (T_gear less the quasi-static shaft torque of the rigid drive train when the inertias are
-  given, low-passed at 3 f0, its envelope through the peaks of its half-waves) stays below
+  given, low-passed at 2 f0, its envelope through the peaks of its half-waves) stays below
   5 % of its first peak (the worst over the steps);
 - ``stationary_torque_change``: |mean T_ctrl| over the second half of steady windows (no
   tip-in/out), relative to |mean T_driver| there;
@@ -82,11 +82,11 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
     the next step or two periods before the record's end (where the filter has edge
     transients).
 
-    The oscillation is low-passed at 3 f0 (:func:`sim.analysis.mode_lowpass`, zero phase: sensor
-    noise and loop modes above the mode are not its oscillation) and its envelope is
+    The oscillation is low-passed at 2 f0 (:func:`sim.analysis.mode_lowpass`, 4th order, zero
+    phase: sensor noise, T_ctrl's ripple and loop modes above the mode are not its oscillation) and its envelope is
     :func:`sim.analysis.peak_envelope`, through the peaks of the half-waves. Neither has a
-    memory worth the name: an abrupt decay of known damping ratio is measured within 5 % from
-    2 to 40 Hz and zeta 0.05 to 0.7 (tests/ocm/test_kpi.py). (A band-pass f0/2 .. 2 f0 with
+    memory worth the name: an abrupt decay of known damping ratio, zeta 0.05 to 0.7, is measured
+    within 4 % from 2 to 7 Hz and within 9 % at 40 Hz (25 ticks a period; tests/ocm/test_kpi.py). (A band-pass f0/2 .. 2 f0 with
     the magnitude of the analytic signal, the measure before, rang at its low edge and read a
     decay at zeta = 0.5 as 1.6 times its length.)
 

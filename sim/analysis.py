@@ -21,22 +21,31 @@ def oscillation(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
     return x - uniform_filter1d(x, size=width, mode="nearest")
 
 
-#: the low-pass before the envelope is read, in multiples of the mode's frequency
-MODE_LOWPASS_FACTOR = 3.0
+#: the low-pass before the envelope is read: its edge in multiples of the mode's frequency
+#: and its order (Butterworth)
+MODE_LOWPASS_FACTOR = 2.0
+MODE_LOWPASS_ORDER = 4
 
 
 def mode_filter_sos(ts: float, f0_hz: float) -> np.ndarray:
-    """The filter that takes noise above the mode out before its envelope is read: a
-    2nd-order Butterworth low-pass at 3 f0 (second-order sections), applied forward and
-    backward by :func:`mode_lowpass` (zero phase, |H|^2). A low-pass only: its edge far above
-    the mode has little memory there (a few ms at 7 Hz), where a band-pass's low edge (f0/2)
-    rings for a period and more after a fast transient. At 2 f0 it lowered the abrupt first
-    half-wave of a decay at zeta = 0.7 by a tenth. Its edge stays below 0.9 times the Nyquist
-    frequency (for a mode above 0.15 times the sampling rate)."""
+    """The filter that takes what is above the mode out before its envelope is read: a
+    4th-order Butterworth low-pass at 2 f0 (second-order sections), applied forward and
+    backward by :func:`mode_lowpass` (zero phase, |H|^2: flat to 0.4 % at f0, 1/88 at 3.5 f0).
+
+    A low-pass only: its edge above the mode has little memory there, where a band-pass's low
+    edge (f0/2) rang for a period and more after a fast transient. What it must take out is
+    mostly T_mot's: the quasi-static reference follows the motor torque at every frequency,
+    the shaft does not, so T_ctrl's ripple from the w2 quantisation (a sawtooth at the rate
+    the wheel speed steps, 53 Hz and its harmonics on a 15 Hz plant) is in T_gear - reference.
+    A 2nd-order edge at 3 f0 left a third of it there (1.1 of 3.2 Nm RMS), above 5 % of a
+    tip-in's first peak; this one leaves 0.11 Nm. Its
+    edge stays below 0.9 times the Nyquist frequency (for a mode above 0.225 times the
+    sampling rate)."""
     nyquist = 0.5 / ts if ts > 0.0 else 0.0
     if not (f0_hz > 0.0 and ts > 0.0 and f0_hz < 0.8 * nyquist):
         raise ValueError(f"need 0 < f0_hz < 0.8 times the Nyquist frequency, got f0_hz={f0_hz}, ts={ts}")
-    return butter(2, min(MODE_LOWPASS_FACTOR * f0_hz, 0.9 * nyquist), btype="low", fs=1.0 / ts, output="sos")
+    edge = min(MODE_LOWPASS_FACTOR * f0_hz, 0.9 * nyquist)
+    return butter(MODE_LOWPASS_ORDER, edge, btype="low", fs=1.0 / ts, output="sos")
 
 
 def mode_lowpass(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:

@@ -77,16 +77,16 @@ def test_settling_time_of_known_decays_from_2_to_40_hz(f0, zeta):
     envelope's settling time, from lightly to strongly damped, clean and with noise above the
     mode (a tone at 5 f0 and uniform noise, 1 % of the amplitude each). The band-pass with
     the analytic signal measured before read zeta = 0.5 at 7 Hz as 1.6 times its length. At
-    40 Hz a period is 25 ticks and the first peak 6 ticks in, so it is read within 8 %."""
+    40 Hz a period is 25 ticks and the first peak 6 ticks in, so it is read within 9 %."""
     t, ref, x, expected = _decay(f0, zeta)
-    rel = 0.03 if f0 <= 7.0 else 0.08
+    rel = 0.04 if f0 <= 7.0 else 0.09
     assert settling_times(ref + x, ref, TS, f0, reference=ref)[0] == pytest.approx(expected, rel=rel)
     rng = np.random.default_rng(0)
     noise = 0.3 * np.sin(2 * np.pi * 5 * f0 * t + 0.3) + 0.3 * rng.uniform(-1, 1, t.size)
     noisy = settling_times(ref + x + noise, ref, TS, f0, reference=ref)[0]
     # at zeta = 0.7 the second half-wave is 4.6 % of the first, and the noise can lift it over
     # 5 %: then the settling ends one half-wave later, within a quarter period
-    assert noisy == pytest.approx(expected, rel=0.1) if zeta < 0.7 else abs(noisy - expected) < 0.25 / f0
+    assert noisy == pytest.approx(expected, rel=0.12) if zeta < 0.7 else abs(noisy - expected) < 0.25 / f0
 
 
 def test_peak_envelope_of_an_exponential_decay_is_the_exponential():
