@@ -3,14 +3,18 @@ the paper scenario's plant, run on the nonlinear loop (backlash, CAN delay, w2 q
 the envelope) over the seed's drive, without and with control.
 
 Reports, as one JSON object per design variant (the default targets without and with the
-seed's backlash model in the observer, and the default with the linear settling bound
-``max_settling_s = 0.18`` for this 7 Hz plant, a trade-off study, not a default): the linear
-design report, the KPIs on the nominal plant, on the four
-corners J2 x (0.7 | 1.3), C x (0.7 | 1.3) with the backlash doubled (the design unchanged), on
-the extended validation model (tyre with relaxation, progressive stiffness, contact damping,
-friction, ripple), and the growth of the oscillation at the drive's zero crossings.
+seed's backlash model in the observer): the linear design report, the KPIs on the nominal
+plant, on the four corners J2 x (0.7 | 1.3), C x (0.7 | 1.3) with the backlash doubled (the
+design unchanged), on the extended validation model (tyre with relaxation, progressive
+stiffness, contact damping, friction, ripple), and the growth of the oscillation at the
+drive's zero crossings.
 
-Usage: python benchmarks/damping.py [--quick]   (quick: fewer design iterations)
+With ``--general``: the default design on other drive trains instead, the paper plant with
+its stiffness scaled to a first mode from 2 to 40 Hz (10 ticks of CAN delay), and at 7 and
+15 Hz with a 20-tick delay and with J1 x 3 and a 5-tick delay: the nominal KPIs, the
+linear damping, margin and T_ctrl noise, and the settling on the four corners.
+
+Usage: python benchmarks/damping.py [--quick] [--general]   (quick: fewer design iterations)
 """
 
 from __future__ import annotations
@@ -36,8 +40,7 @@ def measure(quick: bool) -> list[dict]:
     N = sensors.w2_delay_samples
     p = ds.NominalPlant.from_plant(plant)
     out = []
-    variants = {"none": ds.DesignTargets(observer_backlash="none"), "model": ds.DesignTargets(observer_backlash="model"),
-                "none, settling <= 0.18 s": ds.DesignTargets(observer_backlash="none", max_settling_s=0.18)}  # fmt: skip
+    variants = {"none": ds.DesignTargets(observer_backlash="none"), "model": ds.DesignTargets(observer_backlash="model")}
     for variant, targets in variants.items():
         t0 = time.perf_counter()
         ps, rep = ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40, targets=targets,
@@ -58,5 +61,32 @@ def measure(quick: bool) -> list[dict]:
     return out
 
 
+def measure_general(quick: bool) -> list[dict]:
+    from sim.plant import first_mode_hz
+
+    plant0, sensors0, timing = paper_setup()
+    cases = [(f0, 1.0, 10) for f0 in (2.0, 3.0, 7.0, 15.0, 30.0, 40.0)] + [(7.0, 1.0, 20), (15.0, 1.0, 20),
+                                                                           (7.0, 3.0, 5), (15.0, 3.0, 5)]  # fmt: skip
+    out = []
+    for f0, j1, N in cases:
+        pl = plant0.model_copy(update={"J1_kgm2": plant0.J1_kgm2 * j1})
+        plant = pl.model_copy(update={"stiffness_Nm_per_rad": pl.stiffness_Nm_per_rad * (f0 / first_mode_hz(pl)) ** 2})
+        sensors = sensors0.model_copy(update={"w2_delay_samples": N})
+        t0 = time.perf_counter()
+        ps, rep = ds.design_parameter_set(ds.NominalPlant.from_plant(plant), timing.sample_time_s, N,
+                                          maxiter=20 if quick else 40, envelope=Envelope(T_ctrl_max_Nm=100.0))
+        k = damping_report(plant, sensors, timing, ps)
+        res = {"f0_hz": f0, "J1_factor": j1, "delay_ticks": N, "design_s": round(time.perf_counter() - t0, 2),
+               "damping": rep.drive_train_damping[0], "min_damping_1_40_hz": rep.min_damping_1_40_hz[0],
+               "modulus_margin": rep.modulus_margin[0], "T_ctrl_noise_Nm": rep.T_ctrl_noise_Nm[0]}  # fmt: skip
+        res.update({key: float(k[key]) for key in KEYS + ("crossing_growth_max",)})
+        res["corner_settling_s"] = [float(damping_report(corner_plant(plant, a, b), sensors, timing, ps)["settling_time_s"])
+                                    for a, b in ((0.7, 0.7), (0.7, 1.3), (1.3, 0.7), (1.3, 1.3))]  # fmt: skip
+        print(json.dumps(res), file=sys.stderr, flush=True)
+        out.append(res)
+    return out
+
+
 if __name__ == "__main__":
-    print(json.dumps(measure("--quick" in sys.argv), indent=1))
+    quick = "--quick" in sys.argv
+    print(json.dumps(measure_general(quick) if "--general" in sys.argv else measure(quick), indent=1))

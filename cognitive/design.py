@@ -43,6 +43,7 @@ __all__ = [
     "default_kalman_gains",
     "loop_margins",
     "reference_weight",
+    "control_noise_rms",
 ]
 
 
@@ -261,7 +262,9 @@ class DesignReport:
     1/|L| where L crosses the positive real axis (the factor on G_c that would reach the
     critical point; inf if it never crosses); ``phase_margin_deg`` the smallest angle between L
     and 1 where |L| = 1 (180 if |L| never reaches 1). ``poles_1_40_hz``: the
-    closed-loop poles with a mode from 1 to 40 Hz, as (frequency Hz, damping ratio) pairs."""
+    closed-loop poles with a mode from 1 to 40 Hz, as (frequency Hz, damping ratio) pairs.
+    ``T_ctrl_noise_Nm``: the RMS of T_ctrl caused by white noise on the CAN wheel speed (the
+    w2 quantisation, std Q/sqrt(12); :func:`control_noise_rms`)."""
 
     plants: tuple[str, ...]
     drive_train_damping: tuple[float, ...]
@@ -276,6 +279,7 @@ class DesignReport:
     poles_1_40_hz: tuple[tuple[tuple[float, float], ...], ...] = ()
     plant_parameters: tuple[dict, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
+    T_ctrl_noise_Nm: tuple[float, ...] = ()
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -306,12 +310,28 @@ def loop_margins(L: np.ndarray) -> tuple[float, float, float]:
     return mm, gm, pm
 
 
-def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=None) -> DesignReport:
-    """Closed-loop poles, drive-train damping, band damping and margins on each plant;
-    ``open_loops``: the plants' :class:`cognitive.linear.OpenLoop` with ``ps``'s observer, if
-    already built."""
+#: points of the design's frequency grid from 0 to the Nyquist frequency (the noise RMS,
+#: the margins and the out-of-band sensitivity of the search)
+DESIGN_GRID = 600
+
+
+def control_noise_rms(ol: lin.OpenLoop, c: DampingController, w2_noise_rad_s: float) -> float:
+    """RMS of T_ctrl in Nm caused by white noise of std ``w2_noise_rad_s`` on the CAN wheel
+    speed, in the loop closed by ``c``: G_c Nv / (1 - G_c H) over a uniform grid up to the
+    Nyquist frequency (Parseval)."""
+    w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
+    H, Nv = lin.frequency_responses(ol, w)
+    Gc = lin.gc_at(c, np.exp(-1j * w * ol.ts))
+    return math.sqrt(float(np.mean(np.abs(Gc * Nv / (1.0 - Gc * H)) ** 2))) * w2_noise_rad_s
+
+
+def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=None,
+                  w2_noise_rad_s: float = 0.5 / math.sqrt(12.0)) -> DesignReport:
+    """Closed-loop poles, drive-train damping, band damping, margins and T_ctrl noise (for
+    w2 noise of std ``w2_noise_rad_s``) on each plant; ``open_loops``: the plants'
+    :class:`cognitive.linear.OpenLoop` with ``ps``'s observer, if already built."""
     ts = ps.sample_time_s
-    dd, df, bd, mm, mp, gm, pm, poles = [], [], [], [], [], [], [], []
+    dd, df, bd, mm, mp, gm, pm, poles, noise = [], [], [], [], [], [], [], [], []
     for j, (name, p) in enumerate(plants.items()):
         pl = p.linear(ts)
         ol = lin.open_loop(pl, ps) if open_loops is None else open_loops[j]  # poles, locus, margins from it
@@ -326,6 +346,7 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=
         gm.append(g)
         pm.append(ph)
         mp.append(lin.stability_radius(z))
+        noise.append(control_noise_rms(ol, ps.controller, w2_noise_rad_s))
         poles.append(tuple((round(float(f), 4), round(float(zeta), 4)) for f, zeta in
                            sorted(zip(lin.mode_frequency_hz(band, ts), lin.damping_ratio(band, ts)))))  # fmt: skip
     b = np.convolve([1.0, -1.0], ps.controller.num)
@@ -333,7 +354,7 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=
                     "backlash_half_width_rad": p.backlash_half_width_rad, "f0_hz": p.f0_hz} for p in plants.values())  # fmt: skip
     return DesignReport(tuple(plants), tuple(dd), tuple(df), tuple(bd), tuple(mm), tuple(mp),
                         lin.observer_spectral_radius(ps), float(np.sum(b) / np.sum(ps.controller.den)),
-                        tuple(gm), tuple(pm), tuple(poles), params)
+                        tuple(gm), tuple(pm), tuple(poles), params, T_ctrl_noise_Nm=tuple(noise))
 
 
 def controller_from_vector(x) -> DampingController:
@@ -368,8 +389,15 @@ class DesignTargets:
 
     ``max_settling_s`` bounds the settling time after a tip-in with a ramp of
     ``settling_ramp_s`` on the linear nominal loop, measured as :func:`ocm.kpi.settling_times`
-    measures it (the peak envelope of T_gear less its quasi-static value, low-passed at 3 f0,
+    measures it (the peak envelope of T_gear less its quasi-static value, low-passed at 2 f0,
     until it stays below 5 % of its first peak), on the linear loop (:class:`_SettlingProbe`).
+
+    ``max_effort`` bounds that T_ctrl noise (same units; None: priced only), applied to the
+    search's optimum (a search warm-started from it if it breaks the bound). A damper of
+    ratio zeta on w1 - w2 has 2 zeta units, so 2 leaves room for one. On the paper plant made
+    15 Hz the weight alone let the design buy damping with 6.3 units (8.6 Nm RMS of T_ctrl
+    at 50 - 100 Hz, a closed-loop pole at 98 Hz with zeta 0.08); on one made 30 Hz the zero
+    crossings' oscillation grew 11-fold. The designs of the 7 Hz paper plant sit near 1.
 
     ``observers`` restricts the observer to the seed's (no load estimate) or to one with a load
     estimate; ``observer_backlash = "model"`` puts the nominal backlash into the observer's model
@@ -389,6 +417,7 @@ class DesignTargets:
     observer_backlash: Literal["none", "model"] = "none"
     max_settling_s: float | None = None
     settling_ramp_s: float = 0.04
+    max_effort: float | None = 2.0
 
 
 @dataclass(frozen=True)
@@ -551,7 +580,7 @@ def design_controller(
     if not Ls:
         raise ValueError("no observer gains to design with")
     plants = [nominal] + list(corners or [])
-    w = np.linspace(1e-3, math.pi / ts, 600)
+    w = np.linspace(1e-3, math.pi / ts, DESIGN_GRID)
     P = _plant_torque_response(nominal, ts, w)  # T_ctrl -> T_gear on the nominal plant
     cands = [_candidate(x, plants, ts, delay_samples, w) for x in Ls]
     f_hz = w / (2 * math.pi)
@@ -572,7 +601,12 @@ def design_controller(
             h_cache[key] = lin._resolvent(ol.A, ol.B, ol.C, probe.z)
         return h_cache[key]
 
-    def cost_of(c: DampingController, cand: _Candidate, n_plants: int | None = None) -> float:
+    def effort_of(Gc: np.ndarray, cand: _Candidate) -> tuple[float, np.ndarray]:
+        """(T_ctrl noise in units of sigma_ref, T_ctrl per unit of w2 noise) on the nominal plant"""
+        T = Gc * cand.Nv[0] / (1.0 - Gc * cand.H[0])
+        return math.sqrt(float(np.mean(np.abs(T) ** 2))) * w2_noise_rad_s / sigma_ref, T
+
+    def cost_of(c: DampingController, cand: _Candidate, n_plants: int | None = None, effort_bound: bool = True) -> float:
         Gc = lin.gc_at(c, q)
         worst = 1.0
         pen = 0.0
@@ -597,43 +631,55 @@ def design_controller(
             Hz = H_probe(cand)
             st = probe.settling_s(1.0 / (1.0 - lin.gc_at(c, 1.0 / probe.z) * Hz))
             pen += 0.2 * max(0.0, st / t.max_settling_s - 1.0)
+        if t.effort_weight > 0.0 or t.comfort_weight > 0.0 or t.max_effort is not None:
+            effort, T = effort_of(Gc, cand)
+            if effort_bound and t.max_effort is not None:
+                pen += max(0.0, effort / t.max_effort - 1.0)
         out = -min(worst, t.damping_cap) + 20.0 * pen
-        if t.effort_weight > 0.0 or t.comfort_weight > 0.0:
-            T = Gc * cand.Nv[0] / (1.0 - Gc * cand.H[0])
-            if t.effort_weight > 0.0:
-                out += t.effort_weight * math.sqrt(float(np.mean(np.abs(T) ** 2))) * w2_noise_rad_s / sigma_ref
-            if t.comfort_weight > 0.0:
-                out += t.comfort_weight * math.sqrt(float(np.mean(np.abs(T * P) ** 2))) * w2_noise_rad_s / sigma_ref
+        if t.effort_weight > 0.0:
+            out += t.effort_weight * effort
+        if t.comfort_weight > 0.0:
+            out += t.comfort_weight * math.sqrt(float(np.mean(np.abs(T * P) ** 2))) * w2_noise_rad_s / sigma_ref
         return out
 
     cbounds = controller_bounds(nominal, ts)
 
-    def cost(x, i, n_plants=None):
+    def cost(x, i, n_plants=None, effort_bound=True):
         try:
             c = controller_from_vector(x)
         except ValueError:
             return 10.0
-        return cost_of(c, cands[i], n_plants)
+        return cost_of(c, cands[i], n_plants, effort_bound)
 
-    def search(i, x0=None, maxiter=maxiter, n_plants=None):
+    def search(i, x0=None, maxiter=maxiter, n_plants=None, effort_bound=False):
         """DE over G_c for observer i (around x0 if given), then Nelder-Mead; on the first
-        ``n_plants`` plants only if given (the nominal first)."""
+        ``n_plants`` plants only if given (the nominal first); with ``effort_bound`` under
+        ``targets.max_effort``."""
         init = "latinhypercube"
         if x0 is not None:
             lo, hi = np.array(cbounds).T
             rng = np.random.default_rng(seed)
             init = np.clip(x0 + rng.normal(0.0, 0.05, (popsize * 6, 6)) * (hi - lo), lo, hi)
             init[0] = x0
-        res = differential_evolution(cost, cbounds, args=(i, n_plants), seed=seed, maxiter=maxiter, popsize=popsize,
-                                     tol=1e-3, polish=False, init=init)
+        res = differential_evolution(cost, cbounds, args=(i, n_plants, effort_bound), seed=seed, maxiter=maxiter,
+                                     popsize=popsize, tol=1e-3, polish=False, init=init)
         if n_plants is not None:
             return res.x, float(res.fun)
-        pol = minimize(cost, res.x, args=(i,), method="Nelder-Mead",
+        pol = minimize(cost, res.x, args=(i, None, effort_bound), method="Nelder-Mead",
                        options=dict(maxfev=600, xatol=1e-6, fatol=1e-6))
         return (pol.x, float(pol.fun)) if pol.fun < res.fun else (res.x, float(res.fun))
 
+    def bounded(i, x, f):
+        """The search's optimum (x, f) for observer i under the effort bound: itself if it
+        keeps the bound, else a search warm-started from it. (A search under the bound from the
+        start ended far from the best damping: on a 15 Hz plant with J1 > J2, 0.20 where the
+        warm start finds more.)"""
+        if t.max_effort is None or effort_of(lin.gc_at(controller_from_vector(x), q), cands[i])[0] <= t.max_effort:
+            return x, f
+        return search(i, x, effort_bound=True)
+
     if len(cands) == 1:
-        x, f = search(0)
+        x, f = bounded(0, *search(0))
         return controller_from_vector(x), f, 0
     # observer and G_c together. A search over G_c for one observer is reliable, a joint one
     # with the observer's index as an integer is not (the best G_c differs between observers).
@@ -649,7 +695,7 @@ def design_controller(
     order = [int(j) for j in np.argsort(-np.minimum(bound, t.damping_cap), kind="stable")]
     short = {j: search(j, maxiter=max(6, maxiter // 4), n_plants=1) for j in order[:n_screen]}
     best = sorted(short, key=lambda j: short[j][1])[:n_starts]
-    found = {j: search(j, short[j][0]) for j in best}
+    found = {j: bounded(j, *search(j, short[j][0])) for j in best}
     i, (x, f) = min(found.items(), key=lambda kv: kv[1][1])
     return controller_from_vector(x), f, i
 
@@ -703,7 +749,7 @@ def design_parameter_set(
     plants = {"nominal": nominal}
     if robust:
         plants.update({f"corner{i}": p for i, p in enumerate(uncertainty_corners(nominal))})
-    return ps, design_report(ps, plants)
+    return ps, design_report(ps, plants, w2_noise_rad_s=w2_noise_rad_s)
 
 
 def controller_matched(zeros_s, poles_s, gain: float, ts: float) -> DampingController:

@@ -143,6 +143,10 @@ def test_default_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min)
     assert rep.drive_train_damping[0] >= zeta_min and rep.min_damping_1_40_hz[0] >= 0.4
     assert rep.modulus_margin[0] >= 0.5
     assert min(rep.drive_train_damping[1:]) >= zeta_min - 0.05 and min(rep.modulus_margin[1:]) >= 0.45
+    # the T_ctrl noise of the w2 quantisation is held within DesignTargets.max_effort (2) units
+    # of J1 w0 Q/sqrt(12) (the penalty may overshoot it by a hair)
+    sigma_ref = p.J1_kgm2 * 2 * math.pi * p.f0_hz * 0.5 / math.sqrt(12.0)
+    assert 0.0 < rep.T_ctrl_noise_Nm[0] <= 2.02 * sigma_ref
     # no new oscillation outside the band: |S| <= 3 dB there on the nominal plant
     pl = p.linear(0.001)
     w = 2 * math.pi * np.linspace(1.0, 40.0, 400)
@@ -174,6 +178,34 @@ def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
         update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})}))
     assert 0.05 < st < 1.0
     assert st == pytest.approx(k["settling_time_s"], abs=0.003)
+
+
+def test_control_noise_rms_equals_the_simulated_loop_with_white_w2_noise():
+    """The design's T_ctrl noise (the w2 quantisation as white noise, Parseval over the
+    frequency grid) is what the compiled loop gives with white w2 noise of that std: no
+    backlash, no quantisation, the envelope wide open, steady driving far above any speed
+    threshold."""
+    from ocm.paper import paper_setup
+    from ocm import loop as lp
+    from sim.config import ConstantProfile, DriveConfig
+    from sim.plant import effective_J2, initial_plant_state
+
+    plant, sensors, timing = paper_setup()
+    plant = plant.model_copy(update={"backlash_half_width_rad": 0.0})
+    sd = 0.5 / math.sqrt(12.0)
+    sensors = sensors.model_copy(update={"w2_quantisation_rad_s": 0.0, "w2_noise_rad_s": sd})
+    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, 0.05, 0.0, 40.0, 0.7)
+    L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0, load_walk_Nm=0.02)
+    c = ds.controller_from_vector([-20.0, 1.3, -0.65, 0.2, -0.25, 0.2])
+    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    ps = ps.model_copy(update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})})
+    predicted = ds.control_noise_rms(lin.open_loop(p.linear(0.001), ps), c, sd)
+    drive = DriveConfig(duration_s=20.0, driver=ConstantProfile(torque_Nm=30.0))
+    loop = lp.make_closed_loop(plant, sensors, timing, drive, ps, seed=3)
+    res = lp.simulate(loop, lp.initial_state(loop, initial_plant_state(plant, 200.0)), record=("T_ctrl_Nm",))
+    T = res.signals["T_ctrl_Nm"][2000:, 0]
+    assert predicted > 0.05
+    assert np.std(T) == pytest.approx(predicted, rel=0.03)  # 18 000 ticks: 1 % of sampling error
 
 
 def test_design_is_deterministic_and_its_id_names_its_content():
