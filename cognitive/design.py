@@ -396,8 +396,8 @@ class DesignTargets:
     search's optimum (a search warm-started from it if it breaks the bound). A damper of
     ratio zeta on w1 - w2 has 2 zeta units, so 2 leaves room for one. On the paper plant made
     15 Hz the weight alone let the design buy damping with 6.3 units (8.6 Nm RMS of T_ctrl
-    at 50 - 100 Hz, a closed-loop pole at 98 Hz with zeta 0.08); on one made 30 Hz the zero
-    crossings' oscillation grew 11-fold. The designs of the 7 Hz paper plant sit near 1.
+    at 50 - 100 Hz, a closed-loop pole at 98 Hz with zeta 0.08); bounded, it has 0.3 units
+    (0.4 Nm) at damping 0.58. The designs of the 7 Hz paper plant sit near 1.
 
     ``observers`` restricts the observer to the seed's (no load estimate) or to one with a load
     estimate; ``observer_backlash = "model"`` puts the nominal backlash into the observer's model

@@ -83,12 +83,13 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
     transients).
 
     The oscillation is low-passed at 2 f0 (:func:`sim.analysis.mode_lowpass`, 4th order, zero
-    phase: sensor noise, T_ctrl's ripple and loop modes above the mode are not its oscillation) and its envelope is
-    :func:`sim.analysis.peak_envelope`, through the peaks of the half-waves. Neither has a
-    memory worth the name: an abrupt decay of known damping ratio, zeta 0.05 to 0.7, is measured
-    within 4 % from 2 to 7 Hz and within 9 % at 40 Hz (25 ticks a period; tests/ocm/test_kpi.py). (A band-pass f0/2 .. 2 f0 with
-    the magnitude of the analytic signal, the measure before, rang at its low edge and read a
-    decay at zeta = 0.5 as 1.6 times its length.)
+    phase: sensor noise, T_ctrl's ripple and loop modes above the mode are not its
+    oscillation) and its envelope is :func:`sim.analysis.peak_envelope`, through the peaks of
+    the half-waves. Neither has a memory worth the name: an abrupt decay of known damping
+    ratio, zeta 0.05 to 0.7, is measured within 4 % from 2 to 7 Hz and within 9 % at 40 Hz (25
+    ticks a period; tests/ocm/test_kpi.py). (A band-pass f0/2 .. 2 f0 with the magnitude of
+    the analytic signal, the measure before, rang at its low edge and read a decay at
+    zeta = 0.5 as 1.6 times its length.)
 
     With ``reference`` (the quasi-static shaft torque, :func:`quasi_static_gear_torque`) the
     oscillation is T_gear - reference, and the first peak is the largest envelope value up to

@@ -36,9 +36,9 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
 def test_the_default_design_for_the_paper_scenario_meets_the_damping_targets(tmp_path):
     """`ocm.simulate.run_paper_design`: cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10
     ticks of CAN delay, w2 quantised to 0.5 rad/s), run on the nonlinear loop over the seed's
-    drive. The real-time issue's nominal targets except the settling time (0.24 s here against
-    0.2 s, asserted loosely), no growth at the zero crossings, robustness on two corners with
-    the backlash doubled. The full set of numbers is in benchmarks/damping.py."""
+    drive. The real-time issue's nominal targets, no growth at the zero crossings, robustness
+    on two corners with the backlash doubled. The full set of numbers is in
+    benchmarks/damping.py."""
     import json
 
     from controller.params import ParameterSet
@@ -57,7 +57,7 @@ def test_the_default_design_for_the_paper_scenario_meets_the_damping_targets(tmp
     assert k["peak_reduction_db"] >= 20.0 and k["peak_reduction_at_f0_db"] >= 30.0
     assert k["out_of_band_excess_db"] <= 3.0
     assert k["stationary_torque_change"] < 1e-3
-    assert k["settling_time_s"] < 0.3 and k["settling_time_uncontrolled_s"] > 2.0
+    assert k["settling_time_s"] <= 0.2 and k["settling_time_uncontrolled_s"] > 2.0
     assert k["crossing_growth_max"] < 1.0
     # the seed's literal root-locus structure damps far less at the same margin
     lit = s["seed_literal_structure"]
