@@ -606,7 +606,7 @@ def design_controller(
         T = Gc * cand.Nv[0] / (1.0 - Gc * cand.H[0])
         return math.sqrt(float(np.mean(np.abs(T) ** 2))) * w2_noise_rad_s / sigma_ref, T
 
-    def cost_of(c: DampingController, cand: _Candidate, n_plants: int | None = None, effort_bound: bool = True) -> float:
+    def cost_of(c: DampingController, cand: _Candidate, n_plants: int | None = None, effort_bound: bool = False) -> float:
         Gc = lin.gc_at(c, q)
         worst = 1.0
         pen = 0.0
@@ -644,7 +644,7 @@ def design_controller(
 
     cbounds = controller_bounds(nominal, ts)
 
-    def cost(x, i, n_plants=None, effort_bound=True):
+    def cost(x, i, n_plants=None, effort_bound=False):
         try:
             c = controller_from_vector(x)
         except ValueError:
