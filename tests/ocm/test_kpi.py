@@ -104,6 +104,11 @@ def test_peak_envelope_of_an_exponential_decay_is_the_exponential():
     assert np.all(env >= np.abs(x))
     with pytest.raises(ValueError, match="1-D"):
         peak_envelope(np.zeros((3, 3)), TS, f0)
+    with pytest.raises(ValueError, match="f0_hz > 0"):
+        peak_envelope(x, TS, 0.0)
+    # a mode the sampling cannot carry is named, not filtered into nonsense
+    with pytest.raises(ValueError, match="Nyquist"):
+        settling_times(x, np.zeros_like(x), TS, 450.0)
 
 
 def test_quasi_static_gear_torque_of_a_rigid_train():
