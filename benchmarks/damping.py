@@ -33,6 +33,8 @@ from ocm.paper import corner_plant, damping_report, extended_plant, paper_setup 
 
 KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db",
         "settling_time_s", "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm")  # fmt: skip
+#: the uncertainty corners: J2 and C factors (the backlash doubled by ocm.paper.corner_plant)
+CORNERS = {"J2x0.7_Cx0.7": (0.7, 0.7), "J2x0.7_Cx1.3": (0.7, 1.3), "J2x1.3_Cx0.7": (1.3, 0.7), "J2x1.3_Cx1.3": (1.3, 1.3)}
 
 
 def measure(quick: bool) -> list[dict]:
@@ -51,8 +53,7 @@ def measure(quick: bool) -> list[dict]:
         k = damping_report(plant, sensors, timing, ps)
         res["nominal"] = {key: float(k[key]) for key in KEYS + ("crossing_growth_max",)}
         res["corners"] = {}
-        for name, (a, b) in {"J2x0.7_Cx0.7": (0.7, 0.7), "J2x0.7_Cx1.3": (0.7, 1.3), "J2x1.3_Cx0.7": (1.3, 0.7),
-                             "J2x1.3_Cx1.3": (1.3, 1.3)}.items():  # fmt: skip
+        for name, (a, b) in CORNERS.items():
             kc = damping_report(corner_plant(plant, a, b), sensors, timing, ps)
             res["corners"][name] = {key: float(kc[key]) for key in KEYS}
         ke = damping_report(extended_plant(plant), sensors, timing, ps)
@@ -81,7 +82,7 @@ def measure_general(quick: bool) -> list[dict]:
                "modulus_margin": rep.modulus_margin[0], "T_ctrl_noise_Nm": rep.T_ctrl_noise_Nm[0]}  # fmt: skip
         res.update({key: float(k[key]) for key in KEYS + ("crossing_growth_max",)})
         res["corner_settling_s"] = [float(damping_report(corner_plant(plant, a, b), sensors, timing, ps)["settling_time_s"])
-                                    for a, b in ((0.7, 0.7), (0.7, 1.3), (1.3, 0.7), (1.3, 1.3))]  # fmt: skip
+                                    for a, b in CORNERS.values()]  # fmt: skip
         print(json.dumps(res), file=sys.stderr, flush=True)
         out.append(res)
     return out

@@ -40,6 +40,7 @@ __all__ = [
     "design_convex",
     "design_best",
     "tip_in_grid",
+    "grid_response",
     "default_kalman_gains",
     "loop_margins",
     "reference_weight",
@@ -315,14 +316,24 @@ def loop_margins(L: np.ndarray) -> tuple[float, float, float]:
 DESIGN_GRID = 600
 
 
+def _grid_rms(X: np.ndarray) -> float:
+    """RMS of a signal from its response to white noise of unit std on a uniform frequency
+    grid up to the Nyquist frequency (Parseval)."""
+    return math.sqrt(float(np.mean(np.abs(X) ** 2)))
+
+
+def _noise_to_ctrl(Gc: np.ndarray, H: np.ndarray, Nv: np.ndarray) -> np.ndarray:
+    """T_ctrl per unit of w2 noise in the closed loop: G_c Nv / (1 - G_c H)."""
+    return Gc * Nv / (1.0 - Gc * H)
+
+
 def control_noise_rms(ol: lin.OpenLoop, c: DampingController, w2_noise_rad_s: float) -> float:
     """RMS of T_ctrl in Nm caused by white noise of std ``w2_noise_rad_s`` on the CAN wheel
-    speed, in the loop closed by ``c``: G_c Nv / (1 - G_c H) over a uniform grid up to the
-    Nyquist frequency (Parseval)."""
+    speed, in the loop closed by ``c``, over the design's frequency grid (what
+    ``DesignTargets.max_effort`` bounds, in other units)."""
     w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
     H, Nv = lin.frequency_responses(ol, w)
-    Gc = lin.gc_at(c, np.exp(-1j * w * ol.ts))
-    return math.sqrt(float(np.mean(np.abs(Gc * Nv / (1.0 - Gc * H)) ** 2))) * w2_noise_rad_s
+    return _grid_rms(_noise_to_ctrl(lin.gc_at(c, np.exp(-1j * w * ol.ts)), H, Nv)) * w2_noise_rad_s
 
 
 def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=None,
@@ -440,6 +451,17 @@ def _plant_torque_response(p: NominalPlant, ts: float, w: np.ndarray) -> np.ndar
     return lin._resolvent(pl.A, pl.B, _gear_torque_row(p), np.exp(1j * w * ts))
 
 
+def grid_response(A: np.ndarray, B: np.ndarray, C: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """C (zI - A)^-1 B on an FFT grid z (z[0] = 1) of a drive train whose free-rolling pole at
+    z = 1 cancels in C: the solve at z = 1 itself is singular, so the DC bin is taken from just
+    beside it (its real part)."""
+    zz = np.array(z, dtype=complex)
+    zz[0] = np.exp(1j * 1e-4 * 2.0 * np.pi / zz.size)
+    out = lin._resolvent(A, B, C, zz)
+    out[0] = out[0].real
+    return out
+
+
 def tip_in_grid(p: NominalPlant, ts: float, ramp_s: float, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """A tip-in on an FFT grid of n ticks: (z = e^{2 pi j k/n}, the spectrum of a driver torque
     pulse of 1 Nm, up at tick 100 and down at tick n/2 + 100 with ramps of ``ramp_s``, the power
@@ -475,12 +497,7 @@ class _SettlingProbe:
         J1, J2 = p.J1_kgm2, p.J2_kgm2
         Tm = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
         Tl = np.array([0.0, p.viscous_load_Nms_per_rad, 0.0, 0.0, 0.0])  # the viscous load
-        # the free-rolling pole at z = 1 cancels in the deviation (0 at DC), but the solve at
-        # z = 1 itself is singular: the DC bin from just beside it
-        zz = self.z.copy()
-        zz[0] = np.exp(1j * 1e-4 * 2.0 * np.pi / n)
-        dev = lin._resolvent(pl.A, pl.B, _gear_torque_row(p) - (J2 * Tm + J1 * Tl) / (J1 + J2), zz)
-        dev[0] = dev[0].real
+        dev = grid_response(pl.A, pl.B, _gear_torque_row(p) - (J2 * Tm + J1 * Tl) / (J1 + J2), self.z)  # 0 at DC
         self.base = dev * U * np.abs(Lf) ** 2
         self.start, self.ramp = 100, r
         self.period = max(1, int(round(1.0 / (p.f0_hz * ts))))
@@ -603,8 +620,8 @@ def design_controller(
 
     def effort_of(Gc: np.ndarray, cand: _Candidate) -> tuple[float, np.ndarray]:
         """(T_ctrl noise in units of sigma_ref, T_ctrl per unit of w2 noise) on the nominal plant"""
-        T = Gc * cand.Nv[0] / (1.0 - Gc * cand.H[0])
-        return math.sqrt(float(np.mean(np.abs(T) ** 2))) * w2_noise_rad_s / sigma_ref, T
+        T = _noise_to_ctrl(Gc, cand.H[0], cand.Nv[0])
+        return _grid_rms(T) * w2_noise_rad_s / sigma_ref, T
 
     def cost_of(c: DampingController, cand: _Candidate, n_plants: int | None = None, effort_bound: bool = False) -> float:
         Gc = lin.gc_at(c, q)
@@ -639,7 +656,7 @@ def design_controller(
         if t.effort_weight > 0.0:
             out += t.effort_weight * effort
         if t.comfort_weight > 0.0:
-            out += t.comfort_weight * math.sqrt(float(np.mean(np.abs(T * P) ** 2))) * w2_noise_rad_s / sigma_ref
+            out += t.comfort_weight * _grid_rms(T * P) * w2_noise_rad_s / sigma_ref
         return out
 
     cbounds = controller_bounds(nominal, ts)

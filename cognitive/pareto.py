@@ -117,12 +117,7 @@ class _TipIn:
         self.n, self.ts, self.p = n, ts, p
         self.z, self.U, self.Bp, _ = ds.tip_in_grid(p, ts, ramp_s, n)
         pl = p.linear(ts)
-        # T_ref -> T_gear; the free-rolling pole at z = 1 cancels in the shaft torque, but the
-        # solve at z = 1 itself is singular: the DC bin from just beside it
-        zz = self.z.copy()
-        zz[0] = np.exp(1j * 1e-4 * 2.0 * np.pi / n)
-        self.Gg = lin._resolvent(pl.A, pl.B, ds._gear_torque_row(p), zz)
-        self.Gg[0] = self.Gg[0].real
+        self.Gg = ds.grid_response(pl.A, pl.B, ds._gear_torque_row(p), self.z)  # T_ref -> T_gear
         self.step = p.J2_kgm2 / (p.J1_kgm2 + p.J2_kgm2)  # quasi-static T_gear per Nm of T_ref
 
     def gear_torque(self, S: np.ndarray) -> np.ndarray:

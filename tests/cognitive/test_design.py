@@ -156,10 +156,11 @@ def test_default_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min)
     assert 20 * np.log10(S.max()) <= 3.0
 
 
-def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
-    """The design's frequency-domain settling time is the KPI's on the simulated loop (no
-    backlash, no quantisation: the linear case it models)."""
-    from ocm.paper import paper_setup, tip_in_drive, with_and_without
+def _linear_paper_loop():
+    """The paper setup made linear (no backlash, no w2 quantisation), its two-mass model, and a
+    fixed parameter set on it (Kalman gains, a G_c that damps, the envelope wide open):
+    (plant, sensors, timing, nominal, set)."""
+    from ocm.paper import paper_setup
     from sim.plant import effective_J2
 
     plant, sensors, timing = paper_setup()
@@ -169,13 +170,21 @@ def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
     L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0, load_walk_Nm=0.02)
     c = ds.controller_from_vector([-20.0, 1.3, -0.65, 0.2, -0.25, 0.2])
     ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    return plant, sensors, timing, p, ps.model_copy(update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})})
+
+
+def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
+    """The design's frequency-domain settling time is the KPI's on the simulated loop (no
+    backlash, no quantisation: the linear case it models)."""
+    from ocm.paper import tip_in_drive, with_and_without
+
+    plant, sensors, timing, p, ps = _linear_paper_loop()
     probe = ds._SettlingProbe(p, 0.001, 0.04)
     ol = lin.open_loop(p.linear(0.001), ps)
     H = lin._resolvent(ol.A, ol.B, ol.C, probe.z)
     G = lin.controller_response(ps, np.angle(probe.z) / 0.001)
     st = probe.settling_s(1.0 / (1.0 - G * H))
-    _, _, k = with_and_without(plant, sensors, timing, tip_in_drive(), ps.model_copy(
-        update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})}))
+    _, _, k = with_and_without(plant, sensors, timing, tip_in_drive(), ps)
     assert 0.05 < st < 1.0
     assert st == pytest.approx(k["settling_time_s"], abs=0.003)
 
@@ -185,21 +194,14 @@ def test_control_noise_rms_equals_the_simulated_loop_with_white_w2_noise():
     frequency grid) is what the compiled loop gives with white w2 noise of that std: no
     backlash, no quantisation, the envelope wide open, steady driving far above any speed
     threshold."""
-    from ocm.paper import paper_setup
     from ocm import loop as lp
     from sim.config import ConstantProfile, DriveConfig
-    from sim.plant import effective_J2, initial_plant_state
+    from sim.plant import initial_plant_state
 
-    plant, sensors, timing = paper_setup()
-    plant = plant.model_copy(update={"backlash_half_width_rad": 0.0})
+    plant, sensors, timing, p, ps = _linear_paper_loop()
     sd = 0.5 / math.sqrt(12.0)
-    sensors = sensors.model_copy(update={"w2_quantisation_rad_s": 0.0, "w2_noise_rad_s": sd})
-    p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, 0.05, 0.0, 40.0, 0.7)
-    L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0, load_walk_Nm=0.02)
-    c = ds.controller_from_vector([-20.0, 1.3, -0.65, 0.2, -0.25, 0.2])
-    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
-    ps = ps.model_copy(update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})})
-    predicted = ds.control_noise_rms(lin.open_loop(p.linear(0.001), ps), c, sd)
+    sensors = sensors.model_copy(update={"w2_noise_rad_s": sd})
+    predicted = ds.control_noise_rms(lin.open_loop(p.linear(0.001), ps), ps.controller, sd)
     drive = DriveConfig(duration_s=20.0, driver=ConstantProfile(torque_Nm=30.0))
     loop = lp.make_closed_loop(plant, sensors, timing, drive, ps, seed=3)
     res = lp.simulate(loop, lp.initial_state(loop, initial_plant_state(plant, 200.0)), record=("T_ctrl_Nm",))

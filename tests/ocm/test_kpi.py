@@ -49,10 +49,16 @@ def test_settling_time_of_a_decaying_oscillation_after_a_tip_in():
     # from its first peak, right after the step (a quarter period in)
     ref = 100.0 * (t >= 1.0)
     st = settling_times(noisy, Td, TS, f0, reference=ref)
-    t1 = math.atan2(math.sqrt(1 - zeta**2), zeta) / (wn * math.sqrt(1 - zeta**2))
+    t1 = _first_peak_s(f0, zeta)
     assert st[0] == pytest.approx(t1 + math.log(1 / 0.05) / (zeta * wn), rel=0.03)
     slow = ref + np.where(t >= 1.0, 30 * np.exp(-0.05 * wn * tau) * np.sin(wn * tau), 0.0)
     assert settling_times(slow, Td, TS, f0, reference=ref)[0] / st[0] == pytest.approx(2.0, rel=0.05)
+
+
+def _first_peak_s(f0, zeta):
+    """Time of the first peak of |e^{-zeta wn t} sin(wd t)|: tan(wd t) = wd / (zeta wn)."""
+    wd = 2 * np.pi * f0 * math.sqrt(1 - zeta**2)
+    return math.atan2(wd, zeta * 2 * np.pi * f0) / wd
 
 
 def _decay(f0, zeta, n_lead=1000, amplitude=30.0):
@@ -60,14 +66,13 @@ def _decay(f0, zeta, n_lead=1000, amplitude=30.0):
     of 100 Nm (the reference), long enough to settle and leave six periods; with its settling
     time: the first peak of |x| at t1, then e^{-zeta wn t} from there down to 5 %."""
     wn = 2 * np.pi * f0
-    wd = wn * math.sqrt(1 - zeta**2)
     n = n_lead + int(6 / (zeta * wn) / TS) + int(6 / (f0 * TS)) + 500
     t = np.arange(n) * TS
     tau = np.clip(t - n_lead * TS, 0.0, None)
     ref = np.where(t >= n_lead * TS, 100.0, 0.0)
+    wd = wn * math.sqrt(1 - zeta**2)
     x = np.where(t >= n_lead * TS, amplitude * np.exp(-zeta * wn * tau) * np.sin(wd * tau), 0.0)
-    t1 = math.atan2(wd, zeta * wn) / wd
-    return t, ref, x, t1 + math.log(20) / (zeta * wn)
+    return t, ref, x, _first_peak_s(f0, zeta) + math.log(20) / (zeta * wn)
 
 
 @pytest.mark.parametrize("f0", [2.0, 7.0, 40.0])
@@ -139,6 +144,6 @@ def test_settling_does_not_see_the_envelope_edge_at_the_record_end(n):
     x = ref + np.where(t >= 0.5, 10 * np.exp(-zeta * wn * tau) * np.sin(wn * tau), 0.0)
     clean = settling_times(x, np.where(t >= 0.5, 60.0, 0.0), TS, f0, reference=ref)
     tone = settling_times(x + np.sin(2 * np.pi * 101.0 * t + 0.3), np.where(t >= 0.5, 60.0, 0.0), TS, f0, reference=ref)
-    t1 = math.atan2(math.sqrt(1 - zeta**2), zeta) / (wn * math.sqrt(1 - zeta**2))
+    t1 = _first_peak_s(f0, zeta)
     assert clean[0] == pytest.approx(t1 + math.log(20) / (zeta * wn), rel=0.03)
     assert tone[0] == pytest.approx(clean[0], abs=0.002)  # without the end margin: n ms
