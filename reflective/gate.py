@@ -48,7 +48,13 @@ __all__ = [
 class Candidate:
     """A proposed set as raw numbers. ``b``, ``a``: G_c(z) = b(z^-1)/a(z^-1), four coefficients
     each; ``observer``: the fields of :class:`controller.params.ObserverParams` as a dict;
-    ``envelope``: those of :class:`controller.params.Envelope`."""
+    ``envelope``: those of :class:`controller.params.Envelope`. ``num``: for a candidate made
+    from a parameter set, that set's numerator with the zero at z = 1 factored out
+    (b = (1 - z^-1) num). The gate gives the set back with these bits: dividing (1 - z^-1) out
+    of b again by cumulative sums is not exact in floating point (n1 = (n1 - n0) + n0 can be
+    one unit in the last place off), and a set that comes back with other bits under its own id
+    runs differently from the set that was proposed. A ``num`` that does not give ``b`` (a
+    candidate whose ``b`` was edited) is not used."""
 
     id: str
     sample_time_s: float
@@ -57,12 +63,13 @@ class Candidate:
     a: tuple[float, float, float, float]
     envelope: dict = field(default_factory=dict)
     provenance: str = ""
+    num: tuple[float, float, float] | None = None
 
     @classmethod
     def from_parameter_set(cls, ps: ParameterSet) -> "Candidate":
-        b = tuple(float(x) for x in np.convolve([1.0, -1.0], ps.controller.num))
-        return cls(ps.id, ps.sample_time_s, ps.observer.model_dump(), b, tuple(ps.controller.den),
-                   ps.envelope.model_dump(), ps.provenance)  # fmt: skip
+        return cls(ps.id, ps.sample_time_s, ps.observer.model_dump(), _times_difference(ps.controller.num),
+                   tuple(ps.controller.den), ps.envelope.model_dump(), ps.provenance,
+                   tuple(float(x) for x in ps.controller.num))  # fmt: skip
 
     def numbers(self) -> dict[str, float]:
         out = {"sample_time_s": self.sample_time_s}
@@ -140,11 +147,20 @@ class Analysis(Protocol):
     def manoeuvres(self, ps: ParameterSet) -> dict[str, ManoeuvreResult]: ...
 
 
+def _times_difference(num) -> tuple[float, ...]:
+    """b = (1 - q) num(q), q = z^-1."""
+    return tuple(float(x) for x in np.convolve([1.0, -1.0], num))
+
+
 def _to_parameter_set(c: Candidate) -> ParameterSet:
-    """Divide the structural factor (1 - q) out of b: b = (1 - q)(n0 + n1 q + n2 q^2)."""
-    n0 = c.b[0]
-    n1 = c.b[1] + n0
-    n2 = c.b[2] + n1
+    """Divide the structural factor (1 - q) out of b: b = (1 - q)(n0 + n1 q + n2 q^2); a
+    candidate's own ``num`` if it gives b exactly (see :class:`Candidate`)."""
+    if c.num is not None and len(c.num) == 3 and _times_difference(c.num) == tuple(c.b):
+        n0, n1, n2 = c.num
+    else:
+        n0 = c.b[0]
+        n1 = c.b[1] + n0
+        n2 = c.b[2] + n1
     return ParameterSet(
         id=c.id, sample_time_s=c.sample_time_s, observer=ObserverParams(**c.observer),
         controller=DampingController(num=(n0, n1, n2), den=tuple(c.a)), envelope=Envelope(**c.envelope),

@@ -11,6 +11,7 @@ from cognitive import design as ds
 from controller.params import Envelope
 from ocm.paper import paper_setup
 from ocm.supervised import ModelAnalysis
+from reflective import gate
 from reflective.gate import Candidate, GateLimits, shadow_check, validate_dynamic, validate_static
 
 TS, N = 0.001, 10
@@ -31,10 +32,31 @@ def test_a_designed_set_passes_every_check_and_converts_back_exactly(setup):
     assert res.passed, res.reason
     names = [k.name for k in res.checks]
     assert names == ["finite", "gc_at_1", "controller_poles", "envelope", "observer", "closed_loop"]
-    assert np.allclose(res.parameter_set.controller.num, ps.controller.num, rtol=0, atol=1e-12)
+    assert res.parameter_set == ps  # the same bits under the same id
     dyn = validate_dynamic(res.parameter_set, limits, analysis)
     assert [k.name for k in dyn] == ["manoeuvre:tip_in", "manoeuvre:tip_out", "manoeuvre:zero_crossing"]
     assert all(k.passed for k in dyn), [k.message for k in dyn]
+
+
+def test_a_set_comes_back_from_the_gate_with_its_own_bits(setup):
+    """Dividing (1 - z^-1) out of b by cumulative sums is not exact in floating point: for some
+    numerators (here most of a random sample) n1 = (n1 - n0) + n0 is off in the last place. A
+    candidate made from a set carries the set's numerator, and the gate returns exactly it; a
+    candidate whose b was edited is divided out of b."""
+    ps, _, _ = setup
+    rng = np.random.default_rng(1)
+    inexact = 0
+    for num in rng.normal(size=(200, 3)) * np.array([40.0, 80.0, 40.0]):
+        s = ps.model_copy(update={"controller": ps.controller.model_copy(update={"num": tuple(float(x) for x in num)})})
+        c = Candidate.from_parameter_set(s)
+        n0 = c.b[0]
+        n1 = c.b[1] + n0
+        n2 = c.b[2] + n1
+        inexact += (n0, n1, n2) != s.controller.num
+        assert gate._to_parameter_set(c) == s
+    assert inexact > 20  # the round trip by cumulative sums would have changed these sets
+    edited = dataclasses.replace(Candidate.from_parameter_set(ps), b=tuple(2.0 * x for x in Candidate.from_parameter_set(ps).b))
+    assert np.allclose(gate._to_parameter_set(edited).controller.num, [2.0 * x for x in ps.controller.num], rtol=1e-14)
 
 
 def _bad(c: Candidate, kind: str) -> Candidate:
