@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
+from reflective.faults import INJECTABLE_NAMES
 from sim.aging import AgingConfig
 from sim.config import DriveConfig, Model, PlantConfig, PRBSProfile, SensorConfig, TimingConfig
 
@@ -26,7 +27,7 @@ __all__ = ["ScenarioConfig", "ExperimentConfig", "OCMConfig", "IdentificationCon
 #: the built-in design methods of ocm.core.DESIGN_METHODS
 BUILTIN_DESIGNS = ("convex", "evolution", "best", "pareto")
 
-FaultKind = Literal["w2_lost", "w2_stuck", "w2_nan", "w1_stuck", "w1_nan", "w1_glitch", "T_mot_nan", "T_mot_stuck"]
+FaultKind = Literal[INJECTABLE_NAMES]  # the table of fault kinds, reflective.faults
 
 
 class FaultInjection(Model):

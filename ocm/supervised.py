@@ -17,6 +17,7 @@ from cognitive import linear as lin
 from controller.params import ParameterSet
 from ocm import loop as lp
 from ocm.core import run_layers
+from reflective.faults import INJECTABLE
 from reflective.gate import Candidate, LoopAnalysis, ManoeuvreResult
 from reflective.supervisor import Mode
 from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig
@@ -76,17 +77,9 @@ class ModelAnalysis:
         return out
 
 
-#: faults that can be injected: name -> (sensor, kind of sim.sensors.FAULT_CODES, value rule)
-FAULTS = {
-    "w2_lost": ("w2", "lost"),
-    "w2_stuck": ("w2", "stuck"),
-    "w2_nan": ("w2", "nan"),
-    "w1_stuck": ("w1", "stuck"),
-    "w1_nan": ("w1", "nan"),
-    "w1_glitch": ("w1", "offset"),
-    "T_mot_nan": ("T_mot", "nan"),
-    "T_mot_stuck": ("T_mot", "stuck"),
-}
+#: faults that can be injected: name -> (sensor, kind of sim.sensors.FAULT_CODES), from the table
+#: of fault kinds (reflective.faults.INJECTABLE)
+FAULTS = {f.name: (f.sensor, f.kind) for f in INJECTABLE}
 FAULT_KINDS = tuple(FAULTS)
 
 

@@ -52,6 +52,7 @@ from numba import njit
 from scipy.signal import butter, sosfilt_zi
 
 import controller  # noqa: F401  (sets numba's cache folder before the first cached kernel)
+from reflective.faults import FAULT_NAMES, bit
 from reflective.supervisor import Observation
 
 __all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovations", "monitor_restart",
@@ -87,8 +88,9 @@ class MonitorConfig:
     drift_baseline_s: float = 8.0  # the baseline is the mean gain over this long after a reset
 
 
-#: the faults the monitor detects, in the order of their bits in the kernel's output
-FAULT_NAMES = ("nonfinite_input", "w2_lost", "w2_stuck", "w1_stuck", "T_mot_stuck", "observer_divergence")
+# the fault bits of the kernel's output, from the table of fault kinds (reflective.faults)
+F_NONFINITE, F_W2_LOST, F_W2_STUCK, F_W1_STUCK, F_TMOT_STUCK, F_DIVERGENCE = (
+    bit(n) for n in ("nonfinite_input", "w2_lost", "w2_stuck", "w1_stuck", "T_mot_stuck", "observer_divergence"))  # fmt: skip
 
 # the configuration as the kernel reads it (MonitorConfig's fields but f0 and band_ratio, which
 # make the filters; J1 NaN for None)
@@ -285,7 +287,7 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
         x[i] = w1[i] if fin[i] else 0.0
         d[i] = _finite0(Td[i])
     if not all_fin or c0 > X[C0] or w2_bad:
-        faults |= 1
+        faults |= F_NONFINITE
     # oscillation energy of w1 around the first mode, per driver excitation there
     a = math.exp(-n * ts / cv[TAU_E])
     gain, X[E], X[EXC] = _band_gain(sos, Z[ZX], Z[ZD], x, d, X[E], X[EXC], a, cv[MIN_EXC], True)
@@ -316,7 +318,7 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
         run = run + 1.0 if (not valid[i] and abs(_finite0(w1[i])) > cv[W2_MIN_SPEED]) else 0.0
     X[INV_RUN] = run
     if run >= cv[W2_LOST]:
-        faults |= 2
+        faults |= F_W2_LOST
     # frozen sensors: a value held exactly while the other speed runs away from it (a held
     # value alone is no fault: a quantised speed holds at a steady speed)
     w2_last, w2_run = _run(w2, valid, True, X[W2_LAST], X[W2_RUN])
@@ -335,7 +337,7 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
     X[W1R_SUM], X[W1R_N] = s, c
     slip = abs(s / c - w2_last) if c > 0 else np.nan
     if w2_run >= cv[W2_STUCK] and math.isfinite(w2_last) and slip > cv[SLIP] and slip * w2_run * ts > cv[MAX_TWIST]:
-        faults |= 4
+        faults |= F_W2_STUCK
     X[W2_LAST], X[W2_RUN] = w2_last, w2_run
     w1_last, w1_run = _run(w1, valid, False, X[W1_LAST], X[W1_RUN])
     X[W1_LAST], X[W1_RUN] = w1_last, w1_run
@@ -345,7 +347,7 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
             s += w2[i]
             c += 1.0
     if w1_run >= cv[W1_STUCK] and c > 0 and abs(w1_last - s / c) > cv[SLIP]:
-        faults |= 8
+        faults |= F_W1_STUCK
     if math.isfinite(cv[J1]) and w1_run >= cv[W1_STUCK]:
         # the net torque on J1 over the run's ticks of this period would move w1 by this much
         m = int(min(w1_run, n))
@@ -355,7 +357,7 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
             if v == v:
                 net += v
         if abs(net) * ts / cv[J1] > 3.0 * max(cv[W1_Q], 0.05):
-            faults |= 8
+            faults |= F_W1_STUCK
     # the T_mot estimate frozen while the torque reference is far from it
     tm_last, tm_run = _run(Tm, valid, False, X[TM_LAST], X[TM_RUN])
     X[TM_LAST], X[TM_RUN] = tm_last, tm_run
@@ -367,13 +369,13 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
                 s += v
                 c += 1.0
         if c > 0 and s / c > cv[TM_STUCK_NM]:
-            faults |= 16
+            faults |= F_TMOT_STUCK
     # observer divergence
     big = c1 > X[C1]
     for i in range(n):
         big = big or not math.isfinite(Tgh[i]) or abs(Tgh[i]) > cv[MAX_GEAR]
     if big:
-        faults |= 32
+        faults |= F_DIVERGENCE
     sat_share = (c2 - X[C2]) / max(n, 1)
     X[C0], X[C1], X[C2] = c0, c1, c2
     base = X[BASE]

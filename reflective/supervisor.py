@@ -47,6 +47,7 @@ import enum
 from dataclasses import dataclass, field, replace
 
 from controller.params import DampingController, ParameterSet
+from reflective.faults import fallback_of
 from reflective.gate import Analysis, Candidate, GateLimits, GateResult, shadow_check, validate_dynamic, validate_static
 
 __all__ = [
@@ -64,7 +65,6 @@ __all__ = [
     "RequestReidentification",
     "Supervisor",
     "off_set",
-    "SENSOR_FAULTS",
 ]
 
 
@@ -91,7 +91,6 @@ ALLOWED: dict[Mode, frozenset[Mode]] = {
 }
 
 #: faults of the sensors: the observer's inputs are bad, so no set can damp; fall back to off
-SENSOR_FAULTS = frozenset({"w2_lost", "w2_stale", "w1_stuck", "w2_stuck", "nonfinite_input", "T_mot_implausible"})
 
 
 def off_set(template: ParameterSet) -> ParameterSet:
@@ -278,8 +277,9 @@ class Supervisor:
         if obs.faults and st.mode != M.OFF:
             st = replace(st, clear_since=None)
             if st.mode != M.FALLBACK:
-                sensor = bool(obs.faults & SENSOR_FAULTS)
-                target = st.off if sensor or not cfg.fallback_to_last_good else st.good
+                # a wrong observer input: no set can damp, off; else the last good set (the table
+                # of fault kinds, reflective.faults, says which is which)
+                target = st.off if fallback_of(obs.faults) == "off" or not cfg.fallback_to_last_good else st.good
                 st = self._drop_candidate(st, reject=False)
                 st = self._go(st, tick, M.FALLBACK, f"fault: {sorted(obs.faults)}", active=target)
                 actions.append(Swap(target, cfg.fallback_fade_ticks, f"fallback: {sorted(obs.faults)}"))

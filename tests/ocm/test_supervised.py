@@ -10,6 +10,7 @@ from cognitive import design as ds
 from controller.params import Envelope
 from ocm.paper import paper_drive, paper_setup
 from ocm.supervised import FAULTS, Injection, ModelAnalysis, run_supervised
+from reflective import faults
 from reflective.gate import Candidate, GateLimits
 from reflective.monitor import MonitorConfig
 from reflective.supervisor import Mode, Supervisor, SupervisorConfig
@@ -67,8 +68,30 @@ def test_faults_fall_back_within_20_ms_and_recover(setup, fault):
     assert np.all(np.isfinite(Tc)) and np.max(np.abs(Tc)) <= 100.0
 
 
+@pytest.mark.parametrize("fault", faults.INJECTABLE, ids=lambda f: f.name)
+def test_every_injectable_fault_reaches_the_fallback_its_table_row_names(setup, fault):
+    """Injected from 6 s for 1 s (a stuck T_mot is seen once the torque reference moves away
+    from it: the drive's step at 6.5 s; a stuck w2 once w1 has slipped away from it): the monitor
+    raises the row's detected fault, and the supervisor goes to off for a wrong observer input,
+    to the last good set (here the first) for a failing set."""
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    r = run_supervised(plant, sensors, timing, paper_drive(duration_s=9.0), ps, sup, mon,
+                       (Injection(6.0, fault=fault.name, duration_s=1.0),))  # fmt: skip
+    fb = [t for t in r.transitions if t.dst == "FALLBACK"]
+    assert fb and 6000 <= fb[0].tick <= 7000, r.transitions
+    assert fb[0].reason == f"fault: {[fault.detected_as]}"
+    row = faults.detected(fault.detected_as)
+    assert fb[0].active_id == ("off" if row.fallback == "off" else ps.id)
+    assert r.final_mode == Mode.NOMINAL
+
+
 def test_fault_kinds_are_named_and_bad_injections_refused():
-    assert set(DETECTABLE) <= set(FAULTS) and len(FAULTS) >= 8
+    import typing
+
+    from ocm.config import FaultKind
+
+    assert set(DETECTABLE) <= set(FAULTS) and tuple(FAULTS) == faults.INJECTABLE_NAMES
+    assert typing.get_args(FaultKind) == faults.INJECTABLE_NAMES  # the config takes what can be injected
     with pytest.raises(ValueError, match="fault must be one of"):
         Injection(1.0, fault="gremlins")
     with pytest.raises(ValueError, match="exactly one"):

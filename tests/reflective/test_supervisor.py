@@ -6,11 +6,13 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
 from controller.params import DampingController, Envelope, ObserverParams, ParameterSet
+from reflective import faults
 from reflective.gate import Candidate, GateLimits, LoopAnalysis, ManoeuvreResult
 from reflective.supervisor import (
     ALLOWED, Disable, Enable, Mode, Observation, Observe, Propose, RequestReidentification, Supervisor,
@@ -179,6 +181,25 @@ def test_fault_falls_back_to_off_and_recovers():
     swaps = [a for a in acts if isinstance(a, Swap)]
     assert swaps[0].ps.id == "off" and swaps[0].crossfade_ticks == CFG.fallback_fade_ticks
     assert swaps[1].ps.id == "base" and s.log[1].tick - s.log[0].tick >= CFG.recover_ticks
+
+
+@pytest.mark.parametrize("fault", faults.DETECTED, ids=lambda f: f.name)
+def test_every_detected_fault_falls_back_to_the_set_its_table_row_names(fault):
+    """A wrong observer input (w1, w2, T_mot) goes to off; a failing set to the last good one."""
+    s, acts = _run([Observe(100, Observation(faults=frozenset({fault.name})))])
+    assert s.mode == Mode.FALLBACK and fault.name in s.log[-1].reason
+    assert [a.ps.id for a in acts if isinstance(a, Swap)] == ["off" if fault.fallback == "off" else "base"]
+    # several at once: the strictest wins
+    s, acts = _run([Observe(100, Observation(faults=frozenset({fault.name, "observer_divergence", "T_mot_stuck"})))])
+    assert [a.ps.id for a in acts if isinstance(a, Swap)] == ["off"]
+
+
+def test_the_fault_table_names_each_fault_once_and_a_stuck_T_mot_goes_to_off():
+    assert faults.detected("T_mot_stuck").fallback == "off"  # no set damps on a wrong T_mot estimate
+    assert faults.fallback_of(set()) == "last_good" and faults.fallback_of({"observer_divergence"}) == "last_good"
+    assert {f.detected_as for f in faults.INJECTABLE} == set(faults.FAULT_NAMES)  # each one can be injected
+    with pytest.raises(ValueError, match="unknown fault 'w2_stale'"):
+        faults.fallback_of({"w2_stale"})
 
 
 def test_degraded_objectives_request_reidentification_with_hysteresis():
