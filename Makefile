@@ -3,13 +3,20 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# the test suite on 2 workers (pytest-xdist); they share numba's cache of compiled kernels
+WORKERS ?= 2
+LOCK   := requirements.lock
+UV_COMPILE = pyproject.toml --extra test --generate-hashes --no-annotate --no-header \
+	--python-version 3.11 --python-platform x86_64-unknown-linux-gnu
 
-.PHONY: install test demo bench clean
+.PHONY: install test check demo bench lock clean
 
-$(STAMP): pyproject.toml
+# the locked versions with their hashes, then the project itself without dependencies
+$(STAMP): pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet --require-hashes -r $(LOCK)
+	$(BIN)/python -m pip install --quiet --no-deps -e .
 	@# the C export's back-to-back tests need a C compiler; without a system one, use zig's
 	command -v cc >/dev/null 2>&1 || command -v gcc >/dev/null 2>&1 || command -v clang >/dev/null 2>&1 || \
 	  $(BIN)/python -m pip install --quiet ziglang
@@ -17,14 +24,30 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# the whole suite (CI runs this)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(WORKERS)
+
+# a fast subset for the development loop: everything not marked slow
+check: $(STAMP)
+	$(BIN)/python -m pytest -q -n $(WORKERS) -m "not slow"
 
 demo: $(STAMP)
 	$(BIN)/ocm run examples/paper.toml --out results/paper --overwrite
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/closed_loop.py
+
+# re-resolve the lock file from pyproject.toml's ranges with uv (in a throwaway venv); the
+# header comment of the lock file is kept
+lock:
+	$(PYTHON) -m venv .venv-lock
+	.venv-lock/bin/python -m pip install --quiet uv
+	sed -n '/^#/p' $(LOCK) > $(LOCK).head
+	cp $(LOCK) $(LOCK).body  # uv keeps the pins of its output file
+	.venv-lock/bin/uv pip compile $(UV_COMPILE) $(UPGRADE) -o $(LOCK).body
+	cat $(LOCK).head $(LOCK).body > $(LOCK)
+	rm -rf .venv-lock $(LOCK).head $(LOCK).body
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -15,6 +15,7 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 from scipy.optimize import differential_evolution, minimize
 
 from cognitive import linear as lin
+from cognitive.blas import single_threaded
 from controller.ekf import make_ekf
 from controller.params import DampingController, Envelope, ObserverParams, ParameterSet
 from sim.analysis import decay_time, mode_filter_sos, peak_envelope
@@ -99,6 +100,7 @@ def observer_model(p: NominalPlant, ts: float) -> tuple[np.ndarray, np.ndarray]:
     return F, G
 
 
+@single_threaded
 def kalman_observer_gains(
     p: NominalPlant,
     ts: float,
@@ -170,6 +172,7 @@ def observer_noise_Nm(ps: ParameterSet, w2_noise_rad_s: float) -> float:
     return math.sqrt(max(X[2, 2], 0.0)) * ps.observer.stiffness_Nm_per_rad * w2_noise_rad_s
 
 
+@single_threaded
 def design_observer_gains(
     p: NominalPlant,
     ts: float,
@@ -336,6 +339,7 @@ def control_noise_rms(ol: lin.OpenLoop, c: DampingController, w2_noise_rad_s: fl
     return _grid_rms(_noise_to_ctrl(lin.gc_at(c, np.exp(-1j * w * ol.ts)), H, Nv)) * w2_noise_rad_s
 
 
+@single_threaded
 def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=None,
                   w2_noise_rad_s: float = 0.5 / math.sqrt(12.0)) -> DesignReport:
     """Closed-loop poles, drive-train damping, band damping, margins and T_ctrl noise (for
@@ -561,6 +565,7 @@ def kalman_observer_candidates(p: NominalPlant, ts: float, delay_samples: int,
     return out
 
 
+@single_threaded
 def design_controller(
     nominal: NominalPlant,
     ts: float,
@@ -726,6 +731,7 @@ def parameter_set_id(ps: ParameterSet) -> str:
     return "ps-" + hashlib.sha256(body.encode()).hexdigest()[:12]
 
 
+@single_threaded
 def design_parameter_set(
     nominal: NominalPlant,
     ts: float,
@@ -779,6 +785,7 @@ def controller_matched(zeros_s, poles_s, gain: float, ts: float) -> DampingContr
     return controller_from_zpk(zs, ps_, gain)
 
 
+@single_threaded
 def design_root_locus(
     nominal: NominalPlant,
     ts: float,
@@ -853,6 +860,7 @@ def reference_weight(p: NominalPlant, ts: float, w: np.ndarray, zeta_ref: float 
     return G / G[0] / M
 
 
+@single_threaded
 def design_convex(
     nominal: NominalPlant,
     ts: float,
@@ -956,6 +964,7 @@ def default_kalman_gains(p: NominalPlant, ts: float, delay_samples: int, w1_nois
     return L
 
 
+@single_threaded
 def design_best(nominal: NominalPlant, ts: float, delay_samples: int, *, envelope: Envelope | None = None,
                 min_modulus_margin: float = 0.5, designer=None, maxiter: int = 40, seed: int = 0):
     """Both designs, :func:`design_parameter_set` (observer and G_c by differential evolution)

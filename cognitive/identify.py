@@ -44,6 +44,7 @@ import numpy as np
 from scipy.signal import savgol_filter
 from scipy.sparse import csr_matrix, lil_matrix
 
+from cognitive.blas import single_threaded
 from sim.config import (
     CoefficientLoadConfig, DriveConfig, MotorConfig, PlantConfig, PRBSProfile, SensorConfig, TimingConfig,
 )  # fmt: skip
@@ -488,6 +489,7 @@ def _cluster_se(Att, Ats, Ass, gt_s, gs, S: int) -> np.ndarray:
     return np.sqrt(np.maximum(np.diag(cov), 0.0))
 
 
+@single_threaded
 def identify(
     rec: Record,
     nominal: PlantConfig,
@@ -625,6 +627,7 @@ def identify(
     )  # fmt: skip
 
 
+@single_threaded
 def identify_window(
     rec: Record,
     nominal: PlantConfig,

@@ -27,6 +27,7 @@ import numpy as np
 
 from cognitive import design as ds
 from cognitive import linear as lin
+from cognitive.blas import single_threaded
 from sim.analysis import miner_sum
 from controller.params import ParameterSet
 
@@ -128,6 +129,7 @@ class _TipIn:
 
 
 
+@single_threaded
 def evaluate(ps: ParameterSet, plants: dict[str, ds.NominalPlant], w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
              sn_exponent: float = 5.0) -> dict[str, float]:
     """The objectives of ``ps`` over ``plants`` (the first is the nominal), plus the
@@ -224,6 +226,7 @@ class ParetoSet:
         }
 
 
+@single_threaded
 def design_pareto(
     nominal: ds.NominalPlant,
     ts: float,

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.signal import sosfilt, sosfilt_zi
 
 from cognitive import design as ds
+from cognitive.blas import single_threaded
 from controller import rt
 from controller.params import Envelope, ParameterSet
 from ocm import loop as lp
@@ -246,6 +247,7 @@ class Reidentify:
                 return "active"
         return best
 
+    @single_threaded
     def job(self, tick: int, window: dict[str, np.ndarray], active: ParameterSet) -> JobResult:
         from cognitive.identify import IdentificationError, Record, identify_window
         from ocm.supervised import ModelAnalysis

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from cognitive import design as ds
+from cognitive.blas import single_threaded
 from controller.params import Envelope, ParameterSet
 from ocm.config import BUILTIN_DESIGNS, ExperimentConfig, load_config
 from ocm.core import OCM, RECORD, Reidentify, design_method, identified_plant
@@ -223,6 +224,7 @@ def _jsonable(x):
     return x
 
 
+@single_threaded
 def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *, overwrite: bool = False,
         progress: bool = False, figures: bool = True, source: Path | None = None) -> Results:  # fmt: skip
     """Run an experiment; with ``out``, write the results folder (see the module docstring and

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cognitive.blas import single_threaded
 from ocm.config import ConfigError, ExperimentConfig, format_validation_error
 from ocm.store import config_bytes, write_atomic
 
@@ -133,6 +134,7 @@ def expand(cfg: ExperimentConfig) -> list[Run]:
     return runs
 
 
+@single_threaded
 def _run_one(run_id: str, config_json: str, out: str, resume: bool) -> dict:
     """One run in a worker: a life (resumed when its folder holds a manifest) or an experiment."""
     from ocm.life import _read_manifest, run_life
@@ -196,6 +198,9 @@ def run_fleet(cfg: ExperimentConfig, out: str | Path, *, workers: int | None = N
     write_atomic(out / "config.json", config_bytes(cfg))
     write_atomic(out / "fleet.json", json.dumps([{"id": r.id, **r.labels} for r in runs], indent=1).encode())
     t0 = time.perf_counter()
+    # dask's nanny sets OMP/MKL/OPENBLAS_NUM_THREADS=1 (and more) in this process's environment
+    # for its workers and leaves them there: every process started later would inherit them
+    environ = dict(os.environ)
     client, cluster = _client(workers, scheduler)
     summaries: dict[str, dict] = {}
     walls: dict[str, float] = {}
@@ -218,6 +223,8 @@ def run_fleet(cfg: ExperimentConfig, out: str | Path, *, workers: int | None = N
         client.close()
         if cluster is not None:
             cluster.close()
+        os.environ.clear()
+        os.environ.update(environ)
     wall = time.perf_counter() - t0
     summary = fleet_summary(runs, summaries)
     summary["wall_s"] = wall

@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cognitive.blas import single_threaded
 from ocm.config import ExperimentConfig, load_config
 from ocm.store import config_bytes, write_atomic
 
@@ -165,6 +166,7 @@ def _phase(epoch: int, phase: str) -> None:
         _commit_hook(epoch, phase)
 
 
+@single_threaded
 def run_life(config: ExperimentConfig | str | Path, out: str | Path, *, overwrite: bool = False, resume: bool = False,
              progress: bool = False, figures: bool = True) -> LifeResults:  # fmt: skip
     """Run (or with ``resume``, continue) the life of the experiment's vehicle into ``out``.

@@ -362,9 +362,10 @@ def _call_specialised(dispatcher, literals: tuple, args: tuple, typed: tuple | N
         return dispatcher(*literals, *args)
     # numba.typeof of every argument costs more than a short run: the entry point is looked up
     # by a cheap key of the argument types (dtype, dimensions, layout, writability of arrays)
-    key = (id(dispatcher), literals, len(args)) + tuple(
-        (a.dtype.num, a.ndim, a.flags.c_contiguous, a.flags.writeable) if isinstance(a, np.ndarray) else type(a)
-        for a in (args if typed is None else typed))  # fmt: skip
+    # and of the literals with their types (True == 1 == 1.0 as keys, not as numba types)
+    key = (id(dispatcher), tuple((type(v), v) for v in literals), len(args)) + tuple(
+        (a.dtype.num, a.ndim, a.flags.c_contiguous, a.flags.f_contiguous, a.flags.writeable)
+        if isinstance(a, np.ndarray) else type(a) for a in (args if typed is None else typed))  # fmt: skip
     entry = _ENTRY_POINTS.get(key)
     if entry is None:
         sig = tuple(numba.types.literal(v) for v in literals) + tuple(numba.typeof(a) for a in args)

@@ -14,6 +14,7 @@ import numpy as np
 
 from cognitive import design as ds
 from cognitive import linear as lin
+from cognitive.blas import single_threaded
 from controller.params import ParameterSet
 from ocm import loop as lp
 from ocm.core import run_layers
@@ -37,6 +38,7 @@ class ModelAnalysis:
         self.plants = ds.with_corners(nominal, spread)
         self._uncontrolled: dict[str, float] = {}
 
+    @single_threaded
     def loop(self, ps: ParameterSet) -> LoopAnalysis:
         out = {}
         for name, p in self.plants.items():
@@ -54,6 +56,7 @@ class ModelAnalysis:
             "zero_crossing": DriveConfig(duration_s=2.5, driver=StepsProfile(points=[(0.0, 40.0), (1.2, -30.0)], ramp_s=0.04)),
         }
 
+    @single_threaded
     def manoeuvres(self, ps: ParameterSet) -> dict[str, ManoeuvreResult]:
         out = {}
         for name, drive in self.drives().items():

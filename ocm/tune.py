@@ -11,6 +11,7 @@ import math
 import numpy as np
 from scipy.optimize import differential_evolution
 
+from cognitive.blas import single_threaded
 from cognitive import linear as lin
 from cognitive.design import NominalPlant, _dummy_set, _with, controller_bounds, controller_from_vector
 from controller.params import Envelope, ParameterSet
@@ -53,6 +54,7 @@ def _signals(res, j):
     return {k: v[:, j] for k, v in res.signals.items()}
 
 
+@single_threaded
 def tune_controller(
     plant: PlantConfig,
     sensors: SensorConfig,

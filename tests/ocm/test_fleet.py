@@ -79,9 +79,14 @@ def _tiny_fleet():
 
 
 def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
+    import os
+
     cfg = _tiny_fleet()
+    environ = dict(os.environ)
     r1 = run_fleet(cfg, tmp_path / "w1", workers=1)
     r2 = run_fleet(cfg, tmp_path / "w2", workers=2)
+    # dask's nanny sets OPENBLAS_NUM_THREADS=1 and more here for its workers: not left behind
+    assert dict(os.environ) == environ
     assert [r.id for r in r1.runs] == [r.id for r in r2.runs]
     for r in r1.runs:
         a = sorted((tmp_path / "w1" / "runs" / r.id / "epochs").glob("*.parquet"))

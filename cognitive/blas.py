@@ -1,0 +1,55 @@
+"""One BLAS thread for the numerical work whose results are parameter sets.
+
+OpenBLAS divides a product, a solve or an eigen-decomposition over its threads differently with
+their number (on its Haswell and Zen kernels; its SkylakeX kernels happen not to), so the last
+bits of the result depend on how many threads it runs. The iterative designs (the convex-concave
+iteration with its bisection, differential evolution, Levenberg-Marquardt) turn such bits into
+other parameter sets. And the thread count differs between processes of one machine: a dask
+worker runs with one (its nanny sets ``OPENBLAS_NUM_THREADS=1``, and leaves it in the parent's
+environment for every process started after it), a plain process with one per core. On an AMD
+EPYC, a life run in a process that had run a fleet before and the same life in a fresh one gave
+other first designs and so other bytes.
+
+So the design, identification and analysis entry points run on one BLAS thread
+(:func:`single_threaded`, with threadpoolctl; numpy's and scipy's OpenBLAS both). Their
+matrices are tens of rows, where threads do not pay. Nested calls cost nothing more.
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+
+import scipy.linalg  # noqa: F401  (scipy's OpenBLAS loaded beside numpy's before threadpoolctl lists them)
+from threadpoolctl import threadpool_limits
+
+__all__ = ["one_thread", "single_threaded"]
+
+_depth = threading.local()
+
+
+class one_thread:
+    """Context manager: BLAS on one thread inside (as it was after). Re-entrant."""
+
+    def __enter__(self):
+        n = getattr(_depth, "n", 0)
+        _depth.n = n + 1
+        self._limits = threadpool_limits(limits=1, user_api="blas") if n == 0 else None
+        return self
+
+    def __exit__(self, *exc):
+        _depth.n -= 1
+        if self._limits is not None:
+            self._limits.restore_original_limits()
+        return False
+
+
+def single_threaded(fn):
+    """``fn`` run inside :class:`one_thread`."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with one_thread():
+            return fn(*args, **kwargs)
+
+    return wrapper
