@@ -31,6 +31,7 @@ def test_problem_is_dpp_and_built_once(designer):
     assert designer.problem is prob and prob in designer.problems.values()  # re-designs re-solve the built problem
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("f0, J1, J2", [(2.0, 0.1, 1.717), (7.0, 0.1, 1.717), (12.0, 0.05, 0.2), (20.0, 0.1, 1.717)])
 def test_designs_from_2_to_20_hz_reach_damping_and_margin(designer, f0, J1, J2):
     p = plant(f0, J1, J2)
@@ -44,6 +45,7 @@ def test_designs_from_2_to_20_hz_reach_damping_and_margin(designer, f0, J1, J2):
     assert rep.gain_margin[0] > 1.0 and rep.phase_margin_deg[0] > 20.0
 
 
+@pytest.mark.slow
 def test_redesign_from_the_active_controller_keeps_the_bounds(designer):
     p = plant(7.0)
     ps, rep, res = ds.design_convex(p, TS, N, designer=designer)
@@ -69,6 +71,7 @@ def test_bounds_are_held_on_the_fine_grid_not_only_the_problem_grid(designer):
     assert rep.modulus_margin[0] >= 0.6 - 0.005 and min(rep.modulus_margin[1:]) >= 0.55 - 0.005
 
 
+@pytest.mark.slow
 def test_effort_bound_lowers_the_high_frequency_gain(designer):
     p = plant(7.0)
     w = 2 * np.pi * np.geomspace(14.0, 499.0, 400)

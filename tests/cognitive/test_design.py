@@ -25,6 +25,7 @@ def test_kalman_gains_with_delay_and_the_check_of_the_gains_used():
     assert rho_big > 1.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("f0, N", [(2.0, 10), (7.0, 10), (20.0, 5)])
 def test_designed_observer_is_stable_and_beats_kalman(f0, N):
     L, rho = ds.design_observer_gains(plant(f0), 0.001, N)
@@ -32,6 +33,7 @@ def test_designed_observer_is_stable_and_beats_kalman(f0, N):
     assert rho < 0.95 and rho <= rho_k + 1e-9
 
 
+@pytest.mark.slow
 def test_designed_controller_is_stable_keeps_the_zero_and_the_margin():
     p = plant(7.0)
     L, _ = ds.design_observer_gains(p, 0.001, 10)
@@ -46,6 +48,7 @@ def test_designed_controller_is_stable_keeps_the_zero_and_the_margin():
     assert rep.drive_train_damping[0] > 10 * open_zeta  # the mode is damped
 
 
+@pytest.mark.slow
 def test_literal_root_locus_structure_and_its_tradeoff():
     p = plant(7.0)
     L, _ = ds.design_observer_gains(p, 0.001, 10)
@@ -67,6 +70,7 @@ def test_literal_root_locus_structure_and_its_tradeoff():
     assert rep_new.modulus_margin[0] >= 0.45
 
 
+@pytest.mark.slow
 def test_noise_weight_gives_less_noise_and_the_lyapunov_figure_is_right():
     p = plant(7.0)
     L0, rho0 = ds.design_observer_gains(p, 0.001, 10)
@@ -130,6 +134,7 @@ def test_load_bias_of_the_observer_is_what_a_simulation_of_its_error_shows():
     assert abs(p.stiffness_Nm_per_rad * e[2]) / 10.0 == pytest.approx(lin.observer_load_bias(ps), rel=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("f0, J1, J2, N, zeta_min", [(7.0, 0.1, 0.35, 10, 0.5), (15.0, 0.3, 0.2, 5, 0.4),
                                                      (3.0, 0.2, 1.0, 20, 0.5)])
 def test_default_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min):
@@ -210,10 +215,12 @@ def test_control_noise_rms_equals_the_simulated_loop_with_white_w2_noise():
     assert np.std(T) == pytest.approx(predicted, rel=0.03)  # 18 000 ticks: 1 % of sampling error
 
 
+@pytest.mark.slow
 def test_design_is_deterministic_and_its_id_names_its_content():
     p = plant(7.0)
-    a, ra = ds.design_parameter_set(p, 0.001, 10, maxiter=8)
-    b, rb = ds.design_parameter_set(p, 0.001, 10, maxiter=8)
+    # a short search: the property is that the same inputs give the same set, not its quality
+    a, ra = ds.design_parameter_set(p, 0.001, 10, maxiter=2)
+    b, rb = ds.design_parameter_set(p, 0.001, 10, maxiter=2)
     assert a == b and ra == rb and a.id.startswith("ps-")
     # the id is a hash of the content: another content, another id
     other = a.model_copy(update={"envelope": a.envelope.model_copy(update={"T_ctrl_max_Nm": 12.0})})

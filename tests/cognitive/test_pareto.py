@@ -66,6 +66,7 @@ def test_objectives_of_no_control_and_of_a_damping_design():
     assert ev["effort"] > 0.0 and ev["peak_gear_torque"] < 1.3
 
 
+@pytest.mark.slow
 def test_design_pareto_front_and_choice_follow_the_target_vector():
     P = pa.design_pareto(plant(), TS, N, margins=(0.5, 0.7), zeta_refs=(1.0, 1.4))
     assert len(P.sets) == 4 and P.chosen in P.front

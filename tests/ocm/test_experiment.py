@@ -128,6 +128,7 @@ def test_plant_drift_innovation_and_warm_shadow():
         lp.set_plant(loop, plant.model_copy(update={"model": "extended"}), timing)
 
 
+@pytest.mark.slow
 def test_pareto_design_picks_from_the_front_with_the_target_vector(tmp_path):
     import ocm
     from ocm.core import OCM

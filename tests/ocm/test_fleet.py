@@ -78,6 +78,7 @@ def _tiny_fleet():
                                   "monte_carlo": cfg.monte_carlo.model_copy(update={"vehicles": 3})})  # fmt: skip
 
 
+@pytest.mark.slow
 def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
     import os
 
@@ -106,6 +107,7 @@ def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
     assert "Fleet" in write_report(tmp_path / "w1").read_text()  # ocm report DIR on a fleet
 
 
+@pytest.mark.slow
 def test_fleet_on_a_scheduler_address_and_resumed(tmp_path):
     """The same code on a scheduler given by address (a cluster started here, as a real one
     would be), and --resume: complete runs are kept, a lost run is done again, the same bytes."""

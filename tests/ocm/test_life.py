@@ -129,6 +129,7 @@ def test_stopped_at_any_commit_step_and_resumed_gives_the_same_bytes(straight, t
     assert _files(out) == _files(out0)
 
 
+@pytest.mark.slow
 def test_kill_9_and_resume_through_the_cli(straight, tmp_path):
     """A real kill: the ocm process is killed once an epoch is committed, then resumed."""
     out0, _ = straight

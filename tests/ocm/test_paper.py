@@ -33,6 +33,7 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
     # the w2 quantisation keep T_gear moving; a real design must)
 
 
+@pytest.mark.slow
 def test_the_default_design_for_the_paper_scenario_meets_the_damping_targets(tmp_path):
     """`ocm.simulate.run_paper_design`: cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10
     ticks of CAN delay, w2 quantised to 0.5 rad/s), run on the nonlinear loop over the seed's

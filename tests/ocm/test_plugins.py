@@ -40,6 +40,7 @@ def user_module(tmp_path, monkeypatch):
     return import_user_module("my_study", USER_MODULE, tmp_path, monkeypatch)
 
 
+@pytest.mark.slow
 def test_user_design_method_is_called(user_module):
     import ocm
 
@@ -68,6 +69,7 @@ def test_user_aging_law_moves_the_drive_train(user_module, tmp_path):
         run_life(bad, tmp_path / "bad", figures=False)
 
 
+@pytest.mark.slow
 def test_user_objective_joins_the_pareto_choice(user_module):
     from cognitive import design as ds
     from cognitive.pareto import OBJECTIVES, TargetVector, design_pareto

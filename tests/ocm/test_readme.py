@@ -3,7 +3,10 @@
 import pathlib
 import re
 
+import pytest
 
+
+@pytest.mark.slow
 def test_readme_python_blocks_run():
     root = pathlib.Path(__file__).resolve().parents[2]
     blocks = re.findall(r"```python\n(.*?)```", (root / "README.md").read_text(), re.S)

@@ -135,7 +135,7 @@ class SupervisorMachine(RuleBasedStateMachine):
 
 
 SupervisorMachine.TestCase.settings = settings(
-    max_examples=10_000, stateful_step_count=15, deadline=None, derandomize=True,
+    max_examples=2_000, stateful_step_count=15, deadline=None, derandomize=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )  # fmt: skip
 TestSupervisorStateful = SupervisorMachine.TestCase

@@ -202,6 +202,7 @@ def test_three_mass_example_conserves_energy_and_rings_at_its_eigenfrequencies()
     assert 5.0 < f[0] < 7.0 < 20.0 < f[1]
 
 
+@pytest.mark.slow
 def test_the_three_mass_example_is_damped_by_a_design_on_its_two_mass_keys():
     import ocm
     from ocm.config import parse_config
