@@ -1,0 +1,60 @@
+"""The first design of every example config and the numerics it was computed with.
+
+A design is a long floating-point computation (numpy, scipy and OpenBLAS, Clarabel through
+cvxpy, differential evolution) whose iterations turn last bits into other parameter sets. With
+the locked versions (requirements.lock) it is the same on every run of one machine, whatever the
+process did before (tests/ocm/test_determinism.py); on another CPU it can differ: numpy's
+float64 exp, log, power, arctan2 have other implementations on AVX-512 than on AVX2, and
+OpenBLAS picks its kernels by CPU. This prints the ids with what decides them, for the README's
+table; ``--check`` compares with that table and exits 1 where an id differs.
+
+    python benchmarks/design_ids.py [--check]
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # run as a script: the project before this folder (cognitive.py here)
+
+from ocm.config import load_config  # noqa: E402
+from ocm.experiment import setup  # noqa: E402
+
+EXAMPLES = ("paper", "aging", "fleet", "faults", "identification", "robustness", "three_mass")
+
+
+def numerics() -> dict:
+    from numpy._core._multiarray_umath import __cpu_features__
+    from threadpoolctl import threadpool_info
+
+    simd = sorted(f for f, on in __cpu_features__.items() if on and (f.startswith("AVX512") or f in ("AVX2", "FMA3")))
+    blas = sorted({str(i.get("architecture")) for i in threadpool_info() if i.get("user_api") == "blas"})
+    return {"numpy_simd": " ".join(simd), "openblas_kernels": " ".join(blas)}
+
+
+def main(argv: list[str]) -> int:
+    out = {"numerics": numerics(), "designs": {}}
+    for name in EXAMPLES:
+        cfg = load_config(ROOT / "examples" / f"{name}.toml")
+        t0 = time.perf_counter()
+        su = setup(cfg)
+        out["designs"][name] = {"design": cfg.ocm.design, "mode": cfg.ocm.mode, "id": su.ps0.id,
+                                "s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+    print(json.dumps(out, indent=1))
+    if "--check" in argv:
+        table = dict(re.findall(r"^\| `examples/(\w+)\.toml` \| [^|]+ \| `(ps-[0-9a-f]+|[\w-]+)` \|",
+                                (ROOT / "README.md").read_text(), flags=re.M))  # fmt: skip
+        bad = {n: (table.get(n), d["id"]) for n, d in out["designs"].items() if table.get(n) != d["id"]}
+        if bad:
+            print(f"design ids differ from the README's table (README, here): {bad}", file=sys.stderr)
+            return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
