@@ -23,6 +23,7 @@ def designer():
     return ConvexDesigner(TS, 5)
 
 
+@pytest.mark.slow
 def test_problem_is_dpp_and_built_once(designer):
     assert designer.problem.is_dpp()
     prob = designer.problem
@@ -118,6 +119,7 @@ def test_loop_margins_of_known_loops():
     assert gm == math.inf  # it leaves the real axis at w = 0 and never comes back
 
 
+@pytest.mark.slow
 def test_loop_margins_agree_with_python_control_on_a_design(designer):
     """Against control.stability_margins on the frequency data of -L (its negative-feedback
     convention: 1 + (-L) = 1 - L)."""

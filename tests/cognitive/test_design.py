@@ -178,6 +178,7 @@ def _linear_paper_loop():
     return plant, sensors, timing, p, ps.model_copy(update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})})
 
 
+@pytest.mark.slow
 def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
     """The design's frequency-domain settling time is the KPI's on the simulated loop (no
     backlash, no quantisation: the linear case it models)."""
@@ -194,6 +195,7 @@ def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
     assert st == pytest.approx(k["settling_time_s"], abs=0.003)
 
 
+@pytest.mark.slow
 def test_control_noise_rms_equals_the_simulated_loop_with_white_w2_noise():
     """The design's T_ctrl noise (the w2 quantisation as white noise, Parseval over the
     frequency grid) is what the compiled loop gives with white w2 noise of that std: no

@@ -55,6 +55,7 @@ def test_prbs_noise_free_recovers_the_truth_from_guesses_a_factor_2_off(paper, f
     assert min(res.fit_percent.values()) > 99.0
 
 
+@pytest.mark.slow
 def test_prbs_with_realistic_sensors_within_1_percent_and_fit_above_95(paper):
     plant, sensors = paper
     sensors = sensors.model_copy(update=REALISTIC)
@@ -70,6 +71,7 @@ def test_prbs_with_realistic_sensors_within_1_percent_and_fit_above_95(paper):
     json.dumps(res.as_dict())
 
 
+@pytest.mark.slow
 def test_standard_errors_match_the_spread_over_noise_realisations(paper):
     """Cluster-robust errors against the spread of the estimates over 8 sensor-noise seeds (the
     Gauss-Newton errors that assume white residuals are reported too small by a factor 10-30)."""
@@ -98,6 +100,7 @@ def normal_driving(duration_s=60.0, seed=0):
                        uneven=UnevenPedal(std_Nm=1.0, band_hz=(0.2, 2.0)), seed=seed)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_onboard_window_without_T_load_estimates_stiffness_and_backlash(paper):
     plant, sensors = paper
     sensors = sensors.model_copy(update=REALISTIC)
@@ -110,6 +113,7 @@ def test_onboard_window_without_T_load_estimates_stiffness_and_backlash(paper):
     assert res.identifiable and res.confidence > 0.5, res.reason
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "f0, J1, J2, delay, frame, q",
     [(2.0, 0.3, 2.0, 4, 1, 0.2), (20.0, 0.05, 0.2, 3, 5, 0.3), (40.0, 0.02, 0.1, 15, 2, 0.5)],

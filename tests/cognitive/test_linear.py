@@ -60,6 +60,7 @@ def test_no_controller_means_margin_one_and_the_open_plant_mode():
     assert lin.damping_ratio(z, 0.001) < 0.02
 
 
+@pytest.mark.slow
 def test_linear_loop_equals_the_compiled_loop_in_contact():
     """Backlash closed, no quantisation, no load offset: the compiled nonlinear loop is linear,
     and its T_gear_hat follows the matrices (RK4 with 8 substeps versus the exact ZOH)."""

@@ -52,6 +52,7 @@ def test_rules_move_weight_to_robustness_when_identification_confidence_is_low()
     assert t.as_dict()["stress"] > base.as_dict()["stress"] and len(fired) == 2
 
 
+@pytest.mark.slow
 def test_objectives_of_no_control_and_of_a_damping_design():
     p = plant()
     plants = ds.with_corners(p)

@@ -175,6 +175,7 @@ def compiled(tmp_path_factory):
     return libs
 
 
+@pytest.mark.slow
 def test_double_equals_python_on_every_scenario(record, compiled):
     sc = scenarios(record)
     assert len(sc) >= 10

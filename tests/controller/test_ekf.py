@@ -35,6 +35,7 @@ class _Oracle(ExtendedKalmanFilter):
         self.x = out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("N", [0, 10])
 def test_ekf_equals_filterpy(N):
     p = params(N)

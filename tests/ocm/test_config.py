@@ -121,6 +121,7 @@ def test_examples_and_readme_config_validate():
         parse_config(tomllib.loads(b), "README")
 
 
+@pytest.mark.slow
 def test_bench_quick_runs_and_reports_agreeing_check_values():
     from ocm.bench import run_benchmark
 

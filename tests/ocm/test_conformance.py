@@ -36,6 +36,7 @@ np.save(sys.argv[2], np.stack([res.signals[k] for k in sorted(res.signals)]))
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["spec", "noisy_batch", "extended"])
 def test_interpreted_equals_compiled(tmp_path, name):
     script = tmp_path / "case.py"

@@ -61,6 +61,7 @@ def test_identified_plant_keeps_the_vehicle():
     assert low.load.kind == "coefficients" and low.J2_kgm2 == pytest.approx(0.5 * (eff - plant.J2_kgm2))
 
 
+@pytest.mark.slow
 def test_a_vehicle_drive_continues_where_the_last_left_the_layers():
     """run_layers(start=end): the supervisor's clock runs on, the monitor keeps its baselines,
     a set switched to stays active in the next drive, and a cross-fade under way at the end of

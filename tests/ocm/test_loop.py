@@ -14,6 +14,7 @@ DRIVE = DriveConfig(duration_s=2.0, driver=StepsProfile(points=[(0.0, 0.0), (0.3
                     ramp_s=0.03), uneven=UnevenPedal(std_Nm=2.0), seed=3)
 
 
+@pytest.mark.slow
 def test_spec_reference_values_single_and_batch():
     """The SPEC's check values at n = 20,000, built through configs and records: same bits."""
     plant, sensors, timing, drive, ctrl = bench.spec_setup()
@@ -52,6 +53,7 @@ def _run(loop, chunk, record=("T_gear_Nm", "w2_meas_rad_s", "T_ctrl_Nm"), decima
     return lp.simulate(loop, record=record, chunk_ticks=chunk, decimation=decimation)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ctrl", [False, True])
 def test_chunked_runs_equal_one_straight_run(ctrl):
     c = bench.spec_setup()[4] if ctrl else None
@@ -76,6 +78,7 @@ def test_same_seed_same_bits_other_seed_other_bits():
     assert not np.array_equal(go(1), go(2))
 
 
+@pytest.mark.slow
 def test_batch_equals_single_runs_and_threads_do_not_matter():
     rng = np.random.default_rng(0)
     plants = [two_mass(f, J1=0.08 + 0.05 * rng.random(), J2=0.2 + 0.3 * rng.random(),
@@ -174,6 +177,7 @@ def test_per_tick_api_equals_the_compiled_loop_across_a_swap(crossfade_s):
     assert c["active_slot"][0] == (1.0 if crossfade_s else 0.0)
 
 
+@pytest.mark.slow
 def test_swap_selected_vehicles_of_a_batch():
     plant, sensors, timing, drive, _ = bench.spec_setup(1.0)
     a, b = _rt_sets()

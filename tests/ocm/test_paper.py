@@ -8,6 +8,7 @@ from ocm import bench
 from ocm.paper import crossing_growth, paper_drive, with_and_without
 
 
+@pytest.mark.slow
 def test_no_growth_of_the_oscillation_at_backlash_crossings():
     plant, sensors, timing, _, _ = bench.spec_setup()
     ps = ParameterSet(

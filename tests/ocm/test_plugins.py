@@ -53,6 +53,7 @@ def test_user_design_method_is_called(user_module):
     assert res.summary["scenarios"]["tip"]["kpis"]["peak_reduction_db"] > 10.0
 
 
+@pytest.mark.slow
 def test_user_aging_law_moves_the_drive_train(user_module, tmp_path):
     from tests.ocm.test_life import tiny
 

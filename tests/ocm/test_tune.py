@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from ocm.tune import TARGETS, score
 
@@ -18,6 +19,7 @@ def test_score_is_zero_exactly_when_every_target_is_met():
     assert set(TARGETS) >= {"peak_reduction_db", "modulus_margin"}
 
 
+@pytest.mark.slow
 def test_a_short_tuning_run_returns_a_valid_set():
     from cognitive.design import NominalPlant
     from ocm import bench

@@ -138,7 +138,7 @@ SupervisorMachine.TestCase.settings = settings(
     max_examples=2_000, stateful_step_count=15, deadline=None, derandomize=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )  # fmt: skip
-TestSupervisorStateful = SupervisorMachine.TestCase
+TestSupervisorStateful = pytest.mark.slow(SupervisorMachine.TestCase)
 
 
 def _run(events):

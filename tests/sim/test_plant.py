@@ -164,6 +164,7 @@ def test_vehicle_rolls_down_and_brake_holds_it():
     assert abs(out["held"]) < 1e-2 * abs(out["free"])
 
 
+@pytest.mark.slow
 def test_extended_model_with_stiff_tyre_matches_lumped_two_mass():
     """With a very stiff, short-relaxation tyre and no extra effects, the extended model's shaft
     torque follows the design model in which the vehicle is lumped into J2."""

@@ -72,6 +72,7 @@ def test_frame_period_and_loss_and_timeout():
     assert np.all(age[got] <= 35 + 4 + 9)
 
 
+@pytest.mark.slow
 def test_jitter_bounds_and_order():
     J = 5
     cfg = SensorConfig(w2_delay_samples=8, w2_quantisation_rad_s=0.0, w2_jitter_samples=J)
