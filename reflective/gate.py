@@ -155,8 +155,9 @@ def _times_difference(num) -> tuple[float, ...]:
 def _to_parameter_set(c: Candidate) -> ParameterSet:
     """Divide the structural factor (1 - q) out of b: b = (1 - q)(n0 + n1 q + n2 q^2); a
     candidate's own ``num`` if it gives b exactly (see :class:`Candidate`)."""
-    if c.num is not None and len(c.num) == 3 and _times_difference(c.num) == tuple(c.b):
-        n0, n1, n2 = c.num
+    num = getattr(c, "num", None)  # (a candidate unpickled from a checkpoint of an older version has none)
+    if num is not None and len(num) == 3 and _times_difference(num) == tuple(c.b):
+        n0, n1, n2 = num
     else:
         n0 = c.b[0]
         n1 = c.b[1] + n0

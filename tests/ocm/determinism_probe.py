@@ -4,9 +4,10 @@ history, for tests/ocm/test_determinism.py, which runs this in fresh processes (
 
 The promises that hold inside one process are asserted here: straight = chunked = continued and
 batch = single for the compiled loop (a hand-made parameter set, so that no design is involved),
-a life stopped at a commit and resumed = the life straight. Then the digests of each.
+a life stopped at a commit and resumed = the life straight, and (``--fleet``) a fleet on one
+dask worker = on two. Then the digests of each.
 
-    python -m tests.ocm.determinism_probe OUT.json [--after-others]
+    python -m tests.ocm.determinism_probe OUT.json [--after-others] [--fleet]
 
 ``--after-others``: first run other vehicles in this process (a small fleet on a dask worker,
 whose nanny sets BLAS thread counts in this process's environment, and an experiment on another
@@ -102,17 +103,35 @@ def life_digest() -> str:
     return _digest(a[k] for k in sorted(a))
 
 
+def _two_vehicle_fleet():
+    from tests.ocm.test_fleet import _tiny_fleet
+
+    fleet = _tiny_fleet()
+    return fleet.model_copy(update={"monte_carlo": fleet.monte_carlo.model_copy(update={"vehicles": 2}),
+                                    "aging": fleet.aging.model_copy(update={"epochs": 1})})  # fmt: skip
+
+
+def fleet_digest() -> str:
+    """A fleet of two vehicles on one dask worker and on two: the same bytes."""
+    from ocm.fleet import run_fleet
+
+    base = Path(tempfile.mkdtemp())
+    files = {}
+    for n in (1, 2):
+        res = run_fleet(_two_vehicle_fleet(), base / f"w{n}", workers=n, figures=False)
+        files[n] = {r.id: [p.read_bytes() for p in sorted((base / f"w{n}" / "runs" / r.id / "epochs").glob("*.parquet"))]
+                    for r in res.runs}  # fmt: skip
+    assert files[1] == files[2], "a fleet on 2 workers != on 1"
+    return _digest(b for k in sorted(files[1]) for b in files[1][k])
+
+
 def other_vehicles() -> None:
     """Vehicles before: a fleet of two on a dask worker, and an experiment on a 12 Hz plant."""
     import ocm
     from ocm.config import parse_config
     from ocm.fleet import run_fleet
-    from tests.ocm.test_fleet import _tiny_fleet
 
-    fleet = _tiny_fleet()
-    fleet = fleet.model_copy(update={"monte_carlo": fleet.monte_carlo.model_copy(update={"vehicles": 2}),
-                                     "aging": fleet.aging.model_copy(update={"epochs": 1})})  # fmt: skip
-    run_fleet(fleet, Path(tempfile.mkdtemp()) / "fleet", workers=1, figures=False)
+    run_fleet(_two_vehicle_fleet(), Path(tempfile.mkdtemp()) / "fleet", workers=1, figures=False)
     ocm.run(parse_config({"plant": {"J1_kgm2": 0.2, "J2_kgm2": 0.3, "stiffness_Nm_per_rad": 680.0},
                           "ocm": {"mode": "fixed"}, "scenario": [{"name": "tip", "duration_s": 2.0}]}))  # fmt: skip
 
@@ -121,6 +140,8 @@ def main(argv: list[str]) -> None:
     if "--after-others" in argv:
         other_vehicles()
     out = {"loop": loop_digest(), "life": life_digest()}
+    if "--fleet" in argv:
+        out["fleet"] = fleet_digest()
     Path(argv[0]).write_text(json.dumps(out))
 
 

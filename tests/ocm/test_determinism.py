@@ -4,8 +4,8 @@ Each case runs tests/ocm/determinism_probe.py in a fresh process; the probe asse
 hold inside a process (straight = chunked = continued, batch = single, resumed = straight) and
 returns digests of the compiled loop and of a short life, which are compared here:
 
-- the host target and ``NUMBA_CPU_NAME=generic`` (a generic x86-64 build of every kernel): the
-  same bits, loop and life;
+- the host target and ``NUMBA_CPU_NAME=generic`` (a generic x86-64 build of every kernel, in the
+  dask workers too): the same bits, loop, life and a fleet on one worker and on two;
 - another CPU's numerics, as far as they can be had on this one: numpy's AVX-512 code paths off
   (``NPY_DISABLE_CPU_FEATURES``, as on an AVX2 machine such as an AMD EPYC) and OpenBLAS on other
   kernels (``OPENBLAS_CORETYPE``). The loop still gives the same bits (it is compiled code with
@@ -71,7 +71,8 @@ def _results(started) -> dict:
 
 def test_the_same_bits_for_a_generic_target_another_cpus_numerics_and_after_other_vehicles(tmp_path):
     other = _other_numerics()
-    r = _results([_start(tmp_path, "host", {}), _start(tmp_path, "generic", {"NUMBA_CPU_NAME": "generic"})])
+    r = _results([_start(tmp_path, "host", {}, "--fleet"),
+                  _start(tmp_path, "generic", {"NUMBA_CPU_NAME": "generic"}, "--fleet")])  # fmt: skip
     r |= _results([_start(tmp_path, "other", other), _start(tmp_path, "other_after", other, "--after-others")])
     assert r["generic"] == r["host"]
     assert r["other"]["loop"] == r["host"]["loop"]
