@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 # the test suite on 2 workers (pytest-xdist); they share numba's cache of compiled kernels
 WORKERS ?= 2
 LOCK   := requirements.lock
-UV_COMPILE = pyproject.toml --extra test --generate-hashes --no-annotate --no-header \
+UV_COMPILE = --quiet pyproject.toml --extra test --generate-hashes --no-annotate --no-header \
 	--python-version 3.11 --python-platform x86_64-unknown-linux-gnu
 
 .PHONY: install test check demo bench lock clean
