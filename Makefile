@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 WORKERS ?= 2
 LOCK   := requirements.lock
 UV_COMPILE = --quiet pyproject.toml --extra test --generate-hashes --no-annotate --no-header \
-	--python-version 3.11 --python-platform x86_64-unknown-linux-gnu
+	--universal --python-version 3.11
 
 .PHONY: install test check demo bench lock clean
 
