@@ -15,6 +15,7 @@ from ocm.experiment import TIMESERIES_COLUMNS, ResultsFolderError, run
 from ocm.paper import paper_drive, paper_setup
 from ocm.records import read_table
 from ocm.store import read_events, write_report
+
 pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
 
 PLANT = {"J1_kgm2": 0.1, "J2_kgm2": 0.1, "stiffness_Nm_per_rad": 183.08, "backlash_half_width_rad": 0.02,

@@ -18,6 +18,7 @@ import ocm.life as life
 from ocm.config import load_config
 from ocm.life import EPOCH_COLUMNS, ResumeError, fatigue_damage, read_epochs, run_life
 from sim.config import StepsProfile
+
 pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
 
 ROOT = Path(__file__).resolve().parents[2]

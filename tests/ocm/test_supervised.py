@@ -14,6 +14,7 @@ from reflective import faults
 from reflective.gate import Candidate, GateLimits
 from reflective.monitor import MonitorConfig
 from reflective.supervisor import Mode, Supervisor, SupervisorConfig
+
 pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
 
 TS = 0.001

@@ -16,6 +16,7 @@ from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, Tim
 from sim.plugins import PluginError
 from sim.userplant import PlantModel
 from tests.conftest import import_user_module
+
 pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
 
 ROOT = Path(__file__).resolve().parents[2]
