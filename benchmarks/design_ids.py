@@ -29,7 +29,10 @@ EXAMPLES = ("paper", "aging", "fleet", "faults", "identification", "robustness",
 
 
 def numerics() -> dict:
-    from numpy._core._multiarray_umath import __cpu_features__
+    try:  # numpy 2
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # numpy 1.26
+        from numpy.core._multiarray_umath import __cpu_features__
     from threadpoolctl import threadpool_info
 
     simd = sorted(f for f, on in __cpu_features__.items() if on and (f.startswith("AVX512") or f in ("AVX2", "FMA3")))

@@ -41,7 +41,10 @@ pytestmark = pytest.mark.slow
 def _other_numerics() -> dict:
     """Environment for numerics of another CPU: numpy's AVX-512 dispatch off where this CPU has
     it, OpenBLAS on its Prescott (SSE3) kernels, which every x86-64 runs."""
-    from numpy._core._multiarray_umath import __cpu_features__
+    try:  # numpy 2
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # numpy 1.26
+        from numpy.core._multiarray_umath import __cpu_features__
 
     env = {}
     off = [f for f, on in __cpu_features__.items() if on and (f.startswith("AVX512") or f == "X86_V4")]
