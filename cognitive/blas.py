@@ -25,22 +25,25 @@ from threadpoolctl import threadpool_limits
 
 __all__ = ["one_thread", "single_threaded"]
 
-_depth = threading.local()
+_local = threading.local()  # per thread: the nesting depth and the outermost limits
 
 
 class one_thread:
-    """Context manager: BLAS on one thread inside (as it was after). Re-entrant."""
+    """Context manager: BLAS on one thread inside (as it was after). Re-entrant, also as one
+    instance entered twice: the outermost entry sets the limit and its exit restores it."""
 
     def __enter__(self):
-        n = getattr(_depth, "n", 0)
-        _depth.n = n + 1
-        self._limits = threadpool_limits(limits=1, user_api="blas") if n == 0 else None
+        depth = getattr(_local, "depth", 0)
+        if depth == 0:
+            _local.limits = threadpool_limits(limits=1, user_api="blas")
+        _local.depth = depth + 1
         return self
 
     def __exit__(self, *exc):
-        _depth.n -= 1
-        if self._limits is not None:
-            self._limits.restore_original_limits()
+        _local.depth -= 1
+        if _local.depth == 0:
+            _local.limits.restore_original_limits()
+            _local.limits = None
         return False
 
 

@@ -76,9 +76,9 @@ def _candidate(kind: str, base: ParameterSet, nominal: ds.NominalPlant, ts: floa
         ps, _ = design(nominal, ts, N, env)
         return Candidate.from_parameter_set(ps), ps
     if kind == "gc1_nonzero":
-        return dataclasses.replace(good, id=f"{base.id}-gc1", b=good.b[:3] + (good.b[3] + 0.1 * (abs(good.b[0]) + 1e-3),), num=None), None
+        return dataclasses.replace(good, id=f"{base.id}-gc1", b=good.b[:3] + (good.b[3] + 0.1 * (abs(good.b[0]) + 1e-3),)), None
     if kind == "aggressive":
-        return dataclasses.replace(good, id=f"{base.id}-x10", b=tuple(10.0 * x for x in good.b), num=None), None
+        return dataclasses.replace(good, id=f"{base.id}-x10", b=tuple(10.0 * x for x in good.b)), None
     if kind == "unstable":  # a controller pole at z = 1.2
         a = np.convolve([1.0, -1.2], [1.0, 0.0, 0.0])
         return dataclasses.replace(good, id=f"{base.id}-unstable", a=tuple(float(x) for x in a)), None

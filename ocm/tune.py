@@ -11,8 +11,8 @@ import math
 import numpy as np
 from scipy.optimize import differential_evolution
 
-from cognitive.blas import single_threaded
 from cognitive import linear as lin
+from cognitive.blas import single_threaded
 from cognitive.design import NominalPlant, _dummy_set, _with, controller_bounds, controller_from_vector
 from controller.params import Envelope, ParameterSet
 from ocm import loop as lp

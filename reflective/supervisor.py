@@ -90,8 +90,6 @@ ALLOWED: dict[Mode, frozenset[Mode]] = {
     M.FALLBACK: frozenset({M.OFF, M.NOMINAL}),
 }
 
-#: faults of the sensors: the observer's inputs are bad, so no set can damp; fall back to off
-
 
 def off_set(template: ParameterSet) -> ParameterSet:
     """The set that does not damp: ``template``'s observer and envelope, G_c = 0."""
