@@ -15,7 +15,7 @@ from pathlib import Path
 # the project first: this folder's cognitive.py and reflective.py would shadow the packages
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from ocm.bench import run_benchmark  # noqa: E402
+from ocm.jobs.bench import run_benchmark  # noqa: E402
 
 if __name__ == "__main__":
     print(json.dumps(run_benchmark(quick="--quick" in sys.argv)))

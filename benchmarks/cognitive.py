@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from cognitive import design as ds  # noqa: E402
 from cognitive.convex import ConvexDesigner  # noqa: E402
 from cognitive.identify import Record, design_prbs, identify, identify_window  # noqa: E402
-from ocm.identification import simulated_record  # noqa: E402
-from ocm.paper import paper_setup  # noqa: E402
+from ocm.jobs.identification import simulated_record  # noqa: E402
+from ocm.evaluate.paper import paper_setup  # noqa: E402
 from sim.config import CoefficientLoadConfig, DriveConfig, StepsProfile, TimingConfig, UnevenPedal  # noqa: E402
 from sim.plant import effective_J2  # noqa: E402
 
@@ -99,13 +99,16 @@ def design() -> dict:
             C = (2 * math.pi * f0) ** 2 * J1 * J2 / (J1 + J2)
             p = ds.NominalPlant(J1, J2, C, 0.05, 0.02, 40.0, 0.7)
             t0 = time.perf_counter()
-            ps, rep, res = ds.design_convex(p, ts, N, designer=des)
+            found = ds.design_convex(p, ts, N, designer=des)
+            ps, rep, res = found.parameter_set, found.report, found.diagnostics["convex"]
             t1 = time.perf_counter()
             p2 = p.scaled(C=0.85, backlash=1.5)
-            ps2, rep2, res2 = ds.design_convex(p2, ts, N, designer=des, start=ps.controller, zeta_ref=res.zeta_ref)
+            found = ds.design_convex(p2, ts, N, designer=des, start=ps.controller, zeta_ref=res.zeta_ref)
+            ps2, rep2, res2 = found.parameter_set, found.report, found.diagnostics["convex"]
             t2 = time.perf_counter()
             t3 = time.perf_counter()
-            ps_de, rep_de = ds.design_parameter_set(p, ts, N, maxiter=40)
+            found = ds.design_parameter_set(p, ts, N, maxiter=40)
+            ps_de, rep_de = found.parameter_set, found.report
             de_s = time.perf_counter() - t3
             rows.append({"f0_hz": f0, "J1_kgm2": J1, "J2_kgm2": J2, "zeta": round(rep.drive_train_damping[0], 3),
                          "de_zeta": round(rep_de.drive_train_damping[0], 3), "de_margin": round(rep_de.modulus_margin[0], 3),

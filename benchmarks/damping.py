@@ -29,11 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cognitive import design as ds  # noqa: E402
 from controller.params import Envelope  # noqa: E402
-from ocm.paper import corner_plant, damping_report, extended_plant, paper_setup  # noqa: E402
+from ocm.evaluate.paper import corner_plant, damping_report, extended_plant, paper_setup  # noqa: E402
 
 KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db",
         "settling_time_s", "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm")  # fmt: skip
-#: the uncertainty corners: J2 and C factors (the backlash doubled by ocm.paper.corner_plant)
+#: the uncertainty corners: J2 and C factors (the backlash doubled by ocm.evaluate.paper.corner_plant)
 CORNERS = {"J2x0.7_Cx0.7": (0.7, 0.7), "J2x0.7_Cx1.3": (0.7, 1.3), "J2x1.3_Cx0.7": (1.3, 0.7), "J2x1.3_Cx1.3": (1.3, 1.3)}
 
 
@@ -45,8 +45,9 @@ def measure(quick: bool) -> list[dict]:
     variants = {"none": ds.DesignTargets(observer_backlash="none"), "model": ds.DesignTargets(observer_backlash="model")}
     for variant, targets in variants.items():
         t0 = time.perf_counter()
-        ps, rep = ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40, targets=targets,
+        found = ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40, targets=targets,
                                           envelope=Envelope(T_ctrl_max_Nm=100.0))
+        ps, rep = found.parameter_set, found.report
         design_s = time.perf_counter() - t0
         res = {"variant": variant, "design_s": round(design_s, 2), "provenance": ps.provenance,
                "linear": {k: v for k, v in rep.as_dict().items() if k != "notes"}}
@@ -74,8 +75,9 @@ def measure_general(quick: bool) -> list[dict]:
         plant = pl.model_copy(update={"stiffness_Nm_per_rad": pl.stiffness_Nm_per_rad * (f0 / first_mode_hz(pl)) ** 2})
         sensors = sensors0.model_copy(update={"w2_delay_samples": N})
         t0 = time.perf_counter()
-        ps, rep = ds.design_parameter_set(ds.NominalPlant.from_plant(plant), timing.sample_time_s, N,
+        found = ds.design_parameter_set(ds.NominalPlant.from_plant(plant), timing.sample_time_s, N,
                                           maxiter=20 if quick else 40, envelope=Envelope(T_ctrl_max_Nm=100.0))
+        ps, rep = found.parameter_set, found.report
         k = damping_report(plant, sensors, timing, ps)
         res = {"f0_hz": f0, "J1_factor": j1, "delay_ticks": N, "design_s": round(time.perf_counter() - t0, 2),
                "damping": rep.drive_train_damping[0], "min_damping_1_40_hz": rep.min_damping_1_40_hz[0],

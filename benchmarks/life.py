@@ -45,7 +45,7 @@ def _files(out: Path) -> dict[str, bytes]:
 
 
 def bench_life(tmp: Path) -> dict:
-    from ocm.life import run_life
+    from ocm.jobs.life import run_life
 
     out: dict = {}
     t = time.perf_counter()
@@ -91,7 +91,7 @@ def bench_kill(tmp: Path, repeats: int = 3, epochs: int = 40) -> dict:
 
 def bench_fleet(tmp: Path, vehicles: int = 100) -> dict:
     from ocm.config import load_config
-    from ocm.fleet import run_fleet
+    from ocm.jobs.fleet import run_fleet
 
     cfg = load_config(ROOT / "examples" / "fleet.toml")
     cfg = cfg.model_copy(update={"identification": None,

@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from cognitive import design as ds  # noqa: E402
 from controller.params import Envelope  # noqa: E402
 from ocm import loop as lp  # noqa: E402
-from ocm.paper import paper_drive, paper_setup  # noqa: E402
-from ocm.supervised import FAULTS, Injection, ModelAnalysis, run_supervised  # noqa: E402
+from ocm.evaluate.paper import paper_drive, paper_setup  # noqa: E402
+from ocm.layers import FAULTS, Injection, ModelAnalysis, run_layers  # noqa: E402
 from reflective.gate import GateLimits  # noqa: E402
 from reflective.monitor import MonitorConfig  # noqa: E402
 from reflective.supervisor import Supervisor, SupervisorConfig  # noqa: E402
@@ -42,8 +42,8 @@ def main() -> dict:
     N = sensors.w2_delay_samples
     p = ds.NominalPlant.from_plant(plant)
     env = Envelope(T_ctrl_max_Nm=100.0, rate_limit_Nm_per_s=RATE)
-    ps, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=env)
-    alt, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.0, envelope=env)
+    ps = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=env).parameter_set
+    alt = ds.design_convex(p, TS, N, zeta_ref=1.0, envelope=env).parameter_set
     sup = Supervisor(SupervisorConfig(limits=GateLimits(sample_time_s=TS, delay_samples=N, max_T_ctrl_Nm=100.0)),
                      ModelAnalysis(p, plant, sensors, timing))  # fmt: skip
     mon = MonitorConfig(ts=TS, f0_hz=p.f0_hz, J1_kgm2=p.J1_kgm2)
@@ -58,7 +58,7 @@ def main() -> dict:
     t0 = time.perf_counter()
     for dname, (drive, t_f) in drives.items():
         for f in FAULTS:
-            r = run_supervised(plant, sensors, timing, drive, ps, sup, mon, (Injection(t_f, fault=f, duration_s=0.5),))
+            r = run_layers(plant, sensors, timing, drive, ps, sup, mon, (Injection(t_f, fault=f, duration_s=0.5),))
             k_f = int(round(t_f / TS))
             fb = [t for t in r.transitions if t.dst == "FALLBACK"]
             Tc = r.signals["T_ctrl_Nm"]
@@ -74,7 +74,7 @@ def main() -> dict:
         pts.append((t, float(rng.choice([-1, 1]) * rng.uniform(10, 40) + rng.uniform(0, 50))))
     long = DriveConfig(duration_s=1000.0, driver=StepsProfile(points=pts, ramp_s=0.04), uneven=UnevenPedal(std_Nm=1.0))
     t0 = time.perf_counter()
-    r = run_supervised(plant, sensors, timing, long, ps, sup, mon)
+    r = run_layers(plant, sensors, timing, long, ps, sup, mon)
     nominal = {"ticks": int(r.t_s.size), "fallbacks": sum(t.dst == "FALLBACK" for t in r.transitions),
                "transitions": [t.__dict__ for t in r.transitions][:10], "seconds": round(time.perf_counter() - t0, 1),
                "T_ctrl_finite": bool(np.all(np.isfinite(r.signals["T_ctrl_Nm"])))}  # fmt: skip

@@ -24,8 +24,8 @@ response is chaotic, and single shooting from guesses a factor 2 off diverges on
   of the estimates over noise realisations.
 - The least-squares problem (a few parameters, hundreds of independent segments) is solved by a
   block Levenberg-Marquardt: the damped normal equations through the Schur complement on the
-  parameters, the segments as small blocks (scipy's sparse trf, the test oracle, took 5-27 s on
-  a 60 s window where this takes 2-3.5 s).
+  parameters, the segments as small blocks (scipy's sparse trf, the test oracle, is several
+  times slower on a window of a minute; benchmarks/cognitive.py).
 - The fit is in percent per output (NRMSE, as MATLAB's ``compare``) over the prediction horizon;
   the free-run fit over the whole record is reported beside it.
 

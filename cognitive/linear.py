@@ -42,6 +42,7 @@ __all__ = [
     "closed_loop_matrix",
     "frequency_responses",
     "observer_spectral_radius",
+    "resolvent",
 ]
 
 
@@ -236,16 +237,16 @@ def closed_loop_matrix(ol: OpenLoop, c, gain: float = 1.0) -> np.ndarray:
 def frequency_responses(ol: OpenLoop, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(H, Nv) at e^{jw ts}: H from T_ctrl and Nv from the w2 measurement noise to T_gear_hat,
     with the loop open. Closed by G_c, the noise reaches T_ctrl as G_c Nv / (1 - G_c H)."""
-    out = _resolvent(ol.A, np.column_stack([ol.B, ol.E]), ol.C, np.exp(1j * np.asarray(w) * ol.ts))
+    out = resolvent(ol.A, np.column_stack([ol.B, ol.E]), ol.C, np.exp(1j * np.asarray(w) * ol.ts))
     return out[:, 0], out[:, 1]
 
 
 def loop_response(ol: OpenLoop, w: np.ndarray) -> np.ndarray:
     """H alone of :func:`frequency_responses` (one right-hand side: half the work)."""
-    return _resolvent(ol.A, ol.B, ol.C, np.exp(1j * np.asarray(w) * ol.ts))
+    return resolvent(ol.A, ol.B, ol.C, np.exp(1j * np.asarray(w) * ol.ts))
 
 
-def _resolvent(A: np.ndarray, B: np.ndarray, C: np.ndarray, z: np.ndarray) -> np.ndarray:
+def resolvent(A: np.ndarray, B: np.ndarray, C: np.ndarray, z: np.ndarray) -> np.ndarray:
     """C (z I - A)^-1 B for every z (one batched solve); B is (n,) or (n, m)."""
     Z = z[:, None, None] * np.eye(A.shape[0]) - A
     rhs = np.broadcast_to(B.reshape(A.shape[0], -1).astype(complex), (z.size, A.shape[0], B.reshape(A.shape[0], -1).shape[1]))
@@ -303,7 +304,7 @@ def gc_at(c, q: np.ndarray) -> np.ndarray:
 def open_loop_response(model: LoopModel, w: np.ndarray) -> np.ndarray:
     """H(e^{jw ts}): T_ctrl -> T_gear_hat with the loop opened at T_ctrl. It does not depend on
     G_c, so a design computes it once per plant and scores candidates with G_c alone."""
-    return _resolvent(model.Ao, model.Bo, model.Co, np.exp(1j * np.asarray(w) * model.ts))
+    return resolvent(model.Ao, model.Bo, model.Co, np.exp(1j * np.asarray(w) * model.ts))
 
 
 def loop_transfer(model: LoopModel, w: np.ndarray) -> np.ndarray:

@@ -28,8 +28,9 @@ import numpy as np
 from cognitive import design as ds
 from cognitive import linear as lin
 from cognitive.blas import single_threaded
-from sim.analysis import miner_sum
+from cognitive.convex import ConvexTargets, designer_for
 from controller.params import ParameterSet
+from sim.analysis import miner_sum
 
 __all__ = [
     "OBJECTIVES",
@@ -41,6 +42,7 @@ __all__ = [
     "choose",
     "ParetoSet",
     "design_pareto",
+    "design_multiobjective",
 ]
 
 OBJECTIVES = ("comfort", "robustness", "effort", "stress")
@@ -118,7 +120,7 @@ class _TipIn:
         self.n, self.ts, self.p = n, ts, p
         self.z, self.U, self.Bp, _ = ds.tip_in_grid(p, ts, ramp_s, n)
         pl = p.linear(ts)
-        self.Gg = ds.grid_response(pl.A, pl.B, ds._gear_torque_row(p), self.z)  # T_ref -> T_gear
+        self.Gg = ds.grid_response(pl.A, pl.B, ds.gear_torque_row(p), self.z)  # T_ref -> T_gear
         self.step = p.J2_kgm2 / (p.J1_kgm2 + p.J2_kgm2)  # quasi-static T_gear per Nm of T_ref
 
     def gear_torque(self, S: np.ndarray) -> np.ndarray:
@@ -248,8 +250,6 @@ def design_pareto(
     to ``conditions`` by :func:`adapt_target`, if given) picks. ``objectives``: user objectives,
     name -> (function, weight), ``function(ps, plants) -> float`` minimised (see
     :mod:`ocm.plugins`); a non-finite value leaves the design out of the front."""
-    from cognitive.convex import ConvexTargets, designer_for
-
     rules: tuple[str, ...] = ()
     if conditions is not None:
         target, rules = adapt_target(target, conditions)
@@ -261,8 +261,8 @@ def design_pareto(
         for zr in zeta_refs:
             for eg in effort_gains:
                 t = ConvexTargets(min_modulus_margin=m, corner_modulus_margin=max(0.05, m - 0.05), max_effort_gain=eg)
-                ps, _, res = ds.design_convex(nominal, ts, delay_samples, L=L, designer=designer, targets=t,
-                                              zeta_ref=zr, envelope=envelope)  # fmt: skip
+                ps = ds.design_convex(nominal, ts, delay_samples, L=L, designer=designer, targets=t, zeta_ref=zr,
+                                      envelope=envelope).parameter_set  # fmt: skip
                 ev = evaluate(ps, plants)
                 for name, (fn, _) in (objectives or {}).items():
                     try:
@@ -280,3 +280,22 @@ def design_pareto(
     return ParetoSet(tuple(sets), tuple(settings), F, tuple(details), front, chosen, target, rules,
                      OBJECTIVES + tuple(objectives or {}), extra)  # fmt: skip
 
+
+
+@single_threaded
+def design_multiobjective(nominal: ds.NominalPlant, ts: float, delay_samples: int, *, target: TargetVector | None = None,
+                          margins=(0.45, 0.6), zeta_refs=(0.7, 1.4), envelope=None,
+                          objectives: dict | None = None) -> ds.DesignResult:  # fmt: skip
+    """The design method ``pareto``: :func:`design_pareto` over ``margins`` and ``zeta_refs``, the
+    set the ``target`` vector (default :class:`TargetVector`) picks, its design report on the
+    model and its corners.
+
+    Returns
+    -------
+    cognitive.design.DesignResult
+        Method ``pareto``, with the Pareto set (front and all designs) in ``pareto``.
+    """
+    front = design_pareto(nominal, ts, delay_samples, target=target or TargetVector(), margins=margins,
+                          zeta_refs=zeta_refs, envelope=envelope, objectives=objectives)  # fmt: skip
+    ps = front.best
+    return ds.DesignResult(ps, ds.design_report(ps, ds.with_corners(nominal)), "pareto", pareto=front)

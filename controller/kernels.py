@@ -118,7 +118,7 @@ def _at_intrinsic(typingctx, base, field, W, lane):
     return sig, codegen
 
 
-_at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
+lane_at = _at_py if numba.config.DISABLE_JIT else _at_intrinsic
 
 
 @njit
@@ -133,35 +133,35 @@ def _seed_step_py(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, 
     ``oslot`` is the ring slot of this tick (k mod n_delay); with ``n_delay = 0`` the w2
     correction compares with the current w2_hat.
     """
-    w1h = S[_at(sb, W1H, W, i)]
-    w2h = S[_at(sb, W2H, W, i)]
-    dph = S[_at(sb, DPHIH, W, i)]
+    w1h = S[lane_at(sb, W1H, W, i)]
+    w2h = S[lane_at(sb, W2H, W, i)]
+    dph = S[lane_at(sb, DPHIH, W, i)]
     e1 = w1 - w1h
     if n_delay > 0:
-        w2h_del = R[_at(rb, oslot, W, i)]
-        R[_at(rb, oslot, W, i)] = w2h
+        w2h_del = R[lane_at(rb, oslot, W, i)]
+        R[lane_at(rb, oslot, W, i)] = w2h
     else:
         w2h_del = w2h
     e2 = w2m - w2h_del if w2_valid != 0.0 else 0.0
-    Tgh = P[_at(pb, C_, W, i)] * dead_zone(dph, P[_at(pb, PHIB, W, i)])
+    Tgh = P[lane_at(pb, C_, W, i)] * dead_zone(dph, P[lane_at(pb, PHIB, W, i)])
     # DF2T third order
-    y = P[_at(pb, B0, W, i)] * Tgh + S[_at(sb, Z1, W, i)]
-    S[_at(sb, Z1, W, i)] = P[_at(pb, B1, W, i)] * Tgh - P[_at(pb, A1, W, i)] * y + S[_at(sb, Z2, W, i)]
-    S[_at(sb, Z2, W, i)] = P[_at(pb, B2, W, i)] * Tgh - P[_at(pb, A2, W, i)] * y + S[_at(sb, Z3, W, i)]
-    S[_at(sb, Z3, W, i)] = P[_at(pb, B3, W, i)] * Tgh - P[_at(pb, A3, W, i)] * y
-    tmax = P[_at(pb, TMAX, W, i)]
+    y = P[lane_at(pb, B0, W, i)] * Tgh + S[lane_at(sb, Z1, W, i)]
+    S[lane_at(sb, Z1, W, i)] = P[lane_at(pb, B1, W, i)] * Tgh - P[lane_at(pb, A1, W, i)] * y + S[lane_at(sb, Z2, W, i)]
+    S[lane_at(sb, Z2, W, i)] = P[lane_at(pb, B2, W, i)] * Tgh - P[lane_at(pb, A2, W, i)] * y + S[lane_at(sb, Z3, W, i)]
+    S[lane_at(sb, Z3, W, i)] = P[lane_at(pb, B3, W, i)] * Tgh - P[lane_at(pb, A3, W, i)] * y
+    tmax = P[lane_at(pb, TMAX, W, i)]
     Tc = min(max(y, -tmax), tmax)
     # observer update
-    w1n = w1h + P[_at(pb, TS_J1, W, i)] * (Tmot - Tgh) + P[_at(pb, L11, W, i)] * e1 + P[_at(pb, L12, W, i)] * e2
-    w2n = w2h + P[_at(pb, TS_J2, W, i)] * Tgh + P[_at(pb, L21, W, i)] * e1 + P[_at(pb, L22, W, i)] * e2
-    S[_at(sb, DPHIH, W, i)] = (
+    w1n = w1h + P[lane_at(pb, TS_J1, W, i)] * (Tmot - Tgh) + P[lane_at(pb, L11, W, i)] * e1 + P[lane_at(pb, L12, W, i)] * e2
+    w2n = w2h + P[lane_at(pb, TS_J2, W, i)] * Tgh + P[lane_at(pb, L21, W, i)] * e1 + P[lane_at(pb, L22, W, i)] * e2
+    S[lane_at(sb, DPHIH, W, i)] = (
         dph
-        + P[_at(pb, HALF_TS, W, i)] * (w1n - w2n + w1h - w2h)
-        + P[_at(pb, L31, W, i)] * e1
-        + P[_at(pb, L32, W, i)] * e2
+        + P[lane_at(pb, HALF_TS, W, i)] * (w1n - w2n + w1h - w2h)
+        + P[lane_at(pb, L31, W, i)] * e1
+        + P[lane_at(pb, L32, W, i)] * e2
     )
-    S[_at(sb, W1H, W, i)] = w1n
-    S[_at(sb, W2H, W, i)] = w2n
+    S[lane_at(sb, W1H, W, i)] = w1n
+    S[lane_at(sb, W2H, W, i)] = w2n
     return Tdrv + Tc, Tc, Tgh
 
 
@@ -169,5 +169,5 @@ def _seed_step_py(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, 
 #: variant below); compiled code calls the variant below
 seed_step = njit(error_model="numpy")(_seed_step_py)
 #: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-_seed_step = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_seed_step_py)
+seed_step_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_seed_step_py)
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from controller.kernels import _at
+from controller.kernels import lane_at
 from controller.params import RT_FIELDS, ParameterSet, rt_record
 
 __all__ = [
@@ -97,36 +97,36 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     """One tick of one parameter slot for lane i: returns (T_ctrl of this slot, T_gear_hat)."""
     bad_in = not (_finite(w1) and _finite(Tmot))
     w2ok = w2v != 0.0 and _finite(w2m) and not bad_in
-    w1h = S[_at(sb, W1H, W, i)]
-    w2h = S[_at(sb, W2H, W, i)]
-    dph = S[_at(sb, DPHIH, W, i)]
-    tlh = S[_at(sb, TLH, W, i)]
+    w1h = S[lane_at(sb, W1H, W, i)]
+    w2h = S[lane_at(sb, W2H, W, i)]
+    dph = S[lane_at(sb, DPHIH, W, i)]
+    tlh = S[lane_at(sb, TLH, W, i)]
     if n_delay > 0:
-        w2h_del = R[_at(rb, oslot, W, i)]
-        R[_at(rb, oslot, W, i)] = w2h
+        w2h_del = R[lane_at(rb, oslot, W, i)]
+        R[lane_at(rb, oslot, W, i)] = w2h
     else:
         w2h_del = w2h
     e1 = 0.0 if bad_in else w1 - w1h
     e2 = w2m - w2h_del if w2ok else 0.0
-    phiB = P[_at(pb, PHIB, W, i)]
-    u = P[_at(pb, C_, W, i)] * (dph - min(max(dph, -phiB), phiB))
+    phiB = P[lane_at(pb, PHIB, W, i)]
+    u = P[lane_at(pb, C_, W, i)] * (dph - min(max(dph, -phiB), phiB))
     y, z1, z2, z3 = gc_step(
-        P[_at(pb, N0, W, i)], P[_at(pb, N1, W, i)], P[_at(pb, N2, W, i)],
-        P[_at(pb, A1, W, i)], P[_at(pb, A2, W, i)], P[_at(pb, A3, W, i)],
-        S[_at(sb, UPREV, W, i)], S[_at(sb, Z1, W, i)], S[_at(sb, Z2, W, i)], S[_at(sb, Z3, W, i)], u,
+        P[lane_at(pb, N0, W, i)], P[lane_at(pb, N1, W, i)], P[lane_at(pb, N2, W, i)],
+        P[lane_at(pb, A1, W, i)], P[lane_at(pb, A2, W, i)], P[lane_at(pb, A3, W, i)],
+        S[lane_at(sb, UPREV, W, i)], S[lane_at(sb, Z1, W, i)], S[lane_at(sb, Z2, W, i)], S[lane_at(sb, Z3, W, i)], u,
     )  # fmt: skip
     if bad_in:
         w1n, w2n, dphn, tln = w1h, w2h, dph, tlh  # no prediction without T_mot: hold
     else:
-        w1n = w1h + P[_at(pb, TS_J1, W, i)] * (Tmot - u) + P[_at(pb, L11, W, i)] * e1 + P[_at(pb, L12, W, i)] * e2
-        w2n = w2h + P[_at(pb, TS_J2, W, i)] * (u - tlh) + P[_at(pb, L21, W, i)] * e1 + P[_at(pb, L22, W, i)] * e2
+        w1n = w1h + P[lane_at(pb, TS_J1, W, i)] * (Tmot - u) + P[lane_at(pb, L11, W, i)] * e1 + P[lane_at(pb, L12, W, i)] * e2
+        w2n = w2h + P[lane_at(pb, TS_J2, W, i)] * (u - tlh) + P[lane_at(pb, L21, W, i)] * e1 + P[lane_at(pb, L22, W, i)] * e2
         dphn = (
             dph
-            + P[_at(pb, HALF_TS, W, i)] * (w1n - w2n + w1h - w2h)
-            + P[_at(pb, L31, W, i)] * e1
-            + P[_at(pb, L32, W, i)] * e2
+            + P[lane_at(pb, HALF_TS, W, i)] * (w1n - w2n + w1h - w2h)
+            + P[lane_at(pb, L31, W, i)] * e1
+            + P[lane_at(pb, L32, W, i)] * e2
         )
-        tln = tlh + P[_at(pb, L41, W, i)] * e1 + P[_at(pb, L42, W, i)] * e2
+        tln = tlh + P[lane_at(pb, L41, W, i)] * e1 + P[lane_at(pb, L42, W, i)] * e2
     if not (_finite(w1n) and _finite(w2n) and _finite(dphn) and _finite(tln) and _finite(y) and _finite(z1)
             and _finite(z2) and _finite(z3)):  # fmt: skip
         # restart from the measurement, never carry a non-finite value
@@ -136,43 +136,43 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
         tln = 0.0
         u = 0.0
         y = z1 = z2 = z3 = 0.0
-        S[_at(sb, NBADST, W, i)] += 1.0
-    S[_at(sb, W1H, W, i)] = w1n
-    S[_at(sb, W2H, W, i)] = w2n
-    S[_at(sb, DPHIH, W, i)] = dphn
-    S[_at(sb, TLH, W, i)] = tln
-    S[_at(sb, UPREV, W, i)] = u
-    S[_at(sb, Z1, W, i)] = z1
-    S[_at(sb, Z2, W, i)] = z2
-    S[_at(sb, Z3, W, i)] = z3
+        S[lane_at(sb, NBADST, W, i)] += 1.0
+    S[lane_at(sb, W1H, W, i)] = w1n
+    S[lane_at(sb, W2H, W, i)] = w2n
+    S[lane_at(sb, DPHIH, W, i)] = dphn
+    S[lane_at(sb, TLH, W, i)] = tln
+    S[lane_at(sb, UPREV, W, i)] = u
+    S[lane_at(sb, Z1, W, i)] = z1
+    S[lane_at(sb, Z2, W, i)] = z2
+    S[lane_at(sb, Z3, W, i)] = z3
     # --- envelope
-    enabled = not bad_in and (w2ok or P[_at(pb, REQW2, W, i)] == 0.0)
-    fade = P[_at(pb, FADE, W, i)]
-    g = S[_at(sb, G, W, i)]
+    enabled = not bad_in and (w2ok or P[lane_at(pb, REQW2, W, i)] == 0.0)
+    fade = P[lane_at(pb, FADE, W, i)]
+    g = S[lane_at(sb, G, W, i)]
     g = min(g + fade, 1.0) if enabled else max(g - fade, 0.0)
-    S[_at(sb, G, W, i)] = g
-    band = P[_at(pb, WBAND, W, i)]
+    S[lane_at(sb, G, W, i)] = g
+    band = P[lane_at(pb, WBAND, W, i)]
     sp = 1.0
     if band != 0.0:
-        sp = min(max((abs(w1) - P[_at(pb, WLO, W, i)]) * band, 0.0), 1.0) if _finite(w1) else 0.0
+        sp = min(max((abs(w1) - P[lane_at(pb, WLO, W, i)]) * band, 0.0), 1.0) if _finite(w1) else 0.0
     T = g * sp * y
     if g * sp < 1.0:
-        S[_at(sb, NFADE, W, i)] += 1.0
+        S[lane_at(sb, NFADE, W, i)] += 1.0
     if bad_in:
-        S[_at(sb, NBADIN, W, i)] += 1.0
-    tmax = P[_at(pb, TMAX, W, i)]
+        S[lane_at(sb, NBADIN, W, i)] += 1.0
+    tmax = P[lane_at(pb, TMAX, W, i)]
     if T > tmax or T < -tmax:
         T = tmax if T > 0.0 else -tmax
-        S[_at(sb, NSAT, W, i)] += 1.0
-    last = S[_at(sb, TOUT, W, i)]
-    dmax = P[_at(pb, DTMAX, W, i)]
+        S[lane_at(sb, NSAT, W, i)] += 1.0
+    last = S[lane_at(sb, TOUT, W, i)]
+    dmax = P[lane_at(pb, DTMAX, W, i)]
     if T - last > dmax:
         T = last + dmax
-        S[_at(sb, NRATE, W, i)] += 1.0
+        S[lane_at(sb, NRATE, W, i)] += 1.0
     elif last - T > dmax:
         T = last - dmax
-        S[_at(sb, NRATE, W, i)] += 1.0
-    S[_at(sb, TOUT, W, i)] = T
+        S[lane_at(sb, NRATE, W, i)] += 1.0
+    S[lane_at(sb, TOUT, W, i)] = T
     return T, u
 
 
@@ -183,33 +183,33 @@ def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w
     Compiled once as a function of its own (not inlined into every runner variant: it is
     large, and the runners of the other controller kinds would compile it for nothing).
     """
-    other_active = S[_at(sx, ACTIVE, W, i)] != 0.0
+    other_active = S[lane_at(sx, ACTIVE, W, i)] != 0.0
     pa, sa, ra = (p1, s1, r1) if other_active else (p0, s0, r0)
     po, so, ro = (p0, s0, r0) if other_active else (p1, s1, r1)
     Ta, u = slot_step(P, pa, S, sa, R, ra, W, i, oslot, n_delay, w1, w2m, w2v, Tmot)
     T = Ta
-    lam_step = S[_at(sx, LAM_STEP, W, i)]
+    lam_step = S[lane_at(sx, LAM_STEP, W, i)]
     if lam_step > 0.0:
         To, uo = slot_step(P, po, S, so, R, ro, W, i, oslot, n_delay, w1, w2m, w2v, Tmot)
-        lam = min(S[_at(sx, LAM, W, i)] + lam_step, 1.0)
+        lam = min(S[lane_at(sx, LAM, W, i)] + lam_step, 1.0)
         T = (1.0 - lam) * Ta + lam * To
         u = (1.0 - lam) * u + lam * uo
         # the blend of two rate-limited outputs can still move faster (lam moves too): limit
         # it once more against the output actually given last tick, with the tighter limit
-        last = S[_at(sx, TLAST, W, i)]
-        dmax = min(P[_at(pa, DTMAX, W, i)], P[_at(po, DTMAX, W, i)])
+        last = S[lane_at(sx, TLAST, W, i)]
+        dmax = min(P[lane_at(pa, DTMAX, W, i)], P[lane_at(po, DTMAX, W, i)])
         if T - last > dmax or last - T > dmax:
             T = last + dmax if T > last else last - dmax
-            S[_at(sa, NRATE, W, i)] += 1.0
+            S[lane_at(sa, NRATE, W, i)] += 1.0
         if lam >= 1.0:
-            S[_at(sx, ACTIVE, W, i)] = 0.0 if other_active else 1.0
-            S[_at(sx, LAM, W, i)] = 0.0
-            S[_at(sx, LAM_STEP, W, i)] = 0.0
-            S[_at(sx, NSWAPS, W, i)] += 1.0
-            S[_at(so, TOUT, W, i)] = T  # the new active set continues from what was given
+            S[lane_at(sx, ACTIVE, W, i)] = 0.0 if other_active else 1.0
+            S[lane_at(sx, LAM, W, i)] = 0.0
+            S[lane_at(sx, LAM_STEP, W, i)] = 0.0
+            S[lane_at(sx, NSWAPS, W, i)] += 1.0
+            S[lane_at(so, TOUT, W, i)] = T  # the new active set continues from what was given
         else:
-            S[_at(sx, LAM, W, i)] = lam
-    S[_at(sx, TLAST, W, i)] = T
+            S[lane_at(sx, LAM, W, i)] = lam
+    S[lane_at(sx, TLAST, W, i)] = T
     return Tdrv + T, T, u
 
 
@@ -217,7 +217,7 @@ def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w
 #: variant below); compiled code calls the variant below
 rt_step = njit(error_model="numpy")(_rt_step_py)
 #: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-_rt_step = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_rt_step_py)
+rt_step_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_rt_step_py)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -233,7 +233,7 @@ _SX = 2 * NRS
 @njit(cache=True, error_model="numpy")
 def _tick(P, S, R, k, n_delay, u, y):
     n = max(n_delay, 1)
-    a, b, c = _rt_step(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, u[0], u[1], u[2], u[3], u[4])
+    a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, u[0], u[1], u[2], u[3], u[4])
     y[0] = a
     y[1] = b
     y[2] = c

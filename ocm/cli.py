@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -24,23 +23,16 @@ def _fail_input(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _plugin_path(config: Path | None) -> None:
-    """Plug-ins named in a config (``"module:name"``) import from the config file's folder and
-    the current directory, in this process and in the Dask workers it starts (PYTHONPATH)."""
-    dirs = [str(Path(config).resolve().parent)] if config is not None else []
-    dirs.append(str(Path.cwd()))
-    for d in reversed(dirs):
-        if d not in sys.path:
-            sys.path.insert(0, d)
-    old = os.environ.get("PYTHONPATH")
-    os.environ["PYTHONPATH"] = os.pathsep.join(dirs + ([old] if old else []))
-
-
 def _load(config: Path):
+    """The config of ``config`` and its plug-ins' search path (the config's folder, then the
+    current one), its plug-ins imported (ConfigError or PluginError when it cannot be used)."""
     from ocm.config import load_config
+    from ocm.plugins import import_plugins, search_path_of
 
-    _plugin_path(config)
-    return load_config(config)
+    cfg = load_config(config)
+    search_path = search_path_of(config, Path.cwd())
+    import_plugins(cfg, search_path)
+    return cfg, search_path
 
 
 @app.command()
@@ -50,7 +42,7 @@ def bench(
     no_cold: bool = typer.Option(False, "--no-cold-compile", help="skip the cold-cache compile measurement"),
 ) -> None:
     """Measure the closed-loop reference workload of shared/bench/SPEC.md."""
-    from ocm.bench import run_benchmark
+    from ocm.jobs.bench import run_benchmark
 
     res = run_benchmark(quick=quick, cold_compile=not no_cold)
     if json_out:
@@ -77,8 +69,8 @@ def validate(config: Path = typer.Argument(..., help="experiment config (TOML)")
     from ocm.plugins import PluginError
 
     try:
-        cfg = _load(config)
-    except ConfigError as e:
+        cfg, _ = _load(config)
+    except (ConfigError, PluginError) as e:
         _fail_input(str(e))
     from sim.plant import first_mode_hz, plant_record
 
@@ -89,7 +81,7 @@ def validate(config: Path = typer.Argument(..., help="experiment config (TOML)")
             _fail_input(str(e))
     what = ""
     if cfg.is_fleet:
-        from ocm.fleet import expand
+        from ocm.jobs.fleet import expand
 
         try:
             runs = expand(cfg)
@@ -115,11 +107,11 @@ def simulate(
     """Simulate every scenario of a config open loop (no damping control) and summarise it."""
     from ocm.config import ConfigError
     from ocm.plugins import PluginError
-    from ocm.simulate import run_open_loop
+    from ocm.jobs.simulate import run_open_loop
 
     try:
-        cfg = _load(config)
-    except ConfigError as e:
+        cfg, _ = _load(config)
+    except (ConfigError, PluginError) as e:
         _fail_input(str(e))
     if out is not None and out.exists() and any(out.iterdir()) and not overwrite:
         _fail_input(f"{out} exists and is not empty; pass --overwrite to write into it")
@@ -149,9 +141,9 @@ def run(
     --resume DIR continues a killed run). With [sweep] or [monte_carlo]: a fleet of runs on
     dask.distributed (runs/<id>/, fleet.json, summary.json, report.html)."""
     from ocm.config import ConfigError
-    from ocm.experiment import ResultsFolderError, run as run_experiment, summary_table
-    from ocm.life import ResumeError
     from ocm.plugins import PluginError
+    from ocm.store.files import ResultsFolderError
+    from ocm.store.life import ResumeError
 
     if resume is not None and out is not None and out != resume:
         _fail_input(f"--out {out} and --resume {resume} name different folders; give one")
@@ -161,9 +153,9 @@ def run(
     if config is None and resume is None:
         _fail_input("give the experiment config (or --resume DIR to continue a run from its folder)")
     try:
-        cfg = _load(config) if config is not None else None
-        if cfg is None:  # resume from the folder's own config
-            _plugin_path(None)
+        if config is not None:
+            cfg, search_path = _load(config)
+        else:  # resume from the folder's own config; plug-ins from the current folder
             from ocm.config import ExperimentConfig
 
             cfg_file = resume / "config.json"
@@ -173,30 +165,37 @@ def run(
                 cfg = ExperimentConfig.model_validate_json(cfg_file.read_bytes())
             except ValueError as e:  # pydantic's ValidationError is one
                 _fail_input(f"{cfg_file} is not a valid configuration of this version: {e}")
+            search_path = (str(Path.cwd()),)
         if cfg.is_fleet:
-            from ocm.fleet import run_fleet
+            from ocm.jobs.fleet import run_fleet
 
             res = run_fleet(cfg, out, workers=workers, scheduler=scheduler, overwrite=overwrite, resume=resume is not None,
-                            progress=not quiet, figures=not no_figures)  # fmt: skip
+                            progress=not quiet, figures=not no_figures, search_path=search_path)  # fmt: skip
             if not quiet:
                 typer.echo(json.dumps({k: v for k, v in res.summary.items() if k != "scenarios"}, indent=1))
                 typer.echo(f"results in {out}/ (open {out}/report.html)")
             return
         if cfg.aging is not None:
-            from ocm.life import run_life
+            from ocm.jobs.life import run_life
+            from ocm.report.text import life_table
 
             res = run_life(cfg if config is not None else None, out, overwrite=overwrite, resume=resume is not None,
-                           progress=not quiet, figures=not no_figures)  # fmt: skip
+                           progress=not quiet, figures=not no_figures, search_path=search_path)  # fmt: skip
             if not quiet:
                 typer.echo(life_table(res.summary))
                 typer.echo(f"results in {out}/ (open {out}/report.html)")
             return
         if resume is not None:
             _fail_input(f"--resume continues a life run ([aging]) or a fleet; {config or resume} is a single experiment")
-        res = run_experiment(cfg, out, overwrite=overwrite, progress=not quiet, figures=not no_figures, source=config)
+        from ocm.jobs.experiment import run as run_experiment
+
+        res = run_experiment(cfg, out, overwrite=overwrite, progress=not quiet, figures=not no_figures, source=config,
+                             search_path=search_path)  # fmt: skip
     except (ConfigError, ResultsFolderError, ResumeError, PluginError) as e:
         _fail_input(str(e))
     if not quiet:
+        from ocm.report.text import summary_table
+
         typer.echo(summary_table(res.summary))
         typer.echo(f"results in {out}/ (open {out}/report.html)")
 
@@ -204,7 +203,7 @@ def run(
 @app.command()
 def report(results: Path = typer.Argument(..., help="results folder written by `ocm run`")) -> None:
     """Rebuild report.html from a results folder."""
-    from ocm.store import ReportError, write_report
+    from ocm.report import ReportError, write_report
 
     if not results.is_dir():
         _fail_input(f"{results}: no such folder")
@@ -227,16 +226,16 @@ def identify(
     """Grey-box identification of the drive train from a recorded drive (seed Fig. 3)."""
     from cognitive.identify import ESTIMABLE, IdentificationError
     from ocm.config import ConfigError
-    from ocm.identification import identify_file
+    from ocm.jobs.identification import identify_file
     from ocm.plugins import PluginError
-    from ocm.records import RecordFileError
+    from ocm.store.tables import RecordFileError
 
     names = tuple(e.strip() for e in estimate.split(",") if e.strip())
     bad = [e for e in names if e not in ESTIMABLE]
     if bad or not names:
         _fail_input(f"--estimate: unknown parameter(s) {bad or names}; choose from {list(ESTIMABLE)}")
     try:
-        cfg = _load(config)
+        cfg, _ = _load(config)
         doc = identify_file(data, cfg, out, estimate=names, horizon_s=horizon_s)
     except (ConfigError, RecordFileError, IdentificationError, PluginError) as e:
         _fail_input(str(e))
@@ -290,18 +289,3 @@ def main() -> None:
 if __name__ == "__main__":  # pragma: no cover
     main()
 
-
-def life_table(summary: dict) -> str:
-    """The life's summary per mode, as a table for the terminal."""
-    head = f"{'mode':<10}{'peak red. start':>17}{'end [dB]':>10}{'kept':>7}{'residual end [Nm]':>19}{'damage':>10}{'re-ident.':>11}{'switches':>10}"
-    lines = [head, "-" * len(head)]
-    for m, d in summary["modes"].items():
-        def f(v, fmt):  # "-" for a KPI the mode has not (no reduction without damping), in the column's width
-            return format(v, fmt) if v is not None else "-".rjust(int(fmt.split(".")[0]))
-        lines.append(f"{m:<10}{f(d['peak_reduction_start_db'], '17.1f')}{f(d['peak_reduction_end_db'], '10.1f')}"
-                     f"{f(d['peak_reduction_kept'], '7.2f')}{f(d['residual_oscillation_end_Nm'], '19.2f')}"
-                     f"{d['damage_total']:10.3g}{d['reidentifications']:11d}{d['switches']:10d}")  # fmt: skip
-    dt = summary.get("drive_train", {})
-    if dt:
-        lines.append("drive train: " + ", ".join(f"{k} {v['start']:.4g} -> {v['end']:.4g}" for k, v in dt.items()))
-    return "\n".join(lines)

@@ -16,15 +16,16 @@ from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
+from ocm.store.columns import LIFE_SIGNALS
 from reflective.faults import INJECTABLE_NAMES
 from sim.aging import AgingConfig
 from sim.config import DriveConfig, Model, PlantConfig, PRBSProfile, SensorConfig, TimingConfig
 
 __all__ = ["ScenarioConfig", "ExperimentConfig", "OCMConfig", "IdentificationConfig", "FaultInjection",
            "CandidateInjection", "PlantDrift", "ConfigError", "load_config", "parse_config", "format_validation_error",
-           "LifeConfig", "FatigueConfig", "ObjectiveConfig", "MonteCarloConfig", "Distribution", "LIFE_SIGNALS"]  # fmt: skip
+           "LifeConfig", "FatigueConfig", "ObjectiveConfig", "MonteCarloConfig", "Distribution"]  # fmt: skip
 
-#: the built-in design methods of ocm.core.DESIGN_METHODS
+#: the built-in design methods (ocm.layers.methods.BUILTIN_METHODS)
 BUILTIN_DESIGNS = ("convex", "evolution", "best", "pareto")
 
 FaultKind = Literal[INJECTABLE_NAMES]  # the table of fault kinds, reflective.faults
@@ -145,11 +146,6 @@ class IdentificationConfig(Model):
                            "motor_bandwidth_hz"]] = Field(
         default_factory=lambda: ["J2_kgm2", "stiffness_Nm_per_rad", "backlash_half_width_rad"], min_length=1)  # fmt: skip
     horizon_s: float = Field(0.2, ge=0.005, le=10.0)
-
-
-#: signals a life can store decimated in its Zarr time series (the loop's record)
-LIFE_SIGNALS = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm", "w1_rad_s",
-                "w2_rad_s", "w2_meas_rad_s")  # fmt: skip
 
 
 class FatigueConfig(Model):

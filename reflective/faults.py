@@ -1,6 +1,6 @@
 """The fault kinds: one table that the monitor (its fault bits), the supervisor (the set it falls
 back to), the config's fault injections (:data:`ocm.config.FaultKind`) and the simulator's
-sensor faults (:data:`ocm.supervised.FAULTS`) all derive from, so that a name cannot drift.
+sensor faults (:data:`ocm.layers.records.FAULTS`) all derive from, so that a name cannot drift.
 
 Two tables, one for each side of the loop:
 

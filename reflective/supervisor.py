@@ -78,16 +78,15 @@ class Mode(str, enum.Enum):
     FALLBACK = "FALLBACK"
 
 
-M = Mode
 #: every transition the machine may make
 ALLOWED: dict[Mode, frozenset[Mode]] = {
-    M.OFF: frozenset({M.NOMINAL}),
-    M.NOMINAL: frozenset({M.NOMINAL, M.OFF, M.DEGRADED, M.CANDIDATE_VALIDATION, M.FALLBACK}),
-    M.DEGRADED: frozenset({M.DEGRADED, M.OFF, M.NOMINAL, M.CANDIDATE_VALIDATION, M.FALLBACK}),
-    M.CANDIDATE_VALIDATION: frozenset({M.OFF, M.NOMINAL, M.DEGRADED, M.SHADOW, M.FALLBACK}),
-    M.SHADOW: frozenset({M.OFF, M.NOMINAL, M.DEGRADED, M.CROSSFADE, M.FALLBACK}),
-    M.CROSSFADE: frozenset({M.OFF, M.NOMINAL, M.FALLBACK}),
-    M.FALLBACK: frozenset({M.OFF, M.NOMINAL}),
+    Mode.OFF: frozenset({Mode.NOMINAL}),
+    Mode.NOMINAL: frozenset({Mode.NOMINAL, Mode.OFF, Mode.DEGRADED, Mode.CANDIDATE_VALIDATION, Mode.FALLBACK}),
+    Mode.DEGRADED: frozenset({Mode.DEGRADED, Mode.OFF, Mode.NOMINAL, Mode.CANDIDATE_VALIDATION, Mode.FALLBACK}),
+    Mode.CANDIDATE_VALIDATION: frozenset({Mode.OFF, Mode.NOMINAL, Mode.DEGRADED, Mode.SHADOW, Mode.FALLBACK}),
+    Mode.SHADOW: frozenset({Mode.OFF, Mode.NOMINAL, Mode.DEGRADED, Mode.CROSSFADE, Mode.FALLBACK}),
+    Mode.CROSSFADE: frozenset({Mode.OFF, Mode.NOMINAL, Mode.FALLBACK}),
+    Mode.FALLBACK: frozenset({Mode.OFF, Mode.NOMINAL}),
 }
 
 
@@ -234,15 +233,15 @@ class Supervisor:
     def handle(self, st: SupervisorState, ev) -> tuple[SupervisorState, list]:
         """One event; returns the new state and the actions for the composing layer."""
         if isinstance(ev, Enable):
-            if st.mode == M.OFF:
-                st = self._go(st, ev.tick, M.NOMINAL, "enabled", active=st.good)
+            if st.mode == Mode.OFF:
+                st = self._go(st, ev.tick, Mode.NOMINAL, "enabled", active=st.good)
                 return st, [Swap(st.good, self.cfg.crossfade_ticks, "enabled")]
             return st, []
         if isinstance(ev, Disable):
-            if st.mode == M.OFF:
+            if st.mode == Mode.OFF:
                 return st, []
             st = self._drop_candidate(st, reject=False)
-            st = self._go(st, ev.tick, M.OFF, "disabled", active=st.off)
+            st = self._go(st, ev.tick, Mode.OFF, "disabled", active=st.off)
             return st, [Swap(st.off, self.cfg.fallback_fade_ticks, "disabled")]
         if isinstance(ev, Propose):
             return self._propose(st, ev)
@@ -253,7 +252,7 @@ class Supervisor:
     def _propose(self, st: SupervisorState, ev: Propose):
         c = ev.candidate
         why = None
-        if st.mode not in (M.NOMINAL, M.DEGRADED):
+        if st.mode not in (Mode.NOMINAL, Mode.DEGRADED):
             why = f"not taken in {st.mode.value}"  # busy, off or in fallback: the caller may retry
         elif c.id in st.rejected:
             why = "rejected before"
@@ -262,37 +261,37 @@ class Supervisor:
         if why is not None:
             return replace(st, ignored=st.ignored + ((ev.tick, c.id, why),)), []
         st = replace(st, candidate_raw=c, candidate=None, gate=None)
-        return self._go(st, ev.tick, M.CANDIDATE_VALIDATION, f"candidate {c.id} proposed"), []
+        return self._go(st, ev.tick, Mode.CANDIDATE_VALIDATION, f"candidate {c.id} proposed"), []
 
     def _back(self, st: SupervisorState, tick: int, reason: str, reject: bool):
         st = self._drop_candidate(st, reject)
-        return self._go(st, tick, M.NOMINAL, reason)
+        return self._go(st, tick, Mode.NOMINAL, reason)
 
     def _observe(self, st: SupervisorState, tick: int, obs: Observation):
         cfg = self.cfg
         actions: list = []
         # faults first, from every mode but OFF
-        if obs.faults and st.mode != M.OFF:
+        if obs.faults and st.mode != Mode.OFF:
             st = replace(st, clear_since=None)
-            if st.mode != M.FALLBACK:
+            if st.mode != Mode.FALLBACK:
                 # a wrong observer input: no set can damp, off; else the last good set (the table
                 # of fault kinds, reflective.faults, says which is which)
                 target = st.off if fallback_of(obs.faults) == "off" or not cfg.fallback_to_last_good else st.good
                 st = self._drop_candidate(st, reject=False)
-                st = self._go(st, tick, M.FALLBACK, f"fault: {sorted(obs.faults)}", active=target)
+                st = self._go(st, tick, Mode.FALLBACK, f"fault: {sorted(obs.faults)}", active=target)
                 actions.append(Swap(target, cfg.fallback_fade_ticks, f"fallback: {sorted(obs.faults)}"))
             return st, actions
-        if st.mode == M.FALLBACK:
+        if st.mode == Mode.FALLBACK:
             clear = tick if st.clear_since is None else st.clear_since
             st = replace(st, clear_since=clear)
             if tick - clear >= cfg.recover_ticks:
-                st = self._go(st, tick, M.NOMINAL, "faults cleared", active=st.good, clear_since=None, bad_since=None)
+                st = self._go(st, tick, Mode.NOMINAL, "faults cleared", active=st.good, clear_since=None, bad_since=None)
                 actions.append(Swap(st.good, cfg.crossfade_ticks, "recovered"))
             return st, actions
-        if st.mode == M.OFF:
+        if st.mode == Mode.OFF:
             return st, actions
         # rollback watch after a switch
-        if st.mode in (M.NOMINAL, M.DEGRADED) and tick <= st.rollback_until and st.active.id != st.good.id and \
+        if st.mode in (Mode.NOMINAL, Mode.DEGRADED) and tick <= st.rollback_until and st.active.id != st.good.id and \
                 tick - st.last_switch >= cfg.rollback_settle_ticks:  # fmt: skip
             if obs.oscillation_gain > cfg.rollback_factor * st.baseline_gain:  # False for NaN
                 bad = st.active
@@ -302,32 +301,32 @@ class Supervisor:
                 st = replace(st, log=st.log + (Transition(tick, st.mode.value, st.mode.value, reason, st.active.id, bad.id),))
                 actions.append(Swap(st.good, cfg.crossfade_ticks, f"rollback from {bad.id}"))
                 return st, actions
-        if st.mode in (M.NOMINAL, M.DEGRADED) and tick > st.rollback_until >= 0 and st.active.id != st.good.id:
+        if st.mode in (Mode.NOMINAL, Mode.DEGRADED) and tick > st.rollback_until >= 0 and st.active.id != st.good.id:
             st = replace(st, good=st.active, rollback_until=-1)  # the new set proved itself
         # monitor verdicts: NOMINAL <-> DEGRADED with hysteresis
         if obs.degraded:
             bad_since = tick if st.bad_since is None else st.bad_since
             st = replace(st, bad_since=bad_since, clear_since=None)
-            if st.mode == M.NOMINAL and tick - bad_since >= cfg.degraded_ticks:
-                st = self._go(st, tick, M.DEGRADED, "objectives degraded", last_request=tick)
+            if st.mode == Mode.NOMINAL and tick - bad_since >= cfg.degraded_ticks:
+                st = self._go(st, tick, Mode.DEGRADED, "objectives degraded", last_request=tick)
                 actions.append(RequestReidentification("objectives degraded"))
         else:
             clear = tick if st.clear_since is None else st.clear_since
             if st.clear_since != clear or st.bad_since is not None:  # (a copy of the state only when it changes)
                 st = replace(st, clear_since=clear, bad_since=None)
-            if st.mode == M.DEGRADED and tick - clear >= cfg.recover_ticks:
-                st = self._go(st, tick, M.NOMINAL, "objectives recovered")
+            if st.mode == Mode.DEGRADED and tick - clear >= cfg.recover_ticks:
+                st = self._go(st, tick, Mode.NOMINAL, "objectives recovered")
         # model drift: ask the cognitive layer, at most once per interval (the mode stays)
         if obs.drifted:
             since = tick if st.drift_since is None else st.drift_since
             st = replace(st, drift_since=since)
-            if st.mode in (M.NOMINAL, M.DEGRADED) and tick - since >= cfg.drift_ticks and \
+            if st.mode in (Mode.NOMINAL, Mode.DEGRADED) and tick - since >= cfg.drift_ticks and \
                     tick - st.last_request >= cfg.reidentify_interval_ticks:  # fmt: skip
                 st = replace(st, last_request=tick)
                 actions.append(RequestReidentification(f"model drift (innovation gain {obs.model_error_gain:.3g})"))
         elif st.drift_since is not None:
             st = replace(st, drift_since=None)
-        if st.mode == M.CANDIDATE_VALIDATION and tick - st.since >= cfg.validation_ticks:
+        if st.mode == Mode.CANDIDATE_VALIDATION and tick - st.since >= cfg.validation_ticks:
             res = validate_static(st.candidate_raw, cfg.limits, self.analysis)
             if res.passed and self.dynamic:
                 dyn = validate_dynamic(res.parameter_set, cfg.limits, self.analysis)
@@ -335,11 +334,11 @@ class Supervisor:
                                  res.parameter_set if all(c.passed for c in dyn) else None)  # fmt: skip
             if res.passed:
                 st = replace(st, candidate=res.parameter_set, gate=res)
-                st = self._go(st, tick, M.SHADOW, f"gate passed ({len(res.checks)} checks)")
+                st = self._go(st, tick, Mode.SHADOW, f"gate passed ({len(res.checks)} checks)")
             else:
                 st = self._back(st, tick, f"gate failed: {res.reason}", reject=True)
             return st, actions
-        if st.mode == M.SHADOW:
+        if st.mode == Mode.SHADOW:
             a, c, n = st.shadow_sum
             if obs.innovation_active == obs.innovation_active and obs.innovation_candidate == obs.innovation_candidate:
                 a, c, n = a + obs.innovation_active**2, c + obs.innovation_candidate**2, n + 1
@@ -361,12 +360,12 @@ class Supervisor:
             seen = [g for g in (obs.reference_gain, obs.recent_gain) if g == g]
             ref = max(seen) if seen else float("inf")
             st = replace(st, gate=gate, validated=st.validated | {st.candidate.id}, baseline_gain=ref)
-            st = self._go(st, tick, M.CROSSFADE, f"shadow passed; switching ({'good moment' if obs.switch_ok else 'waited too long'})")
+            st = self._go(st, tick, Mode.CROSSFADE, f"shadow passed; switching ({'good moment' if obs.switch_ok else 'waited too long'})")
             actions.append(Swap(st.candidate, cfg.crossfade_ticks, f"switch to {st.candidate.id}"))
             return st, actions
-        if st.mode == M.CROSSFADE and tick - st.since >= cfg.crossfade_ticks:
+        if st.mode == Mode.CROSSFADE and tick - st.since >= cfg.crossfade_ticks:
             new = st.candidate
             st = replace(st, good=st.active, active=new, last_switch=tick, rollback_until=tick + cfg.rollback_settle_ticks + cfg.rollback_window_ticks)
             st = self._drop_candidate(st, reject=False)
-            st = self._go(st, tick, M.NOMINAL, f"switched to {new.id}")
+            st = self._go(st, tick, Mode.NOMINAL, f"switched to {new.id}")
         return st, actions

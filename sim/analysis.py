@@ -37,8 +37,8 @@ def mode_filter_sos(ts: float, f0_hz: float) -> np.ndarray:
     mostly T_mot's: the quasi-static reference follows the motor torque at every frequency,
     the shaft does not, so T_ctrl's ripple from the w2 quantisation (a sawtooth at the rate
     the wheel speed steps, 53 Hz and its harmonics on a 15 Hz plant) is in T_gear - reference.
-    A 2nd-order edge at 3 f0 left a third of it there (1.1 of 3.2 Nm RMS), above 5 % of a
-    tip-in's first peak; this one leaves 0.11 Nm. The edge stays below 0.9 times the Nyquist
+    A 2nd-order edge at 3 f0 left enough of it there to exceed 5 % of a tip-in's first peak;
+    this one takes it out. The edge stays below 0.9 times the Nyquist
     frequency (it is lower than 2 f0 for a mode above 0.225 times the sampling rate)."""
     nyquist = 0.5 / ts if ts > 0.0 else 0.0
     if not (f0_hz > 0.0 and ts > 0.0 and f0_hz < 0.8 * nyquist):

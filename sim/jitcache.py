@@ -17,7 +17,7 @@ from pathlib import Path
 import numba
 
 _ROOT = Path(__file__).resolve().parent.parent
-_SOURCES = ("sim", "controller", "ocm/loop.py")
+_SOURCES = ("sim", "controller", "ocm/loop")
 
 
 def sources_hash() -> str:

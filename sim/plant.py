@@ -25,7 +25,9 @@ import numpy as np
 from numba import njit
 
 from sim.config import PlantConfig, TimingConfig
+from sim.fields import MODELS, PLANT_FIELDS, STATE_FIELDS
 from sim.layout import at
+from sim.userplant import N_BASE, user_initial_state, user_parameters
 
 __all__ = [
     "PLANT_FIELDS",
@@ -45,46 +47,6 @@ __all__ = [
 ]
 
 G_M_PER_S2 = 9.80665
-
-#: model name -> kernel code used by the runners
-MODELS = {"two_mass": 0, "extended": 1, "user": 2}
-
-#: fields of the plant parameter record (one layout for both models)
-PLANT_FIELDS = (
-    "iJ1",  # 1/J1
-    "iJ2",  # 1/J2 (two_mass: effective, with the lumped vehicle)
-    "C",  # shaft stiffness
-    "d",  # shaft damping, in contact only
-    "phiB",  # backlash half width
-    "wm2",  # motor loop: omega^2
-    "zw2",  # motor loop: 2*zeta*omega
-    "c0",  # wheel side: constant load torque
-    "c1",  # wheel side: viscous load, per rad/s
-    "c2",  # wheel side: quadratic load, w2*|w2|
-    "cc2",  # wheel side: sign-dependent load (two_mass: rolling; extended: wheel Coulomb)
-    "slope2",  # J2/h: regularisation slope on the wheel side
-    # extended model only
-    "iJ1x",  # 1/J1 (motor Coulomb friction and ripple act on it too)
-    "slope1",  # J1/h
-    "Tc1",  # motor Coulomb friction
-    "iJ3",  # 1/J3, vehicle inertia referred to the motor, m*(r/i)^2
-    "slope3",  # J3/h
-    "c0_3",  # vehicle side: grade
-    "c2_3",  # vehicle side: aerodynamic drag, w3*|w3|
-    "cc3",  # vehicle side: rolling resistance
-    "tyre_rate",  # (r/i)/sigma: transient slip rate per rad/s of slip speed
-    "slip_torque",  # C_kappa*(r/i): tyre torque per unit slip
-    "tyre_max",  # mu*m*g*(r/i): saturation of the tyre torque
-    "C3",  # progressive (cubic) shaft stiffness
-    "dHC",  # Hunt-Crossley contact damping per rad of penetration
-    "ripA",  # torque ripple amplitude
-    "ripN",  # ripple order (periods per revolution)
-)
-
-STATE_FIELDS = {
-    "two_mass": ("w1", "w2", "dphi", "Tm", "dTm"),
-    "extended": ("w1", "w2", "dphi", "Tm", "dTm", "w3", "z", "theta"),
-}
 
 _F = {name: i for i, name in enumerate(PLANT_FIELDS)}
 iJ1, iJ2, C_, D_, PHIB, WM2, ZW2, C0, C1, C2, CC2, SLOPE2 = (_F[n] for n in PLANT_FIELDS[:12])
@@ -169,8 +131,6 @@ def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:
             )
     out = np.array([rec[n] for n in PLANT_FIELDS], dtype=np.float64)
     if cfg.model == "user":  # the two-mass fields stay (the constant load), then the user's
-        from sim.userplant import N_BASE, user_parameters
-
         p = user_parameters(cfg, timing)
         out[N_BASE:] = 0.0
         out[N_BASE : N_BASE + p.size] = p
@@ -181,8 +141,6 @@ def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:
 def initial_plant_state(cfg: PlantConfig, speed_rad_s: float = 0.0) -> np.ndarray:
     """State at rest or rolling at ``speed_rad_s`` (motor side), shaft untwisted, no torque."""
     if cfg.model == "user":
-        from sim.userplant import user_initial_state
-
         return user_initial_state(cfg, speed_rad_s)
     x = np.zeros(len(STATE_FIELDS[cfg.model]))
     x[W1] = x[W2] = speed_rad_s
@@ -387,7 +345,7 @@ def _extended_step_py(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
 #: variant below); compiled code calls the variant below
 extended_step = njit(error_model="numpy")(_extended_step_py)
 #: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-_extended_step = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_extended_step_py)
+extended_step_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_extended_step_py)
 
 
 def _extended_outputs_py(P, pb, X, xb, W, i, Tl, Tb):
@@ -409,5 +367,5 @@ def _extended_outputs_py(P, pb, X, xb, W, i, Tl, Tb):
 #: variant below); compiled code calls the variant below
 extended_outputs = njit(error_model="numpy")(_extended_outputs_py)
 #: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-_extended_outputs = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_extended_outputs_py)
+extended_outputs_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_extended_outputs_py)
 

@@ -264,13 +264,13 @@ def _drive_at_py(D, k):
 #: variant below); compiled code calls the variant below
 drive_at = njit(error_model="numpy")(_drive_at_py)
 #: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-_drive_at = njit(cache=True, error_model="numpy", no_cpython_wrapper=True)(_drive_at_py)
+drive_at_kernel = njit(cache=True, error_model="numpy", no_cpython_wrapper=True)(_drive_at_py)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _drive_block(D, k0, out):
     for j in range(out.shape[1]):
-        Td, Tb, Tdist = _drive_at(D, k0 + j)
+        Td, Tb, Tdist = drive_at_kernel(D, k0 + j)
         out[0, j] = Td
         out[1, j] = Tb
         out[2, j] = Tdist

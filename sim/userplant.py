@@ -42,7 +42,7 @@ from numba.core.registry import CPUDispatcher
 
 from sim.config import PlantConfig, TimingConfig
 from sim.layout import at
-from sim.plant import PLANT_FIELDS, STATE_FIELDS
+from sim.fields import PLANT_FIELDS, STATE_FIELDS
 from sim.plugins import PluginError, load_object
 
 __all__ = ["PlantModel", "MAX_STATES", "MAX_PARAMS", "N_BASE", "resolve", "user_parameters", "user_initial_state"]

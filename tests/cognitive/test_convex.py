@@ -33,10 +33,25 @@ def test_problem_is_dpp_and_built_once(designer):
 
 
 @pytest.mark.slow
+def test_the_per_process_designer_gives_the_bits_of_a_fresh_one():
+    """designer_for keeps one built problem per (ts, plants, grid) in the process: a design
+    through it after other designs has the same bits as one with a designer built for it."""
+    from cognitive.convex import designer_for
+
+    shared = designer_for(TS, 5)
+    ds.design_convex(plant(12.0), TS, N, designer=shared, zeta_ref=1.0)  # history: another plant first
+    after = ds.design_convex(plant(7.0), TS, N, designer=shared, zeta_ref=1.0)
+    fresh = ds.design_convex(plant(7.0), TS, N, designer=ConvexDesigner(TS, 5), zeta_ref=1.0)
+    assert after.parameter_set == fresh.parameter_set and after.parameter_set.id == fresh.parameter_set.id
+    assert designer_for(TS, 5) is shared and after.method == "convex"
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("f0, J1, J2", [(2.0, 0.1, 1.717), (7.0, 0.1, 1.717), (12.0, 0.05, 0.2), (20.0, 0.1, 1.717)])
 def test_designs_from_2_to_20_hz_reach_damping_and_margin(designer, f0, J1, J2):
     p = plant(f0, J1, J2)
-    ps, rep, res = ds.design_convex(p, TS, N, designer=designer)
+    found = ds.design_convex(p, TS, N, designer=designer)
+    ps, rep, res = found.parameter_set, found.report, found.diagnostics["convex"]
     assert rep.drive_train_damping[0] >= 0.5, (rep.drive_train_damping, res)
     assert rep.modulus_margin[0] >= 0.5 - 0.005
     assert min(rep.modulus_margin[1:]) >= 0.45 - 0.005  # the corners' bound
@@ -49,9 +64,11 @@ def test_designs_from_2_to_20_hz_reach_damping_and_margin(designer, f0, J1, J2):
 @pytest.mark.slow
 def test_redesign_from_the_active_controller_keeps_the_bounds(designer):
     p = plant(7.0)
-    ps, rep, res = ds.design_convex(p, TS, N, designer=designer)
+    found = ds.design_convex(p, TS, N, designer=designer)
+    ps, rep, res = found.parameter_set, found.report, found.diagnostics["convex"]
     drifted = p.scaled(C=0.8, backlash=1.5)
-    ps2, rep2, res2 = ds.design_convex(drifted, TS, N, designer=designer, start=ps.controller, zeta_ref=res.zeta_ref)
+    found = ds.design_convex(drifted, TS, N, designer=designer, start=ps.controller, zeta_ref=res.zeta_ref)
+    ps2, rep2, res2 = found.parameter_set, found.report, found.diagnostics["convex"]
     assert rep2.modulus_margin[0] >= 0.5 - 0.005 and rep2.drive_train_damping[0] >= 0.5
     assert res2.solves <= res.solves  # warm: a few iterations
 
@@ -60,7 +77,8 @@ def test_an_undamped_model_is_designed_for(designer):
     """d = 0: the loop without control is marginally stable (no stabilising start for the
     iteration); the design plants get 0.5 % modal damping, the report is on the plant as given."""
     p = ds.NominalPlant(0.1, 0.4, 150.45, 0.0)
-    ps, rep, _ = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0)
+    found = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0)
+    ps, rep = found.parameter_set, found.report
     assert rep.drive_train_damping[0] >= 0.5 and rep.modulus_margin[0] >= 0.495
     assert max(rep.max_abs_pole) < 1.0
 
@@ -68,7 +86,8 @@ def test_an_undamped_model_is_designed_for(designer):
 def test_bounds_are_held_on_the_fine_grid_not_only_the_problem_grid(designer):
     p = plant(4.0)
     t = ConvexTargets(min_modulus_margin=0.6, corner_modulus_margin=0.55)
-    ps, rep, res = ds.design_convex(p, TS, N, designer=designer, targets=t, zeta_ref=1.0)
+    found = ds.design_convex(p, TS, N, designer=designer, targets=t, zeta_ref=1.0)
+    ps, rep, res = found.parameter_set, found.report, found.diagnostics["convex"]
     assert rep.modulus_margin[0] >= 0.6 - 0.005 and min(rep.modulus_margin[1:]) >= 0.55 - 0.005
 
 
@@ -76,8 +95,8 @@ def test_bounds_are_held_on_the_fine_grid_not_only_the_problem_grid(designer):
 def test_effort_bound_lowers_the_high_frequency_gain(designer):
     p = plant(7.0)
     w = 2 * np.pi * np.geomspace(14.0, 499.0, 400)
-    free, _, _ = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0)
-    base = ds._with(ds._dummy_set(p, TS, N), L=np.array(free.observer.L))
+    free = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0).parameter_set
+    base = ds.with_parts(ds.template_set(p, TS, N), L=np.array(free.observer.L))
     H = lin.frequency_responses(lin.open_loop(p.linear(TS), base), w)[0]
 
     def ks(c):
@@ -85,8 +104,9 @@ def test_effort_bound_lowers_the_high_frequency_gain(designer):
         return float(np.max(np.abs(G / (1 - G * H))))
 
     k_free = ks(free.controller)
-    bounded, rep, _ = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0,
+    found = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.0,
                                        targets=ConvexTargets(max_effort_gain=0.5 * k_free))  # fmt: skip
+    bounded, rep = found.parameter_set, found.report
     assert ks(bounded.controller) <= 0.5 * k_free * 1.01
     assert rep.modulus_margin[0] >= 0.495
 
@@ -126,7 +146,8 @@ def test_loop_margins_agree_with_python_control_on_a_design(designer):
     import control
 
     p = plant(7.0)
-    ps, rep, _ = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.4)
+    found = ds.design_convex(p, TS, N, designer=designer, zeta_ref=1.4)
+    ps, rep = found.parameter_set, found.report
     w = np.linspace(1e-3, np.pi / TS, 2000)
     H = lin.frequency_responses(lin.open_loop(p.linear(TS), ps), w)[0]
     L = lin.controller_response(ps, w) * H

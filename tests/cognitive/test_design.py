@@ -18,7 +18,7 @@ def test_kalman_gains_with_delay_and_the_check_of_the_gains_used():
     L, rho = ds.kalman_observer_gains(plant(7.0), 0.001, 10)
     assert L.shape == (3, 2) and np.all(np.isfinite(L))
     # the check is of the gains actually used (delay-line rows dropped): recomputed independently
-    ps = ds._with(ds._dummy_set(plant(7.0), 0.001, 10), L=L)
+    ps = ds.with_parts(ds.template_set(plant(7.0), 0.001, 10), L=L)
     assert rho == pytest.approx(lin.observer_spectral_radius(ps))
     # and dropping those rows can indeed destabilise a Kalman design (larger process noise)
     _, rho_big = ds.kalman_observer_gains(plant(7.0), 0.001, 10, torque_noise_Nm=50.0)
@@ -37,14 +37,14 @@ def test_designed_observer_is_stable_and_beats_kalman(f0, N):
 def test_designed_controller_is_stable_keeps_the_zero_and_the_margin():
     p = plant(7.0)
     L, _ = ds.design_observer_gains(p, 0.001, 10)
-    c, _, _ = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1)
+    c = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1).controller
     b = np.convolve([1.0, -1.0], c.num)
     assert abs(np.sum(b)) < 1e-9  # G_c(1) = 0
-    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    ps = ds.with_parts(ds.template_set(p, 0.001, 10, L=L), controller=c)
     rep = ds.design_report(ps, {"nominal": p})
     assert rep.max_abs_pole[0] < 1.0
     assert rep.modulus_margin[0] >= 0.45
-    open_zeta = lin.damping_ratio(lin.drive_train_mode(p.linear(0.001), ds._dummy_set(p, 0.001, 10, L=L)), 0.001)
+    open_zeta = lin.damping_ratio(lin.drive_train_mode(p.linear(0.001), ds.template_set(p, 0.001, 10, L=L)), 0.001)
     assert rep.drive_train_damping[0] > 10 * open_zeta  # the mode is damped
 
 
@@ -55,7 +55,7 @@ def test_literal_root_locus_structure_and_its_tradeoff():
     c, scan = ds.design_root_locus(p, 0.001, L, 10)
     b = np.convolve([1.0, -1.0], c.num)
     assert abs(np.sum(b)) < 1e-9
-    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    ps = ds.with_parts(ds.template_set(p, 0.001, 10, L=L), controller=c)
     model = lin.loop_model(p.linear(0.001), ps)
     assert np.max(np.abs(lin.closed_loop_poles(model))) < 1.0
     assert lin.modulus_margin(model) >= 0.5
@@ -63,9 +63,9 @@ def test_literal_root_locus_structure_and_its_tradeoff():
     pos = sorted((g, m) for g, z, m in scan if g > 0)
     assert pos[0][1] > pos[-1][1]
     # the reshaped fixed-order design damps far better at the same margin
-    c2, _, _ = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1)
+    c2 = ds.design_controller(p, 0.001, L, 10, maxiter=15, seed=1).controller
     rep_lit = ds.design_report(ps, {"n": p})
-    rep_new = ds.design_report(ds._with(ps, controller=c2), {"n": p})
+    rep_new = ds.design_report(ds.with_parts(ps, controller=c2), {"n": p})
     assert rep_new.drive_train_damping[0] > 3 * rep_lit.drive_train_damping[0]
     assert rep_new.modulus_margin[0] >= 0.45
 
@@ -75,11 +75,11 @@ def test_noise_weight_gives_less_noise_and_the_lyapunov_figure_is_right():
     p = plant(7.0)
     L0, rho0 = ds.design_observer_gains(p, 0.001, 10)
     L1, rho1 = ds.design_observer_gains(p, 0.001, 10, noise_weight_per_Nm=0.05)
-    n0 = ds.observer_noise_Nm(ds._with(ds._dummy_set(p, 0.001, 10), L=L0), 0.5 / math.sqrt(12))
-    n1 = ds.observer_noise_Nm(ds._with(ds._dummy_set(p, 0.001, 10), L=L1), 0.5 / math.sqrt(12))
+    n0 = ds.observer_noise_Nm(ds.with_parts(ds.template_set(p, 0.001, 10), L=L0), 0.5 / math.sqrt(12))
+    n1 = ds.observer_noise_Nm(ds.with_parts(ds.template_set(p, 0.001, 10), L=L1), 0.5 / math.sqrt(12))
     assert n1 < 0.75 * n0 and rho1 < 1.0  # (the radius need not get worse: the search is global)
     # the Lyapunov noise figure agrees with a simulation of the error dynamics driven by noise
-    ps = ds._with(ds._dummy_set(p, 0.001, 10), L=L0)
+    ps = ds.with_parts(ds.template_set(p, 0.001, 10), L=L0)
     A = lin.observer_error_matrix(ps)
     B = np.zeros(A.shape[0])
     B[:3] = -np.asarray(ps.observer.L)[:, 1]
@@ -96,7 +96,7 @@ def test_fast_closed_loop_assembly_equals_the_tick_map():
     p = plant(7.0)
     L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0)
     c = ds.controller_from_vector([-30.0, 0.5, -0.3, 0.4, -0.6, 0.3])
-    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    ps = ds.with_parts(ds.template_set(p, 0.001, 10, L=L), controller=c)
     pl = p.linear(0.001)
     ol = lin.open_loop(pl, ps)
     np.testing.assert_allclose(lin.closed_loop_matrix(ol, c), lin.loop_model(pl, ps).A, atol=1e-12)
@@ -123,7 +123,7 @@ def test_fast_closed_loop_assembly_equals_the_tick_map():
 def test_load_bias_of_the_observer_is_what_a_simulation_of_its_error_shows():
     p = plant(7.0)
     L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0)
-    ps = ds._with(ds._dummy_set(p, 0.001, 10), L=L)
+    ps = ds.with_parts(ds.template_set(p, 0.001, 10), L=L)
     A = lin.observer_error_matrix(ps)
     b = np.zeros(A.shape[0])
     b[1] = -0.001 / p.J2_kgm2
@@ -142,7 +142,8 @@ def test_default_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min)
     loop, 10 ticks of CAN delay); on other plants the margins hold and the mode is well damped
     (a 15 Hz mode behind a 40 Hz torque loop cannot reach 0.5 at a margin of 0.5)."""
     p = plant(f0, J1, J2)
-    ps, rep = ds.design_parameter_set(p, 0.001, N, maxiter=30)
+    found = ds.design_parameter_set(p, 0.001, N, maxiter=30)
+    ps, rep = found.parameter_set, found.report
     assert rep.plants == ("nominal", "corner0", "corner1", "corner2", "corner3")
     assert abs(rep.Gc_at_1) < 1e-12 and rep.observer_spectral_radius < 1.0
     assert rep.drive_train_damping[0] >= zeta_min and rep.min_damping_1_40_hz[0] >= 0.4
@@ -165,7 +166,7 @@ def _linear_paper_loop():
     """The paper setup made linear (no backlash, no w2 quantisation), its two-mass model, and a
     fixed parameter set on it (Kalman gains, a G_c that damps, the envelope wide open):
     (plant, sensors, timing, nominal, set)."""
-    from ocm.paper import paper_setup
+    from ocm.evaluate.paper import paper_setup
     from sim.plant import effective_J2
 
     plant, sensors, timing = paper_setup()
@@ -174,7 +175,7 @@ def _linear_paper_loop():
     p = ds.NominalPlant(plant.J1_kgm2, effective_J2(plant), plant.stiffness_Nm_per_rad, 0.05, 0.0, 40.0, 0.7)
     L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0, load_walk_Nm=0.02)
     c = ds.controller_from_vector([-20.0, 1.3, -0.65, 0.2, -0.25, 0.2])
-    ps = ds._with(ds._dummy_set(p, 0.001, 10, L=L), controller=c)
+    ps = ds.with_parts(ds.template_set(p, 0.001, 10, L=L), controller=c)
     return plant, sensors, timing, p, ps.model_copy(update={"envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": 1e4})})
 
 
@@ -182,12 +183,12 @@ def _linear_paper_loop():
 def test_settling_probe_equals_the_kpi_on_a_simulation_of_the_linear_loop():
     """The design's frequency-domain settling time is the KPI's on the simulated loop (no
     backlash, no quantisation: the linear case it models)."""
-    from ocm.paper import tip_in_drive, with_and_without
+    from ocm.evaluate.paper import tip_in_drive, with_and_without
 
     plant, sensors, timing, p, ps = _linear_paper_loop()
-    probe = ds._SettlingProbe(p, 0.001, 0.04)
+    probe = ds.SettlingProbe(p, 0.001, 0.04)
     ol = lin.open_loop(p.linear(0.001), ps)
-    H = lin._resolvent(ol.A, ol.B, ol.C, probe.z)
+    H = lin.resolvent(ol.A, ol.B, ol.C, probe.z)
     G = lin.controller_response(ps, np.angle(probe.z) / 0.001)
     st = probe.settling_s(1.0 / (1.0 - G * H))
     _, _, k = with_and_without(plant, sensors, timing, tip_in_drive(), ps)
@@ -221,8 +222,10 @@ def test_control_noise_rms_equals_the_simulated_loop_with_white_w2_noise():
 def test_design_is_deterministic_and_its_id_names_its_content():
     p = plant(7.0)
     # a short search: the property is that the same inputs give the same set, not its quality
-    a, ra = ds.design_parameter_set(p, 0.001, 10, maxiter=2)
-    b, rb = ds.design_parameter_set(p, 0.001, 10, maxiter=2)
+    found = ds.design_parameter_set(p, 0.001, 10, maxiter=2)
+    a, ra = found.parameter_set, found.report
+    found = ds.design_parameter_set(p, 0.001, 10, maxiter=2)
+    b, rb = found.parameter_set, found.report
     assert a == b and ra == rb and a.id.startswith("ps-")
     # the id is a hash of the content: another content, another id
     other = a.model_copy(update={"envelope": a.envelope.model_copy(update={"T_ctrl_max_Nm": 12.0})})

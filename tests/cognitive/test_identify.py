@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from cognitive.identify import IdentificationError, Record, design_prbs, identify, identify_window
-from ocm.identification import simulated_record
-from ocm.paper import paper_setup
+from ocm.jobs.identification import simulated_record
+from ocm.evaluate.paper import paper_setup
 from sim.config import CoefficientLoadConfig, DriveConfig, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
 from sim.plant import effective_J2
 from tests.conftest import two_mass
@@ -192,7 +192,7 @@ def test_cli_identify_writes_the_result_and_the_figure(tmp_path, prbs_columns):
     from typer.testing import CliRunner
 
     from ocm.cli import app
-    from ocm.records import write_table
+    from ocm.store.tables import write_table
 
     cols, plant, sensors = prbs_columns
     data = write_table(tmp_path / "drive.parquet", cols)

@@ -56,11 +56,12 @@ def test_rules_move_weight_to_robustness_when_identification_confidence_is_low()
 def test_objectives_of_no_control_and_of_a_damping_design():
     p = plant()
     plants = ds.with_corners(p)
-    off = ds._with(ds._dummy_set(p, TS, N, L=ds.default_kalman_gains(p, TS, N)))
+    off = ds.with_parts(ds.template_set(p, TS, N, L=ds.default_kalman_gains(p, TS, N)))
     ev0 = pa.evaluate(off, plants)
     assert ev0["comfort"] == pytest.approx(1.0) and ev0["stress"] == pytest.approx(1.0)
     assert ev0["effort"] == 0.0 and ev0["modulus_margin"] == pytest.approx(1.0)
-    ps, rep, _ = ds.design_convex(p, TS, N, zeta_ref=1.4)
+    found = ds.design_convex(p, TS, N, zeta_ref=1.4)
+    ps, rep = found.parameter_set, found.report
     ev = pa.evaluate(ps, plants)
     assert ev["comfort"] < 0.2 and ev["stress"] < 0.2  # the oscillation and its cycles are damped
     assert ev["robustness"] == pytest.approx(1.0 - min(rep.modulus_margin), abs=0.01)

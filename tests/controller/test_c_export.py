@@ -112,7 +112,7 @@ def drive_record(n=6000):
     """w1, w2_meas, w2_valid, T_mot, T_driver recorded from the paper scenario without control
     (uneven tip-ins through zero: backlash crossings; CAN delay and quantisation)."""
     from ocm import loop as lp
-    from ocm.paper import paper_drive, paper_setup
+    from ocm.evaluate.paper import paper_drive, paper_setup
 
     plant, sensors, timing = paper_setup()
     d = paper_drive(duration_s=n / 1000.0 + 0.001)

@@ -7,13 +7,13 @@ from scipy.signal import lfilter
 from numba import njit
 
 from controller.kernels import CTRL_FIELDS, initial_controller_state, seed_record
-from controller.kernels import seed_step as _seed_step
+from controller.kernels import seed_step_kernel
 
 
 @njit
 def seed_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, Tmot, Tdrv):
     """The compiled kernel, called through a compiled harness (it has no Python wrapper)."""
-    return _seed_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, Tmot, Tdrv)
+    return seed_step_kernel(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, Tmot, Tdrv)
 
 L = np.array([[0.32, -0.03], [0.013, 0.016], [-0.036, 0.01]])
 B = np.array([-8.0, 19.2, -14.8, 3.6])

@@ -208,7 +208,7 @@ def test_load_estimate_removes_the_bias_and_zero_gains_are_the_seeds_observer():
     U = np.tile([w, w, 1.0, T, 0.0], (6000, 1))
     out = {}
     for name, L in (("seed", L3), ("load", L4)):
-        ps = ds._with(ds._dummy_set(p, 0.001, 10), L=L).model_copy(update={"envelope": Envelope(**OPEN)})
+        ps = ds.with_parts(ds.template_set(p, 0.001, 10), L=L).model_copy(update={"envelope": Envelope(**OPEN)})
         r = rt.make_realtime(ps)
         s = rt.initial_rt_state(r)
         out[name] = run(r, s, U)[:, 2]
@@ -218,8 +218,8 @@ def test_load_estimate_removes_the_bias_and_zero_gains_are_the_seeds_observer():
             assert abs(out[name][-1] - T) == pytest.approx(bias * T, rel=1e-3)
     assert abs(out["load"][-1] - T) < 1e-3 * T
     # zero load gains: exactly the observer without a load estimate
-    ps0 = ds._with(ds._dummy_set(p, 0.001, 10), L=np.vstack([L3, [0.0, 0.0]]))
-    r0, r3 = rt.make_realtime(ps0), rt.make_realtime(ds._with(ds._dummy_set(p, 0.001, 10), L=L3))
+    ps0 = ds.with_parts(ds.template_set(p, 0.001, 10), L=np.vstack([L3, [0.0, 0.0]]))
+    r0, r3 = rt.make_realtime(ps0), rt.make_realtime(ds.with_parts(ds.template_set(p, 0.001, 10), L=L3))
     np.testing.assert_array_equal(run(r0, rt.initial_rt_state(r0), U[:500]), run(r3, rt.initial_rt_state(r3), U[:500]))
 
 

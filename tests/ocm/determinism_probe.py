@@ -77,7 +77,7 @@ def loop_digest() -> str:
 def life_digest() -> str:
     """A short life (off, fixed, adaptive: designs, re-identification, switches), straight, and
     the same life stopped at its second epoch's checkpoint and resumed."""
-    import ocm.life as life
+    import ocm.jobs.life as life
     from tests.ocm.test_life import _files, tiny
 
     base = Path(tempfile.mkdtemp())
@@ -90,13 +90,10 @@ def life_digest() -> str:
         if epoch == 1 and phase == "checkpoint":
             raise Stop
 
-    life._commit_hook = stop
     try:
-        life.run_life(tiny(epochs=2), base / "stopped", figures=False)
+        life.run_life(tiny(epochs=2), base / "stopped", figures=False, on_commit=stop)
     except Stop:
         pass
-    finally:
-        life._commit_hook = None
     life.run_life(None, base / "stopped", resume=True, figures=False)
     a, b = _files(base / "straight"), _files(base / "stopped")
     assert a == b, f"resumed != straight: {[k for k in a if a[k] != b.get(k)]}"
@@ -113,7 +110,7 @@ def _two_vehicle_fleet():
 
 def fleet_digest() -> str:
     """A fleet of two vehicles on one dask worker and on two: the same bytes."""
-    from ocm.fleet import run_fleet
+    from ocm.jobs.fleet import run_fleet
 
     base = Path(tempfile.mkdtemp())
     files = {}
@@ -129,7 +126,7 @@ def other_vehicles() -> None:
     """Vehicles before: a fleet of two on a dask worker, and an experiment on a 12 Hz plant."""
     import ocm
     from ocm.config import parse_config
-    from ocm.fleet import run_fleet
+    from ocm.jobs.fleet import run_fleet
 
     run_fleet(_two_vehicle_fleet(), Path(tempfile.mkdtemp()) / "fleet", workers=1, figures=False)
     ocm.run(parse_config({"plant": {"J1_kgm2": 0.2, "J2_kgm2": 0.3, "stiffness_Nm_per_rad": 680.0},

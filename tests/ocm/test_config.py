@@ -123,7 +123,7 @@ def test_examples_and_readme_config_validate():
 
 @pytest.mark.slow
 def test_bench_quick_runs_and_reports_agreeing_check_values():
-    from ocm.bench import run_benchmark
+    from ocm.jobs.bench import run_benchmark
 
     res = run_benchmark(quick=True, cold_compile=False)
     assert res["checks_pass"], res["check_rel_diff"]

@@ -10,7 +10,8 @@ import pytest
 CASE = r"""
 import sys
 import numpy as np
-from ocm import bench, loop as lp
+from ocm import loop as lp
+from ocm.jobs import bench
 from sim.config import DriveConfig, ExtendedConfig, PlantConfig, RoadLoadConfig, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
 
 def case(name):

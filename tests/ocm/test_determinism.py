@@ -88,7 +88,7 @@ def test_the_design_does_not_depend_on_the_blas_thread_count(tmp_path):
     on 2 threads."""
     code = ("import sys; from cognitive import design as ds; from controller.params import Envelope; "
             "from tests.conftest import two_mass; p = ds.NominalPlant.from_plant(two_mass(7.0, backlash_half_width_rad=0.02)); "
-            "ps, _, _ = ds.design_convex(p, 0.001, 10, zeta_ref=1.4, envelope=Envelope(T_ctrl_max_Nm=100.0)); "
+            "ps = ds.design_convex(p, 0.001, 10, zeta_ref=1.4, envelope=Envelope(T_ctrl_max_Nm=100.0)).parameter_set; "
             "print(ps.model_dump_json())")  # fmt: skip
     env = {k: v for k, v in _other_numerics().items() if k == "OPENBLAS_CORETYPE"}
     runs = []

@@ -11,10 +11,13 @@ from typer.testing import CliRunner
 from ocm import loop as lp
 from ocm.cli import app
 from ocm.config import parse_config
-from ocm.experiment import TIMESERIES_COLUMNS, ResultsFolderError, run
-from ocm.paper import paper_drive, paper_setup
-from ocm.records import read_table
-from ocm.store import read_events, write_report
+from ocm.jobs.experiment import run
+from ocm.store.columns import TIMESERIES_COLUMNS
+from ocm.store.files import ResultsFolderError
+from ocm.evaluate.paper import paper_drive, paper_setup
+from ocm.store.tables import read_table
+from ocm.report import write_report
+from ocm.store.events import read_events
 
 pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
 
@@ -108,18 +111,19 @@ def test_plant_drift_innovation_and_warm_shadow():
     and a shadow replay of the active set from the live state reproduces it exactly."""
     from cognitive import design as ds
     from controller.params import Envelope
-    from ocm.core import _RT_IN, _warm_replay
+    from ocm.evaluate.paper import corner_plant
+    from ocm.layers.shadow import warm_replay
+    from ocm.store.columns import RT_INPUTS
     from reflective.monitor import innovations
-    from ocm.paper import corner_plant
 
     plant, sensors, timing = paper_setup()
-    ps, _, _ = ds.design_convex(ds.NominalPlant.from_plant(plant), 0.001, 10, zeta_ref=1.0, envelope=Envelope(T_ctrl_max_Nm=100.0))
+    ps = ds.design_convex(ds.NominalPlant.from_plant(plant), 0.001, 10, zeta_ref=1.0, envelope=Envelope(T_ctrl_max_Nm=100.0)).parameter_set
     loop = lp.make_closed_loop(plant, sensors, timing, paper_drive(duration_s=8.0), ps)
-    rec = ("w1_innovation_rad_s", "T_gear_Nm", "w1_rad_s") + _RT_IN
+    rec = ("w1_innovation_rad_s", "T_gear_Nm", "w1_rad_s") + RT_INPUTS
     st, a = lp.advance(loop, lp.initial_state(loop), 5003, record=rec)
-    layer, rst = _warm_replay(loop, st, ps)
+    layer, rst = warm_replay(loop, st, ps)
     st2, b = lp.advance(loop, st, 400, record=rec)
-    e = innovations(layer, rst, np.column_stack([b[c][:, 0] for c in _RT_IN]))
+    e = innovations(layer, rst, np.column_stack([b[c][:, 0] for c in RT_INPUTS]))
     assert np.array_equal(e, b["w1_innovation_rad_s"][:, 0])
     soft = lp.set_plant(loop, corner_plant(plant, 1.0, 0.5, backlash=1.0), timing)
     st3, c = lp.advance(soft, st, 400, record=rec)
@@ -133,7 +137,7 @@ def test_plant_drift_innovation_and_warm_shadow():
 @pytest.mark.slow
 def test_pareto_design_picks_from_the_front_with_the_target_vector(tmp_path):
     import ocm
-    from ocm.core import OCM
+    from ocm.layers.module import OCM
 
     assert ocm.OCM is OCM
     cfg = dict(SMALL, ocm={"mode": "fixed", "design": "pareto", "target": {"comfort": 1.0, "robustness": 0.0,
@@ -153,8 +157,8 @@ def test_pareto_design_picks_from_the_front_with_the_target_vector(tmp_path):
 
 def test_the_uncontrolled_reference_equals_the_supervised_loop_switched_off():
     from cognitive import design as ds
-    from ocm.core import OCM
-    from ocm.experiment import _drifted, _columns, uncontrolled
+    from ocm.layers.module import OCM
+    from ocm.jobs.setup import drifted, uncontrolled
     from reflective.gate import GateLimits
     from reflective.monitor import MonitorConfig
     from reflective.supervisor import Supervisor, SupervisorConfig
@@ -163,12 +167,12 @@ def test_the_uncontrolled_reference_equals_the_supervised_loop_switched_off():
                                               "driver": {"kind": "steps", "points": [[0.0, 0.0], [0.5, 60.0]], "ramp_s": 0.04}}]))  # fmt: skip
     sc = cfg.scenario[0]
     nominal = ds.NominalPlant.from_plant(cfg.plant)
-    ps = ds._dummy_set(nominal, 0.001, 10, L=ds.default_kalman_gains(nominal, 0.001, 10))
-    changes = tuple((d.time_s, _drifted(cfg.plant, d)) for d in sc.drift)
+    ps = ds.template_set(nominal, 0.001, 10, L=ds.default_kalman_gains(nominal, 0.001, 10))
+    changes = tuple((d.time_s, drifted(cfg.plant, d)) for d in sc.drift)
     sup = Supervisor(SupervisorConfig(limits=GateLimits(sample_time_s=0.001, delay_samples=10)))
     r = OCM(ps, sup, MonitorConfig(ts=0.001, f0_hz=nominal.f0_hz)).run(cfg.plant, cfg.sensors, cfg.timing, sc,
                                                                        enabled=False, plant_changes=changes)  # fmt: skip
-    a, b = uncontrolled(cfg, sc, ps, changes), _columns(r, 0.001)
+    a, b = uncontrolled(cfg, sc, ps, changes), r.columns()
     assert set(a) == set(b)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)

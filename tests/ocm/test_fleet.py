@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from ocm.cli import app
 from ocm.config import ConfigError, load_config, parse_config
-from ocm.fleet import expand, get_path, run_fleet
+from ocm.jobs.fleet import expand, get_path, run_fleet
 from sim.config import StepsProfile
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -101,7 +101,7 @@ def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
     assert (tmp_path / "w1" / "report.html").is_file() and (tmp_path / "w1" / "figures" / "fleet.png").is_file()
     fleet = json.loads((tmp_path / "w1" / "fleet.json").read_text())
     assert [f["vehicle"] for f in fleet] == [0, 1, 2]
-    from ocm.store import write_report
+    from ocm.report import write_report
 
     (tmp_path / "w1" / "report.html").unlink()
     assert "Fleet" in write_report(tmp_path / "w1").read_text()  # ocm report DIR on a fleet

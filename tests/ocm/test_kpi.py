@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from ocm.kpi import damping_kpis, quasi_static_gear_torque, settling_times, stationary_torque_change
+from ocm.evaluate.kpi import damping_kpis, quasi_static_gear_torque, settling_times, stationary_torque_change
 
 TS = 0.001
 

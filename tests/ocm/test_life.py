@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import ocm.life as life
 from ocm.config import load_config
-from ocm.life import EPOCH_COLUMNS, ResumeError, fatigue_damage, read_epochs, run_life
+from ocm.evaluate.life import fatigue_damage
+from ocm.jobs.life import run_life
+from ocm.store.columns import EPOCH_COLUMNS
+from ocm.store.life import ResumeError, read_epochs
 from sim.config import StepsProfile
 
 pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
@@ -112,12 +114,8 @@ def _stopped(out: Path, when) -> None:
         if when(epoch, ph):
             raise Killed
 
-    life._commit_hook = hook
-    try:
-        with pytest.raises(Killed):
-            run_life(tiny(), out, figures=False)
-    finally:
-        life._commit_hook = None
+    with pytest.raises(Killed):
+        run_life(tiny(), out, figures=False, on_commit=hook)
 
 
 @pytest.mark.parametrize("phase", ["data", "timeseries", "checkpoint", "manifest"])
@@ -171,7 +169,7 @@ def test_resume_refuses_what_it_cannot_continue(straight, tmp_path):
         run_life(tiny(epochs=4), out0, resume=True)
     with pytest.raises(ResumeError, match="no manifest"):
         run_life(None, tmp_path, resume=True)
-    from ocm.experiment import ResultsFolderError
+    from ocm.store.files import ResultsFolderError
 
     with pytest.raises(ResultsFolderError, match="--resume"):
         run_life(tiny(), out0)

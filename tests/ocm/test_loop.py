@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ocm import bench
+from ocm.jobs import bench
 from ocm import loop as lp
 from sim.config import DriveConfig, PRBSProfile, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
 from tests.conftest import two_mass
@@ -32,7 +32,7 @@ def test_spec_reference_values_single_and_batch():
 
 
 def test_control_reduces_the_oscillation_as_the_spec_says():
-    from ocm.simulate import run_spec_demo
+    from ocm.jobs.simulate import run_spec_demo
 
     import tempfile, pathlib
 

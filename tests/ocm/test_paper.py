@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from controller.params import DampingController, ObserverParams, ParameterSet
-from ocm import bench
-from ocm.paper import crossing_growth, paper_drive, with_and_without
+from ocm.jobs import bench
+from ocm.evaluate.paper import crossing_growth, paper_drive, with_and_without
 
 
 @pytest.mark.slow
@@ -25,7 +25,7 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
     assert g.size >= 5 and np.all(g <= 1.0), g
     assert k["peak_reduction_db"] > 15.0
     assert k["stationary_torque_change"] < 0.01
-    from ocm.paper import damping_report
+    from ocm.evaluate.paper import damping_report
 
     rep = damping_report(plant, sensors, timing, ps)
     assert rep["settling_time_uncontrolled_s"] > 1.0  # the undamped mode rings for seconds
@@ -36,7 +36,7 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
 
 @pytest.mark.slow
 def test_the_default_design_for_the_paper_scenario_meets_the_damping_targets(tmp_path):
-    """`ocm.simulate.run_paper_design`: cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10
+    """`ocm.jobs.simulate.run_paper_design`: cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10
     ticks of CAN delay, w2 quantised to 0.5 rad/s), run on the nonlinear loop over the seed's
     drive. The real-time issue's nominal targets, no growth at the zero crossings, robustness
     on two corners with the backlash doubled. The full set of numbers is in
@@ -44,8 +44,8 @@ def test_the_default_design_for_the_paper_scenario_meets_the_damping_targets(tmp
     import json
 
     from controller.params import ParameterSet
-    from ocm.paper import corner_plant, damping_report, paper_setup
-    from ocm.simulate import run_paper_design
+    from ocm.evaluate.paper import corner_plant, damping_report, paper_setup
+    from ocm.jobs.simulate import run_paper_design
 
     s = run_paper_design(tmp_path)
     for name in ("time_series", "spectrum", "root_locus", "root_locus_seed_literal"):
@@ -72,7 +72,7 @@ def test_the_default_design_for_the_paper_scenario_meets_the_damping_targets(tmp
 
 
 def test_corner_plants_scale_the_first_mode_as_the_two_mass_formula_says():
-    from ocm.paper import corner_plant, paper_plant
+    from ocm.evaluate.paper import corner_plant, paper_plant
     from sim.plant import effective_J2, first_mode_hz
 
     p = paper_plant()

@@ -19,7 +19,8 @@ USER_MODULE = textwrap.dedent('''
     def design(nominal, ts, N, envelope):
         """the convex design with a looser margin: the user's own method"""
         CALLS.append(nominal.f0_hz)
-        ps, rep, _ = ds.design_convex(nominal, ts, N, envelope=envelope)
+        found = ds.design_convex(nominal, ts, N, envelope=envelope)
+        ps, rep = found.parameter_set, found.report
         return ps, rep
 
     def stiff_law(base, aging, vehicle, age_years, transmitted_MJ):
@@ -57,7 +58,8 @@ def test_user_design_method_is_called(user_module):
 def test_user_aging_law_moves_the_drive_train(user_module, tmp_path):
     from tests.ocm.test_life import tiny
 
-    from ocm.life import read_epochs, run_life
+    from ocm.jobs.life import run_life
+    from ocm.store.life import read_epochs
 
     cfg = tiny(epochs=2, modes=("off",))
     cfg = cfg.model_copy(update={"aging": cfg.aging.model_copy(update={"law": "my_study:stiff_law"})})

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from ocm.tune import TARGETS, score
+from ocm.evaluate.tune import TARGETS, score
 
 
 def test_score_is_zero_exactly_when_every_target_is_met():
@@ -22,8 +22,8 @@ def test_score_is_zero_exactly_when_every_target_is_met():
 @pytest.mark.slow
 def test_a_short_tuning_run_returns_a_valid_set():
     from cognitive.design import NominalPlant
-    from ocm import bench
-    from ocm.tune import tune_controller
+    from ocm.jobs import bench
+    from ocm.evaluate.tune import tune_controller
 
     plant, sensors, timing, _, _ = bench.spec_setup()
     nom = NominalPlant(0.1, 0.35, plant.stiffness_Nm_per_rad, 0.05, 0.02, 40.0, 0.7, 0.5)

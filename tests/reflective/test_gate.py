@@ -9,8 +9,8 @@ import pytest
 
 from cognitive import design as ds
 from controller.params import Envelope
-from ocm.paper import paper_setup
-from ocm.supervised import ModelAnalysis
+from ocm.evaluate.paper import paper_setup
+from ocm.layers.analysis import ModelAnalysis
 from reflective import gate
 from reflective.gate import Candidate, GateLimits, shadow_check, validate_dynamic, validate_static
 
@@ -21,7 +21,7 @@ TS, N = 0.001, 10
 def setup():
     plant, sensors, timing = paper_setup()
     p = ds.NominalPlant.from_plant(plant)
-    ps, _, _ = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=Envelope(T_ctrl_max_Nm=100.0))
+    ps = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=Envelope(T_ctrl_max_Nm=100.0)).parameter_set
     return ps, ModelAnalysis(p, plant, sensors, timing), GateLimits(sample_time_s=TS, delay_samples=N)
 
 

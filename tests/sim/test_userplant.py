@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ocm import bench
+from ocm.jobs import bench
 from ocm import loop as lp
 from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig, UnevenPedal
 from sim.plugins import PluginError

@@ -1,0 +1,112 @@
+"""Design methods by name: how the OCM designs a parameter set for a model.
+
+A design method is a callable ``f(nominal, sample_time_s, delay_samples, envelope)`` that
+returns a :class:`cognitive.design.DesignResult`. The built-in ones are :data:`BUILTIN_METHODS`;
+:func:`design_method` resolves a name, or ``package.module:function`` for a plug-in (which may
+return a ``DesignResult`` or the pair ``(ParameterSet, DesignReport)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Callable, Mapping
+
+from cognitive import design as ds
+from cognitive.pareto import TargetVector, design_multiobjective
+from controller.params import Envelope, ParameterSet
+from ocm.plugins import PluginError, load_callable
+
+__all__ = ["DesignMethod", "BUILTIN_METHODS", "ParetoDesign", "PluginDesign", "design_method", "as_design_result"]
+
+#: (nominal model, sample time, CAN delay, envelope) -> DesignResult
+DesignMethod = Callable[[ds.NominalPlant, float, int, Envelope], ds.DesignResult]
+
+
+def _convex(nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
+    return ds.design_convex(nominal, ts, N, envelope=envelope)
+
+
+def _evolution(nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
+    return ds.design_parameter_set(nominal, ts, N, envelope=envelope)
+
+
+def _best(nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
+    return ds.design_best(nominal, ts, N, envelope=envelope)
+
+
+@dataclass(frozen=True)
+class ParetoDesign:
+    """The design method ``pareto``: convex designs over a grid of modulus margins and reference
+    dampings, their objectives, the Pareto front and the design ``target`` picks
+    (:func:`cognitive.pareto.design_multiobjective`; the front is in the result's ``pareto``).
+    ``objectives``: user objectives, name -> (function, weight)."""
+
+    target: TargetVector = field(default_factory=TargetVector)
+    margins: tuple[float, ...] = (0.45, 0.6)
+    zeta_refs: tuple[float, ...] = (0.7, 1.4)
+    objectives: dict = field(default_factory=dict)
+
+    def __call__(self, nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
+        return design_multiobjective(nominal, ts, N, target=self.target, margins=self.margins, zeta_refs=self.zeta_refs,
+                                     envelope=envelope, objectives=self.objectives)  # fmt: skip
+
+
+#: the built-in design methods by name (``pareto`` with the default target vector)
+BUILTIN_METHODS: Mapping[str, DesignMethod] = MappingProxyType(
+    {"convex": _convex, "evolution": _evolution, "best": _best, "pareto": ParetoDesign()}
+)
+
+
+def as_design_result(out, method: str) -> ds.DesignResult:
+    """What a design method returned as a :class:`cognitive.design.DesignResult`: itself, or the
+    pair ``(ParameterSet, DesignReport)`` of a plug-in; anything else is a :class:`PluginError`
+    that names the method."""
+    if isinstance(out, ds.DesignResult):
+        return out
+    if isinstance(out, tuple) and len(out) == 2 and isinstance(out[0], ParameterSet):
+        return ds.DesignResult(out[0], out[1], method)
+    raise PluginError(f"design method {method!r} returned {type(out).__name__}, not a DesignResult or a "
+                      "(ParameterSet, DesignReport) pair")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PluginDesign:
+    """A plug-in design method ``package.module:function`` (see :mod:`ocm.plugins`), its result
+    made a :class:`cognitive.design.DesignResult`."""
+
+    name: str
+    function: Callable
+
+    def __call__(self, nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
+        return as_design_result(self.function(nominal, ts, N, envelope), self.name)
+
+
+def design_method(name: str, target: TargetVector | None = None, objectives: dict | None = None,
+                  search_path=()) -> DesignMethod:  # fmt: skip
+    """The design method ``name``.
+
+    Parameters
+    ----------
+    name
+        A key of :data:`BUILTIN_METHODS` or ``package.module:function`` (a plug-in with the
+        signature of :data:`DesignMethod`).
+    target
+        The target vector the ``pareto`` method picks with (default :class:`TargetVector`).
+    objectives
+        Extra objectives of the ``pareto`` method, name -> (function, weight).
+    search_path
+        The folders a plug-in's module is looked up in first (the config's folder).
+
+    Returns
+    -------
+    DesignMethod
+        The method; ``ValueError`` for an unknown built-in name.
+    """
+    if name == "pareto":
+        return ParetoDesign(target or TargetVector(), objectives=dict(objectives or {}))
+    if name in BUILTIN_METHODS:
+        return BUILTIN_METHODS[name]
+    if ":" not in name:
+        raise ValueError(f"design method must be one of {sorted(BUILTIN_METHODS)} or 'module:function', got {name!r}")
+    return PluginDesign(name, load_callable(name, "design method", search_path))

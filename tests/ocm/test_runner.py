@@ -1,0 +1,100 @@
+"""The supervisor in the compiled loop: candidates validated, shadowed and switched bumplessly;
+bad ones rejected; injected faults fall back within 20 ms, T_ctrl finite and in the envelope."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cognitive import design as ds
+from controller.params import Envelope
+from ocm.evaluate.paper import paper_drive, paper_setup
+from ocm.layers import FAULTS, Injection, ModelAnalysis, run_layers
+from reflective import faults
+from reflective.gate import Candidate, GateLimits
+from reflective.monitor import MonitorConfig
+from reflective.supervisor import Mode, Supervisor, SupervisorConfig
+
+pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
+
+TS = 0.001
+
+
+@pytest.fixture(scope="module")
+def setup():
+    plant, sensors, timing = paper_setup()
+    N = sensors.w2_delay_samples
+    p = ds.NominalPlant.from_plant(plant)
+    env = Envelope(T_ctrl_max_Nm=100.0, rate_limit_Nm_per_s=2.0e4)
+    ps = ds.design_convex(p, TS, N, zeta_ref=1.4, envelope=env).parameter_set
+    alt = ds.design_convex(p, TS, N, zeta_ref=1.0, envelope=env).parameter_set
+    sup = Supervisor(SupervisorConfig(limits=GateLimits(sample_time_s=TS, delay_samples=N, max_T_ctrl_Nm=100.0),
+                                      min_dwell_ticks=1000), ModelAnalysis(p, plant, sensors, timing))  # fmt: skip
+    mon = MonitorConfig(ts=TS, f0_hz=p.f0_hz, J1_kgm2=p.J1_kgm2)
+    return plant, sensors, timing, ps, alt, sup, mon
+
+
+def test_candidates_are_validated_shadowed_switched_and_bad_ones_rejected(setup):
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    good = Candidate.from_parameter_set(alt)
+    bad_gc1 = dataclasses.replace(good, id="bad-gc1", b=good.b[:3] + (good.b[3] + 0.5,))
+    bad_loop = dataclasses.replace(good, id="bad-loop", b=tuple(10.0 * x for x in good.b))
+    inj = (Injection(1.0, candidate=bad_gc1), Injection(1.5, candidate=bad_loop), Injection(3.0, candidate=good))
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=8.0), ps, sup, mon, inj)
+    assert {"bad-gc1", "bad-loop"} <= r.rejected and alt.id in r.validated
+    assert "bad-gc1" not in r.active_ids and "bad-loop" not in r.active_ids
+    assert r.active_ids[-1] == alt.id and r.final_mode == Mode.NOMINAL
+    path = [t.dst for t in r.transitions if t.candidate_id == alt.id or t.src == "CROSSFADE"]
+    assert path == ["CANDIDATE_VALIDATION", "SHADOW", "CROSSFADE", "NOMINAL"]
+    gate_msgs = [t.reason for t in r.transitions if t.reason.startswith("gate failed")]
+    assert any("G_c(1)" in m for m in gate_msgs) and any("closed loop" in m for m in gate_msgs)
+    Tc = r.signals["T_ctrl_Nm"]
+    assert np.all(np.isfinite(Tc)) and np.max(np.abs(Tc)) <= 100.0
+    # bumpless: T_ctrl never moves faster than the rate limit, switch included
+    assert np.max(np.abs(np.diff(Tc))) <= 2.0e4 * TS * (1 + 1e-9)
+
+
+DETECTABLE = ("w2_lost", "w2_nan", "w1_nan", "w1_glitch", "w1_stuck", "T_mot_nan")
+
+
+@pytest.mark.parametrize("fault", DETECTABLE)
+def test_faults_fall_back_within_20_ms_and_recover(setup, fault):
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=9.0), ps, sup, mon,
+                       (Injection(6.0, fault=fault, duration_s=0.5),))  # fmt: skip
+    fb = [t for t in r.transitions if t.dst == "FALLBACK"]
+    assert fb and fb[0].tick >= 6000, r.transitions  # no false fallback before the fault
+    assert fb[0].tick - 6000 <= 20
+    assert r.final_mode == Mode.NOMINAL  # recovered once the fault cleared
+    Tc = r.signals["T_ctrl_Nm"]
+    assert np.all(np.isfinite(Tc)) and np.max(np.abs(Tc)) <= 100.0
+
+
+@pytest.mark.parametrize("fault", faults.INJECTABLE, ids=lambda f: f.name)
+def test_every_injectable_fault_reaches_the_fallback_its_table_row_names(setup, fault):
+    """Injected from 6 s for 1 s (a stuck T_mot is seen once the torque reference moves away
+    from it: the drive's step at 6.5 s; a stuck w2 once w1 has slipped away from it): the monitor
+    raises the row's detected fault, and the supervisor goes to off for a wrong observer input,
+    to the last good set (here the first) for a failing set."""
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=9.0), ps, sup, mon,
+                       (Injection(6.0, fault=fault.name, duration_s=1.0),))  # fmt: skip
+    fb = [t for t in r.transitions if t.dst == "FALLBACK"]
+    assert fb and 6000 <= fb[0].tick <= 7000, r.transitions
+    assert fb[0].reason == f"fault: {[fault.detected_as]}"
+    row = faults.detected(fault.detected_as)
+    assert fb[0].active_id == ("off" if row.fallback == "off" else ps.id)
+    assert r.final_mode == Mode.NOMINAL
+
+
+def test_fault_kinds_are_named_and_bad_injections_refused():
+    import typing
+
+    from ocm.config import FaultKind
+
+    assert set(DETECTABLE) <= set(FAULTS) and tuple(FAULTS) == faults.INJECTABLE_NAMES
+    assert typing.get_args(FaultKind) == faults.INJECTABLE_NAMES  # the config takes what can be injected
+    with pytest.raises(ValueError, match="fault must be one of"):
+        Injection(1.0, fault="gremlins")
+    with pytest.raises(ValueError, match="exactly one"):
+        Injection(1.0)
