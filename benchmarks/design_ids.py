@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run as a script: the project before this folder (cognitive.py here)
 
 from ocm.config import load_config  # noqa: E402
-from ocm.experiment import setup  # noqa: E402
+from ocm.jobs.setup import setup  # noqa: E402
 
 EXAMPLES = ("paper", "aging", "fleet", "faults", "identification", "robustness", "three_mass")
 
@@ -50,11 +50,20 @@ def main(argv: list[str]) -> int:
                                 "s": round(time.perf_counter() - t0, 1)}  # fmt: skip
     print(json.dumps(out, indent=1))
     if "--check" in argv:
-        table = dict(re.findall(r"^\| `examples/(\w+)\.toml` \| [^|]+ \| `(ps-[0-9a-f]+|[\w-]+)` \|",
-                                (ROOT / "README.md").read_text(), flags=re.M))  # fmt: skip
+        text = (ROOT / "README.md").read_text()
+        head = re.search(r"^\| example \| design, mode \|(.*)\|$", text, flags=re.M)
+        columns = [c.strip() for c in head.group(1).split("|")] if head else []
+        kernels = out["numerics"]["openblas_kernels"]
+        if kernels not in columns:
+            print(f"the README's table has no column for OpenBLAS's {kernels} kernels ({columns}): add one",
+                  file=sys.stderr)  # fmt: skip
+            return 1
+        j = columns.index(kernels)
+        rows = re.findall(r"^\| `examples/(\w+)\.toml` \| [^|]+ \|(.*)\|$", text, flags=re.M)
+        table = {n: cells.split("|")[j].strip().strip("`") for n, cells in rows}
         bad = {n: (table.get(n), d["id"]) for n, d in out["designs"].items() if table.get(n) != d["id"]}
         if bad:
-            print(f"design ids differ from the README's table (README, here): {bad}", file=sys.stderr)
+            print(f"design ids differ from the README's {kernels} column (README, here): {bad}", file=sys.stderr)
             return 1
     return 0
 
