@@ -87,7 +87,13 @@ class Record:
     ``u`` is T_ref or the T_mot estimate (``input_kind``); ``w2_meas`` the CAN value as received
     (delayed, held, quantised) and ``w2_valid`` whether it is valid; ``T_load`` the measured
     resisting torque or None (on board). NaN marks a missing value: segments that touch one are
-    left out of the fit."""
+    left out of the fit.
+
+    ``w2_frame`` and ``w1_frame`` (an imported vehicle log, :mod:`ocm.jobs.canlog`): 1 at the
+    ticks where a new frame of the signal arrived (None: w1 is measured every tick, and the
+    w2 frames are those of the sensor config's frame period). A held value then counts once,
+    at its arrival, as the sample of the tick its transport delay before. An input with frames
+    (``T_mot_frame``, ``T_ref_frame``) is interpolated linearly between its arrivals."""
 
     ts: float
     u: np.ndarray
@@ -96,13 +102,15 @@ class Record:
     w2_meas: np.ndarray
     w2_valid: np.ndarray
     T_load: np.ndarray | None = None
+    w2_frame: np.ndarray | None = None
+    w1_frame: np.ndarray | None = None
 
     @classmethod
     def from_columns(cls, cols: dict[str, np.ndarray], ts: float | None = None,
                      input_kind: Literal["auto", "T_ref", "T_mot"] = "auto") -> "Record":
         """A record from named columns: ``t_s``, ``T_ref_Nm`` or ``T_mot_Nm`` (``auto``: T_ref
         when there is one), ``w1_rad_s``, ``w2_rad_s`` as received over CAN, optional
-        ``T_load_Nm`` and ``w2_valid``. A simulator's time series, which has the true speeds
+        ``T_load_Nm``, ``w2_valid``, ``w2_frame`` and ``w1_frame``. A simulator's time series, which has the true speeds
         beside the measured ones, is read through ``w2_meas_rad_s`` (and ``w1_meas_rad_s``)
         when present. Checks the time axis (against ``ts``, if given)."""
         w1c = "w1_meas_rad_s" if "w1_meas_rad_s" in cols else "w1_rad_s"
@@ -137,7 +145,14 @@ class Record:
                 f"{(off[:5] + 1).tolist()}; resample the record or split it"
             )
         valid = arr["w2_valid"] > 0.5 if "w2_valid" in arr else np.ones(n, dtype=bool)
-        return cls(ts, arr[f"{input_kind}_Nm"], input_kind, arr[w1c], arr[w2c], valid, arr.get("T_load_Nm"))
+        frame = {c: arr[c] > 0.5 if c in arr else None for c in ("w2_frame", "w1_frame")}
+        u = arr[f"{input_kind}_Nm"]
+        if f"{input_kind}_frame" in arr:  # from frames: linear between them (a torque is smooth)
+            k = np.flatnonzero((arr[f"{input_kind}_frame"] > 0.5) & np.isfinite(u))
+            if k.size >= 2:
+                u = np.where(np.isfinite(u), np.interp(np.arange(n), k, u[k]), np.nan)
+        return cls(ts, u, input_kind, arr[w1c], arr[w2c], valid, arr.get("T_load_Nm"), frame["w2_frame"],
+                   frame["w1_frame"])
 
     @property
     def n(self) -> int:
@@ -220,11 +235,14 @@ class _Problem:
         self.rec, self.guess, self.timing, self.estimate = rec, guess, timing, estimate
         self.N, self.Pf, self.L, self.load_known = delay, frame_period, length, load_known
         n = rec.n
-        # the CAN value read at tick k was sampled at src(k) (frames every Pf ticks)
+        # the CAN value read at tick k was sampled at src(k): frames every Pf ticks, or those
+        # of the record's arrival flags, each sampled ``delay`` ticks before it arrived
         k = np.arange(n)
-        self.src = ((k - delay) // frame_period) * frame_period
+        arrival = ((k - delay) % frame_period == 0) if rec.w2_frame is None else rec.w2_frame
+        last = np.maximum.accumulate(np.where(arrival, k, -1))
+        self.src = np.where(last >= 0, last - delay, -1)
         usable = rec.w2_valid & (self.src >= 0) & np.isfinite(rec.w2_meas)
-        bad = ~np.isfinite(rec.u) | ~np.isfinite(rec.w1)
+        bad = ~np.isfinite(rec.u) | ~np.isfinite(rec.w1)  # (an imported log's gaps are NaN)
         if load_known:
             bad |= ~np.isfinite(rec.T_load)
         # T_ref through the motor loop: its state at the record's start is unknown (taken as
@@ -244,9 +262,11 @@ class _Problem:
         kk = j + delay
         inside = kk < n
         kk = np.minimum(kk, n - 1)
-        self.w2_mask = inside & usable[kk] & (self.src[kk] == j)
+        self.w2_mask = inside & usable[kk] & arrival[kk]
         self.w2_y = np.where(self.w2_mask, np.nan_to_num(rec.w2_meas[kk]), 0.0)
-        self.w1_y = rec.w1[j]
+        self.w1_y = np.nan_to_num(rec.w1[j])
+        # w1 from frames: compared at the ticks a frame arrived (else at every tick)
+        self.w1_mask = np.ones(j.shape, dtype=bool) if rec.w1_frame is None else rec.w1_frame[j]
         self.u = np.nan_to_num(rec.u)
         self.Tl_rec = np.nan_to_num(rec.T_load) if load_known else np.zeros(n)
         self.sigma = sigma
@@ -305,7 +325,7 @@ class _Problem:
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         w1, w2 = self.simulate(x)
-        r1 = (w1 - self.w1_y) / self.sigma[0]
+        r1 = np.where(self.w1_mask, (w1 - self.w1_y) / self.sigma[0], 0.0)
         r2 = np.where(self.w2_mask, (w2 - self.w2_y) / self.sigma[1], 0.0)
         return np.concatenate([r1, r2], axis=1).ravel()  # segment-major: a segment's rows together
 
@@ -566,7 +586,7 @@ def identify(
         nfev += res.nfev
         x_theta = res.x[: prob.n_theta]
         w1p, w2p = prob.simulate(res.x)
-        rms1 = float(np.sqrt(np.mean((w1p - prob.w1_y) ** 2)))
+        rms1 = float(np.sqrt(np.sum(((w1p - prob.w1_y) * prob.w1_mask) ** 2) / max(prob.w1_mask.sum(), 1)))
         rms2 = float(np.sqrt(np.sum(((w2p - prob.w2_y) * prob.w2_mask) ** 2) / max(prob.w2_mask.sum(), 1)))
         top = max(rms1, rms2, 1e-12)
         sigma = (max(rms1, 1e-3 * top), max(rms2, 1e-3 * top))
@@ -579,7 +599,8 @@ def identify(
     # fits over the horizon, and of the free run
     w1p, w2p = prob.simulate(x)
     m = prob.w2_mask
-    fit = {"w1_rad_s": nrmse_fit_percent(prob.w1_y.ravel(), w1p.ravel()),
+    m1 = prob.w1_mask
+    fit = {"w1_rad_s": nrmse_fit_percent(prob.w1_y[m1], w1p[m1]),
            "w2_rad_s": nrmse_fit_percent(prob.w2_y[m], w2p[m])}  # fmt: skip
     sp = prob.seg(x)
     x_first = prob.motor_states(cfg)[0].copy()
@@ -591,7 +612,7 @@ def identify(
     k0 = int(prob.starts[0])
     k = np.arange(k0, rec.n)
     ok = rec.w2_valid[k] & np.isfinite(rec.w2_meas[k]) & (prob.src[k] >= k0)
-    fin = np.isfinite(rec.w1[k])
+    fin = np.isfinite(rec.w1[k]) & (True if rec.w1_frame is None else rec.w1_frame[k])
     free_fit = {"w1_rad_s": nrmse_fit_percent(rec.w1[k][fin], fr[k[fin], W1]),
                 "w2_rad_s": nrmse_fit_percent(rec.w2_meas[k][ok], fr[prob.src[k][ok], W2])}  # fmt: skip
     at_bound = tuple(name for i, name in enumerate(estimate) if abs(x[i]) > math.log(_BOUND_FACTOR) - 1e-3)
@@ -616,7 +637,7 @@ def identify(
         f"relative standard errors at most {worst:.2%}, fit over the horizon at least {min(fit.values()):.1f} %"
     )
     j = prob.starts[:, None] + np.arange(prob.L)[None, :]
-    prediction = {"tick": j, "w1": w1p.copy(), "w2": w2p.copy(), "w1_meas": prob.w1_y.copy(),
+    prediction = {"tick": j, "w1": w1p.copy(), "w2": w2p.copy(), "w1_meas": np.where(m1, prob.w1_y, np.nan),
                   "w2_meas": np.where(m, prob.w2_y, np.nan), "free_w1": fr[:, W1].copy(), "free_w2": fr[:, W2].copy(),
                   "free_first_tick": np.array([k0])}  # fmt: skip
     return IdentificationResult(

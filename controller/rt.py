@@ -48,6 +48,7 @@ __all__ = [
     "make_realtime",
     "initial_rt_state",
     "step",
+    "run",
     "swap",
     "place_set",
     "active_id",
@@ -294,6 +295,33 @@ def step(rt: RealTime, state: RealTimeState, u: np.ndarray, y: np.ndarray | None
     _tick(rt.P, state.S, state.R, state.k, rt.n_delay, u, y)
     state.k += 1
     return y
+
+
+@njit(cache=True, error_model="numpy")
+def _run_kernel(P, S, R, k0, n_delay, U, Y, E):
+    n = max(n_delay, 1)
+    for j in range(U.shape[0]):
+        active = S[_SX + ACTIVE] != 0.0
+        E[j] = U[j, 0] - S[(_S1 if active else 0) + W1H]
+        a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, (k0 + j) % n, n_delay, U[j, 0], U[j, 1],
+                                 U[j, 2], U[j, 3], U[j, 4])  # fmt: skip
+        Y[j, 0] = a
+        Y[j, 1] = b
+        Y[j, 2] = c
+
+
+def run(rt: RealTime, state: RealTimeState, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`step` over the rows of ``U`` (RT_INPUTS per tick) in one compiled call:
+    (RT_OUTPUTS per tick, the w1 innovation w1 - w1_hat before each update); the same bits as
+    calling :func:`step` tick by tick. The state is advanced in place."""
+    U = np.ascontiguousarray(U, dtype=np.float64)
+    if U.ndim != 2 or U.shape[1] != len(RT_INPUTS):
+        raise ValueError(f"U must have the {len(RT_INPUTS)} columns {RT_INPUTS}, got shape {U.shape}")
+    Y = np.empty((U.shape[0], 3))
+    E = np.empty(U.shape[0])
+    _run_kernel(rt.P, state.S, state.R, state.k, rt.n_delay, U, Y, E)
+    state.k += U.shape[0]
+    return Y, E
 
 
 def place_set(P_row, S_row, R_slots, p_off, s_off, x_off, new: ParameterSet, crossfade_s: float, n_delay: int) -> None:

@@ -244,6 +244,64 @@ def identify(
         typer.echo(f"not identifiable: {doc['identifiable']['reason']}", err=True)
 
 
+@app.command("import")
+def import_log(
+    log: Path = typer.Argument(..., help="CAN log: .blf, .asc, .log (candump -L), .trc, or .mf4 with bus logging"),
+    dbc: Path = typer.Option(..., "--dbc", help="the vehicle's DBC file"),
+    signals: Path = typer.Option(..., "--signals", help="signal map (TOML): which signals are w1, T_mot, T_ref, w2"),
+    out: Path = typer.Option(..., "--out", help="the record to write (.parquet); its frame timing goes beside it as .json"),
+) -> None:
+    """Import a vehicle's CAN log into the record `ocm identify` and `ocm replay` read."""
+    from ocm.jobs import canlog
+
+    try:
+        smap = canlog.load_signal_map(signals)
+        res = canlog.import_log(log, dbc, smap)
+        rec, side = canlog.write_import(res, out)
+    except canlog.LogImportError as e:
+        _fail_input(str(e))
+    typer.echo(canlog.timing_table(res.metadata))
+    typer.echo(f"{res.metadata['n_ticks']} ticks of {res.metadata['tick_s']:g} s in {rec} (frame timing in {side})")
+
+
+@app.command()
+def replay(
+    record: Path = typer.Argument(..., help="record (Parquet or CSV; e.g. from `ocm import`)"),
+    params: Path = typer.Option(..., "--params", help="parameter set (JSON, as written to paramsets/<id>.json)"),
+    out: Path = typer.Option(..., "--out", help="folder for replay.parquet, monitor.parquet, replay.json, report.md, figures/"),
+    period_s: float = typer.Option(0.1, "--period-s", min=0.001, max=10.0, help="the monitor's period"),
+) -> None:
+    """Run a parameter set's real-time layer and monitor on recorded signals, open loop (as in shadow mode)."""
+    from ocm.jobs.replay import ReplayError, replay_file
+    from ocm.store.tables import RecordFileError
+
+    try:
+        replay_file(record, params, out, period_s=period_s)
+    except (ReplayError, RecordFileError) as e:
+        _fail_input(str(e))
+    typer.echo((out / "report.md").read_text())
+
+
+@app.command()
+def design(
+    config: Path = typer.Argument(..., help="experiment config: [nominal] is the model, [ocm] the method and envelope"),
+    out: Path = typer.Option(..., "--out", help="the parameter set to write (JSON)"),
+    identification: Optional[Path] = typer.Option(None, "--identification", help="identification.json of `ocm identify`: its estimates replace [nominal]'s"),
+) -> None:
+    """Design a parameter set for a model (the config's, or an identified one)."""
+    from cognitive.identify import IdentificationError
+    from ocm.config import ConfigError
+    from ocm.jobs.design import design_file
+    from ocm.plugins import PluginError
+
+    try:
+        cfg, search_path = _load(config)
+        doc = design_file(cfg, out, identification, search_path)
+    except (ConfigError, IdentificationError, PluginError) as e:
+        _fail_input(str(e))
+    typer.echo(json.dumps(doc, indent=2))
+
+
 @app.command("export-c")
 def export_c(
     params: Path = typer.Option(..., "--params", help="parameter set (JSON, as written to paramsets/<id>.json)"),

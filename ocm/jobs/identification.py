@@ -9,7 +9,7 @@ from cognitive.identify import DEFAULT_ESTIMATE, Record, identify
 from ocm import loop as lp
 from ocm.config import ExperimentConfig
 from ocm.report.figures import plot_identification
-from ocm.store.tables import read_table
+from ocm.store.tables import read_table, read_table_metadata
 
 __all__ = ["identify_file", "simulated_record"]
 
@@ -21,15 +21,29 @@ def identify_file(data: Path, cfg: ExperimentConfig, out: Path, *, estimate=DEFA
     the CAN delay and the quantisation. Writes ``out/identification.json`` and
     ``out/figures/identification_fit.png``; returns the JSON object.
 
-    Without a ``T_load_Nm`` column the load is estimated as a constant per segment (as on board)."""
+    Without a ``T_load_Nm`` column the load is estimated as a constant per segment (as on board).
+
+    A record imported from a vehicle log (``ocm import``, :mod:`ocm.jobs.canlog`) brings its
+    frame arrivals (the fit compares each frame once, at its arrival) and the wheel speed's
+    resolution, which replaces ``[sensors] w2_quantisation_rad_s``; what the log cannot show,
+    the transport delay before the receive timestamp, is ``[sensors] w2_delay_samples``."""
     cols = read_table(data)
     rec = Record.from_columns(cols, cfg.timing.sample_time_s)
     load = "measured" if rec.T_load is not None else "unknown"
-    res = identify(rec, cfg.nominal_plant, cfg.sensors, cfg.timing, estimate=tuple(estimate), horizon_s=horizon_s,
+    sensors, taken = cfg.sensors, {}
+    meta = read_table_metadata(data).get("ocm.import")
+    if meta is not None:
+        w2 = json.loads(meta)["signals"]["w2_rad_s"]
+        sensors = sensors.model_copy(update={"w2_quantisation_rad_s": float(w2["resolution"])})
+        taken = {"w2_quantisation_rad_s": float(w2["resolution"]), "w2_frame_period_s": w2["period_s"],
+                 "w2_jitter_s": w2["jitter_s"], "w2_delay_samples (config)": sensors.w2_delay_samples}  # fmt: skip
+    res = identify(rec, cfg.nominal_plant, sensors, cfg.timing, estimate=tuple(estimate), horizon_s=horizon_s,
                    load=load)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     doc = {"data": str(data), "input": rec.input_kind, "load": load, "n_ticks": rec.n} | res.as_dict()
+    if taken:
+        doc["from_import"] = taken
     (out / "identification.json").write_text(json.dumps(doc, indent=2))
     if figure:
         (out / "figures").mkdir(exist_ok=True)
@@ -53,3 +67,4 @@ def simulated_record(plant, sensors, timing, drive, *, seed: int = 0, input_kind
     if with_load:
         cols["T_load_Nm"] = s["T_load_meas_Nm"]
     return cols
+

@@ -17,7 +17,7 @@ from cognitive.pareto import OBJECTIVES  # noqa: E402
 from ocm.evaluate.kpi import band_of, spectrum  # noqa: E402
 
 __all__ = ["plot_time_series", "plot_spectrum", "plot_root_locus", "plot_identification", "plot_life_parameters",
-           "plot_life_kpis", "plot_life_damage", "plot_fleet"]
+           "plot_life_kpis", "plot_life_damage", "plot_fleet", "plot_replay"]
 
 
 def plot_time_series(off: dict, on: dict, path: Path, title: str = "") -> Path:
@@ -133,6 +133,47 @@ def plot_identification(result, ts: float, path: Path, window_s: float = 2.0) ->
     axes[1].set_xlabel("t [s]")
     est = ", ".join(f"{k} = {v:.4g} +- {result.std_errors[k]:.2g}" for k, v in result.params.items())
     fig.suptitle(f"identification: {est}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_replay(cols: dict, ticks: dict, periods: dict, path: Path, title: str = "", max_points: int = 200_000) -> Path:
+    """A replay (``ocm replay``): the recorded speeds, T_mot with the observer's T_gear_hat,
+    the T_ctrl the set would have commanded, and the monitor's oscillation and model-error
+    gains with its fault and drift periods shaded."""
+    t = ticks["t_s"]
+    d = max(1, t.size // max_points)
+    fig, axes = plt.subplots(4, 1, figsize=(12, 10), sharex=True)
+    ax = axes[0]
+    ax.plot(t[::d], cols["w1_rad_s"][::d], lw=0.7, label="w1 (motor)")
+    w2 = np.where(np.asarray(cols.get("w2_valid", np.ones(t.size))) > 0.5, cols["w2_rad_s"], np.nan)
+    ax.plot(t[::d], w2[::d], lw=0.7, label="w2 over CAN")
+    ax.set_ylabel("speed [rad/s]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax = axes[1]
+    ax.plot(t[::d], cols["T_mot_Nm"][::d], lw=0.7, label="T_mot (recorded)")
+    ax.plot(t[::d], ticks["T_gear_hat_Nm"][::d], lw=0.7, label="T_gear_hat (observer)")
+    ax.set_ylabel("torque [Nm]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax = axes[2]
+    ax.plot(t[::d], ticks["T_ctrl_Nm"][::d], lw=0.7, color="C3", label="T_ctrl it would have commanded")
+    ax.set_ylabel("T_ctrl [Nm]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax = axes[3]
+    tp = periods["t_s"]
+    ax.plot(tp, periods["oscillation_gain"], lw=0.8, label="oscillation gain")
+    ax.plot(tp, periods["model_error_gain"], lw=0.8, label="model-error gain (drift)")
+    for mask, color, name in ((np.array([bool(f) for f in periods["faults"]]), "C3", "fault"),
+                              (periods["drifted"] > 0.5, "C1", "drifted")):  # fmt: skip
+        if mask.any():
+            ax.fill_between(tp, 0, 1, where=mask, transform=ax.get_xaxis_transform(), color=color, alpha=0.2,
+                            label=name)  # fmt: skip
+    ax.set_ylabel("monitor")
+    ax.set_xlabel("t [s]")
+    ax.legend(loc="upper left", fontsize=8)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -7,6 +7,7 @@ the column names given.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-__all__ = ["RecordFileError", "read_table", "write_table"]
+__all__ = ["RecordFileError", "read_table", "write_table", "read_table_metadata"]
 
 
 class RecordFileError(ValueError):
@@ -48,13 +49,34 @@ def read_table(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def write_table(path: Path, columns: dict[str, np.ndarray]) -> Path:
-    """Write equal-length columns as Parquet (or CSV for a ``.csv`` path)."""
+def write_table(path: Path, columns: dict[str, np.ndarray], metadata: dict[str, str] | None = None) -> Path:
+    """Write equal-length columns as Parquet (or CSV for a ``.csv`` path), whole or not at all
+    (into a temporary file renamed over ``path``); ``metadata``: key-value pairs of the Parquet
+    schema (:func:`read_table_metadata`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     table = pa.table({k: np.asarray(v) for k, v in columns.items()})
-    if path.suffix.lower() == ".csv":
-        pacsv.write_csv(table, path)
-    else:
-        pq.write_table(table, path)
+    if metadata:
+        table = table.replace_schema_metadata(metadata)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        if path.suffix.lower() == ".csv":
+            pacsv.write_csv(table, tmp)
+        else:
+            pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
+
+
+def read_table_metadata(path: Path) -> dict[str, str]:
+    """The key-value metadata of a Parquet file's schema ({} for CSV or none)."""
+    path = Path(path)
+    if path.suffix.lower() not in (".parquet", ".pq") or not path.is_file():
+        return {}
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except (pa.ArrowInvalid, OSError) as e:
+        raise RecordFileError(f"{path}: cannot be read as parquet: {e}") from None
+    return {k.decode(): v.decode() for k, v in meta.items() if not k.startswith(b"ARROW:") and k != b"pandas"}

@@ -1,0 +1,48 @@
+"""``ocm design``: a parameter set for a config's model, or for the model an identification found."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from cognitive import design as ds
+from cognitive.identify import IdentificationError
+from cognitive.pareto import TargetVector
+from controller.params import Envelope
+from ocm.config import ExperimentConfig
+from ocm.jobs.setup import user_objectives
+from ocm.layers.methods import design_method
+from ocm.store.files import write_text
+
+__all__ = ["design_file"]
+
+
+def design_file(cfg: ExperimentConfig, out: Path, identification: Path | None = None, search_path=()) -> dict:
+    """A parameter set for ``cfg``'s ``[nominal]`` model (with the estimates of an
+    ``identification.json`` put in, if given) by the config's ``[ocm] design`` method and
+    envelope, written to ``out`` (JSON, as ``ocm replay`` and ``ocm export-c`` read it);
+    returns the set's id, the model and the design report."""
+    model = cfg.nominal_plant
+    taken = {}
+    if identification is not None:
+        try:
+            doc = json.loads(Path(identification).read_text())
+            params = doc["params"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise IdentificationError(f"{identification}: not an identification.json of `ocm identify` ({e})") from None
+        if not doc.get("identifiable", {}).get("value", False):
+            raise IdentificationError(f"{identification}: the identification says the record does not pin the "
+                                      f"model down ({doc.get('identifiable', {}).get('reason')}); not designing on it")  # fmt: skip
+        for name, value in params.items():
+            model = model.model_copy(update={name: float(value)}) if name != "motor_bandwidth_hz" else model.model_copy(
+                update={"motor": model.motor.model_copy(update={"bandwidth_hz": float(value)})})
+            taken[name] = float(value)
+    oc = cfg.ocm
+    env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
+    method = design_method(oc.design, TargetVector(**oc.target.model_dump()), user_objectives(cfg, search_path), search_path)
+    res = method(ds.NominalPlant.from_plant(model), cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples, env)
+    write_text(Path(out), res.parameter_set.model_dump_json(indent=2))
+    rep = res.report
+    return {"parameter_set": res.parameter_set.id, "out": str(out), "method": res.method, "identified": taken,
+            "drive_train_damping": rep.drive_train_damping[0], "modulus_margin": rep.modulus_margin[0],
+            "min_damping_1_40_hz": list(rep.min_damping_1_40_hz)}

@@ -1,0 +1,170 @@
+"""``ocm replay``: a parameter set's real-time layer run on recorded signals, open loop, as in
+shadow mode. This is how a set is checked on real data before it goes into a vehicle.
+
+The observer and G_c see the record's w1, the CAN w2 with its validity and the T_mot estimate as
+the vehicle's controller saw them (held between frames; NaN in a gap is a bad input, as on
+board); the driver's demand is the record's T_ref (or T_mot without one). What the set would
+have commanded, T_ctrl, is computed but acts on nothing: the recorded drive train never felt
+it. The monitor runs on the same signals every ``period_s``: its faults, the oscillation gain
+and the drift verdict of the set's model against the data.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller import rt
+from controller.params import ParameterSet
+from ocm.store.tables import read_table, read_table_metadata, write_table
+from reflective.monitor import MonitorConfig, monitor_init, monitor_step
+
+__all__ = ["ReplayError", "replay", "replay_file"]
+
+
+class ReplayError(ValueError):
+    """A record or parameter set that cannot be replayed; the message names what is wrong."""
+
+
+def _f0(ps: ParameterSet) -> float:
+    o = ps.observer
+    return math.sqrt(o.stiffness_Nm_per_rad * (1.0 / o.J1_kgm2 + 1.0 / o.J2_kgm2)) / (2.0 * math.pi)
+
+
+def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0.1, w1_quantum_rad_s: float = 0.0
+           ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict]:  # fmt: skip
+    """(per-tick columns, per-period monitor columns, summary) of ``ps`` replayed on ``cols``
+    (``t_s``, ``w1_rad_s``, ``w2_rad_s``, ``T_mot_Nm``, optional ``w2_valid``, ``T_ref_Nm``)."""
+    missing = [c for c in ("t_s", "w1_rad_s", "w2_rad_s", "T_mot_Nm") if c not in cols]
+    if missing:
+        raise ReplayError(f"the record lacks the column(s) {missing}; it has {sorted(cols)}")
+    t = np.asarray(cols["t_s"], dtype=np.float64)
+    n = t.size
+    if n < 2:
+        raise ReplayError(f"the record has {n} rows")
+    ts = ps.sample_time_s
+    step = float(np.median(np.diff(t)))
+    if abs(step - ts) > 1e-6 * ts:
+        raise ReplayError(f"the record is sampled every {step:g} s, the parameter set runs every {ts:g} s")
+    Td = np.asarray(cols.get("T_ref_Nm", cols["T_mot_Nm"]), dtype=np.float64)
+    valid = np.asarray(cols.get("w2_valid", np.ones(n)), dtype=np.float64)
+    w2 = np.where(valid > 0.5, np.asarray(cols["w2_rad_s"], dtype=np.float64), 0.0)
+    U = np.column_stack([cols["w1_rad_s"], w2, valid, cols["T_mot_Nm"], np.nan_to_num(Td)])
+    m = max(1, int(round(period_s / ts)))
+    t0 = time.perf_counter()
+    Y, E, counters = _run_periods(ps, U, m)
+    t_rt = time.perf_counter() - t0
+    ticks = (dict(zip(rt.RT_OUTPUTS, Y.T)) | {"t_s": t, "w1_innovation_rad_s": E})
+    ticks.pop("T_ref_Nm")  # the driver's demand plus T_ctrl: what the set would have asked the motor for
+    ticks["T_ref_would_be_Nm"] = Y[:, 0]
+    # the monitor, every period
+    mcfg = MonitorConfig(ts=ts, f0_hz=_f0(ps), J1_kgm2=ps.observer.J1_kgm2, w1_quantum_rad_s=w1_quantum_rad_s)
+    w1 = U[:, 0]
+    first = int(np.argmax(np.isfinite(w1))) if np.isfinite(w1).any() else 0
+    st = monitor_init(mcfg, float(np.nan_to_num(w1[first])), float(Td[first]) if math.isfinite(Td[first]) else 0.0)
+    sig_all = {"w1_meas_rad_s": w1, "w2_meas_rad_s": w2, "w2_valid": valid, "T_mot_est_Nm": U[:, 3],
+               "T_driver_Nm": U[:, 4], "T_gear_hat_Nm": Y[:, 2], "T_ref_Nm": Y[:, 0], "w1_innovation_rad_s": E}  # fmt: skip
+    rows = {"t_s": [], "faults": [], "oscillation_gain": [], "drifted": [], "model_error_gain": [], "degraded": []}
+    fault_ticks: dict[str, int] = {}
+    t1 = time.perf_counter()
+    for p, k in enumerate(range(0, n, m)):
+        sig = {name: v[k : k + m] for name, v in sig_all.items()}
+        st, obs = monitor_step(mcfg, st, sig, counters[p])
+        rows["t_s"].append(t[min(k + m, n) - 1])
+        rows["faults"].append(";".join(sorted(obs.faults)))
+        rows["oscillation_gain"].append(obs.oscillation_gain)
+        rows["drifted"].append(float(obs.drifted))
+        rows["model_error_gain"].append(obs.model_error_gain)
+        rows["degraded"].append(float(obs.degraded))
+        for f in obs.faults:
+            fault_ticks[f] = fault_ticks.get(f, 0) + min(m, n - k)
+    t_mon = time.perf_counter() - t1
+    periods = {k: np.asarray(v) if k != "faults" else np.asarray(v, dtype=object) for k, v in rows.items()}
+    total = counters[-1]
+    Tc = Y[:, 1]
+    drifted = periods["drifted"] > 0.5
+    summary = {
+        "parameter_set": ps.id, "ticks": n, "duration_s": n * ts, "first_mode_hz_of_set": _f0(ps),
+        "elapsed_s": {"real_time_layer": t_rt, "monitor": t_mon},
+        "times_real_time": n * ts / max(t_rt + t_mon, 1e-12),
+        "T_ctrl_rms_Nm": float(np.sqrt(np.mean(Tc**2))), "T_ctrl_max_abs_Nm": float(np.max(np.abs(Tc))),
+        "envelope": {k: int(v) for k, v in total.items()},
+        "saturated_share": float(total["n_saturated"] / n),
+        "faults_s": {f: c * ts for f, c in sorted(fault_ticks.items())},
+        "drifted_share": float(np.mean(drifted)) if drifted.size else 0.0,
+        "first_drift_s": float(periods["t_s"][np.argmax(drifted)]) if drifted.any() else None,
+        "w1_innovation_rms_rad_s": float(np.sqrt(np.nanmean(E[np.isfinite(E)] ** 2))) if np.isfinite(E).any() else None,
+    }  # fmt: skip
+    return ticks, periods, summary
+
+
+def _run_periods(ps: ParameterSet, U: np.ndarray, m: int):
+    """The real-time layer with ``ps`` on ``U``, compiled, a period of ``m`` ticks per call:
+    (outputs, w1 innovations, the counters' totals at the end of each period, which the
+    monitor reads)."""
+    layer = rt.make_realtime(ps)
+    state = rt.initial_rt_state(layer)
+    idx = [rt.RT_SLOT_STATE.index(c) for c in rt.COUNTERS]
+    n = U.shape[0]
+    Y, E, out = np.empty((n, 3)), np.empty(n), []
+    for k in range(0, n, m):
+        Y[k : k + m], E[k : k + m] = rt.run(layer, state, U[k : k + m])
+        out.append({c: float(state.S[i]) for c, i in zip(rt.COUNTERS, idx)})
+    return Y, E, out
+
+
+def replay_file(record: Path, params: Path, out: Path, *, period_s: float = 0.1, figure: bool = True) -> dict:
+    """Replay ``params`` (a parameter-set JSON) on ``record`` (Parquet or CSV; an imported log
+    gives the w1 resolution to the monitor); writes ``out/replay.parquet`` (per tick),
+    ``out/monitor.parquet`` (per period), ``out/replay.json``, ``out/report.md`` and
+    ``out/figures/replay.png``; returns the summary. Nothing is written when an input is bad."""
+    from pydantic import ValidationError
+
+    params = Path(params)
+    if not params.is_file():
+        raise ReplayError(f"{params}: no such parameter-set file")
+    try:
+        ps = ParameterSet.model_validate_json(params.read_text())
+    except ValidationError as e:
+        errs = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in e.errors()[:5])
+        raise ReplayError(f"{params} is not a valid parameter set: {errs}") from None
+    except UnicodeDecodeError:
+        raise ReplayError(f"{params} is not a text (JSON) file") from None
+    cols = read_table(record)
+    meta = read_table_metadata(record).get("ocm.import")
+    q = float(json.loads(meta)["signals"]["w1_rad_s"]["resolution"]) if meta else 0.0
+    ticks, periods, summary = replay(cols, ps, period_s=period_s, w1_quantum_rad_s=q)
+    summary = {"record": str(record), "params": str(params)} | summary
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_table(out / "replay.parquet", ticks)
+    write_table(out / "monitor.parquet", {k: (v.astype(str) if k == "faults" else v) for k, v in periods.items()})
+    (out / "replay.json").write_text(json.dumps(summary, indent=2))
+    (out / "report.md").write_text(_report(summary))
+    if figure:
+        from ocm.report.figures import plot_replay
+
+        (out / "figures").mkdir(exist_ok=True)
+        plot_replay(cols, ticks, periods, out / "figures" / "replay.png", title=f"{ps.id} on {Path(record).name}")
+    return summary
+
+
+def _report(s: dict) -> str:
+    env = s["envelope"]
+    faults = ", ".join(f"{k} {v:.1f} s" for k, v in s["faults_s"].items()) or "none"
+    drift = (f"from {s['first_drift_s']:.1f} s, {100 * s['drifted_share']:.0f} % of the periods" if s["first_drift_s"]
+             is not None else "never")  # fmt: skip
+    return "\n".join([
+        f"# Replay of {s['parameter_set']} on {s['record']}", "",
+        f"- {s['duration_s']:.1f} s of data ({s['ticks']} ticks), replayed at {s['times_real_time']:.0f}x real time",
+        f"- T_ctrl it would have commanded: RMS {s['T_ctrl_rms_Nm']:.2f} Nm, max |T_ctrl| {s['T_ctrl_max_abs_Nm']:.1f} Nm",
+        f"- envelope: saturated {env['n_saturated']} ticks ({100 * s['saturated_share']:.2f} %), rate-limited "
+        f"{env['n_rate_limited']}, faded {env['n_faded']}, bad input {env['n_bad_input']}, observer restarts {env['n_bad_state']}",
+        f"- monitor faults: {faults}",
+        f"- the set's model drifted from the data: {drift}",
+        f"- w1 innovation RMS: {s['w1_innovation_rms_rad_s']} rad/s", "",
+    ])  # fmt: skip

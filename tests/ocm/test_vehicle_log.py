@@ -1,0 +1,258 @@
+"""Vehicle logs (``ocm import``, identification from logs, ``ocm replay``): simulated drives sent
+as the frames of the example EV's DBC, written with python-can's writers in every format, read
+back; the round trip simulate -> log -> import -> identify -> design -> replay; bad inputs."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from cognitive.identify import Record, identify
+from controller import rt
+from ocm import loop as lp
+from ocm.config import load_config
+from ocm.jobs import canlog, logsim
+from ocm.jobs.replay import ReplayError, replay
+from sim.plant import effective_J2
+
+ROOT = Path(__file__).resolve().parents[2]
+EX = ROOT / "examples" / "vehicle_log"
+SMAP = canlog.load_signal_map(EX / "signals.toml")
+
+
+def spec(wheel_s=0.02, inverter_s=0.002, bus_off=(8.0, 0.3)):
+    return logsim.LogSpec(messages={
+        "INV_Status": logsim.MessageTiming(inverter_s, 0.0, 0.0005, 0.0003),
+        "ESP_WheelSpeeds": logsim.MessageTiming(wheel_s, 0.007, 0.005, 0.002, 0.01),
+    }, bus_off_s=bus_off)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(EX / "vehicle.toml")
+
+
+@pytest.fixture(scope="module")
+def truth(cfg):
+    return logsim.simulated_truth(cfg)
+
+
+@pytest.fixture(scope="module")
+def logs(truth, tmp_path_factory):
+    """The same frames in every format python-can writes (and MF4)."""
+    d = tmp_path_factory.mktemp("logs")
+    frames = logsim.log_messages(truth, spec(inverter_s=0.01))
+    return frames, {suf: logsim.write_log(frames, d / f"drive{suf}") for suf in logsim.LOG_SUFFIXES}
+
+
+def test_every_format_imports_the_same_record(logs):
+    frames, paths = logs
+    recs = {suf: canlog.import_log(p, logsim.EV_DBC, SMAP) for suf, p in paths.items()}
+    ref = recs[".blf"]
+    for suf, r in recs.items():
+        for col in ("w1_rad_s", "T_mot_Nm", "w2_rad_s", "w2_valid", "w2_frame", "w1_frame"):
+            # the formats keep the time to ns (BLF), us (candump, TRC) or, in ASC, as an offset from
+            # a header time of day to the second: a frame on a tick's edge may fall one tick apart
+            a, b = ref.columns[col], r.columns[col]
+            n = min(a.size, b.size)
+            same = np.mean((a[:n] == b[:n]) | (np.isnan(a[:n]) & np.isnan(b[:n])))
+            assert same > (0.97 if suf == ".asc" else 0.999), (suf, col, same)
+        for col in ("w1_rad_s", "w2_rad_s"):
+            m, s = ref.metadata["signals"][col], r.metadata["signals"][col]
+            assert (m["frames"], m["lost"], m["stale"], len(m["gaps"])) == (s["frames"], s["lost"], s["stale"], len(s["gaps"]))
+    # epoch timestamps, as loggers write them
+    assert abs(ref.metadata["start_epoch_s"] - logsim.LogSpec().epoch_s) < 0.01
+    assert sum(1 for f in frames if f.arbitration_id == 0x1A0) == ref.metadata["signals"]["w2_rad_s"]["frames"]
+
+
+def test_import_measures_timing_and_holds_values_from_arrival(logs, truth):
+    frames, paths = logs
+    r = canlog.import_log(paths[".blf"], logsim.EV_DBC, SMAP)
+    c, meta = r.columns, r.metadata["signals"]
+    w2m = meta["w2_rad_s"]
+    assert w2m["period_s"] == pytest.approx(0.02, rel=0.01) and w2m["jitter_s"] > 0.0
+    # resolution: 0.03125 km/h at the wheel, referred to the motor
+    assert w2m["resolution"] == pytest.approx(0.03125 / 3.6 / 0.3 * 9.0, rel=1e-12)
+    assert meta["w1_rad_s"]["resolution"] == pytest.approx(0.5 * 2 * math.pi / 60, rel=1e-12)
+    # frames lost at random (1 %) and in the bus-off gap of 0.3 s: 15 frames of 20 ms
+    esp = [f.timestamp for f in frames if f.arbitration_id == 0x1A0]
+    sent = round((esp[-1] - esp[0]) / 0.02) + 1  # between the first and the last received
+    assert w2m["lost"] == sent - w2m["frames"] and w2m["lost"] >= 15
+    assert any(abs(g[0] - 8.0) < 0.05 and g[1] > 0.3 for g in w2m["gaps"])
+    k = np.arange(c["t_s"].size)
+    gap = (k > 8080) & (k < 8290)
+    assert np.all(c["w2_valid"][gap] == 0.0) and np.all(np.isnan(c["w1_rad_s"][gap]))
+    # a value arrives at its receive tick and is held: compare with the truth at the send tick
+    t0 = r.metadata["start_epoch_s"] - logsim.LogSpec().epoch_s
+    arr = np.flatnonzero(c["w2_frame"] > 0)
+    send = np.floor((arr * 0.001 + t0 - 0.007) / 0.02 + 0.5) * 0.02 + 0.007  # the frame's send time
+    true_w2 = truth["w2"][np.floor(send / 0.001 + 1e-9).astype(int)]
+    assert np.max(np.abs(c["w2_rad_s"][arr] - np.abs(true_w2))) <= w2m["resolution"]
+    held = c["w2_rad_s"][arr[10] : arr[11]]
+    assert np.all(held == held[0])
+
+
+def test_alive_counter_marks_stale_and_lost_frames(truth, tmp_path):
+    frames = logsim.log_messages(truth, spec(bus_off=None))
+    esp = [f for f in frames if f.arbitration_id == 0x1A0]
+    base = canlog.import_log(logsim.write_log(frames, tmp_path / "a.trc"), logsim.EV_DBC, SMAP).metadata
+    # the sender repeats one frame unchanged 2 ms later (a stale value), and three frames vanish
+    rep = esp[100]
+    dup = can.Message(timestamp=rep.timestamp + 0.002, arbitration_id=rep.arbitration_id, is_extended_id=False,
+                      data=rep.data)  # fmt: skip
+    gone = {id(f) for f in esp[300:303]}
+    edited = sorted([f for f in frames if id(f) not in gone] + [dup], key=lambda f: f.timestamp)
+    r = canlog.import_log(logsim.write_log(edited, tmp_path / "b.trc"), logsim.EV_DBC, SMAP)
+    m, m0 = r.metadata["signals"]["w2_rad_s"], base["signals"]["w2_rad_s"]
+    assert (m["stale"], m0["stale"]) == (1, 0)
+    assert m["lost"] == m0["lost"] + 3
+    # the stale frame's arrival is not a new sample
+    assert r.columns["w2_frame"].sum() == m0["frames"] - 3 - 0 * m["stale"] - (m0["frames"] - np.sum(
+        canlog.import_log(tmp_path / "a.trc", logsim.EV_DBC, SMAP).columns["w2_frame"]))
+
+
+@pytest.mark.parametrize("wheel_s", [0.01, 0.02])
+def test_round_trip_identifies_the_drive_train(cfg, truth, tmp_path, wheel_s):
+    """Simulate, log (wheel speeds every 10 or 20 ms, the inverter every 2 ms), import,
+    identify: J2 and C within 2 %, the backlash within 5 % (the issue's targets)."""
+    path = logsim.write_log(logsim.log_messages(truth, spec(wheel_s)), tmp_path / "d.blf")
+    r = canlog.import_log(path, logsim.EV_DBC, SMAP)
+    rec = Record.from_columns(r.columns, 0.001)
+    sens = cfg.sensors.model_copy(update={"w2_quantisation_rad_s": r.metadata["signals"]["w2_rad_s"]["resolution"]})
+    res = identify(rec, cfg.nominal_plant, sens, cfg.timing, load="unknown")
+    p = res.params
+    assert p["J2_kgm2"] == pytest.approx(effective_J2(cfg.plant), rel=0.02)
+    assert p["stiffness_Nm_per_rad"] == pytest.approx(cfg.plant.stiffness_Nm_per_rad, rel=0.02)
+    assert p["backlash_half_width_rad"] == pytest.approx(cfg.plant.backlash_half_width_rad, rel=0.05)
+    assert res.identifiable
+
+
+def test_run_of_a_record_is_per_tick_step(cfg):
+    from cognitive import design as ds
+
+    ps = ds.design_convex(ds.NominalPlant.from_plant(cfg.plant), 0.001, 5).parameter_set
+    rng = np.random.default_rng(1)
+    U = np.column_stack([rng.normal(50, 3, 700), rng.normal(50, 3, 700), (rng.random(700) > 0.1) * 1.0,
+                         rng.normal(20, 10, 700), rng.normal(20, 10, 700)])  # fmt: skip
+    U[300, 0] = np.nan
+    layer = rt.make_realtime(ps)
+    a, b = rt.initial_rt_state(layer), rt.initial_rt_state(layer)
+    Y, E = rt.run(layer, a, U[:400])
+    Y2, E2 = rt.run(layer, a, U[400:])
+    ref = np.array([rt.step(layer, b, u).copy() for u in U])
+    np.testing.assert_array_equal(np.vstack([Y, Y2]), ref)
+    np.testing.assert_array_equal(a.S, b.S)
+
+
+def test_replay_reproduces_the_closed_loop(cfg):
+    """Replayed on the signals its controller saw in a closed-loop run, a set commands exactly
+    the T_ctrl that run recorded (the real-time layer is a function of its inputs)."""
+    from cognitive import design as ds
+    from controller.params import Envelope
+
+    ps = ds.design_convex(ds.NominalPlant.from_plant(cfg.plant), 0.001, cfg.sensors.w2_delay_samples,
+                          envelope=Envelope(T_ctrl_max_Nm=100.0)).parameter_set  # fmt: skip
+    names = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
+    res = lp.simulate(lp.make_closed_loop(cfg.plant, cfg.sensors, cfg.timing, cfg.scenario[0], ps, seed=3), record=names)
+    s = {k: v[:, 0] for k, v in res.signals.items()}
+    cols = {"t_s": res.t_s, "w1_rad_s": s["w1_meas_rad_s"], "w2_rad_s": s["w2_meas_rad_s"], "w2_valid": s["w2_valid"],
+            "T_mot_Nm": s["T_mot_est_Nm"], "T_ref_Nm": s["T_driver_Nm"]}  # fmt: skip
+    ticks, periods, summary = replay(cols, ps)
+    np.testing.assert_array_equal(ticks["T_ctrl_Nm"], s["T_ctrl_Nm"])
+    np.testing.assert_array_equal(ticks["T_gear_hat_Nm"], s["T_gear_hat_Nm"])
+    assert summary["faults_s"] == {} and periods["t_s"].size == math.ceil(res.t_s.size / 100)
+    with pytest.raises(ReplayError, match="sampled every"):
+        replay(cols | {"t_s": res.t_s * 2}, ps)
+
+
+def _ocm(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "ocm.cli", *map(str, args)], cwd=cwd, capture_output=True, text=True)
+
+
+@pytest.mark.slow
+def test_cli_round_trip(tmp_path, truth):
+    """ocm import -> identify -> design -> replay on a candump log, with the files they write."""
+    log = logsim.write_log(logsim.log_messages(truth, spec()), tmp_path / "drive.log")
+    r = _ocm("import", log, "--dbc", EX / "ev.dbc", "--signals", EX / "signals.toml", "--out", "drive.parquet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "ESP_WheelSpeeds" in r.stdout and (tmp_path / "drive.json").is_file()
+    r = _ocm("identify", "drive.parquet", "--config", EX / "vehicle.toml", "--out", "ident", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "ident" / "identification.json").read_text())
+    assert doc["from_import"]["w2_quantisation_rad_s"] == pytest.approx(0.03125 / 3.6 / 0.3 * 9.0)
+    r = _ocm("design", EX / "vehicle.toml", "--identification", "ident/identification.json", "--out", "set.json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = _ocm("replay", "drive.parquet", "--params", "set.json", "--out", "replay", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "replay" / "replay.json").read_text())
+    assert summary["ticks"] == 19998 and summary["faults_s"].get("nonfinite_input", 0) >= 0.2  # the bus-off gap
+    assert (tmp_path / "replay" / "figures" / "replay.png").is_file()
+
+
+# --- bad input: a clear message, exit 2, nothing written ---------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small_log(truth, tmp_path_factory):
+    d = tmp_path_factory.mktemp("bad")
+    return d, logsim.write_log(logsim.log_messages({k: v[:3000] if np.ndim(v) else v for k, v in truth.items()},
+                                                   spec(bus_off=None)), d / "ok.blf")  # fmt: skip
+
+
+def _bad(args, cwd, match):
+    out = Path(cwd) / "out.parquet"
+    r = _ocm("import", *args, "--out", out, cwd=cwd)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert match in r.stderr, r.stderr
+    assert not out.exists() and not out.with_suffix(".json").exists()
+
+
+def test_bad_signal_map_and_dbc(small_log):
+    d, log = small_log
+    text = (EX / "signals.toml").read_text()
+    cases = {
+        "unknown key": text.replace("[motor_speed]", "[motor_speed]\nsignl = 1"),
+        "has no signal 'INV_Speed'": text.replace('"INV_MotorSpeed"', '"INV_Speed"'),
+        "unknown speed unit 'furlong/s'": text.replace('signal = "INV_MotorSpeed"', 'signal = "INV_MotorSpeed"\nunit = "furlong/s"'),
+        "referral.gear_ratio": text.replace("gear_ratio = 9.0", "gear_ratio = -9.0"),
+        "not valid TOML": text + "\n[[[",
+    }  # fmt: skip
+    for match, body in cases.items():
+        (d / "map.toml").write_text(body)
+        _bad([log, "--dbc", EX / "ev.dbc", "--signals", d / "map.toml"], d, match)
+    (d / "broken.dbc").write_text("BO_ 1 X: 8 Y\n SG_ a : 0|99@1+ (1,0) [0|1] \"\" Z\n")
+    _bad([log, "--dbc", d / "broken.dbc", "--signals", EX / "signals.toml"], d, "broken.dbc")
+
+
+def test_bad_logs(small_log, truth):
+    d, log = small_log
+    args = ["--dbc", EX / "ev.dbc", "--signals", EX / "signals.toml"]
+    frames = list(can.LogReader(str(log)))
+    # no frames of a mapped message
+    logsim.write_log([f for f in frames if f.arbitration_id != 0x1A0], d / "nowheel.blf")
+    _bad([d / "nowheel.blf", *args], d, "0 frame(s) of message ESP_WheelSpeeds")
+    # time going backwards (frame 1001)
+    back = [can.Message(timestamp=f.timestamp - (2.0 if i == 1000 else 0.0), arbitration_id=f.arbitration_id,
+                        data=f.data, is_extended_id=False) for i, f in enumerate(frames)]  # fmt: skip
+    logsim.write_log(back, d / "back.log")
+    _bad([d / "back.log", *args], d, "frame 1001")
+    # truncated, and not of the format
+    blob = log.read_bytes()
+    (d / "cut.blf").write_bytes(blob[: len(blob) // 2])
+    _bad([d / "cut.blf", *args], d, "truncated")
+    asc = logsim.write_log(frames, d / "ok.asc").read_text()
+    (d / "cut.asc").write_text(asc[: len(asc) // 2])
+    _bad([d / "cut.asc", *args], d, "truncated")
+    (d / "junk.blf").write_bytes(b"not a log " * 50)
+    _bad([d / "junk.blf", *args], d, "not a readable BLF log")
+    (d / "junk.mf4").write_bytes(b"not a log " * 50)
+    _bad([d / "junk.mf4", *args], d, "not a readable MF4 file")
+    _bad([d / "missing.trc", *args], d, "no such log file")
+    _bad([d / "x.csv", *args], d, "unknown log format")
