@@ -132,8 +132,9 @@ def write_log(frames: list, path: Path) -> Path:
 
 
 def main(argv=None) -> None:
-    """``python -m ocm.jobs.logsim CONFIG --out LOG``: a CAN log of the config's first scenario
-    (damping off) on its ``[plant]``, in the format of LOG's suffix."""
+    """``python -m ocm.jobs.logsim CONFIG --out LOG [--scenario NAME]``: a CAN log of one of the
+    config's scenarios (default the first; damping off) on its ``[plant]``, in the format of
+    LOG's suffix."""
     import argparse
 
     from ocm.config import load_config
@@ -144,15 +145,20 @@ def main(argv=None) -> None:
     ap.add_argument("--wheel-period-ms", type=float, default=20.0)
     ap.add_argument("--inverter-period-ms", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenario", default=None)
     a = ap.parse_args(argv)
     cfg = load_config(a.config)
+    names = [s.name for s in cfg.scenario]
+    if a.scenario is not None and a.scenario not in names:
+        ap.error(f"--scenario {a.scenario!r}: the config's scenarios are {names}")
+    which = names.index(a.scenario) if a.scenario else 0
     d = LogSpec().messages
     spec = LogSpec(messages={
         "INV_Status": MessageTiming(a.inverter_period_ms / 1e3, 0.0, d["INV_Status"].delay_s, d["INV_Status"].jitter_s),
         "VCU_TorqueRequest": MessageTiming(a.inverter_period_ms / 1e3, 0.003, 0.0005, 0.0003),
         "ESP_WheelSpeeds": MessageTiming(a.wheel_period_ms / 1e3, 0.007, 0.005, 0.002, 0.01),
     }, bus_off_s=(8.0, 0.3))  # fmt: skip
-    frames = log_messages(simulated_truth(cfg, seed=a.seed), spec, seed=a.seed)
+    frames = log_messages(simulated_truth(cfg, which, seed=a.seed), spec, seed=a.seed)
     print(write_log(frames, Path(a.out)), len(frames), "frames")
 
 

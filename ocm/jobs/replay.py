@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,10 +36,14 @@ def _f0(ps: ParameterSet) -> float:
     return math.sqrt(o.stiffness_Nm_per_rad * (1.0 / o.J1_kgm2 + 1.0 / o.J2_kgm2)) / (2.0 * math.pi)
 
 
-def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0.1, w1_quantum_rad_s: float = 0.0
-           ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict]:  # fmt: skip
+def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0.1, w1_quantum_rad_s: float = 0.0,
+           frame_ticks: dict[str, float] | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict]:  # fmt: skip
     """(per-tick columns, per-period monitor columns, summary) of ``ps`` replayed on ``cols``
-    (``t_s``, ``w1_rad_s``, ``w2_rad_s``, ``T_mot_Nm``, optional ``w2_valid``, ``T_ref_Nm``)."""
+    (``t_s``, ``w1_rad_s``, ``w2_rad_s``, ``T_mot_Nm``, optional ``w2_valid``, ``T_ref_Nm``).
+
+    ``frame_ticks``: the frame period in ticks of ``w1_rad_s``, ``w2_rad_s`` and ``T_mot_Nm``
+    (an imported log's): the monitor's stuck and lost detections then wait at least three
+    frame periods (a value held between frames is not a stuck sensor)."""
     missing = [c for c in ("t_s", "w1_rad_s", "w2_rad_s", "T_mot_Nm") if c not in cols]
     if missing:
         raise ReplayError(f"the record lacks the column(s) {missing}; it has {sorted(cols)}")
@@ -63,11 +68,19 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
     ticks["T_ref_would_be_Nm"] = Y[:, 0]
     # the monitor, every period
     mcfg = MonitorConfig(ts=ts, f0_hz=_f0(ps), J1_kgm2=ps.observer.J1_kgm2, w1_quantum_rad_s=w1_quantum_rad_s)
+    if frame_ticks:
+        wait = {k: int(math.ceil(3.0 * v)) for k, v in frame_ticks.items() if math.isfinite(v)}
+        mcfg = replace(mcfg, w1_stuck_ticks=max(mcfg.w1_stuck_ticks, wait.get("w1_rad_s", 0)),
+                       w2_stuck_ticks=max(mcfg.w2_stuck_ticks, wait.get("w2_rad_s", 0)),
+                       w2_lost_ticks=max(mcfg.w2_lost_ticks, wait.get("w2_rad_s", 0)),
+                       T_mot_stuck_ticks=max(mcfg.T_mot_stuck_ticks, wait.get("T_mot_Nm", 0)))  # fmt: skip
     w1 = U[:, 0]
     first = int(np.argmax(np.isfinite(w1))) if np.isfinite(w1).any() else 0
     st = monitor_init(mcfg, float(np.nan_to_num(w1[first])), float(Td[first]) if math.isfinite(Td[first]) else 0.0)
     sig_all = {"w1_meas_rad_s": w1, "w2_meas_rad_s": w2, "w2_valid": valid, "T_mot_est_Nm": U[:, 3],
-               "T_driver_Nm": U[:, 4], "T_gear_hat_Nm": Y[:, 2], "T_ref_Nm": Y[:, 0], "w1_innovation_rad_s": E}  # fmt: skip
+               "T_driver_Nm": U[:, 4], "T_gear_hat_Nm": Y[:, 2], "w1_innovation_rad_s": E}  # fmt: skip
+    if "T_ref_Nm" in cols:  # the command the motor had (not T_driver + T_ctrl: that never reached it)
+        sig_all["T_ref_Nm"] = Td
     rows = {"t_s": [], "faults": [], "oscillation_gain": [], "drifted": [], "model_error_gain": [], "degraded": []}
     fault_ticks: dict[str, int] = {}
     t1 = time.perf_counter()
@@ -136,8 +149,12 @@ def replay_file(record: Path, params: Path, out: Path, *, period_s: float = 0.1,
         raise ReplayError(f"{params} is not a text (JSON) file") from None
     cols = read_table(record)
     meta = read_table_metadata(record).get("ocm.import")
-    q = float(json.loads(meta)["signals"]["w1_rad_s"]["resolution"]) if meta else 0.0
-    ticks, periods, summary = replay(cols, ps, period_s=period_s, w1_quantum_rad_s=q)
+    q, frames = 0.0, None
+    if meta:
+        sigs = json.loads(meta)["signals"]
+        q = float(sigs["w1_rad_s"]["resolution"])
+        frames = {c: float(v["period_s"]) / ps.sample_time_s for c, v in sigs.items()}
+    ticks, periods, summary = replay(cols, ps, period_s=period_s, w1_quantum_rad_s=q, frame_ticks=frames)
     summary = {"record": str(record), "params": str(params)} | summary
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -256,3 +256,19 @@ def test_bad_logs(small_log, truth):
     _bad([d / "junk.mf4", *args], d, "not a readable MF4 file")
     _bad([d / "missing.trc", *args], d, "no such log file")
     _bad([d / "x.csv", *args], d, "unknown log format")
+
+
+def test_column_decoder_equals_cantools():
+    """The vectorised decode of the DBC's integer signals (both byte orders, signed and not)
+    gives cantools' values on every frame."""
+    import cantools
+
+    db = cantools.database.load_file(str(logsim.EV_DBC))
+    rng = np.random.default_rng(0)
+    for m in db.messages:
+        data = rng.integers(0, 256, (3000, 8), dtype=np.uint8)
+        names = [s.name for s in m.signals]
+        got = canlog.decode_columns(m, data, names)
+        ref = [m.decode(bytes(r), decode_choices=False) for r in data]
+        for s in names:
+            np.testing.assert_array_equal(got[s], [r[s] for r in ref], err_msg=f"{m.name}.{s}")
