@@ -3,7 +3,8 @@ shadow mode. This is how a set is checked on real data before it goes into a veh
 
 The observer and G_c see the record's w1, the CAN w2 with its validity and the T_mot estimate as
 the vehicle's controller saw them (held between frames; NaN in a gap is a bad input, as on
-board); the driver's demand is the record's T_ref (or T_mot without one). What the set would
+board; when the data resumes after a gap the monitor starts again, as at the start of a drive);
+the driver's demand is the record's T_ref (or T_mot without one). What the set would
 have commanded, T_ctrl, is computed but acts on nothing: the recorded drive train never felt
 it. The monitor runs on the same signals every ``period_s``: its faults, the oscillation gain
 and the drift verdict of the set's model against the data.
@@ -22,7 +23,7 @@ import numpy as np
 from controller import rt
 from controller.params import ParameterSet
 from ocm.store.tables import read_table, read_table_metadata, write_table
-from reflective.monitor import MonitorConfig, monitor_init, monitor_step
+from reflective.monitor import MonitorConfig, monitor_init, monitor_restart, monitor_step
 
 __all__ = ["ReplayError", "replay", "replay_file"]
 
@@ -84,9 +85,16 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
     rows = {"t_s": [], "faults": [], "oscillation_gain": [], "drifted": [], "model_error_gain": [], "degraded": []}
     fault_ticks: dict[str, int] = {}
     t1 = time.perf_counter()
+    gap, base = False, dict.fromkeys(rt.COUNTERS, 0.0)
     for p, k in enumerate(range(0, n, m)):
         sig = {name: v[k : k + m] for name, v in sig_all.items()}
-        st, obs = monitor_step(mcfg, st, sig, counters[p])
+        if gap and np.isfinite(sig["w1_meas_rad_s"]).all() and np.isfinite(sig["T_mot_est_Nm"]).all():
+            # the data resumes after a gap (a bus-off, a lost buffer): the monitor starts again
+            # from the signals' levels, as at the start of a drive (its baselines kept)
+            st = monitor_restart(st, float(sig["w1_meas_rad_s"][0]), float(sig["T_driver_Nm"][0]))
+            gap, base = False, counters[p - 1]  # the monitor's counter totals restart too
+        st, obs = monitor_step(mcfg, st, sig, {c: v - base[c] for c, v in counters[p].items()})
+        gap = gap or "nonfinite_input" in obs.faults
         rows["t_s"].append(t[min(k + m, n) - 1])
         rows["faults"].append(";".join(sorted(obs.faults)))
         rows["oscillation_gain"].append(obs.oscillation_gain)

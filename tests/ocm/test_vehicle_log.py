@@ -192,7 +192,9 @@ def test_cli_round_trip(tmp_path, truth):
     r = _ocm("replay", "drive.parquet", "--params", "set.json", "--out", "replay", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     summary = json.loads((tmp_path / "replay" / "replay.json").read_text())
-    assert summary["ticks"] == 19998 and summary["faults_s"].get("nonfinite_input", 0) >= 0.2  # the bus-off gap
+    # the bus-off gap (0.3 s from 8 s) is the only fault, and the data after it is no drift
+    assert set(summary["faults_s"]) == {"nonfinite_input"} and 0.2 <= summary["faults_s"]["nonfinite_input"] <= 0.5
+    assert summary["ticks"] == 19998 and summary["first_drift_s"] is None
     assert (tmp_path / "replay" / "figures" / "replay.png").is_file()
 
 
