@@ -42,6 +42,7 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields, replace
 from functools import lru_cache
@@ -130,7 +131,9 @@ class MonitorState:
 
 
 @lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=64)
 def _config_vector(cfg: MonitorConfig) -> np.ndarray:
+    """The configuration as the kernel reads it (read-only; one per configuration)."""
     v = np.array([getattr(cfg, n) if getattr(cfg, n) is not None else math.nan for n in _CV], dtype=np.float64)
     v.setflags(write=False)
     return v
