@@ -18,6 +18,7 @@ __all__ = [
     "CoefficientLoadConfig",
     "RoadLoadConfig",
     "ExtendedConfig",
+    "FmuConfig",
     "UserPlantConfig",
     "PlantConfig",
     "SensorConfig",
@@ -119,13 +120,33 @@ class UserPlantConfig(Model):
     )
 
 
+class FmuConfig(Model):
+    """A third-party plant model as an FMU (``model = "fmu"``; :mod:`sim.fmu`): a co-simulation
+    FMU of FMI 2.0 or 3.0, the names of its variables, start values of its parameters by name,
+    and the FMU steps per tick (each of ``tick / steps_per_tick``). ``path`` is relative to the
+    config file's folder. Without ``load_input`` the FMU brings its own load (the config's is
+    not applied); without ``motor_torque`` the T_mot estimate reads the torque demand."""
+
+    path: str = Field(min_length=1, description="the .fmu file (relative to the config file)")
+    torque_input: str = Field(min_length=1, description="the motor torque demand (T_ref, Nm)")
+    load_input: str | None = Field(None, description="load torque on the wheel side, motor-referred (Nm)")
+    brake_input: str | None = Field(None, description="brake torque, motor-referred (Nm, >= 0)")
+    motor_speed: str = Field(min_length=1, description="output: w1 (rad/s)")
+    wheel_speed: str = Field(min_length=1, description="output: w2, motor-referred (rad/s)")
+    shaft_torque: str = Field(min_length=1, description="output: T_gear (Nm)")
+    motor_torque: str | None = Field(None, description="output: the motor's torque (Nm)")
+    parameters: dict[str, float] = Field(default_factory=dict, description="start values by variable name")
+    steps_per_tick: int = _int(1, ge=1, le=1000, description="FMU steps per tick")
+
+
 class PlantConfig(Model):
     """The simulated drive train (the truth in a simulation); motor-referred SI quantities.
 
-    With ``model = "user"`` the dynamics are the user's (``[plant.user]``); the two-mass keys
-    stay what the design, the analysis and an unset ``[nominal]`` take for this drive train."""
+    With ``model = "user"`` the dynamics are the user's (``[plant.user]``), with ``model =
+    "fmu"`` an FMU's (``[plant.fmu]``); the two-mass keys stay what the design, the analysis
+    and an unset ``[nominal]`` take for this drive train."""
 
-    model: Literal["two_mass", "extended", "user"] = "two_mass"
+    model: Literal["two_mass", "extended", "user", "fmu"] = "two_mass"
     J1_kgm2: float = Field(0.1, gt=0.0, le=1.0e3, description="motor-side inertia")
     J2_kgm2: float = Field(
         0.35, gt=0.0, le=1.0e4, description="wheel-side inertia (without the vehicle when a road load lumps it)"
@@ -139,6 +160,13 @@ class PlantConfig(Model):
     )
     extended: ExtendedConfig = ExtendedConfig()
     user: UserPlantConfig | None = None
+    fmu: FmuConfig | None = None
+
+    @model_validator(mode="after")
+    def _fmu_section(self) -> "PlantConfig":
+        if (self.model == "fmu") != (self.fmu is not None):
+            raise ValueError('model = "fmu" needs a [plant.fmu] section (path and variable names), and only it has one')
+        return self
 
     @model_validator(mode="after")
     def _user_section(self) -> "PlantConfig":

@@ -134,6 +134,8 @@ def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:
         p = user_parameters(cfg, timing)
         out[N_BASE:] = 0.0
         out[N_BASE : N_BASE + p.size] = p
+    elif cfg.model == "fmu":  # the two-mass fields stay; the FMU instance's slot is filled per loop
+        out[N_BASE:] = 0.0
     out.flags.writeable = False
     return out
 
@@ -142,6 +144,10 @@ def initial_plant_state(cfg: PlantConfig, speed_rad_s: float = 0.0) -> np.ndarra
     """State at rest or rolling at ``speed_rad_s`` (motor side), shaft untwisted, no torque."""
     if cfg.model == "user":
         return user_initial_state(cfg, speed_rad_s)
+    if cfg.model == "fmu":  # the FMU starts as it initialises (sim.fmu)
+        from sim.fmu import STATE_FIELDS as FMU_STATE
+
+        return np.zeros(len(FMU_STATE))
     x = np.zeros(len(STATE_FIELDS[cfg.model]))
     x[W1] = x[W2] = speed_rad_s
     if cfg.model == "extended":

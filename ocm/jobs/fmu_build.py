@@ -326,3 +326,16 @@ def build_fmu(kind: str, out: Path, fmi_version: str = "2.0", *, name: str | Non
                     z.write(f, f.relative_to(root).as_posix())
         shutil.move(str(tmp_out), out)
     return out
+
+
+def parameters_for(plant, timing) -> dict[str, float]:
+    """The test FMUs' parameters that make them the built-in ``two_mass`` model of ``plant``
+    (its record: effective J2 with the lumped vehicle, the road load's viscous, quadratic and
+    rolling terms); ``fail_at`` and ``nan_at`` left out."""
+    from sim.plant import plant_record
+    from sim.fields import PLANT_FIELDS
+
+    two = plant.model_copy(update={"model": "two_mass", "user": None, "fmu": None})
+    r = dict(zip(PLANT_FIELDS, plant_record(two, timing)))
+    return {"J1": 1.0 / r["iJ1"], "J2": 1.0 / r["iJ2"], "C": r["C"], "d": r["d"], "phiB": r["phiB"], "wm2": r["wm2"],
+            "zw2": r["zw2"], "c1": r["c1"], "c2": r["c2"], "cc2": r["cc2"]}  # fmt: skip

@@ -18,7 +18,8 @@ from sim.layout import n_tiles, pack_lanes
 from sim.plant import plant_record
 from sim.profiles import Drive, drive_has_brake, make_drive
 from sim.sensors import SENSOR_FIELDS, SENSOR_STATE_FIELDS, initial_sensor_state, sensor_keys, sensor_record, sensor_timing
-from sim.userplant import resolve
+from sim.fmu import load_fmu
+from sim.userplant import N_BASE, resolve
 
 __all__ = ["ClosedLoop", "LoopState", "make_closed_loop", "initial_state", "as_list"]
 
@@ -41,8 +42,11 @@ class ClosedLoop:
     ts: float
     drive: Drive
     n_threads: int
-    #: a user plant's :class:`sim.userplant.PlantModel` (model "user"), else None
+    #: a user plant's :class:`sim.userplant.PlantModel` (model "user") or an FMU's
+    #: :class:`sim.fmu.FmuPlant` (model "fmu"), else None
     plant_model: object = None
+    #: the FMU instances of the vehicles (model "fmu", :class:`sim.fmu.FmuInstances`), else None
+    fmu: object = None
 
     @property
     def n_ticks(self) -> int:
@@ -109,9 +113,16 @@ def make_closed_loop(
     models = {p.model for p in plants}
     if len(models) != 1:
         raise ValueError(f"all vehicles of a batch must use the same plant model, got {sorted(models)}")
-    model = MODELS[models.pop()]
-    plant_model = None
-    if model == MODELS["user"]:
+    model_name = models.pop()
+    model = MODELS[model_name]
+    plant_model = fmu = None
+    if model_name == "fmu":
+        specs = {p.fmu.model_dump_json() for p in plants}
+        if len(specs) != 1:
+            raise ValueError("all vehicles of a batch must use the same FMU and [plant.fmu] section")
+        plant_model = load_fmu(plants[0])
+        fmu = plant_model.instantiate(B)
+    elif model == MODELS["user"]:
         specs = {p.user.model for p in plants}
         if len(specs) != 1:
             raise ValueError(f"all vehicles of a batch must use the same user plant model, got {sorted(specs)}")
@@ -145,6 +156,8 @@ def make_closed_loop(
     for i, (p, c) in enumerate(zip(plants, ctrl_recs)):
         rows[i, PARAM_LAYOUT["plant"].offset : OP_PLANT + len(PLANT_FIELDS)] = plant_record(p, timing)
         rows[i, OP_SENS : OP_SENS + len(SENSOR_FIELDS)] = sensor_record(sensors, timing, keys[i])
+        if fmu is not None:
+            rows[i, OP_PLANT + N_BASE] = float(fmu.addresses[i])
         if isinstance(c, ParameterSet):
             rec = rt_record(c)
             rows[i, OP_RT0 : OP_RT0 + len(RT_FIELDS)] = rec
@@ -160,7 +173,8 @@ def make_closed_loop(
     nobs = N if observer_delay_samples is None else int(observer_delay_samples)
     if nobs < 0:
         raise ValueError(f"observer_delay_samples must be >= 0, got {nobs}")
-    ints = np.array([N, J, Pf, L, timeout, nobs, timing.rk4_substeps], dtype=np.int64)
+    # an FMU takes its steps per tick itself (sim.fmu): the loop calls it once a tick
+    ints = np.array([N, J, Pf, L, timeout, nobs, 1 if fmu is not None else timing.rk4_substeps], dtype=np.int64)
     ints.flags.writeable = False
     threads = n_threads or numba.get_num_threads()
     drv = make_drive(drive, timing.sample_time_s)
@@ -185,6 +199,7 @@ def make_closed_loop(
         drive=drv,
         n_threads=max(1, min(threads, n_tiles(B, W))),
         plant_model=plant_model,
+        fmu=fmu,
     )
 
 
@@ -195,6 +210,10 @@ def initial_state(loop: ClosedLoop, plant_state: np.ndarray | None = None) -> Lo
     B = loop.n_lanes
     n_x = len(loop.state_fields)
     rows = np.zeros((B, NS))
+    if loop.fmu is not None:  # the FMUs reset and initialised: their outputs at t = 0
+        if plant_state is not None:
+            raise ValueError("an FMU plant starts as the FMU initialises; plant_state cannot be given")
+        rows[:, OS_PLANT : OS_PLANT + n_x] = loop.fmu.initial_rows()
     if plant_state is not None:
         x = np.asarray(plant_state, dtype=np.float64)
         if x.shape not in ((n_x,), (B, n_x)):

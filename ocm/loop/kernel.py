@@ -282,9 +282,10 @@ def user_runners(model) -> tuple:
     """(run_tiles, run_batch) for a user plant: the same code as :func:`run_tiles` and
     :func:`run_batch`, its plant names bound to the model's kernels. Compiled once per model
     and process (numba cannot cache a function that calls a user's function)."""
+    from sim.fmu import FmuPlant
     from sim.userplant import kernels
 
-    k = kernels(model)
+    k = model.kernels if isinstance(model, FmuPlant) else kernels(model)
 
     def rebind(f, **names):
         g = dict(f.py_func.__globals__, **names)

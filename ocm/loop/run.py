@@ -11,8 +11,9 @@ import numpy as np
 from ocm.loop.build import ClosedLoop, LoopState, initial_state
 from ocm.loop.inspection import stats
 from ocm.loop.kernel import call_specialised, run_batch, run_tiles, user_runners
-from ocm.loop.layout import NP, NS, NW, SIGNALS
-from sim.layout import n_tiles
+from ocm.loop.layout import NP, NS, NW, OS_PLANT, SIGNALS
+from sim.fmu import STATE_FIELDS as FMU_STATE
+from sim.layout import n_tiles, unpack_lanes
 
 __all__ = ["advance", "simulate", "SimResult"]
 
@@ -48,6 +49,8 @@ def advance(
         raise ValueError(f"decimation must be >= 1, got {decimation}")
     sel = _signal_index(record)
     k0 = state.k
+    if loop.fmu is not None:
+        loop.fmu.check(k0)
     # One workspace for parameters, state and delay lines: their relative offsets are then
     # fixed and small, so loads never alias stores modulo 4 KiB (which made the speed of a
     # run depend on where the allocator happened to put the arrays).
@@ -75,6 +78,9 @@ def advance(
     else:
         call_specialised(tiles_fn, literals, args + (0,), typed)
     S = np.ascontiguousarray(tiles[:, NP:, :]).ravel()
+    if loop.fmu is not None:  # a failed doStep stops the run, naming the FMU and the time
+        x = unpack_lanes(S, NS, W, loop.n_lanes)[:, OS_PLANT : OS_PLANT + len(FMU_STATE)]
+        loop.fmu.after(k0 + n, x[:, FMU_STATE.index("status")], x[:, FMU_STATE.index("t")])
     return LoopState(k0 + n, S, SR, CR), {name: REC[r] for r, name in enumerate(record)}
 
 
