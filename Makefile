@@ -9,7 +9,7 @@ LOCK   := requirements.lock
 UV_COMPILE = --quiet pyproject.toml --extra test --generate-hashes --no-annotate --no-header \
 	--universal --python-version 3.11
 
-.PHONY: install test check demo bench lock clean
+.PHONY: install test check demo bench lock clean fmus
 
 # the locked versions with their hashes, then the project itself without dependencies
 $(STAMP): pyproject.toml $(LOCK)
@@ -34,6 +34,10 @@ check: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/ocm run examples/paper.toml --out results/paper --overwrite
+
+# the test FMUs of examples/fmu (built from C here; ocm.jobs.fmu_build)
+fmus: $(STAMP)
+	$(BIN)/python -m ocm.jobs.fmu_build examples/fmu
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/closed_loop.py

@@ -43,6 +43,9 @@ __all__ = [
     "frequency_responses",
     "observer_spectral_radius",
     "resolvent",
+    "ControlSystems",
+    "control_systems",
+    "controller_from_tf",
 ]
 
 
@@ -384,3 +387,100 @@ def observer_load_bias(ps: ParameterSet) -> float:
 
 def observer_spectral_radius(ps: ParameterSet) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(observer_error_matrix(ps)))))
+
+
+# --- python-control ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControlSystems:
+    """The loop as python-control systems, discrete with ``dt = ts``, inputs and outputs named:
+
+    - ``plant``: ``T_ref`` -> ``w1``, ``w2``, ``w2_meas`` (through the CAN delay line),
+      ``T_gear``, ``T_mot`` (the design model in contact, its motor loop, the delay);
+    - ``observer``: ``w1``, ``w2_meas``, ``T_mot`` -> ``T_gear_hat`` (with its ring of past
+      estimates, as the kernel runs it);
+    - ``Gc``: ``T_gear_hat`` -> ``T_ctrl``, a transfer function with its zero at z = 1;
+    - ``H``: ``T_ctrl`` -> ``T_gear_hat``, the loop opened at the controller's output;
+    - ``loop``: ``-G_c H`` at that cut, in python-control's negative-feedback convention (the
+      damping loop feeds back positively: T_ctrl is added to the driver's demand, so
+      ``control.stability_margins(loop)`` reads the project's margins, its stability margin
+      the modulus margin min |1 - G_c H|);
+    - ``closed``: ``T_driver`` -> ``T_gear``, ``T_gear_hat``, ``T_ctrl`` with the loop closed.
+    """
+
+    plant: object
+    observer: object
+    Gc: object
+    H: object
+    loop: object
+    closed: object
+
+
+def control_systems(ps: ParameterSet, plant: PlantLinear, gear_row: np.ndarray) -> ControlSystems:
+    """:class:`ControlSystems` of ``ps`` on ``plant`` (``gear_row``: T_gear on the plant state,
+    :func:`cognitive.design.frequency.gear_torque_row`), from the same tick map as every other
+    model here."""
+    import control
+
+    ts = ps.sample_time_s
+    N = ps.observer.delay_samples
+    nx, nd, no, nr, nc = _sizes(N, has_load_estimate(ps))
+    ol = open_loop(plant, ps)
+    n = ol.A.shape[0]
+    p = slice(0, nx + nd)
+    o = slice(nx + nd, n)
+    iw2m = nx + nd - 1 if N > 0 else 1  # the delayed w2 the observer reads
+    Cp = np.zeros((5, nx + nd))
+    Cp[0, 0], Cp[1, 1], Cp[2, iw2m], Cp[4, 3] = 1.0, 1.0, 1.0, 1.0
+    Cp[3, :nx] = gear_row
+    plant_sys = control.ss(ol.A[p, p], ol.B[p].reshape(-1, 1), Cp, np.zeros((5, 1)), ts, inputs=["T_ref"],
+                           outputs=["w1", "w2", "w2_meas", "T_gear", "T_mot"], name="plant")  # fmt: skip
+    obs = control.ss(ol.A[o, o], ol.A[o][:, [0, iw2m, 3]], ol.C[o].reshape(1, -1), np.zeros((1, 3)), ts,
+                     inputs=["w1", "w2_meas", "T_mot"], outputs=["T_gear_hat"], name="observer")  # fmt: skip
+    c = ps.controller
+    num = np.polymul([1.0, -1.0], c.num)  # (z - 1)(n0 z^2 + n1 z + n2) / (z^3 + a1 z^2 + a2 z + a3)
+    Gc = control.tf(num, list(c.den), ts, inputs=["T_gear_hat"], outputs=["T_ctrl"], name="Gc")
+    H = control.ss(ol.A, ol.B.reshape(-1, 1), ol.C.reshape(1, -1), [[0.0]], ts, inputs=["T_ctrl"],
+                   outputs=["T_gear_hat"], name="H")  # fmt: skip
+    Ac, Bc, Cc, Dc = controller_state_space(c)
+    gc_ss = control.ss(Ac, Bc.reshape(-1, 1), Cc.reshape(1, -1), [[Dc]], ts)
+    loop = control.ss(-1.0 * control.series(H, gc_ss), name="loop")
+    lm = loop_model(plant, ps)
+    C_cl = np.zeros((3, lm.A.shape[0]))
+    C_cl[0, :nx] = gear_row
+    C_cl[1, :n] = ol.C
+    C_cl[2, :n] = Dc * ol.C
+    C_cl[2, n:] = Cc
+    closed = control.ss(lm.A, lm.B.reshape(-1, 1), C_cl, np.zeros((3, 1)), ts, inputs=["T_driver"],
+                        outputs=["T_gear", "T_gear_hat", "T_ctrl"], name="closed")  # fmt: skip
+    return ControlSystems(plant_sys, obs, Gc, H, loop, closed)
+
+
+def controller_from_tf(tf, ts: float, tol: float = 1e-9):
+    """A :class:`controller.params.DampingController` from a python-control transfer function
+    G_c(z) (discrete, ``dt = ts``, SISO, a denominator of degree 3 at most, monic after
+    normalisation, and the zero at z = 1 the structure needs: |num(1)| <= ``tol`` sum|num|)."""
+    import control
+
+    from controller.params import DampingController
+
+    if not isinstance(tf, control.TransferFunction):
+        raise ValueError(f"G_c must be a control.TransferFunction, got {type(tf).__name__}")
+    if tf.ninputs != 1 or tf.noutputs != 1:
+        raise ValueError(f"G_c must be SISO, got {tf.ninputs} inputs and {tf.noutputs} outputs")
+    if not tf.isdtime(strict=True) or abs(float(tf.dt) - ts) > 1e-12 * ts:
+        raise ValueError(f"G_c must be discrete with dt = {ts:g} s, got dt = {tf.dt}")
+    num = np.trim_zeros(np.atleast_1d(np.asarray(tf.num[0][0], dtype=float)), "f")
+    den = np.trim_zeros(np.atleast_1d(np.asarray(tf.den[0][0], dtype=float)), "f")
+    if den.size > 4 or num.size > den.size:
+        raise ValueError(f"G_c must be proper with a denominator of degree 3 at most, got num {num}, den {den}")
+    num, den = num / den[0], den / den[0]
+    num = np.r_[np.zeros(4 - num.size), num]  # in powers z^3 .. z^0
+    den = np.r_[den, np.zeros(4 - den.size)]  # in powers of z^-1: 1, a1, a2, a3
+    if abs(num.sum()) > tol * max(np.abs(num).sum(), 1e-300):
+        raise ValueError(f"G_c(1) = {num.sum() / den.sum():.3g}: the damping controller needs its zero at z = 1 "
+                         "(no effect on the stationary torque)")  # fmt: skip
+    q, r = np.polydiv(num, [1.0, -1.0])  # num = (z - 1) q
+    q = np.r_[np.zeros(3 - q.size), q] if q.size < 3 else q[-3:]
+    return DampingController(num=tuple(float(v) for v in q), den=tuple(float(v) for v in den))

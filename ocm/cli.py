@@ -25,13 +25,18 @@ def _fail_input(msg: str) -> None:
 
 def _load(config: Path):
     """The config of ``config`` and its plug-ins' search path (the config's folder, then the
-    current one), its plug-ins imported (ConfigError or PluginError when it cannot be used)."""
+    current one), its plug-ins imported and an FMU plant checked (ConfigError or PluginError
+    when it cannot be used)."""
     from ocm.config import load_config
     from ocm.plugins import import_plugins, search_path_of
 
     cfg = load_config(config)
     search_path = search_path_of(config, Path.cwd())
     import_plugins(cfg, search_path)
+    if cfg.plant.model == "fmu":  # the FMU loads, its variables exist, its outputs are finite
+        from sim.fmu import load_fmu
+
+        load_fmu(cfg.plant)
     return cfg, search_path
 
 

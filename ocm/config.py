@@ -253,6 +253,19 @@ class ExperimentConfig(Model):
         return self
 
     @model_validator(mode="after")
+    def _fmu_plant(self) -> "ExperimentConfig":
+        if self.nominal is not None and self.nominal.model == "fmu":
+            raise ValueError('[nominal] is the two-mass design model; model = "fmu" belongs to [plant]')
+        if self.plant.model != "fmu":
+            return self
+        what = [k for k, v in (("[aging]", self.aging), ("[sweep]", self.sweep), ("[monte_carlo]", self.monte_carlo)) if v]
+        drifts = [s.name for s in self.scenario if s.drift]
+        if what or drifts:
+            raise ValueError(f"an FMU plant keeps its parameters inside the FMU: {', '.join(what + [f'drift in scenario {n!r}' for n in drifts])} "
+                             "would change [plant]'s keys, which the FMU does not read")  # fmt: skip
+        return self
+
+    @model_validator(mode="after")
     def _life(self) -> "ExperimentConfig":
         if self.aging is None:
             return self
@@ -351,4 +364,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
         data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
         raise ConfigError(f"{p}: not valid {'JSON' if p.suffix == '.json' else 'TOML'}: {e}") from None
+    fmu = data.get("plant", {}).get("fmu") if isinstance(data.get("plant"), dict) else None
+    if isinstance(fmu, dict) and isinstance(fmu.get("path"), str) and not Path(fmu["path"]).is_absolute():
+        fmu["path"] = str((p.parent / fmu["path"]).resolve())  # relative to the config file
     return parse_config(data, str(p))

@@ -36,6 +36,7 @@ from numba import njit
 
 from sim.config import FmuConfig, PlantConfig, TimingConfig
 from sim.layout import at
+from sim.plugins import PluginError
 from sim.userplant import N_BASE, Kernels
 
 __all__ = ["FmuError", "FmuPlant", "FmuInstances", "load_fmu", "STATE_FIELDS", "FMI_ERROR"]
@@ -48,8 +49,10 @@ FMI_ERROR = 2
 _STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
 
 
-class FmuError(ValueError):
-    """An FMU that cannot be used or failed; the message names the file and what is wrong."""
+class FmuError(PluginError):
+    """An FMU that cannot be used or failed; the message names the file and what is wrong (a
+    :class:`sim.plugins.PluginError`: the CLI exits 2 on it, as on any plug-in that cannot be
+    used)."""
 
 
 def _real_type(v, version: str) -> bool:
@@ -95,7 +98,9 @@ class FmuPlant:
         except Exception as e:
             raise FmuError(f"{self.path}: cannot be instantiated: {type(e).__name__}: {e}") from None
         if self._lib is None:
-            self._lib = s.dll
+            # a handle of our own for the process: FMPy's freeInstance unloads the library once
+            # no instance holds it, and the compiled kernels call into it by address
+            self._lib = ctypes.CDLL(s.dll._name)
         return s
 
     def initialise(self, s) -> None:

@@ -339,3 +339,20 @@ def parameters_for(plant, timing) -> dict[str, float]:
     r = dict(zip(PLANT_FIELDS, plant_record(two, timing)))
     return {"J1": 1.0 / r["iJ1"], "J2": 1.0 / r["iJ2"], "C": r["C"], "d": r["d"], "phiB": r["phiB"], "wm2": r["wm2"],
             "zw2": r["zw2"], "c1": r["c1"], "c2": r["c2"], "cc2": r["cc2"]}  # fmt: skip
+
+
+def main(argv=None) -> None:
+    """``python -m ocm.jobs.fmu_build DIR``: every test FMU (two- and three-mass, FMI 2.0 and
+    3.0, and the empty one of the overhead benchmark) into DIR."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        raise SystemExit("usage: python -m ocm.jobs.fmu_build DIR")
+    for kind in KINDS:
+        for v in ("2.0", "3.0"):
+            print(build_fmu(kind, Path(args[0]) / f"ocm_{kind}_fmi{v[0]}.fmu", v))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,93 @@
+"""python-control interoperability: the loop exported as discrete python-control systems agrees
+with the project's own analysis (frequency responses, poles, margins), and a G_c given as a
+control.TransferFunction becomes a DampingController (with its zero at z = 1 checked)."""
+
+from __future__ import annotations
+
+import math
+
+import control
+import numpy as np
+import pytest
+
+from cognitive import design as ds
+from cognitive import linear as lin
+from cognitive.design.frequency import gear_torque_row, loop_margins
+from ocm.evaluate.paper import paper_setup
+
+
+@pytest.fixture(scope="module", params=[(7.0, 10), (20.0, 5)])
+def designed(request):
+    f0, N = request.param
+    plant, _, timing = paper_setup()
+    p = ds.NominalPlant.from_plant(plant)
+    p = p.scaled(C=(f0 / p.f0_hz) ** 2)
+    r = ds.design_convex(p, timing.sample_time_s, N)
+    return p, r, lin.control_systems(r.parameter_set, p.linear(timing.sample_time_s), gear_torque_row(p))
+
+
+def test_frequency_responses_and_poles_agree(designed):
+    p, r, sy = designed
+    ps = r.parameter_set
+    ol = lin.open_loop(p.linear(ps.sample_time_s), ps)
+    w = lin.margin_grid(ps.sample_time_s)
+    L = lin.open_loop_transfer(ol, ps, w)
+    np.testing.assert_allclose(control.frequency_response(sy.loop, w).complex.ravel(), -L, rtol=1e-9, atol=1e-12)
+    H = lin.loop_response(ol, w)
+    np.testing.assert_allclose(control.frequency_response(sy.H, w).complex.ravel(), H, rtol=1e-9, atol=1e-12)
+    Gc = lin.gc_at(ps.controller, np.exp(-1j * w * ps.sample_time_s))
+    np.testing.assert_allclose(control.frequency_response(sy.Gc, w).complex.ravel(), Gc, rtol=1e-9, atol=1e-12)
+    # the closed loop's poles: those of the project's closed-loop matrix (the delay lines' poles
+    # at z = 0 form defective blocks whose computed eigenvalues scatter by eps^(1/N); left out)
+    big = lambda z: np.sort_complex(z[np.abs(z) > 0.05])  # noqa: E731
+    mine = big(np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller)))
+    theirs = big(control.poles(sy.closed))
+    assert mine.size == theirs.size > 10
+    np.testing.assert_allclose(theirs, mine, rtol=0, atol=1e-9)
+    # the observer and the plant: the composed loop is the same system
+    assert control.poles(sy.observer).size + control.poles(sy.plant).size == ol.A.shape[0]
+    assert sy.plant.input_labels == ["T_ref"] and sy.observer.output_labels == ["T_gear_hat"]
+    assert sy.closed.output_labels == ["T_gear", "T_gear_hat", "T_ctrl"]
+
+
+def test_margins_agree(designed):
+    """python-control's stability margins of the exported loop (negative-feedback convention)
+    are the project's margin definitions evaluated at python-control's frequencies, to 1e-9;
+    the project's values on its grid of 2000 frequencies are within that grid's resolution."""
+    p, r, sy = designed
+    ps = r.parameter_set
+    ts = ps.sample_time_s
+    ol = lin.open_loop(p.linear(ts), ps)
+    w = lin.margin_grid(ts)
+    frd = control.frd(control.frequency_response(sy.loop, w).complex.ravel(), w, dt=ts)
+    gm, pm, sm, wpc, wgc, wms = control.stability_margins(frd)
+    L = lambda x: lin.open_loop_transfer(ol, ps, np.array([x]))[0]  # noqa: E731
+    assert abs(1.0 - L(wms)) == pytest.approx(sm, rel=1e-9)
+    if math.isfinite(gm):
+        assert 1.0 / abs(L(wpc)) == pytest.approx(gm, rel=1e-9)
+    assert abs(abs(L(wgc)) - 1.0) < 1e-6
+    assert 180.0 - math.degrees(abs(np.angle(-L(wgc)))) == pytest.approx(pm, abs=1e-6)
+    mm, g, ph = loop_margins(lin.open_loop_transfer(ol, ps))
+    assert mm == pytest.approx(sm, abs=1e-5) and mm >= sm - 1e-9
+    assert mm == r.report.modulus_margin[0]
+    if math.isfinite(gm):
+        assert g == pytest.approx(gm, rel=1e-4)
+    assert ph == pytest.approx(pm, abs=1.0)
+
+
+def test_controller_from_a_transfer_function(designed):
+    p, r, sy = designed
+    c = lin.controller_from_tf(sy.Gc, r.parameter_set.sample_time_s)
+    np.testing.assert_allclose(c.num, r.parameter_set.controller.num, rtol=1e-12)
+    np.testing.assert_allclose(c.den, r.parameter_set.controller.den, rtol=1e-15)
+    # scaled numerator and denominator: the same controller
+    tf2 = control.tf(np.asarray(sy.Gc.num[0][0]) * 3.0, np.asarray(sy.Gc.den[0][0]) * 3.0, 0.001)
+    np.testing.assert_allclose(lin.controller_from_tf(tf2, 0.001).num, c.num, rtol=1e-12)
+    with pytest.raises(ValueError, match="zero at z = 1"):
+        lin.controller_from_tf(control.tf([1.0, 0.5], [1.0, -0.5, 0.0, 0.0], 0.001), 0.001)
+    with pytest.raises(ValueError, match="dt = 0.001"):
+        lin.controller_from_tf(control.tf([1.0, -1.0], [1.0, -0.5], 0.002), 0.001)
+    with pytest.raises(ValueError, match="degree 3 at most"):
+        lin.controller_from_tf(control.tf([1.0, -1.0], [1.0, 0.1, 0.1, 0.1, 0.1], 0.001), 0.001)
+    with pytest.raises(ValueError, match="TransferFunction"):
+        lin.controller_from_tf(sy.H, 0.001)

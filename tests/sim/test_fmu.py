@@ -1,0 +1,151 @@
+"""FMU plants (``[plant] model = "fmu"``): test FMUs built here from C (FMI 2.0 by a C wrapper,
+FMI 3.0 by FMPy's template), run inside the compiled loop; the same shaft torque as the
+built-in two-mass model, the OCM damping them, bad FMUs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ocm import loop as lp
+from ocm.evaluate.paper import paper_drive, paper_setup
+from ocm.jobs.fmu_build import build_fmu, parameters_for
+from sim.config import FmuConfig
+from sim.fmu import FmuError, load_fmu
+
+ROOT = Path(__file__).resolve().parents[2]
+NAMES = ("T_gear_Nm", "w1_rad_s", "w2_rad_s", "T_mot_Nm", "w1_meas_rad_s")
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fmus")
+    return {(k, v): build_fmu(k, d / f"{k}{v[0]}.fmu", v) for k in ("two_mass", "three_mass") for v in ("2.0", "3.0")}
+
+
+def fmu_plant(path, plant, timing, **params):
+    f = FmuConfig(path=str(path), torque_input="T_ref", load_input="T_load", brake_input="T_brake", motor_speed="w1",
+                  wheel_speed="w2", shaft_torque="T_gear", motor_torque="T_mot",
+                  parameters=parameters_for(plant, timing) | params)  # fmt: skip
+    return plant.model_copy(update={"model": "fmu", "fmu": f})
+
+
+@pytest.mark.parametrize("version", ["2.0", "3.0"])
+def test_two_mass_fmu_is_the_builtin_model(fmus, version):
+    """On the paper drive (tip-ins, zero crossings, braking) with the real-time layer closing the
+    loop, the FMU gives the built-in model's shaft torque and speeds (here bit for bit: the same
+    equations and RK4), run in chunks and after a fresh start alike."""
+    from cognitive import design as ds
+
+    plant, sensors, timing = paper_setup()
+    ps = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, sensors.w2_delay_samples).parameter_set
+    drive = paper_drive(8.0)
+    ref = lp.simulate(lp.make_closed_loop(plant, sensors, timing, drive, ps), record=NAMES)
+    loop = lp.make_closed_loop(fmu_plant(fmus["two_mass", version], plant, timing), sensors, timing, drive, ps)
+    for chunk in (1 << 16, 1000):
+        res = lp.simulate(loop, record=NAMES, chunk_ticks=chunk)
+        for n in NAMES:
+            a, b = ref.signals[n][:, 0], res.signals[n][:, 0]
+            assert np.max(np.abs(a - b)) <= 1e-6 * np.max(np.abs(a)), n
+    # forward only: an earlier state of the same loop is refused
+    st = lp.initial_state(loop)
+    st1, _ = lp.advance(loop, st, 100)
+    with pytest.raises(FmuError, match="runs forward only"):
+        lp.advance(loop, st, 100)
+
+
+def test_ocm_damps_the_fmu_as_the_builtin_model(fmus):
+    """The OCM (fixed mode, the convex design on the two-mass keys) on the FMU and on the
+    built-in model: the same peak reduction, to 0.5 dB; the three-mass FMU (tyre and body), not
+    what the design believes, is damped too."""
+    import ocm
+    from ocm.config import parse_config
+
+    plant, sensors, timing = paper_setup()
+    base = {"sensors": sensors.model_dump(), "ocm": {"mode": "fixed"},
+            "scenario": [{"name": "p", "duration_s": 8.0, "driver": paper_drive(8.0).driver.model_dump()}]}  # fmt: skip
+    out = {}
+    for name, pl in (("builtin", plant), ("fmu", fmu_plant(fmus["two_mass", "2.0"], plant, timing)),
+                     ("three", fmu_plant(fmus["three_mass", "3.0"], plant, timing, J2=0.1, J3=1.6667))):  # fmt: skip
+        cfg = parse_config(base | {"plant": json.loads(pl.model_dump_json())})
+        out[name] = ocm.run(cfg).summary["scenarios"]["p"]["kpis"]
+    assert abs(out["fmu"]["peak_reduction_db"] - out["builtin"]["peak_reduction_db"]) <= 0.5
+    assert out["builtin"]["peak_reduction_db"] > 20.0
+    assert out["three"]["peak_reduction_db"] > 15.0, out["three"]
+
+
+def _cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "ocm.cli", *map(str, args)], cwd=cwd, capture_output=True, text=True)
+
+
+def _config(tmp: Path, fmu: Path, **fmu_keys) -> Path:
+    keys = {"path": str(fmu), "torque_input": "T_ref", "motor_speed": "w1", "wheel_speed": "w2", "shaft_torque": "T_gear"}
+    keys |= fmu_keys
+    body = "[plant]\nmodel = \"fmu\"\n[plant.fmu]\n" + "".join(
+        f"{k} = {json.dumps(v) if not isinstance(v, dict) else '{ ' + ', '.join(f'{a} = {b!r}' for a, b in v.items()) + ' }'}\n"
+        for k, v in keys.items()) + "[[scenario]]\nname = \"s\"\nduration_s = 2.0\n" + \
+        'driver = { kind = "tip_in", high_Nm = 60.0, period_s = 1.0, ramp_s = 0.05 }\n'  # fmt: skip
+    p = tmp / "cfg.toml"
+    p.write_text(body)
+    return p
+
+
+def test_bad_fmus_exit_2(fmus, tmp_path):
+    good = fmus["two_mass", "2.0"]
+    cases = {
+        "no such variable": (good, {"torque_input": "T_demand"}),
+        "causality 'output', needs input": (good, {"torque_input": "w1"}),
+        "no such FMU file": (tmp_path / "missing.fmu", {}),
+    }
+    for match, (fmu, keys) in cases.items():
+        r = _cli("validate", _config(tmp_path, fmu, **keys), cwd=tmp_path)
+        assert r.returncode == 2 and match in r.stderr, (match, r.stderr)
+    # not an FMU at all; a model-exchange FMU
+    (tmp_path / "junk.fmu").write_bytes(b"not a zip file")
+    r = _cli("validate", _config(tmp_path, tmp_path / "junk.fmu"), cwd=tmp_path)
+    assert r.returncode == 2 and "not a valid FMU" in r.stderr, r.stderr
+    me = tmp_path / "me.fmu"
+    with zipfile.ZipFile(good) as zi, zipfile.ZipFile(me, "w") as zo:
+        for item in zi.infolist():
+            data = zi.read(item)
+            if item.filename == "modelDescription.xml":
+                data = data.replace(b"<CoSimulation", b"<ModelExchange").replace(b' canHandleVariableCommunicationStepSize="true"', b"")
+            zo.writestr(item, data)
+    r = _cli("validate", _config(tmp_path, me), cwd=tmp_path)
+    assert r.returncode == 2 and "model exchange" in r.stderr, r.stderr
+    # outputs that are not finite after initialisation
+    r = _cli("validate", _config(tmp_path, good, parameters={"nan_at": 0.0}), cwd=tmp_path)
+    assert r.returncode == 2 and "not finite after initialisation" in r.stderr, r.stderr
+    # a doStep that fails at 0.5 s: the run stops with exit 2, naming the time
+    r = _cli("run", _config(tmp_path, good, parameters={"fail_at": 0.5}), "--out", tmp_path / "out", "--no-figures",
+             cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 2 and "doStep" in r.stderr and "t = 0.5" in r.stderr, r.stderr
+
+
+def test_non_finite_output_in_a_run_is_a_sensor_fault(fmus):
+    """From 1 s the FMU's outputs are NaN: the real-time layer counts bad inputs and fades the
+    damping out, the run goes on."""
+    from cognitive import design as ds
+
+    plant, sensors, timing = paper_setup()
+    ps = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, sensors.w2_delay_samples).parameter_set
+    loop = lp.make_closed_loop(fmu_plant(fmus["two_mass", "2.0"], plant, timing, nan_at=1.0), sensors, timing,
+                               paper_drive(2.0), ps)  # fmt: skip
+    res = lp.simulate(loop, record=("w1_meas_rad_s", "T_ctrl_Nm"))
+    w1, Tc = res.signals["w1_meas_rad_s"][:, 0], res.signals["T_ctrl_Nm"][:, 0]
+    assert np.all(np.isfinite(w1[:1000])) and np.all(np.isnan(w1[1002:]))
+    assert np.all(np.isfinite(Tc)) and abs(Tc[-1]) < 1e-9  # faded out, never NaN
+    assert lp.rt_counters(loop, res.state)["n_bad_input"][0] > 900
+
+
+def test_fmu_is_loaded_once_per_content(fmus, tmp_path):
+    plant, _, timing = paper_setup()
+    a = load_fmu(fmu_plant(fmus["two_mass", "2.0"], plant, timing))
+    assert load_fmu(fmu_plant(fmus["two_mass", "2.0"], plant, timing)) is a
+    assert load_fmu(fmu_plant(fmus["two_mass", "2.0"], plant, timing, d=0.1)) is not a
