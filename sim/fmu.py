@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from sim.config import FmuConfig, PlantConfig, TimingConfig
+from sim.config import FmuConfig, PlantConfig
 from sim.layout import at
 from sim.plugins import PluginError
 from sim.userplant import N_BASE, Kernels

@@ -353,9 +353,14 @@ def _probe(truth, ps: ParameterSet, cfg: ExperimentConfig, f0: float) -> dict:
         return {"parameter_set": "off"}
     rep = ds.design_report(ps, {"truth": ds.NominalPlant.from_plant(truth)})
     _, _, k = with_and_without(truth, cfg.sensors, cfg.timing, tip_in_drive(), ps, seed=cfg.seed, f0_hz=f0)
+    linear = ("the plant's own two-mass model" if truth.model == "two_mass" else
+              f"the two-mass keys of [plant] (the design model; a {truth.model} plant has no linear model here)")  # fmt: skip
     return {"parameter_set": ps.id, "f0_hz": f0, "closed_loop_damping_ratio": rep.drive_train_damping[0],
             "modulus_margin": rep.modulus_margin[0], "tip_in_settling_time_s": k["settling_time_s"],
-            "tip_in_settling_time_uncontrolled_s": k["settling_time_uncontrolled_s"]}  # fmt: skip
+            "tip_in_settling_time_uncontrolled_s": k["settling_time_uncontrolled_s"],
+            "sources": {"closed_loop_damping_ratio": linear, "modulus_margin": linear,
+                        "tip_in_settling_time_s": "measured on the plant: a clean tip-in simulated on it",
+                        "kpis": "measured on the plant: the scenario's recorded shaft torque"}}  # fmt: skip
 
 
 def _events(name: str, r, ts: float) -> list[dict]:

@@ -29,7 +29,13 @@ def summary_table(summary: dict) -> str:
                          _num(t, "tip_in_settling_time_s", "{:.3f}"), "", "", (t or {}).get("parameter_set", "")))  # fmt: skip
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows]
-    return "\n".join([lines[0], "-" * len(lines[0])] + lines[1:])
+    src = next((e["final_truth"]["sources"] for e in summary["scenarios"].values()
+                if "sources" in (e.get("final_truth") or {})), None)  # fmt: skip
+    notes = []
+    if src is not None:
+        notes = ["peak reductions, max|T_ctrl| and tip-in settling: measured on the plant (simulated);",
+                 f"zeta (end): from {src['closed_loop_damping_ratio']}"]  # fmt: skip
+    return "\n".join([lines[0], "-" * len(lines[0])] + lines[1:] + notes)
 
 
 def life_table(summary: dict) -> str:

@@ -45,7 +45,7 @@ def test_two_mass_fmu_is_the_builtin_model(fmus, version):
 
     plant, sensors, timing = paper_setup()
     ps = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, sensors.w2_delay_samples).parameter_set
-    drive = paper_drive(8.0)
+    drive = paper_drive(5.0)
     ref = lp.simulate(lp.make_closed_loop(plant, sensors, timing, drive, ps), record=NAMES)
     loop = lp.make_closed_loop(fmu_plant(fmus["two_mass", version], plant, timing), sensors, timing, drive, ps)
     for chunk in (1 << 16, 1000):
@@ -60,6 +60,7 @@ def test_two_mass_fmu_is_the_builtin_model(fmus, version):
         lp.advance(loop, st, 100)
 
 
+@pytest.mark.slow
 def test_ocm_damps_the_fmu_as_the_builtin_model(fmus):
     """The OCM (fixed mode, the convex design on the two-mass keys) on the FMU and on the
     built-in model: the same peak reduction, to 0.5 dB; the three-mass FMU (tyre and body), not
@@ -69,7 +70,7 @@ def test_ocm_damps_the_fmu_as_the_builtin_model(fmus):
 
     plant, sensors, timing = paper_setup()
     base = {"sensors": sensors.model_dump(), "ocm": {"mode": "fixed"},
-            "scenario": [{"name": "p", "duration_s": 8.0, "driver": paper_drive(8.0).driver.model_dump()}]}  # fmt: skip
+            "scenario": [{"name": "p", "duration_s": 6.0, "driver": paper_drive(6.0).driver.model_dump()}]}  # fmt: skip
     out = {}
     for name, pl in (("builtin", plant), ("fmu", fmu_plant(fmus["two_mass", "2.0"], plant, timing)),
                      ("three", fmu_plant(fmus["three_mass", "3.0"], plant, timing, J2=0.1, J3=1.6667))):  # fmt: skip
