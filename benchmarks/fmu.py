@@ -14,7 +14,6 @@ Usage: python benchmarks/fmu.py   (prints one JSON object; --save writes benchma
 
 from __future__ import annotations
 
-import ctypes
 import datetime
 import json
 import sys
@@ -57,18 +56,10 @@ def raw_calls(fp, v2: bool) -> float:
     """SetReal x3, DoStep, GetReal x4 per tick from compiled code (the loop's calls, nothing else)."""
     inst = fp.instantiate(1)
     inst.initial_rows()
-    lib = fp._lib
-    P, D, S = ctypes.c_void_p, ctypes.c_double, ctypes.c_size_t
-
-    def fn(name, argtypes):
-        f = getattr(lib, name)
-        f.restype, f.argtypes = ctypes.c_int32, argtypes
-        return f
-
+    SET, GET, STEP = fp.functions
     vr = np.array(fp.vr_inputs + fp.vr_outputs, dtype=np.uint32)
     val = np.zeros(8)
     if v2:
-        SET, GET, STEP = fn("fmi2SetReal", (P, P, S, P)), fn("fmi2GetReal", (P, P, S, P)), fn("fmi2DoStep", (P, D, D, ctypes.c_int32))
 
         @njit
         def run(n, c, vr, val):
@@ -81,8 +72,6 @@ def raw_calls(fp, v2: bool) -> float:
                 for j in range(4):
                     GET(c, vr.ctypes.data + 4 * (3 + j), 1, val.ctypes.data + 8 * (3 + j))
     else:
-        SET, GET = fn("fmi3SetFloat64", (P, P, S, P, S)), fn("fmi3GetFloat64", (P, P, S, P, S))
-        STEP = fn("fmi3DoStep", (P, D, D, ctypes.c_bool, P, P, P, P))
 
         @njit
         def run(n, c, vr, val):

@@ -132,11 +132,12 @@ class FmuPlant:
 
     # --- compiled kernels ----------------------------------------------------------------
     @functools.cached_property
-    def kernels(self) -> Kernels:
-        """``step``, ``outputs`` and ``recorded`` for the loop (:mod:`ocm.loop.kernel`)."""
+    def functions(self) -> tuple:
+        """(set, get, doStep): the FMU's ``fmi2SetReal``, ``fmi2GetReal``, ``fmi2DoStep`` (FMI
+        2) or ``fmi3SetFloat64``, ``fmi3GetFloat64``, ``fmi3DoStep`` (FMI 3) as ctypes functions
+        with their argument types (pointers as ``c_void_p``), callable from compiled code."""
         if self._lib is None:
             self.instantiate(1).free()
-        v2 = self.fmi_version.startswith("2")
         lib = self._lib
         P, D, S = ctypes.c_void_p, ctypes.c_double, ctypes.c_size_t
 
@@ -145,14 +146,19 @@ class FmuPlant:
             f.restype, f.argtypes = ctypes.c_int32, argtypes
             return f
 
-        if v2:
-            SET, GET = fn("fmi2SetReal", (P, P, S, P)), fn("fmi2GetReal", (P, P, S, P))
-            DOSTEP = fn("fmi2DoStep", (P, D, D, ctypes.c_int32))
+        if self.fmi_version.startswith("2"):
+            return fn("fmi2SetReal", (P, P, S, P)), fn("fmi2GetReal", (P, P, S, P)), fn("fmi2DoStep", (P, D, D, ctypes.c_int32))
+        return (fn("fmi3SetFloat64", (P, P, S, P, S)), fn("fmi3GetFloat64", (P, P, S, P, S)),
+                fn("fmi3DoStep", (P, D, D, ctypes.c_bool, P, P, P, P)))  # fmt: skip
+
+    @functools.cached_property
+    def kernels(self) -> Kernels:
+        """``step``, ``outputs`` and ``recorded`` for the loop (:mod:`ocm.loop.kernel`)."""
+        SET, GET, DOSTEP = self.functions
+        if self.fmi_version.startswith("2"):
             step_call = "DOSTEP(inst, t, hs, 1)"
             set_call, get_call = "SET(inst, {vr}, 1, {val})", "GET(inst, {vr}, 1, {val})"
         else:
-            SET, GET = fn("fmi3SetFloat64", (P, P, S, P, S)), fn("fmi3GetFloat64", (P, P, S, P, S))
-            DOSTEP = fn("fmi3DoStep", (P, D, D, ctypes.c_bool, P, P, P, P))
             step_call = "DOSTEP(inst, t, hs, True, fl, fl + 1, fl + 2, base + 8 * iu)"
             set_call, get_call = "SET(inst, {vr}, 1, {val}, 1)", "GET(inst, {vr}, 1, {val}, 1)"
         vr = self._vr.ctypes.data

@@ -9,7 +9,7 @@ plants), the load ``T_load`` and the brake torque ``T_brake``; they give ``w1``,
 (motor-referred), the shaft torque ``T_gear`` and the motor torque ``T_mot``. Parameters by
 name (``J1``, ``J2``, ``C``, ``d``, ``phiB``, ``wm2``, ``zw2``, ``c1``, ``c2``, ``cc2``, and for
 the three-mass ``J3``, ``Ct``, ``dt``); ``fail_at`` and ``nan_at`` make a doStep fail, or the
-outputs non-finite, from that time on (for the tests of bad FMUs).
+wheel-speed output NaN, from that time on (for the tests of bad FMUs).
 """
 
 from __future__ import annotations
@@ -98,10 +98,9 @@ static void defaults(Inst* m) {
     memcpy(&m->p, d, sizeof d); memset(m->x, 0, sizeof m->x); memset(m->u, 0, sizeof m->u); m->t = 0.0;
 }
 static double out(Inst* m, fmi2ValueReference vr) {
-    if (m->t >= m->p.nan_at) return NAN;
     switch (vr) {
     case VR_w1: return m->x[0];
-    case VR_w2: return m->x[1];
+    case VR_w2: return m->t >= m->p.nan_at ? NAN : m->x[1];  /* a wheel-speed output that fails */
     case VR_T_gear: return shaft(m->x[2], m->x[0] - m->x[1], &m->p);
     case VR_T_mot: return m->x[3];
     default: return NAN;
@@ -263,9 +262,8 @@ def _fmi3_source(name: str, tmp: Path) -> tuple[str, str]:
     rk4(&p, x, m->T_ref, m->T_load, m->T_brake, h);
     m->x_w1 = x[0]; m->x_w2 = x[1]; m->x_dphi = x[2]; m->x_Tm = x[3]; m->x_dTm = x[4]; m->x_w3 = x[5]; m->x_phit = x[6];
     m->time = t + h;
-    int nan = m->time >= p.nan_at;
-    m->w1 = nan ? NAN : x[0]; m->w2 = nan ? NAN : x[1]; m->T_mot = nan ? NAN : x[3];
-    m->T_gear = nan ? NAN : shaft(x[2], x[0] - x[1], &p);
+    m->w1 = x[0]; m->w2 = m->time >= p.nan_at ? NAN : x[1]; m->T_mot = x[3];  /* a wheel-speed output that fails */
+    m->T_gear = shaft(x[2], x[0] - x[1], &p);
     *lastSuccessfulTime = m->time;
     return fmi3OK;
 }

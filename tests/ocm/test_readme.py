@@ -19,3 +19,5 @@ def test_readme_python_blocks_run():
     assert ident.identifiable and abs(ident.params["stiffness_Nm_per_rad"] / 150.45663598105114 - 1) < 0.01
     assert ns["report"].modulus_margin[0] >= 0.49 and ns["report"].drive_train_damping[0] >= 0.5
     assert ns["front"].chosen in ns["front"].front
+    assert abs(ns["sm"] - ns["report"].modulus_margin[0]) < 1e-4 and len(ns["poles"]) > 10
+    assert ns["Gc"] == ns["designed"].controller or max(abs(a - b) for a, b in zip(ns["Gc"].num, ns["designed"].controller.num)) < 1e-9

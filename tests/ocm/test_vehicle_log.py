@@ -4,19 +4,21 @@ back; the round trip simulate -> log -> import -> identify -> design -> replay; 
 
 from __future__ import annotations
 
+import contextlib
 import json
+import types
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from cognitive.identify import Record, identify
 from controller import rt
 from ocm import loop as lp
+from ocm.cli import app
 from ocm.config import load_config
 from ocm.jobs import canlog, logsim
 from ocm.jobs.replay import ReplayError, replay
@@ -37,6 +39,16 @@ def spec(wheel_s=0.02, inverter_s=0.002, bus_off=(8.0, 0.3)):
 @pytest.fixture(scope="module")
 def cfg():
     return load_config(EX / "vehicle.toml")
+
+
+@pytest.fixture(scope="module")
+def vehicle_set(cfg):
+    """The default design on the example vehicle, with the 100 Nm envelope (one per module)."""
+    from cognitive import design as ds
+    from controller.params import Envelope
+
+    return ds.design_convex(ds.NominalPlant.from_plant(cfg.plant), 0.001, cfg.sensors.w2_delay_samples,
+                            envelope=Envelope(T_ctrl_max_Nm=100.0)).parameter_set  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -134,10 +146,8 @@ def test_round_trip_identifies_the_drive_train(cfg, truth, tmp_path, wheel_s):
     assert res.identifiable
 
 
-def test_run_of_a_record_is_per_tick_step(cfg):
-    from cognitive import design as ds
-
-    ps = ds.design_convex(ds.NominalPlant.from_plant(cfg.plant), 0.001, 5).parameter_set
+def test_run_of_a_record_is_per_tick_step(vehicle_set):
+    ps = vehicle_set
     rng = np.random.default_rng(1)
     U = np.column_stack([rng.normal(50, 3, 700), rng.normal(50, 3, 700), (rng.random(700) > 0.1) * 1.0,
                          rng.normal(20, 10, 700), rng.normal(20, 10, 700)])  # fmt: skip
@@ -151,14 +161,10 @@ def test_run_of_a_record_is_per_tick_step(cfg):
     np.testing.assert_array_equal(a.S, b.S)
 
 
-def test_replay_reproduces_the_closed_loop(cfg):
+def test_replay_reproduces_the_closed_loop(cfg, vehicle_set):
     """Replayed on the signals its controller saw in a closed-loop run, a set commands exactly
     the T_ctrl that run recorded (the real-time layer is a function of its inputs)."""
-    from cognitive import design as ds
-    from controller.params import Envelope
-
-    ps = ds.design_convex(ds.NominalPlant.from_plant(cfg.plant), 0.001, cfg.sensors.w2_delay_samples,
-                          envelope=Envelope(T_ctrl_max_Nm=100.0)).parameter_set  # fmt: skip
+    ps = vehicle_set
     names = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
     res = lp.simulate(lp.make_closed_loop(cfg.plant, cfg.sensors, cfg.timing, cfg.scenario[0], ps, seed=3), record=names)
     s = {k: v[:, 0] for k, v in res.signals.items()}
@@ -173,7 +179,11 @@ def test_replay_reproduces_the_closed_loop(cfg):
 
 
 def _ocm(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "ocm.cli", *map(str, args)], cwd=cwd, capture_output=True, text=True)
+    """``ocm ARGS`` in this process (typer's CliRunner; a subprocess costs seconds of imports),
+    from ``cwd``: (returncode, stdout, stderr)."""
+    with contextlib.chdir(cwd):
+        r = CliRunner().invoke(app, [str(a) for a in args])
+    return types.SimpleNamespace(returncode=r.exit_code, stdout=r.stdout, stderr=r.stderr)
 
 
 @pytest.mark.slow

@@ -4,16 +4,18 @@ built-in two-mass model, the OCM damping them, bad FMUs."""
 
 from __future__ import annotations
 
+import contextlib
 import json
-import subprocess
-import sys
+import types
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from ocm import loop as lp
+from ocm.cli import app
 from ocm.evaluate.paper import paper_drive, paper_setup
 from ocm.jobs.fmu_build import build_fmu, parameters_for
 from sim.config import FmuConfig
@@ -29,6 +31,17 @@ def fmus(tmp_path_factory):
     return {(k, v): build_fmu(k, d / f"{k}{v[0]}.fmu", v) for k in ("two_mass", "three_mass") for v in ("2.0", "3.0")}
 
 
+@pytest.fixture(scope="module")
+def paper_set():
+    """The default design on the paper plant, with the 100 Nm envelope (one per module)."""
+    from cognitive import design as ds
+    from controller.params import Envelope
+
+    plant, sensors, timing = paper_setup()
+    return ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, sensors.w2_delay_samples,
+                            envelope=Envelope(T_ctrl_max_Nm=100.0)).parameter_set  # fmt: skip
+
+
 def fmu_plant(path, plant, timing, **params):
     f = FmuConfig(path=str(path), torque_input="T_ref", load_input="T_load", brake_input="T_brake", motor_speed="w1",
                   wheel_speed="w2", shaft_torque="T_gear", motor_torque="T_mot",
@@ -37,14 +50,12 @@ def fmu_plant(path, plant, timing, **params):
 
 
 @pytest.mark.parametrize("version", ["2.0", "3.0"])
-def test_two_mass_fmu_is_the_builtin_model(fmus, version):
+def test_two_mass_fmu_is_the_builtin_model(fmus, version, paper_set):
     """On the paper drive (tip-ins, zero crossings, braking) with the real-time layer closing the
     loop, the FMU gives the built-in model's shaft torque and speeds (here bit for bit: the same
     equations and RK4), run in chunks and after a fresh start alike."""
-    from cognitive import design as ds
-
     plant, sensors, timing = paper_setup()
-    ps = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, sensors.w2_delay_samples).parameter_set
+    ps = paper_set
     drive = paper_drive(5.0)
     ref = lp.simulate(lp.make_closed_loop(plant, sensors, timing, drive, ps), record=NAMES)
     loop = lp.make_closed_loop(fmu_plant(fmus["two_mass", version], plant, timing), sensors, timing, drive, ps)
@@ -61,28 +72,46 @@ def test_two_mass_fmu_is_the_builtin_model(fmus, version):
 
 
 @pytest.mark.slow
-def test_ocm_damps_the_fmu_as_the_builtin_model(fmus):
-    """The OCM (fixed mode, the convex design on the two-mass keys) on the FMU and on the
-    built-in model: the same peak reduction, to 0.5 dB; the three-mass FMU (tyre and body), not
-    what the design believes, is damped too."""
+def test_ocm_damps_the_fmu_as_the_builtin_model(fmus, paper_set):
+    """The design on the two-mass keys, on the FMU and on the built-in model, around the same
+    first mode: the same KPIs (to 0.5 dB; here the same bits); the three-mass FMU (tyre and
+    body), which the design does not know, damped too, around its own measured mode; and `ocm
+    run`'s OCM (fixed mode) on the FMU."""
     import ocm
     from ocm.config import parse_config
+    from ocm.evaluate.paper import with_and_without
+    from sim.plant import first_mode_hz
 
     plant, sensors, timing = paper_setup()
-    base = {"sensors": sensors.model_dump(), "ocm": {"mode": "fixed"},
-            "scenario": [{"name": "p", "duration_s": 6.0, "driver": paper_drive(6.0).driver.model_dump()}]}  # fmt: skip
-    out = {}
-    for name, pl in (("builtin", plant), ("fmu", fmu_plant(fmus["two_mass", "2.0"], plant, timing)),
-                     ("three", fmu_plant(fmus["three_mass", "3.0"], plant, timing, J2=0.1, J3=1.6667))):  # fmt: skip
-        cfg = parse_config(base | {"plant": json.loads(pl.model_dump_json())})
-        out[name] = ocm.run(cfg).summary["scenarios"]["p"]["kpis"]
-    assert abs(out["fmu"]["peak_reduction_db"] - out["builtin"]["peak_reduction_db"]) <= 0.5
-    assert out["builtin"]["peak_reduction_db"] > 20.0
-    assert out["three"]["peak_reduction_db"] > 15.0, out["three"]
+    ps = paper_set
+    drive, f0 = paper_drive(6.0), first_mode_hz(plant)
+    k = {name: with_and_without(pl, sensors, timing, drive, ps, f0_hz=f0)[2]
+         for name, pl in (("builtin", plant), ("fmu", fmu_plant(fmus["two_mass", "2.0"], plant, timing)))}  # fmt: skip
+    for key in ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db"):
+        assert abs(k["fmu"][key] - k["builtin"][key]) <= 0.5, key
+    assert k["builtin"]["peak_reduction_db"] > 20.0
+    three = with_and_without(fmu_plant(fmus["three_mass", "3.0"], plant, timing, J2=0.1, J3=1.6667), sensors, timing,
+                             drive, ps)[2]  # fmt: skip
+    assert three["peak_reduction_db"] > 15.0, three
+    cfg = parse_config({"plant": json.loads(fmu_plant(fmus["two_mass", "2.0"], plant, timing).model_dump_json()),
+                        "sensors": sensors.model_dump(), "ocm": {"mode": "fixed"},
+                        "scenario": [{"name": "p", "duration_s": 6.0, "driver": drive.driver.model_dump()}]})  # fmt: skip
+    summary = ocm.run(cfg).summary
+    assert summary["scenarios"]["p"]["kpis"]["peak_reduction_db"] > 20.0
+    assert "two-mass keys" in summary["scenarios"]["p"]["final_truth"]["sources"]["closed_loop_damping_ratio"]
+    # the FMU's outputs turn NaN at 3 s: a sensor fault, and the supervisor falls back
+    bad = json.loads(cfg.model_dump_json())
+    bad["plant"]["fmu"]["parameters"]["nan_at"] = 3.0
+    sv = ocm.run(parse_config(bad)).summary["scenarios"]["p"]["supervision"]
+    assert sv["fallbacks"] >= 1, sv
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "ocm.cli", *map(str, args)], cwd=cwd, capture_output=True, text=True)
+    """``ocm ARGS`` in this process (typer's CliRunner; a subprocess costs seconds of imports),
+    from ``cwd``: (returncode, stdout, stderr)."""
+    with contextlib.chdir(cwd):
+        r = CliRunner().invoke(app, [str(a) for a in args])
+    return types.SimpleNamespace(returncode=r.exit_code, stdout=r.stdout, stderr=r.stderr)
 
 
 def _config(tmp: Path, fmu: Path, **fmu_keys) -> Path:
@@ -129,20 +158,18 @@ def test_bad_fmus_exit_2(fmus, tmp_path):
     assert r.returncode == 2 and "doStep" in r.stderr and "t = 0.5" in r.stderr, r.stderr
 
 
-def test_non_finite_output_in_a_run_is_a_sensor_fault(fmus):
-    """From 1 s the FMU's outputs are NaN: the real-time layer counts bad inputs and fades the
-    damping out, the run goes on."""
-    from cognitive import design as ds
-
+def test_non_finite_output_in_a_run_is_a_sensor_fault(fmus, paper_set):
+    """From 1 s the FMU's wheel-speed output is NaN: the CAN wheel speed turns invalid, the
+    real-time layer never gives a non-finite torque, the drive goes on (and in the OCM the
+    supervisor falls back: test_ocm_damps_the_fmu_as_the_builtin_model)."""
     plant, sensors, timing = paper_setup()
-    ps = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, sensors.w2_delay_samples).parameter_set
+    ps = paper_set
     loop = lp.make_closed_loop(fmu_plant(fmus["two_mass", "2.0"], plant, timing, nan_at=1.0), sensors, timing,
                                paper_drive(2.0), ps)  # fmt: skip
-    res = lp.simulate(loop, record=("w1_meas_rad_s", "T_ctrl_Nm"))
-    w1, Tc = res.signals["w1_meas_rad_s"][:, 0], res.signals["T_ctrl_Nm"][:, 0]
-    assert np.all(np.isfinite(w1[:1000])) and np.all(np.isnan(w1[1002:]))
-    assert np.all(np.isfinite(Tc)) and abs(Tc[-1]) < 1e-9  # faded out, never NaN
-    assert lp.rt_counters(loop, res.state)["n_bad_input"][0] > 900
+    res = lp.simulate(loop, record=("w2_valid", "T_ctrl_Nm", "T_gear_Nm", "w1_meas_rad_s"))
+    v, Tc, Tg = (res.signals[n][:, 0] for n in ("w2_valid", "T_ctrl_Nm", "T_gear_Nm"))
+    assert np.all(v[200:1000] == 1.0) and np.all(v[1100:] == 0.0)
+    assert np.all(np.isfinite(Tc)) and np.all(np.isfinite(Tg)) and np.all(np.isfinite(res.signals["w1_meas_rad_s"]))
 
 
 def test_fmu_is_loaded_once_per_content(fmus, tmp_path):
