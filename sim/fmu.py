@@ -201,7 +201,8 @@ def step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
 
 
 def outputs(P, pb, X, xb, W, i, Tl, Tb):
-    return X[at(xb, {X_TG}, W, i)], Tl + Tb, X[at(xb, {X_TM}, W, i)]
+    # the load is what was fed to the FMU (an FMU without load inputs keeps its load to itself)
+    return X[at(xb, {X_TG}, W, i)], {"Tl" if self.has_load else "0.0"} + {"Tb" if self.has_brake else "0.0"}, X[at(xb, {X_TM}, W, i)]
 
 
 def recorded(X, xb, W, i):
