@@ -294,10 +294,18 @@ def _read_mdf(log: Path, db_path: Path, wanted: dict[str, list[str]]) -> tuple[d
         with dec:
             for msg_name, sigs in wanted.items():
                 for s in sigs:
-                    try:
-                        sig = dec.get(s, raw=False)
-                    except Exception:
+                    # a signal name can repeat across messages (counters, checksums): the group
+                    # asammdf made for this message is the one its comment names
+                    hits = dec.whereis(s)
+                    if len(hits) > 1:
+                        hits = tuple(h for h in hits if f" message {msg_name} " in
+                                     (dec.groups[h[0]].channel_group.comment or ""))  # fmt: skip
+                    if not hits:
                         continue  # the message is not in the log: reported by the caller
+                    if len(hits) > 1:
+                        raise LogImportError(f"{log}: signal {s} of message {msg_name} is in {len(hits)} groups of the "
+                                             "decoded log (several CAN channels?); one channel per import")  # fmt: skip
+                    sig = dec.get(s, group=hits[0][0], index=hits[0][1], raw=False)
                     t = np.asarray(sig.timestamps, dtype=np.float64) + start
                     if msg_name not in times or t.size > times[msg_name].size:
                         times[msg_name] = t
