@@ -11,6 +11,7 @@ from cognitive.pareto import TargetVector
 from controller.params import Envelope
 from ocm.config import ExperimentConfig
 from ocm.jobs.setup import user_objectives
+from ocm.layers.cognitive import identified_plant
 from ocm.layers.methods import design_method
 from ocm.store.files import write_text
 
@@ -33,10 +34,10 @@ def design_file(cfg: ExperimentConfig, out: Path, identification: Path | None = 
         if not doc.get("identifiable", {}).get("value", False):
             raise IdentificationError(f"{identification}: the identification says the record does not pin the "
                                       f"model down ({doc.get('identifiable', {}).get('reason')}); not designing on it")  # fmt: skip
-        for name, value in params.items():
-            model = model.model_copy(update={name: float(value)}) if name != "motor_bandwidth_hz" else model.model_copy(
-                update={"motor": model.motor.model_copy(update={"bandwidth_hz": float(value)})})
-            taken[name] = float(value)
+        taken = {name: float(value) for name, value in params.items()}
+        # as the OCM takes an identification: the estimated J2 is the effective one (the vehicle
+        # of a road load lumped in), the wheel side is that less the vehicle's inertia
+        model = identified_plant(model, taken)
     oc = cfg.ocm
     env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
     method = design_method(oc.design, TargetVector(**oc.target.model_dump()), user_objectives(cfg, search_path), search_path)

@@ -199,6 +199,13 @@ def test_cli_round_trip(tmp_path, truth):
     assert doc["from_import"]["w2_quantisation_rad_s"] == pytest.approx(0.03125 / 3.6 / 0.3 * 9.0)
     r = _ocm("design", EX / "vehicle.toml", "--identification", "ident/identification.json", "--out", "set.json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    # the set's model is the identified one: its J2 the estimated effective inertia (the
+    # vehicle of the road load counted once)
+    from controller.params import ParameterSet
+
+    ps = ParameterSet.model_validate_json((tmp_path / "set.json").read_text())
+    assert ps.observer.J2_kgm2 == pytest.approx(doc["params"]["J2_kgm2"], rel=1e-12)
+    assert ps.observer.stiffness_Nm_per_rad == pytest.approx(doc["params"]["stiffness_Nm_per_rad"], rel=1e-12)
     r = _ocm("replay", "drive.parquet", "--params", "set.json", "--out", "replay", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     summary = json.loads((tmp_path / "replay" / "replay.json").read_text())
@@ -206,6 +213,27 @@ def test_cli_round_trip(tmp_path, truth):
     assert set(summary["faults_s"]) == {"nonfinite_input"} and 0.2 <= summary["faults_s"]["nonfinite_input"] <= 0.5
     assert summary["ticks"] == 19998 and summary["first_drift_s"] is None
     assert (tmp_path / "replay" / "figures" / "replay.png").is_file()
+
+
+def test_design_takes_the_identified_model_as_the_ocm_does(cfg, tmp_path):
+    """`ocm design --identification`: the estimated J2 is the effective wheel-side inertia, so
+    with a road load lumped into [nominal]'s J2 the vehicle is counted once (the set's observer
+    has the estimated inertia), and an identification that says not identifiable is refused."""
+    from cognitive.identify import IdentificationError
+    from ocm.jobs.design import design_file
+
+    c = cfg.model_copy(update={"nominal": cfg.nominal_plant.model_copy(update={"load": cfg.plant.load})})
+    est = {"J2_kgm2": 1.75, "stiffness_Nm_per_rad": 155.0, "backlash_half_width_rad": 0.021}
+    (tmp_path / "id.json").write_text(json.dumps({"params": est, "identifiable": {"value": True, "reason": ""}}))
+    design_file(c, tmp_path / "set.json", tmp_path / "id.json")
+    from controller.params import ParameterSet
+
+    ps = ParameterSet.model_validate_json((tmp_path / "set.json").read_text())
+    assert ps.observer.J2_kgm2 == pytest.approx(1.75, rel=1e-12) and ps.observer.stiffness_Nm_per_rad == 155.0
+    (tmp_path / "no.json").write_text(json.dumps({"params": est, "identifiable": {"value": False, "reason": "loose"}}))
+    with pytest.raises(IdentificationError, match="not designing on it"):
+        design_file(c, tmp_path / "set2.json", tmp_path / "no.json")
+    assert not (tmp_path / "set2.json").exists()
 
 
 # --- bad input: a clear message, exit 2, nothing written ---------------------------------------
