@@ -315,22 +315,15 @@ def export_c(
     no_report: bool = typer.Option(False, "--no-report", help="skip compiling and timing the module"),
 ) -> None:
     """Export the real-time layer with a parameter set as a C99 module (one .c, one .h)."""
-    from pydantic import ValidationError
-
     from controller import export_c as ex
-    from controller.params import ParameterSet
+    from ocm.store.files import ParameterSetFileError, read_parameter_set
 
     if real not in ("double", "float"):
         _fail_input(f"--real must be 'double' or 'float', got {real!r}")
-    if not params.is_file():
-        _fail_input(f"{params}: no such parameter-set file")
     try:
-        ps = ParameterSet.model_validate_json(params.read_text())
-    except ValidationError as e:
-        errs = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in e.errors()[:5])
-        _fail_input(f"{params} is not a valid parameter set: {errs}")
-    except UnicodeDecodeError:
-        _fail_input(f"{params} is not a text (JSON) file")
+        ps = read_parameter_set(params)
+    except ParameterSetFileError as e:
+        _fail_input(str(e))
     h, c = ex.export_c(ps, out, real)
     rep = {"parameter_set": ps.id, "header": str(h), "source": str(c)}
     if not no_report:

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pydantic import ValidationError
 
 from cognitive import design as ds
 from cognitive.blas import single_threaded
@@ -34,7 +33,7 @@ from ocm.plugins import import_plugins, search_path_of
 from ocm.report import write_report
 from ocm.report.results import results_figures
 from ocm.store.events import write_events
-from ocm.store.files import ResultsFolderError, check_results_folder, write_text
+from ocm.store.files import ParameterSetFileError, ResultsFolderError, check_results_folder, read_parameter_set, write_text
 from ocm.store.tables import write_table
 from reflective.gate import Candidate
 from sim.plant import effective_J2
@@ -92,12 +91,9 @@ def _resolve(p: Path, source: Path | None) -> Path:
 
 def _file_candidate(path: Path) -> tuple[Candidate, ParameterSet]:
     try:
-        ps = ParameterSet.model_validate_json(path.read_text())
-    except OSError as e:
-        raise ConfigError(f"candidate file {path}: cannot read it ({e.strerror})") from None
-    except ValidationError as e:
-        errs = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in e.errors()[:5])
-        raise ConfigError(f"candidate file {path} is not a valid parameter set: {errs}") from None
+        ps = read_parameter_set(path)
+    except ParameterSetFileError as e:
+        raise ConfigError(f"candidate file {e}") from None
     return Candidate.from_parameter_set(ps), ps
 
 

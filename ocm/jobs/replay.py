@@ -22,6 +22,7 @@ import numpy as np
 
 from controller import rt
 from controller.params import ParameterSet
+from ocm.store.files import ParameterSetFileError, read_parameter_set
 from ocm.store.tables import read_table, read_table_metadata, write_table
 from reflective.monitor import MonitorConfig, monitor_init, monitor_restart, monitor_step
 
@@ -143,18 +144,10 @@ def replay_file(record: Path, params: Path, out: Path, *, period_s: float = 0.1,
     gives the w1 resolution to the monitor); writes ``out/replay.parquet`` (per tick),
     ``out/monitor.parquet`` (per period), ``out/replay.json``, ``out/report.md`` and
     ``out/figures/replay.png``; returns the summary. Nothing is written when an input is bad."""
-    from pydantic import ValidationError
-
-    params = Path(params)
-    if not params.is_file():
-        raise ReplayError(f"{params}: no such parameter-set file")
     try:
-        ps = ParameterSet.model_validate_json(params.read_text())
-    except ValidationError as e:
-        errs = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in e.errors()[:5])
-        raise ReplayError(f"{params} is not a valid parameter set: {errs}") from None
-    except UnicodeDecodeError:
-        raise ReplayError(f"{params} is not a text (JSON) file") from None
+        ps = read_parameter_set(params)
+    except ParameterSetFileError as e:
+        raise ReplayError(str(e)) from None
     cols = read_table(record)
     meta = read_table_metadata(record).get("ocm.import")
     q, frames = 0.0, None

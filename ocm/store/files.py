@@ -7,11 +7,38 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["ResultsFolderError", "write_atomic", "write_text", "config_bytes", "check_results_folder"]
+__all__ = ["ResultsFolderError", "write_atomic", "write_text", "config_bytes", "check_results_folder",
+           "ParameterSetFileError", "read_parameter_set"]
 
 
 class ResultsFolderError(ValueError):
     """The results folder cannot be used (it exists and is not empty, and no --overwrite)."""
+
+
+class ParameterSetFileError(ValueError):
+    """A parameter-set file that cannot be read; the message names the file and what is wrong."""
+
+
+def read_parameter_set(path: Path):
+    """The :class:`controller.params.ParameterSet` of a JSON file (as ``paramsets/<id>.json``
+    holds it), or :class:`ParameterSetFileError` naming the file and, for an invalid set, its
+    first five problems by key."""
+    from pydantic import ValidationError
+
+    from controller.params import ParameterSet
+
+    path = Path(path)
+    if not path.is_file():
+        raise ParameterSetFileError(f"{path}: no such parameter-set file")
+    try:
+        return ParameterSet.model_validate_json(path.read_text())
+    except OSError as e:
+        raise ParameterSetFileError(f"{path}: cannot read it ({e.strerror})") from None
+    except ValidationError as e:
+        errs = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in e.errors()[:5])
+        raise ParameterSetFileError(f"{path} is not a valid parameter set: {errs}") from None
+    except UnicodeDecodeError:
+        raise ParameterSetFileError(f"{path} is not a text (JSON) file") from None
 
 
 def write_atomic(path: Path, data: bytes) -> None:
