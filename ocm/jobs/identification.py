@@ -67,4 +67,3 @@ def simulated_record(plant, sensors, timing, drive, *, seed: int = 0, input_kind
     if with_load:
         cols["T_load_Nm"] = s["T_load_meas_Nm"]
     return cols
-

@@ -9,11 +9,11 @@ from typing import Sequence
 import numpy as np
 
 from ocm.loop.build import ClosedLoop, LoopState, initial_state
-from ocm.loop.inspection import stats
+from ocm.loop.inspection import plant_state, stats
 from ocm.loop.kernel import call_specialised, run_batch, run_tiles, user_runners
-from ocm.loop.layout import NP, NS, NW, OS_PLANT, SIGNALS
+from ocm.loop.layout import NP, NS, NW, SIGNALS
 from sim.fmu import STATE_FIELDS as FMU_STATE
-from sim.layout import n_tiles, unpack_lanes
+from sim.layout import n_tiles
 
 __all__ = ["advance", "simulate", "SimResult"]
 
@@ -78,10 +78,11 @@ def advance(
     else:
         call_specialised(tiles_fn, literals, args + (0,), typed)
     S = np.ascontiguousarray(tiles[:, NP:, :]).ravel()
+    new = LoopState(k0 + n, S, SR, CR)
     if loop.fmu is not None:  # a failed doStep stops the run, naming the FMU and the time
-        x = unpack_lanes(S, NS, W, loop.n_lanes)[:, OS_PLANT : OS_PLANT + len(FMU_STATE)]
+        x = plant_state(loop, new)
         loop.fmu.after(k0 + n, x[:, FMU_STATE.index("status")], x[:, FMU_STATE.index("t")])
-    return LoopState(k0 + n, S, SR, CR), {name: REC[r] for r, name in enumerate(record)}
+    return new, {name: REC[r] for r, name in enumerate(record)}
 
 
 @dataclass(frozen=True)
