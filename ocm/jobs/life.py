@@ -160,7 +160,9 @@ def run_life(config: ExperimentConfig | str | Path | None, out: str | Path, *, o
     if man is not None and setup_path.exists():
         su = _unpickle(setup_path)
     else:
-        su = setup(cfg, truth=law(base, ag, vehicle, 0.0, 0.0), search_path=search_path)  # the end-of-line test drive
+        # a life of the mode off alone (a baseline) needs no first design
+        cfg_su = cfg if any(m != "off" for m in ag.modes) else cfg.model_copy(update={"ocm": cfg.ocm.model_copy(update={"mode": "off"})})
+        su = setup(cfg_su, truth=law(base, ag, vehicle, 0.0, 0.0), search_path=search_path)  # the end-of-line test drive
         write_atomic(setup_path, pickle.dumps(su, protocol=5))
     sc = cfg.scenario[0]
     ts = cfg.timing.sample_time_s

@@ -101,11 +101,15 @@ def life_digest() -> str:
 
 
 def _two_vehicle_fleet():
+    """Two vehicles, one epoch, damping off: the compiled loop in the dask workers (for the
+    generic target, built there). No design runs in the workers: a design in a fresh process
+    costs 5 - 10 s per vehicle, and the design's bits across processes and workers are
+    tests/ocm/test_fleet.py's (1 worker = 2, fixed mode) and this probe's life (in-process)."""
     from tests.ocm.test_fleet import _tiny_fleet
 
     fleet = _tiny_fleet()
     return fleet.model_copy(update={"monte_carlo": fleet.monte_carlo.model_copy(update={"vehicles": 2}),
-                                    "aging": fleet.aging.model_copy(update={"epochs": 1})})  # fmt: skip
+                                    "aging": fleet.aging.model_copy(update={"epochs": 1, "modes": ["off"]})})  # fmt: skip
 
 
 def fleet_digest() -> str:
