@@ -45,13 +45,18 @@ WEIGHT_CAP = 1.0e4
 @dataclass(frozen=True)
 class ConvexTargets:
     """Bounds the convex design holds. ``max_effort_gain``: |G_c S| above twice the first mode
-    on the nominal plant (T_ctrl per Nm of high-frequency T_gear_hat noise), None: unbounded."""
+    on the nominal plant (T_ctrl per Nm of high-frequency T_gear_hat noise), None: unbounded.
+    ``max_effort``: the RMS of T_ctrl that white noise on the CAN wheel speed causes (its
+    quantisation) on the nominal plant, in units of J1 w0 sigma_w2, as
+    ``DesignTargets.max_effort`` (checked on each candidate by :func:`cognitive.design.design_convex`;
+    None: unbounded)."""
 
     min_modulus_margin: float = 0.5
     corner_modulus_margin: float = 0.45
     max_out_of_band_sensitivity: float | None = 1.41
     max_effort_gain: float | None = None
     band_factor: float = math.sqrt(2.0)
+    max_effort: float | None = 2.0
 
     def __post_init__(self):
         if not 0.0 < self.min_modulus_margin < 1.0 or not 0.0 < self.corner_modulus_margin < 1.0:
@@ -60,6 +65,8 @@ class ConvexTargets:
             raise ValueError(f"max_out_of_band_sensitivity must be > 1, got {self.max_out_of_band_sensitivity}")
         if self.max_effort_gain is not None and self.max_effort_gain <= 0.0:
             raise ValueError(f"max_effort_gain must be > 0, got {self.max_effort_gain}")
+        if self.max_effort is not None and self.max_effort <= 0.0:
+            raise ValueError(f"max_effort must be > 0, got {self.max_effort}")
 
 
 @dataclass(frozen=True)
@@ -205,6 +212,7 @@ class ConvexDesigner:
         bisection_steps: int = 5,
         min_improvement: float = 0.01,
         check: Callable[[DampingController], bool] | None = None,
+        margins: tuple[float, ...] | None = None,
     ) -> ConvexResult:
         """Design G_c for the plant family whose loop responses ``response(f_hz)`` are
         (n_plants x len(f_hz)) complex (H, the nominal first), from the stabilising ``start``
@@ -223,7 +231,9 @@ class ConvexDesigner:
         spread over the first mode), so the next solve holds it too. ``gain_scale`` is the size of
         the numerator coefficients to expect (the box they stay in is 50 times that).
         ``check(c)``, if given, returns whether a candidate is acceptable (e.g. closed-loop
-        eigenvalues inside the unit circle on every plant)."""
+        eigenvalues inside the unit circle on every plant). ``margins``: the smallest |1 - G_c H|
+        per plant (default: ``targets.min_modulus_margin`` on the first, the nominal, and
+        ``targets.corner_modulus_margin`` on the others)."""
         # warm starts within this design only: Clarabel's persistent solver (cvxpy's solver
         # cache) starts afresh, so that a design does not depend on the designs before it
         for p in self.problems.values():
@@ -233,6 +243,12 @@ class ConvexDesigner:
             raise ValueError(f"gain_scale must be finite and > 0, got {gain_scale}")
         if not f0_hz > 0.0 or f0_hz >= 0.5 / self.ts:
             raise ValueError(f"f0_hz must be in (0, {0.5 / self.ts:g}), got {f0_hz}")
+        if margins is None:
+            plant_margins = [targets.min_modulus_margin] + [targets.corner_modulus_margin] * (self.n_plants - 1)
+        else:
+            plant_margins = [float(m) for m in margins]
+            if len(plant_margins) != self.n_plants or not all(0.0 < m < 1.0 for m in plant_margins):
+                raise ValueError(f"margins must be {self.n_plants} values in (0, 1), got {margins}")
         n_adapt = self.n_grid // 8
         # the adaptive slots start spread over f0/1.5 .. 1.5 f0 (more points on the mode; not on
         # f0 itself, where an undamped plant's response is infinite)
@@ -266,8 +282,7 @@ class ConvexDesigner:
             (``out_of_band``) the nominal plant's out-of-band bound."""
             lo_f, hi_f = f0_hz / targets.band_factor, f0_hz * targets.band_factor
             outside = (fr >= 1.0) & (fr <= 40.0) & ((fr < lo_f) | (fr > hi_f))
-            out = [np.full(fr.size, targets.min_modulus_margin if i == 0 else targets.corner_modulus_margin)
-                   for i in range(self.n_plants)]  # fmt: skip
+            out = [np.full(fr.size, m) for m in plant_margins]
             if out_of_band and targets.max_out_of_band_sensitivity is not None:
                 out[0] = np.where(outside, np.maximum(out[0], 1.0 / targets.max_out_of_band_sensitivity), out[0])
             return out
@@ -349,12 +364,16 @@ class ConvexDesigner:
                 status = "no further improvement"
                 break
             g_new = peak(best)
-            c = best
             history.append(g_new)
             if g_new > gamma * (1.0 - min_improvement):
+                # (gamma was measured on the grid before this iteration added frequencies: the
+                # two controllers are compared on the grid as it is now)
+                if g_new < peak(c):
+                    c = best
                 gamma = min(gamma, g_new)
                 status = f"converged (peak improved by < {min_improvement:.1%})"
                 break
+            c = best
             gamma = g_new
         lo_f, hi_f = f0_hz / targets.band_factor, f0_hz * targets.band_factor
         band = (f_fine >= lo_f) & (f_fine <= hi_f)

@@ -37,6 +37,7 @@ __all__ = [
     "observer_load_bias",
     "OpenLoop",
     "open_loop",
+    "with_plant",
     "controller_state_space",
     "gc_at",
     "closed_loop_matrix",
@@ -209,6 +210,19 @@ def open_loop(plant: PlantLinear, ps: ParameterSet) -> OpenLoop:
     B = _tick(plant, ps, z, 0.0, 1.0)[0][:n]
     E = _tick(plant, ps, z, 0.0, 0.0, w2_noise=1.0)[0][:n]
     return OpenLoop(A, B, C, E, ps.sample_time_s, plant.f0_hz)
+
+
+def with_plant(ol: OpenLoop, plant: PlantLinear) -> OpenLoop:
+    """``ol`` with another plant of the same structure (the same observer and delay): the
+    plant's tick map is the top-left 5 x 5 block of the open loop and its input the first 5
+    entries of B; nothing else depends on the plant (the observer reads w1, the delayed w2 and
+    T_mot from the plant's state). Equal to :func:`open_loop` of that plant, for a fraction of
+    its cost (tested); the dead-zone check builds its stiffness family with it."""
+    A = ol.A.copy()
+    B = ol.B.copy()
+    A[:5, :5] = plant.A
+    B[:5] = plant.B
+    return OpenLoop(A, B, ol.C, ol.E, ol.ts, plant.f0_hz)
 
 
 def controller_state_space(c, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

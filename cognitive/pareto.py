@@ -256,13 +256,15 @@ def design_pareto(
     plants = ds.with_corners(nominal)
     designer = designer or designer_for(ts, len(plants))
     sets, settings, rows, details = [], [], [], []
-    L = ds.default_kalman_gains(nominal, ts, delay_samples)
+    # the observer and the start the default design would choose (the dead-zone screen), once
+    found, _ = ds.screened_observers(nominal, ts, delay_samples)
+    L, start = (found[0][1], found[0][2]) if found else (ds.default_kalman_gains(nominal, ts, delay_samples), None)
     for m in margins:
         for zr in zeta_refs:
             for eg in effort_gains:
                 t = ConvexTargets(min_modulus_margin=m, corner_modulus_margin=max(0.05, m - 0.05), max_effort_gain=eg)
                 ps = ds.design_convex(nominal, ts, delay_samples, L=L, designer=designer, targets=t, zeta_ref=zr,
-                                      envelope=envelope).parameter_set  # fmt: skip
+                                      start=start, max_iter=15, envelope=envelope).parameter_set  # fmt: skip
                 ev = evaluate(ps, plants)
                 for name, (fn, _) in (objectives or {}).items():
                     try:

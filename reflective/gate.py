@@ -9,7 +9,8 @@ Checks, in order (a failed one stops the gate; every result is kept):
   limits; the observer's delay and sample time those of the vehicle;
 - static, from an :class:`Analysis` (the linearised loop, supplied by the composing layer):
   the observer's error dynamics with the delay stable; the closed loop stable with a modulus
-  margin on every plant of the uncertainty set of the identified model;
+  margin on every plant of the uncertainty set of the identified model; and stable, its band
+  modes damped, for every stiffness the backlash leaves (the dead-zone condition);
 - dynamic, from the Analysis: the candidate simulated on the identified model with backlash
   over standard manoeuvres (tip-in, tip-out, zero crossing): finite, peak shaft torque not
   above the limit relative to no control, T_ctrl inside the envelope;
@@ -97,6 +98,7 @@ class GateLimits:
     max_observer_radius: float = 0.9995
     max_closed_loop_radius: float = 0.9995
     min_modulus_margin: float = 0.4
+    min_dead_zone_damping: float | None = 0.05  # None: the dead-zone condition is not checked
     max_peak_gear_ratio: float = 1.05  # dynamic: peak |T_gear| with the candidate / without control
     shadow_ticks: int = 500
     max_innovation_ratio: float = 1.5  # shadow: candidate innovation RMS / active's
@@ -126,10 +128,14 @@ class GateResult:
 class LoopAnalysis:
     """What the linearised loop says about a set: the observer's error dynamics (spectral
     radius, the delay included) and, per plant of the uncertainty set, the closed loop's
-    largest |pole| (without the free-rolling mode) and the modulus margin."""
+    largest |pole| (without the free-rolling mode) and the modulus margin; ``dead_zone``: the
+    loop with the shaft's stiffness scaled by every kappa in 0.02 .. 1 on those plants (what the
+    backlash does to it, :mod:`cognitive.design.dead_zone`): its largest |pole| and the smallest
+    damping of a mode in the band (None: not analysed)."""
 
     observer_radius: float
     plants: dict[str, tuple[float, float]]
+    dead_zone: tuple[float, float] | None = None  # (largest radius, smallest band damping) over plants and kappa
 
 
 @dataclass(frozen=True)
@@ -233,6 +239,14 @@ def validate_static(c: Candidate, limits: GateLimits, analysis: Analysis | None 
         checks.append(Check("closed_loop", not worst, msg))
         if worst:
             return done()
+        if la.dead_zone is not None and limits.min_dead_zone_damping is not None:
+            rad, zeta = la.dead_zone
+            # stable (a slow mode of the nearly cut shaft sits close to z = 1) and damped in the band
+            ok = rad < 1.0 and zeta >= limits.min_dead_zone_damping
+            checks.append(Check("dead_zone", ok, f"with the shaft softened by the backlash (stiffness x 0.02 .. 1): radius "
+                                                 f"{rad:.6f}, band damping {zeta:.3f} (limits 1, {limits.min_dead_zone_damping})"))  # fmt: skip
+            if not ok:
+                return done()
     return done(ps)
 
 

@@ -5,7 +5,8 @@ the design report. Design functions return data (records), never runtime objects
 
 Modules, bottom up: :mod:`~cognitive.design.records` (the model, the report, the results, the
 targets, the set's template and id), :mod:`~cognitive.design.frequency` (grid, responses,
-margins), :mod:`~cognitive.design.report`, :mod:`~cognitive.design.observer` (Kalman gains),
+margins), :mod:`~cognitive.design.dead_zone` (the loop for every stiffness the backlash leaves),
+:mod:`~cognitive.design.report`, :mod:`~cognitive.design.observer` (Kalman gains),
 :mod:`~cognitive.design.search` (the controller search), :mod:`~cognitive.design.root_locus`
 (the seed's structure), :mod:`~cognitive.design.methods` (complete sets: ``evolution``,
 ``convex``, ``best``). This module re-exports their public API.
@@ -14,7 +15,9 @@ margins), :mod:`~cognitive.design.report`, :mod:`~cognitive.design.observer` (Ka
 from cognitive.design.frequency import (DESIGN_GRID, SettlingProbe, band_poles, gear_torque_row, grid_response, grid_rms,
                                         loop_margins, noise_to_ctrl, plant_torque_response, reference_weight,
                                         tip_in_grid)  # fmt: skip
-from cognitive.design.methods import design_best, design_convex, design_parameter_set
+from cognitive.design.dead_zone import DeadZoneCheck, DeadZoneResult
+from cognitive.design.methods import (DampingInfeasibleWarning, design_best, design_convex, design_parameter_set,
+                                      observer_gains, screened_observers)  # fmt: skip
 from cognitive.design.observer import (default_kalman_gains, design_observer_gains, kalman_observer_candidates,
                                        kalman_observer_gains, observer_model, observer_noise_Nm)  # fmt: skip
 from cognitive.design.records import (ControllerDesign, DesignReport, DesignResult, DesignTargets, NominalPlant,
@@ -34,5 +37,6 @@ __all__ = [
     "control_noise_rms", "design_report",
     "controller_from_vector", "controller_bounds", "design_controller",
     "controller_matched", "design_root_locus",
-    "design_parameter_set", "design_convex", "design_best",
+    "design_parameter_set", "design_convex", "design_best", "observer_gains", "screened_observers", "DampingInfeasibleWarning",
+    "DeadZoneCheck", "DeadZoneResult",
 ]  # fmt: skip

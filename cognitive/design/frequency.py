@@ -14,7 +14,8 @@ from cognitive.design.records import NominalPlant
 from sim.analysis import decay_time, mode_filter_sos, peak_envelope
 
 __all__ = ["DESIGN_GRID", "grid_rms", "noise_to_ctrl", "band_poles", "loop_margins", "gear_torque_row",
-           "plant_torque_response", "grid_response", "tip_in_grid", "SettlingProbe", "reference_weight"]  # fmt: skip
+           "plant_torque_response", "grid_response", "tip_in_grid", "SettlingProbe", "reference_weight",
+           "control_noise_rms", "NoiseFigure"]  # fmt: skip
 
 
 #: points of the design's frequency grid from 0 to the Nyquist frequency (the noise RMS,
@@ -31,6 +32,27 @@ def grid_rms(X: np.ndarray) -> float:
 def noise_to_ctrl(Gc: np.ndarray, H: np.ndarray, Nv: np.ndarray) -> np.ndarray:
     """T_ctrl per unit of w2 noise in the closed loop: G_c Nv / (1 - G_c H)."""
     return Gc * Nv / (1.0 - Gc * H)
+
+
+def control_noise_rms(ol: lin.OpenLoop, c, w2_noise_rad_s: float) -> float:
+    """RMS of T_ctrl in Nm caused by white noise of std ``w2_noise_rad_s`` on the CAN wheel
+    speed, in the loop closed by ``c``, over the design's frequency grid (what
+    ``DesignTargets.max_effort`` bounds, in other units)."""
+    return NoiseFigure(ol, w2_noise_rad_s)(c)
+
+
+class NoiseFigure:
+    """:func:`control_noise_rms` of one open loop for many controllers: its responses on the
+    design's grid computed once."""
+
+    def __init__(self, ol: lin.OpenLoop, w2_noise_rad_s: float):
+        w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
+        self.H, self.Nv = lin.frequency_responses(ol, w)
+        self.q = np.exp(-1j * w * ol.ts)
+        self.sigma = w2_noise_rad_s
+
+    def __call__(self, c) -> float:
+        return grid_rms(noise_to_ctrl(lin.gc_at(c, self.q), self.H, self.Nv)) * self.sigma
 
 
 def band_poles(z: np.ndarray, ts: float, lo: float = 1.0, hi: float = 40.0) -> np.ndarray:

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -17,15 +18,26 @@ import numpy as np
 from cognitive import linear as lin
 from cognitive.blas import single_threaded
 from cognitive.convex import ConvexTargets, designer_for
-from cognitive.design.frequency import reference_weight
+from cognitive.design.dead_zone import MIN_DAMPING, DeadZoneCheck, screen_observers
+from cognitive.design.frequency import NoiseFigure, reference_weight
 from cognitive.design.observer import default_kalman_gains, kalman_observer_candidates
 from cognitive.design.records import (DesignResult, DesignTargets, NominalPlant, parameter_set_id, template_set,
-                                      uncertainty_corners, with_min_damping, with_parts)  # fmt: skip
+                                      uncertainty_corners, with_corners, with_min_damping, with_parts)  # fmt: skip
 from cognitive.design.report import design_report
 from cognitive.design.search import design_controller
 from controller.params import DampingController, Envelope
 
-__all__ = ["design_parameter_set", "design_convex", "design_best"]
+__all__ = ["design_parameter_set", "design_convex", "design_best", "observer_gains", "screened_observers",
+           "DampingInfeasibleWarning", "GOOD_DAMPING"]
+
+#: a convex design that meets the dead-zone condition and the margin with at least this damping
+#: of the drive-train mode ends the search over observers
+GOOD_DAMPING = 0.5
+
+
+class DampingInfeasibleWarning(UserWarning):
+    """A design could not meet the dead-zone condition: damping this drive train with it would
+    add oscillation (the report's notes say by how much)."""
 
 
 @single_threaded
@@ -75,6 +87,36 @@ def design_parameter_set(
                         {"observer_index": i, "observers": len(Ls), "objective": obj})
 
 
+def observer_gains(ps) -> np.ndarray:
+    """The observer gains of a parameter set as the design takes them: 3x2, or 4x2 with a load
+    estimate."""
+    L = np.asarray(ps.observer.L, dtype=float)
+    return np.vstack([L, ps.observer.L_load]) if lin.has_load_estimate(ps) else L
+
+
+@single_threaded
+def screened_observers(nominal: NominalPlant, ts: float, delay_samples: int, targets: ConvexTargets | None = None,
+                       robust: bool = True, w1_noise_rad_s: float = 0.05,
+                       w2_noise_rad_s: float = 0.5 / math.sqrt(12.0)) -> tuple[list[tuple[int, np.ndarray, DampingController]], int]:
+    """The Kalman gains of :func:`kalman_observer_candidates` that
+    :func:`cognitive.design.dead_zone.screen_observers` ranks best for ``nominal`` (and its
+    corners if ``robust``) under ``targets`` (default :class:`ConvexTargets`): ([(index, gains,
+    the reference damper to start from)], best first; the number of candidates)."""
+    targets = targets or ConvexTargets()
+    plants = with_corners(nominal) if robust else {"nominal": nominal}
+    margins = (targets.min_modulus_margin,) + (targets.corner_modulus_margin,) * (len(plants) - 1)
+    Ls = kalman_observer_candidates(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s)
+    starts = screen_observers(nominal, ts, delay_samples, Ls, plants, margins, targets.max_out_of_band_sensitivity,
+                              targets.band_factor, _max_noise(nominal, targets, w2_noise_rad_s), w2_noise_rad_s)  # fmt: skip
+    return [(s.index, Ls[s.index], s.controller) for s in starts], len(Ls)
+
+
+def _max_noise(nominal: NominalPlant, targets: ConvexTargets, w2_noise_rad_s: float) -> float | None:
+    """``targets.max_effort`` in Nm: in units of J1 w0 sigma_w2."""
+    sigma_ref = nominal.J1_kgm2 * 2.0 * math.pi * nominal.f0_hz * max(w2_noise_rad_s, 1e-9)
+    return None if targets.max_effort is None else targets.max_effort * sigma_ref
+
+
 @single_threaded
 def design_convex(
     nominal: NominalPlant,
@@ -90,77 +132,141 @@ def design_convex(
     envelope: Envelope | None = None,
     w1_noise_rad_s: float = 0.05,
     w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
+    dead_zone: bool = True,
+    observers: int = 1,
+    max_iter: int | None = None,
 ) -> DesignResult:
-    """A parameter set by the convex fixed-order design (:mod:`cognitive.convex`): the observer
-    ``L`` (default: the steady-state Kalman gains of :func:`default_kalman_gains`), G_c from
-    the convex-concave iteration over the nominal plant and, if ``robust``, the uncertainty
-    corners, started from ``start`` (e.g. the active set's controller; default: no control).
-    ``designer`` is a built :class:`cognitive.convex.ConvexDesigner` for as many plants (None:
-    the one of :func:`cognitive.convex.designer_for`, built once per process): re-designs with it only re-solve.
+    """A parameter set by the convex fixed-order design (:mod:`cognitive.convex`): G_c from the
+    convex-concave iteration over the nominal plant and, if ``robust``, the uncertainty corners,
+    with the observer ``L`` (default: chosen, see below), started from ``start`` (e.g. the
+    active set's controller). ``designer`` is a built :class:`cognitive.convex.ConvexDesigner`
+    for as many plants (None: the one of :func:`cognitive.convex.designer_for`, built once per
+    process): re-designs with it only re-solve. ``max_iter``: iterations of each run (default
+    15, or 4 from a ``start``: a re-design).
+
+    With ``dead_zone`` (the default) the dead-zone condition of :mod:`cognitive.design.dead_zone`
+    (stable, band modes damped >= 0.05 for the stiffness scaled by any kappa in 0.02 .. 1, on
+    the plants) decides: from a start that holds it every candidate must hold it; from one
+    that does not (no control: the plant's own damping) the path is free and its end is judged.
+    Without ``L`` the observer is chosen with it in view: the Kalman gains of
+    :func:`kalman_observer_candidates` ranked by :func:`cognitive.design.dead_zone.screen_observers`
+    (what a reference damper reaches with each, :func:`screened_observers`), the design run
+    from each of the ``observers`` best with its damper as the start (or ``start``), and with
+    the default gains (:func:`default_kalman_gains`) from ``start``, in that order, until one
+    meets the condition and the margin with a drive-train damping of :data:`GOOD_DAMPING`; of
+    the runs the one that meets the condition, then the nominal modulus margin, with the best
+    drive-train damping on the nominal plant is kept. Every candidate also holds
+    ``targets.max_effort`` (T_ctrl noise from the wheel-speed quantisation; at least the
+    start's). A design that does not meet the condition says so in its report (a note) and
+    with a :class:`DampingInfeasibleWarning`: the OCM keeps damping off rather than switch it
+    in (the validation gate refuses it). ``dead_zone=False``: the design without the condition
+    (the default gains, nothing checked).
 
     The iteration is local, and where it ends depends on the reference mode's damping
-    ``zeta_ref``: with several values each is run and the design with the best drive-train
-    damping on the nominal plant (among those meeting the nominal modulus margin, if any) is
-    kept. A re-design from the active controller needs one (that of the active design).
+    ``zeta_ref``: with several values each is run (and kept as above). A re-design from the
+    active controller needs one (that of the active design).
 
     Returns
     -------
     DesignResult
         Method ``convex``; ``diagnostics["convex"]``: the iteration's
-        :class:`cognitive.convex.ConvexResult` (with the reference damping chosen).
+        :class:`cognitive.convex.ConvexResult` (with the reference damping chosen);
+        ``diagnostics["observer"]``: how the observer was chosen.
     """
 
     targets = targets or ConvexTargets()
-    plants = [nominal] + (uncertainty_corners(nominal) if robust else [])
+    report_plants = [nominal] + (uncertainty_corners(nominal) if robust else [])
+    names = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(report_plants[1:])}
     # the iteration needs a stabilising start; an undamped model leaves the loop without control
     # marginally stable, so the design plants get at least a modal damping of 0.5 % (the
     # report is on the plants as given)
-    report_plants = plants
-    plants = [with_min_damping(q, 0.005) for q in plants]
+    plants = [with_min_damping(q, 0.005) for q in report_plants]
     if designer is None:
         designer = designer_for(ts, len(plants))
     if designer.n_plants != len(plants) or designer.ts != ts:
         raise ValueError(f"the designer was built for {designer.n_plants} plants at ts = {designer.ts}; "
                          f"this design has {len(plants)} at ts = {ts}")
-    if L is None:
-        L = default_kalman_gains(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s)
-    base = with_parts(template_set(nominal, ts, delay_samples), L=L)
-    ols = [lin.open_loop(q.linear(ts), base) for q in plants]
-
-    def response(f_hz):
-        return np.array([lin.loop_response(ol, 2.0 * math.pi * f_hz) for ol in ols])
-
-    def stable(c: DampingController) -> bool:
-        return all(lin.stability_radius(np.linalg.eigvals(lin.closed_loop_matrix(ol, c))) < 1.0 for ol in ols)
-
-    if start is not None and not stable(start):
-        start = None  # the active controller does not stabilise the new plants: start from none
+    max_noise = _max_noise(nominal, targets, w2_noise_rad_s)
+    if max_iter is None:
+        max_iter = 4 if start is not None else 15
+    how = "given" if L is not None else "default"
+    tries = []
+    if L is None and dead_zone:
+        found, n_obs = screened_observers(nominal, ts, delay_samples, targets, robust, w1_noise_rad_s, w2_noise_rad_s)
+        tries = [(L_s, start if start is not None else c_s) for _, L_s, c_s in found[:observers]]
+        how = f"screened: Kalman gains {[i for i, _, _ in found[:observers]]} of {n_obs}, then the default gains"
+    if L is None:  # the default gains from the start given (or none): the design without the screen
+        tries.append((default_kalman_gains(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s), start))
+    else:
+        tries = [(L, start)]
     w0 = 2.0 * math.pi * nominal.f0_hz
-    names = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(report_plants[1:])}
     best = None
-    for zr in (zeta_ref,) if np.isscalar(zeta_ref) else tuple(zeta_ref):
+    ran = 0
+    for k, (L_i, start_i) in enumerate(tries):
+        ran += 1
+        base = with_parts(template_set(nominal, ts, delay_samples), L=L_i)
+        ols = [lin.open_loop(q.linear(ts), base) for q in plants]
 
-        def weight(f_hz, zr=float(zr)):
-            return np.array([reference_weight(q, ts, 2.0 * math.pi * f_hz, zr) for q in plants])
+        def response(f_hz, ols=ols):
+            return np.array([lin.loop_response(ol, 2.0 * math.pi * f_hz) for ol in ols])
 
-        res = designer.design(response, weight, nominal.f0_hz, targets, start=start, check=stable,
-                              gain_scale=(1.0 + nominal.J1_kgm2 / nominal.J2_kgm2) / (w0 * ts),
-                              bisection_steps=4 if start is not None else 5, max_iter=4 if start is not None else 15)  # fmt: skip
-        ps = with_parts(base, controller=res.controller)
-        ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
-        if envelope is not None:
-            ps = ps.model_copy(update={"envelope": envelope})
-        # the report on the plants as given (the design plants may have had damping added)
-        same = all(a is b for a, b in zip(report_plants, plants))
-        rep = design_report(ps, names, ols if same else None)
-        score = (rep.modulus_margin[0] >= targets.min_modulus_margin - 0.005, rep.drive_train_damping[0])
-        if best is None or score > best[0]:
-            best = (score, float(zr), ps, rep, res)
-    _, zr, ps, rep, res = best
+        def stable(c: DampingController, ols=ols) -> bool:
+            return all(lin.stability_radius(np.linalg.eigvals(lin.closed_loop_matrix(ol, c))) < 1.0 for ol in ols)
+
+        if start_i is not None and not stable(start_i):
+            start_i = None  # the active controller does not stabilise the new plants: start from none
+        c0 = start_i or DampingController(num=(0.0, 0.0, 0.0), den=(1.0, 0.0, 0.0, 0.0))
+        dz = DeadZoneCheck(base, names) if dead_zone else None
+        # from a start that holds the condition every step holds it; from one that does not
+        # (no control: the plant's own damping) the path is free and the end is judged
+        hold = dz is not None and dz(c0).met
+        noise = NoiseFigure(ols[0], w2_noise_rad_s)
+        noise_cap = None if max_noise is None else max(max_noise, 1.001 * noise(c0))
+
+        def check(c: DampingController, ols=ols, dz=dz, hold=hold, noise=noise, noise_cap=noise_cap) -> bool:
+            if noise_cap is not None and noise(c) > noise_cap:
+                return False
+            return stable(c, ols) and (not hold or dz.holds(c))
+
+        for zr in (zeta_ref,) if np.isscalar(zeta_ref) else tuple(zeta_ref):
+
+            def weight(f_hz, zr=float(zr)):
+                return np.array([reference_weight(q, ts, 2.0 * math.pi * f_hz, zr) for q in plants])
+
+            res = designer.design(response, weight, nominal.f0_hz, targets, start=start_i, check=check,
+                                  gain_scale=(1.0 + nominal.J1_kgm2 / nominal.J2_kgm2) / (w0 * ts),
+                                  bisection_steps=4 if max_iter <= 4 else 5, max_iter=max_iter)  # fmt: skip
+            ps = with_parts(base, controller=res.controller)
+            ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
+            if envelope is not None:
+                ps = ps.model_copy(update={"envelope": envelope})
+            # scored on the nominal plant as given (the design plants may have had damping added);
+            # the report of the one kept below
+            ol0 = ols[0] if report_plants[0] is plants[0] else lin.open_loop(nominal.linear(ts), base)
+            margin = float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol0, ps))))
+            damping = float(lin.damping_ratio(lin.drive_train_mode(nominal.linear(ts), ps, ol=ol0), ts))
+            score = (dz is None or dz.holds(res.controller), margin >= targets.min_modulus_margin - 0.005, damping)
+            if best is None or score > best[0]:
+                best = (score, float(zr), ps, res, ols, k)
+        if best[0][0] and best[0][1] and best[0][2] >= GOOD_DAMPING:
+            break  # the condition, the margin and a well damped mode: the next observer is not needed
+    _, zr, ps, res, ols, k = best
+    if len(tries) > 1:
+        how += f"; {ran} run, kept: {'the default gains' if k == len(tries) - 1 else 'screened'}"
+    same = all(a is b for a, b in zip(report_plants, plants))
+    rep = design_report(ps, names, ols if same else None)
+    if dead_zone and not rep.dead_zone["met"]:
+        msg = (f"no design for {nominal} with a delay of {delay_samples} ticks holds the dead-zone condition (stable, "
+               f"band modes damped >= {MIN_DAMPING} for the stiffness scaled by any kappa in 0.02 .. 1): "
+               f"worst damping {min(rep.dead_zone['min_damping']):.3f}, radius {max(rep.dead_zone['radius']):.5f}; "
+               f"damping this drive train would add oscillation at the backlash")  # fmt: skip
+        warnings.warn(msg, DampingInfeasibleWarning, stacklevel=2)
+        rep = replace(rep, notes=rep.notes + (msg,))
     prov = (f"cognitive.design.design_convex: nominal {nominal}, ts {ts}, delay {delay_samples}, robust={robust}, "
-            f"{targets}, zeta_ref {zr} of {zeta_ref}; {res.iterations} iterations, {res.solves} solves, {res.status}")
+            f"{targets}, zeta_ref {zr} of {zeta_ref}, dead_zone={dead_zone}, observer {how}; {res.iterations} iterations, "
+            f"{res.solves} solves, {res.status}")  # fmt: skip
     ps = ps.model_copy(update={"id": parameter_set_id(ps), "provenance": prov})
-    return DesignResult(ps, rep, "convex", {"convex": replace(res, zeta_ref=zr)})
+    return DesignResult(ps, rep, "convex", {"convex": replace(res, zeta_ref=zr), "observer": how})
 
 
 @single_threaded

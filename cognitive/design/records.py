@@ -66,7 +66,11 @@ class DesignReport:
     and 1 where |L| = 1 (180 if |L| never reaches 1). ``poles_1_40_hz``: the
     closed-loop poles with a mode from 1 to 40 Hz, as (frequency Hz, damping ratio) pairs.
     ``T_ctrl_noise_Nm``: the RMS of T_ctrl caused by white noise on the CAN wheel speed (the
-    w2 quantisation, std Q/sqrt(12); :func:`control_noise_rms`)."""
+    w2 quantisation, std Q/sqrt(12); :func:`control_noise_rms`). ``dead_zone``: the dead-zone
+    condition on these plants (:mod:`cognitive.design.dead_zone`: stable and every mode in the
+    band damped at least 0.05 with the stiffness scaled by any kappa in 0.02 .. 1), as
+    :meth:`cognitive.design.dead_zone.DeadZoneResult.as_dict` (``met``, per plant the radius, the
+    smallest damping and the worst kappa)."""
 
     plants: tuple[str, ...]
     drive_train_damping: tuple[float, ...]
@@ -82,6 +86,7 @@ class DesignReport:
     plant_parameters: tuple[dict, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
     T_ctrl_noise_Nm: tuple[float, ...] = ()
+    dead_zone: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}

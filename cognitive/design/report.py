@@ -8,27 +8,19 @@ import numpy as np
 
 from cognitive import linear as lin
 from cognitive.blas import single_threaded
-from cognitive.design.frequency import DESIGN_GRID, band_poles, grid_rms, loop_margins, noise_to_ctrl
+from cognitive.design.dead_zone import DeadZoneCheck
+from cognitive.design.frequency import band_poles, control_noise_rms, loop_margins
 from cognitive.design.records import DesignReport, NominalPlant
-from controller.params import DampingController, ParameterSet
+from controller.params import ParameterSet
 
 __all__ = ["control_noise_rms", "design_report"]
-
-
-def control_noise_rms(ol: lin.OpenLoop, c: DampingController, w2_noise_rad_s: float) -> float:
-    """RMS of T_ctrl in Nm caused by white noise of std ``w2_noise_rad_s`` on the CAN wheel
-    speed, in the loop closed by ``c``, over the design's frequency grid (what
-    ``DesignTargets.max_effort`` bounds, in other units)."""
-    w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
-    H, Nv = lin.frequency_responses(ol, w)
-    return grid_rms(noise_to_ctrl(lin.gc_at(c, np.exp(-1j * w * ol.ts)), H, Nv)) * w2_noise_rad_s
 
 
 @single_threaded
 def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=None,
                   w2_noise_rad_s: float = 0.5 / math.sqrt(12.0)) -> DesignReport:
-    """Closed-loop poles, drive-train damping, band damping, margins and T_ctrl noise (for
-    w2 noise of std ``w2_noise_rad_s``) on each plant; ``open_loops``: the plants'
+    """Closed-loop poles, drive-train damping, band damping, margins, T_ctrl noise (for
+    w2 noise of std ``w2_noise_rad_s``) and the dead-zone condition on each plant; ``open_loops``: the plants'
     :class:`cognitive.linear.OpenLoop` with ``ps``'s observer, if already built."""
     ts = ps.sample_time_s
     dd, df, bd, mm, mp, gm, pm, poles, noise = [], [], [], [], [], [], [], [], []
@@ -54,4 +46,5 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=
                     "backlash_half_width_rad": p.backlash_half_width_rad, "f0_hz": p.f0_hz} for p in plants.values())  # fmt: skip
     return DesignReport(tuple(plants), tuple(dd), tuple(df), tuple(bd), tuple(mm), tuple(mp),
                         lin.observer_spectral_radius(ps), float(np.sum(b) / np.sum(ps.controller.den)),
-                        tuple(gm), tuple(pm), tuple(poles), params, T_ctrl_noise_Nm=tuple(noise))
+                        tuple(gm), tuple(pm), tuple(poles), params, T_ctrl_noise_Nm=tuple(noise),
+                        dead_zone=DeadZoneCheck(ps, plants)(ps.controller).as_dict())

@@ -200,6 +200,8 @@ def run(config: ExperimentConfig | str | Path, out: str | Path | None = None, *,
                      "initial_set": su.ps0.id, "design_model": dataclasses.asdict(su.nominal), "scenarios": {}}  # fmt: skip
     if su.report is not None:
         summary["design_report"] = su.report.as_dict()
+    if su.damping_off is not None:
+        summary["damping_off"] = su.damping_off
     if su.pareto is not None:
         _pareto_summary(summary, su.pareto, su.ps0, su.pareto_used)
     if su.identification_doc is not None:

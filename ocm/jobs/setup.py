@@ -54,6 +54,7 @@ class Setup:
     pareto: object = None
     pareto_used: list | None = None
     timings: dict = dataclasses.field(default_factory=dict)
+    damping_off: str | None = None  # why the OCM starts with damping off although a design was asked for
 
     def fixed_ocm(self) -> OCM:
         """The OCM with the first design and no cognitive layer (mode ``fixed``)."""
@@ -91,9 +92,18 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     rep = None
     t0 = time.perf_counter()
     pareto = None
+    damping_off = None
     if oc.mode != "off" or any(s.candidates for s in cfg.scenario):
         first = _first_design(oc.design, design, nominal, ts, N, env)
         ps0, rep, pareto = first.parameter_set, first.report, first.pareto  # pareto: the front of design = "pareto"
+        dz = getattr(rep, "dead_zone", None) or {}
+        if oc.mode != "off" and dz and not dz.get("met", True):
+            # damping that the backlash can turn into a limit cycle: the OCM keeps it off (the
+            # gate would refuse the set as a candidate for the same reason)
+            damping_off = (f"the first design {ps0.id} does not hold the dead-zone condition (band damping "
+                           f"{min(dz['min_damping']):.3f}, radius {max(dz['radius']):.5f} for the stiffness scaled by "
+                           f"0.02 .. 1): damping stays off")  # fmt: skip
+            ps0 = off_set(ps0)
     else:  # damping off throughout: the default observer and no controller
         ps0 = _template(nominal, ts, N, env)
     used = None  # the objectives of the design used, when it is not one of the Pareto set's
@@ -109,7 +119,8 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     analysis = ModelAnalysis(nominal, model, cfg.sensors, cfg.timing, spread=oc.uncertainty_spread)
     mon = MonitorConfig(ts=ts, f0_hz=nominal.f0_hz, J1_kgm2=nominal.J1_kgm2, w1_quantum_rad_s=_w1_quantum(cfg),
                         max_twist_rad=_max_twist(cfg, nominal))  # fmt: skip
-    return Setup(cfg, ps0, rep, model, nominal, env, design, scfg, analysis, mon, ident, ident_doc, pareto, used, timings)
+    return Setup(cfg, ps0, rep, model, nominal, env, design, scfg, analysis, mon, ident, ident_doc, pareto, used, timings,
+                 damping_off)  # fmt: skip
 
 
 def user_objectives(cfg: ExperimentConfig, search_path=()) -> dict:

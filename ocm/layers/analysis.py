@@ -41,15 +41,18 @@ class ModelAnalysis:
         -------
         LoopAnalysis
             The observer's spectral radius and, per plant (the model and its corners), the
-            closed loop's stability radius and the modulus margin.
+            closed loop's stability radius and the modulus margin; the dead-zone condition over
+            those plants.
         """
         out = {}
-        for name, p in self.plants.items():
-            ol = lin.open_loop(p.linear(ps.sample_time_s), ps)
+        dz = ds.DeadZoneCheck(ps, self.plants)
+        for j, name in enumerate(self.plants):
+            ol = dz.loops[j][-1]  # kappa = 1: the plant itself
             z = np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))
             mm = float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol, ps))))
             out[name] = (lin.stability_radius(z), mm)
-        return LoopAnalysis(lin.observer_spectral_radius(ps), out)
+        d = dz(ps.controller)
+        return LoopAnalysis(lin.observer_spectral_radius(ps), out, (max(d.radius), min(d.min_damping)))
 
     @staticmethod
     def drives() -> dict[str, DriveConfig]:

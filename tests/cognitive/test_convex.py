@@ -52,7 +52,11 @@ def test_designs_from_2_to_20_hz_reach_damping_and_margin(designer, f0, J1, J2):
     p = plant(f0, J1, J2)
     found = ds.design_convex(p, TS, N, designer=designer)
     ps, rep, res = found.parameter_set, found.report, found.diagnostics["convex"]
-    assert rep.drive_train_damping[0] >= 0.5, (rep.drive_train_damping, res)
+    # the dead-zone condition first (stable and damped for every stiffness the backlash leaves);
+    # at 20 Hz it costs drive-train damping: 0.40 where the design without it reached 0.65 (and
+    # went unstable on the shaft softened below 0.3)
+    assert rep.dead_zone["met"], rep.dead_zone
+    assert rep.drive_train_damping[0] >= (0.5 if f0 < 20.0 else 0.35), (rep.drive_train_damping, res)
     assert rep.modulus_margin[0] >= 0.5 - 0.005
     assert min(rep.modulus_margin[1:]) >= 0.45 - 0.005  # the corners' bound
     assert max(rep.max_abs_pole) < 1.0
@@ -67,9 +71,11 @@ def test_redesign_from_the_active_controller_keeps_the_bounds(designer):
     found = ds.design_convex(p, TS, N, designer=designer)
     ps, rep, res = found.parameter_set, found.report, found.diagnostics["convex"]
     drifted = p.scaled(C=0.8, backlash=1.5)
-    found = ds.design_convex(drifted, TS, N, designer=designer, start=ps.controller, zeta_ref=res.zeta_ref)
+    found = ds.design_convex(drifted, TS, N, designer=designer, L=ds.observer_gains(ps), start=ps.controller,
+                             zeta_ref=res.zeta_ref)  # as the OCM re-designs: the active observer and controller
     ps2, rep2, res2 = found.parameter_set, found.report, found.diagnostics["convex"]
     assert rep2.modulus_margin[0] >= 0.5 - 0.005 and rep2.drive_train_damping[0] >= 0.5
+    assert rep2.dead_zone["met"]  # held from the active controller, which holds it
     assert res2.solves <= res.solves  # warm: a few iterations
 
 

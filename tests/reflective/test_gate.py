@@ -31,7 +31,7 @@ def test_a_designed_set_passes_every_check_and_converts_back_exactly(setup):
     res = validate_static(c, limits, analysis)
     assert res.passed, res.reason
     names = [k.name for k in res.checks]
-    assert names == ["finite", "gc_at_1", "controller_poles", "envelope", "observer", "closed_loop"]
+    assert names == ["finite", "gc_at_1", "controller_poles", "envelope", "observer", "closed_loop", "dead_zone"]
     assert res.parameter_set == ps  # the same bits under the same id
     dyn = validate_dynamic(res.parameter_set, limits, analysis)
     assert [k.name for k in dyn] == ["manoeuvre:tip_in", "manoeuvre:tip_out", "manoeuvre:zero_crossing"]
@@ -92,6 +92,23 @@ def test_bad_candidates_are_rejected_by_the_check_that_names_the_problem(setup, 
     assert not res.passed and res.parameter_set is None
     assert res.checks[-1].name == check and not res.checks[-1].passed
     assert res.reason == res.checks[-1].message
+
+
+def test_a_set_the_backlash_can_destabilise_is_rejected_by_the_dead_zone_check(setup):
+    """The convex design without the dead-zone condition (the default Kalman gains, nothing
+    checked) is stable with its margin on the paper plant and its corners, and unstable on the
+    shaft softened to a tenth (a slow mode at 0.5 - 1 Hz, benchmarks/dead_zone.py): the gate
+    refuses it, naming the check."""
+    ps, analysis, limits = setup
+    blind = ds.design_convex(analysis.nominal, TS, N, zeta_ref=1.4, dead_zone=False,
+                             envelope=Envelope(T_ctrl_max_Nm=100.0)).parameter_set  # fmt: skip
+    res = validate_static(Candidate.from_parameter_set(blind), limits, analysis)
+    assert not res.passed and res.parameter_set is None
+    assert [k.name for k in res.checks][-2:] == ["closed_loop", "dead_zone"] and res.checks[-2].passed
+    assert "softened by the backlash" in res.reason
+    # the same set with the check switched off passes
+    off = dataclasses.replace(limits, min_dead_zone_damping=None)
+    assert validate_static(Candidate.from_parameter_set(blind), off, analysis).passed
 
 
 def test_shadow_verdict():

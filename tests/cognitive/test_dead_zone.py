@@ -1,0 +1,112 @@
+"""The dead-zone condition (cognitive.design.dead_zone): the loop for every stiffness the
+backlash leaves, computed right (batched poles = the loop's own eigenvalues, the plant swap =
+a fresh open loop), met by the default design, broken by the design that does not look at it,
+and refused by the OCM (damping off) where no design meets it."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from cognitive import design as ds
+from cognitive import linear as lin
+from cognitive.design.dead_zone import KAPPAS, MIN_DAMPING, DeadZoneCheck, band, reference_damper
+from tests.conftest import two_mass
+
+TS, N = 0.001, 10
+
+
+def _paper(f0=7.0):
+    """The paper's drive (the vehicle lumped into J2), its first mode moved to ``f0``."""
+    from ocm.evaluate.paper import paper_setup
+
+    p = ds.NominalPlant.from_plant(paper_setup()[0])
+    return p.scaled(C=(f0 / p.f0_hz) ** 2)
+
+
+def test_the_plant_swap_gives_the_open_loop_of_that_plant():
+    p = _paper()
+    ps = ds.with_parts(ds.template_set(p, TS, N), L=ds.default_kalman_gains(p, TS, N))
+    base = lin.open_loop(p.linear(TS), ps)
+    for q in (p.scaled(C=0.05), p.scaled(J2=1.3, C=0.7), p.scaled(C=2.0)):
+        a, b = lin.with_plant(base, q.linear(TS)), lin.open_loop(q.linear(TS), ps)
+        for x, y in ((a.A, b.A), (a.B, b.B), (a.C, b.C), (a.E, b.E)):
+            assert np.array_equal(x, y)
+        assert a.f0_hz == b.f0_hz
+
+
+def test_batched_poles_are_the_closed_loops_eigenvalues_and_the_figures_follow():
+    p = _paper()
+    ps = ds.with_parts(ds.template_set(p, TS, N), L=ds.default_kalman_gains(p, TS, N))
+    c = reference_damper(p, TS, 0.3)
+    chk = DeadZoneCheck(ps, ds.with_corners(p))
+    lo, hi = band(p.f0_hz, TS)
+    radius, zmin = [], []
+    for j, loops in enumerate(chk.loops):
+        batched = chk._poles(c, j)
+        r_j, z_j = 0.0, 1.0
+        for k, ol in enumerate(loops):
+            z = np.linalg.eigvals(lin.closed_loop_matrix(ol, c))
+            # (the delay lines' poles at 0 are defective: rounding moves them by 1e-4 either way)
+            big = lambda x: np.sort_complex(x[np.abs(x) > 0.05])  # noqa: E731
+            assert np.allclose(big(batched[k]), big(z), atol=1e-9)
+            r_j = max(r_j, lin.stability_radius(z))
+            b = ds.band_poles(z, TS, lo, hi)
+            z_j = min(z_j, float(np.min(lin.damping_ratio(b, TS)))) if b.size else z_j
+        radius.append(r_j)
+        zmin.append(z_j)
+    res = chk(c)
+    assert np.allclose(res.radius, radius, rtol=0, atol=1e-12) and np.allclose(res.min_damping, zmin, atol=1e-9)
+    assert res.met == (max(radius) < 1.0 and min(zmin) >= MIN_DAMPING) == chk.holds(c)
+
+
+def test_band_and_kappa_grid():
+    assert band(7.0, TS) == (1.0, 40.0) and band(30.0, TS) == (1.0, 60.0) and band(300.0, TS) == (1.0, 400.0)
+    assert KAPPAS[0] == pytest.approx(0.02) and KAPPAS[-1] == 1.0
+    p = _paper()
+    with pytest.raises(ValueError, match="end at 1"):
+        DeadZoneCheck(ds.template_set(p, TS, N), {"n": p}, np.array([0.1, 0.5]))
+
+
+@pytest.mark.slow
+def test_the_default_design_meets_it_and_the_blind_one_breaks_it():
+    """The paper drive: the default convex design holds the condition; the same design without
+    it (the default Kalman gains) has a slow mode of the softened shaft outside the unit circle
+    (benchmarks/dead_zone.py: |z| 1.0004 at kappa <= 0.1), which its report says."""
+    p = _paper()
+    good = ds.design_convex(p, TS, N)
+    blind = ds.design_convex(p, TS, N, dead_zone=False)
+    assert good.report.dead_zone["met"] and min(good.report.dead_zone["min_damping"]) >= MIN_DAMPING
+    assert max(good.report.dead_zone["radius"]) < 1.0
+    assert not blind.report.dead_zone["met"] and max(blind.report.dead_zone["radius"]) > 1.0
+    assert min(blind.report.dead_zone["worst_kappa"]) <= 0.15
+    # what the report says is what the check computes
+    chk = DeadZoneCheck(good.parameter_set, ds.with_corners(p))
+    assert chk(good.parameter_set.controller).as_dict() == good.report.dead_zone
+    assert good.report.modulus_margin[0] >= 0.5 - 0.005 and good.report.drive_train_damping[0] >= 0.5
+
+
+@pytest.mark.slow
+def test_a_drive_no_design_can_damp_safely_is_said_so_and_left_undamped(tmp_path):
+    """A 50 Hz drive behind the 40 Hz torque loop and a 10 ms CAN delay: no design holds the
+    condition; the design warns and notes it, and the OCM starts and stays with damping off
+    (T_ctrl = 0) rather than add oscillation at the backlash."""
+    import ocm
+    from ocm.config import parse_config
+
+    plant = two_mass(50.0, 0.1, 0.35, damping_Nms_per_rad=0.05, backlash_half_width_rad=0.02)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = ds.design_convex(ds.NominalPlant.from_plant(plant), TS, N)
+    assert any(issubclass(w.category, ds.DampingInfeasibleWarning) for w in caught)
+    assert not r.report.dead_zone["met"] and any("dead-zone condition" in n for n in r.report.notes)
+    cfg = parse_config({"plant": plant.model_dump(mode="json"), "sensors": {"w2_delay_samples": N},
+                        "ocm": {"mode": "fixed"}, "scenario": [{"name": "tip", "duration_s": 1.0}]})  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ds.DampingInfeasibleWarning)
+        res = ocm.run(cfg, tmp_path / "out")
+    assert "dead-zone condition" in res.summary["damping_off"]
+    assert res.summary["initial_set"] == "off"
+    assert np.all(res.scenarios["tip"].signals["T_ctrl_Nm"] == 0.0)
+    assert math.isfinite(res.summary["design_report"]["dead_zone"]["radius"][0])
