@@ -2,8 +2,9 @@
 the paper scenario's plant, run on the nonlinear loop (backlash, CAN delay, w2 quantisation,
 the envelope) over the seed's drive, without and with control.
 
-Reports, as one JSON object per design variant (the default targets without and with the
-seed's backlash model in the observer): the linear design report, the KPIs on the nominal
+Reports, as one JSON object per design: the default method (``convex``), and beside it the
+differential-evolution design (``evolution``) without and with the seed's backlash model in
+the observer: the linear design report (with the dead-zone condition), the KPIs on the nominal
 plant, on the four corners J2 x (0.7 | 1.3), C x (0.7 | 1.3) with the backlash doubled (the
 design unchanged), on the extended validation model (tyre with relaxation, progressive
 stiffness, contact damping, friction, ripple), and the growth of the oscillation at the
@@ -14,11 +15,19 @@ its stiffness scaled to a first mode from 2 to 40 Hz (10 ticks of CAN delay), an
 15 Hz with a 20-tick delay and with J1 x 3 and a 5-tick delay: the nominal KPIs, the
 linear damping, margin and T_ctrl noise, and the settling on the four corners.
 
-Usage: python benchmarks/damping.py [--quick] [--general]   (quick: fewer design iterations)
+With ``--grid`` (the general-damping issue's benchmark): the default design (``convex``) on
+a grid a user would recognise: first modes 2 - 50 Hz with the wheel speed in frames of 1, 10
+and 20 ms, and around 7, 20 and 40 Hz one factor at a time (J1/J2 0.25 and 1, CAN delay 5 and
+20 ms, a 100 Hz torque loop, backlash 0.005 and 0.05 rad, 10 ms frames with 2 ms jitter);
+per case the design report's dead-zone condition and the nonlinear loop's KPIs of the design.
+``--save`` writes benchmarks/results/damping-grid-DATE.json and docs/figures/damping_grid.png.
+
+Usage: python benchmarks/damping.py [--quick] [--general | --grid [--save]]   (quick: fewer design iterations)
 """
 
 from __future__ import annotations
 
+import datetime
 import json
 import sys
 import time
@@ -42,11 +51,17 @@ def measure(quick: bool) -> list[dict]:
     N = sensors.w2_delay_samples
     p = ds.NominalPlant.from_plant(plant)
     out = []
-    variants = {"none": ds.DesignTargets(observer_backlash="none"), "model": ds.DesignTargets(observer_backlash="model")}
-    for variant, targets in variants.items():
+    env = Envelope(T_ctrl_max_Nm=100.0)
+    variants = {
+        "convex": lambda: ds.design_convex(p, timing.sample_time_s, N, envelope=env),  # the default method
+        "evolution": lambda: ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40, envelope=env),
+        "evolution, observer backlash": lambda: ds.design_parameter_set(
+            p, timing.sample_time_s, N, maxiter=20 if quick else 40, targets=ds.DesignTargets(observer_backlash="model"),
+            envelope=env),
+    }  # fmt: skip
+    for variant, make in variants.items():
         t0 = time.perf_counter()
-        found = ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40, targets=targets,
-                                          envelope=Envelope(T_ctrl_max_Nm=100.0))
+        found = make()
         ps, rep = found.parameter_set, found.report
         design_s = time.perf_counter() - t0
         res = {"variant": variant, "design_s": round(design_s, 2), "provenance": ps.provenance,
@@ -90,6 +105,113 @@ def measure_general(quick: bool) -> list[dict]:
     return out
 
 
+#: the grid of --grid: first modes, and the variations of one factor at a time around the base
+#: case (the paper drive: J1/J2 0.058 with the vehicle lumped into J2, 10 ms CAN delay, wheel
+#: speed every 1 ms, 40 Hz torque loop, backlash +-0.02 rad)
+GRID_F0 = (2.0, 3.0, 5.0, 7.0, 10.0, 15.0, 20.0, 30.0, 40.0, 50.0)
+GRID_FRAMES = (1, 10, 20)
+GRID_VARIANTS = {"J1/J2 0.25": {"ratio": 0.25}, "J1/J2 1": {"ratio": 1.0}, "delay 5 ms": {"delay": 5},
+                 "delay 20 ms": {"delay": 20}, "torque loop 100 Hz": {"motor_hz": 100.0},
+                 "backlash 0.005": {"backlash": 0.005}, "backlash 0.05": {"backlash": 0.05},
+                 "frames 10 ms, jitter 2 ms": {"frame": 10, "jitter": 2}}  # fmt: skip
+GRID_VARIANT_F0 = (7.0, 20.0, 40.0)
+GRID_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "settling_time_s",
+             "settling_time_uncontrolled_s", "max_abs_T_ctrl_Nm", "crossing_growth_max", "stationary_torque_change")  # fmt: skip
+
+
+def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int = 10, motor_hz: float = 40.0,
+              backlash: float = 0.02, jitter: int = 0) -> dict:
+    """One drive train of the grid: the paper's with its first mode at ``f0`` (stiffness
+    scaled), J1 = ``ratio`` times the effective J2 if given, the CAN delay, frame period and
+    jitter of the wheel speed, the torque loop's bandwidth and the backlash; the default design
+    (``convex``, on the true model, no identification) and the nonlinear loop's KPIs."""
+    import warnings
+
+    from sim.plant import effective_J2, first_mode_hz
+
+    plant0, sensors0, timing = paper_setup()
+    upd = {"backlash_half_width_rad": backlash, "motor": plant0.motor.model_copy(update={"bandwidth_hz": motor_hz})}
+    if ratio is not None:
+        upd["J1_kgm2"] = ratio * effective_J2(plant0)
+    pl = plant0.model_copy(update=upd)
+    plant = pl.model_copy(update={"stiffness_Nm_per_rad": pl.stiffness_Nm_per_rad * (f0 / first_mode_hz(pl)) ** 2})
+    sensors = sensors0.model_copy(update={"w2_delay_samples": delay, "w2_frame_period_samples": frame,
+                                          "w2_jitter_samples": jitter})  # fmt: skip
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ds.DampingInfeasibleWarning)
+        found = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, delay,
+                                 envelope=Envelope(T_ctrl_max_Nm=100.0))  # fmt: skip
+    design_s = time.perf_counter() - t0
+    rep = found.report
+    res = {"f0_hz": f0, "frame_ms": frame, "jitter_ms": jitter, "J1_over_J2": plant.J1_kgm2 / effective_J2(plant),
+           "delay_ms": delay, "torque_loop_hz": motor_hz, "backlash_rad": backlash, "design_s": round(design_s, 2),
+           "dead_zone_met": bool(rep.dead_zone["met"]), "dead_zone_min_damping": min(rep.dead_zone["min_damping"]),
+           "dead_zone_radius": max(rep.dead_zone["radius"]), "damping": rep.drive_train_damping[0],
+           "modulus_margin": rep.modulus_margin[0], "T_ctrl_noise_Nm": rep.T_ctrl_noise_Nm[0],
+           "observer": found.diagnostics["observer"]}  # fmt: skip
+    # what the OCM runs: the design if it holds the dead-zone condition, else damping off
+    res["damped"] = res["dead_zone_met"]
+    k = damping_report(plant, sensors, timing, found.parameter_set)
+    res["design_on_loop"] = {key: float(k[key]) for key in GRID_KEYS}
+    return res
+
+
+def measure_grid() -> dict:
+    cases = [dict(f0=f0, frame=fr) for fr in GRID_FRAMES for f0 in GRID_F0]
+    cases += [dict(f0=f0, **v) for v in GRID_VARIANTS.values() for f0 in GRID_VARIANT_F0]
+    out = {"date": datetime.date.today().isoformat(), "method": "convex (the default)", "cases": []}
+    t0 = time.perf_counter()
+    for c in cases:
+        r = grid_case(**c)
+        out["cases"].append(r)
+        print(json.dumps({k: r[k] for k in ("f0_hz", "frame_ms", "J1_over_J2", "delay_ms", "torque_loop_hz", "backlash_rad",
+                                             "design_s", "dead_zone_met")} | r["design_on_loop"]), file=sys.stderr, flush=True)  # fmt: skip
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    return out
+
+
+def grid_figure(res: dict, path: Path) -> None:
+    """Band damping (dB) over the first mode, one line per frame period; open markers where the
+    design does not hold the dead-zone condition (the OCM keeps damping off there)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for fr in GRID_FRAMES:
+        rows = [c for c in res["cases"] if c["frame_ms"] == fr and c["jitter_ms"] == 0 and abs(c["J1_over_J2"] - 0.0583) < 0.01
+                and c["delay_ms"] == 10 and c["torque_loop_hz"] == 40.0 and c["backlash_rad"] == 0.02]  # fmt: skip
+        f = [c["f0_hz"] for c in rows]
+        db = [c["design_on_loop"]["peak_reduction_db"] for c in rows]
+        (line,) = ax.plot(f, db, "-", label=f"wheel speed every {fr} ms")
+        for c, x, y in zip(rows, f, db):
+            ax.plot(x, y, "o", color=line.get_color(), mfc=line.get_color() if c["dead_zone_met"] else "white")
+    ax.axhline(20.0, color="0.5", lw=0.8, ls="--")
+    ax.set_xscale("log")
+    ax.set_xticks(GRID_F0)
+    ax.set_xticklabels([f"{x:g}" for x in GRID_F0])
+    ax.set_xlabel("first mode of the drive train (Hz)")
+    ax.set_ylabel("shaft-torque peak reduction in the band (dB)")
+    ax.set_title("default design on the nonlinear loop; open marker: dead-zone condition not met (OCM keeps damping off)",
+                 fontsize=8)  # fmt: skip
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 if __name__ == "__main__":
     quick = "--quick" in sys.argv
-    print(json.dumps(measure_general(quick) if "--general" in sys.argv else measure(quick), indent=1))
+    if "--grid" in sys.argv:
+        res = measure_grid()
+        text = json.dumps(res, indent=1)
+        print(text)
+        if "--save" in sys.argv:
+            root = Path(__file__).resolve().parent
+            (root / "results" / f"damping-grid-{res['date']}.json").write_text(text + "\n")
+            grid_figure(res, root.parent / "docs" / "figures" / "damping_grid.png")
+    else:
+        print(json.dumps(measure_general(quick) if "--general" in sys.argv else measure(quick), indent=1))

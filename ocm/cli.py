@@ -299,12 +299,20 @@ def design(
     from ocm.jobs.design import design_file
     from ocm.plugins import PluginError
 
+    import warnings
+
+    from cognitive.design import DampingInfeasibleWarning
+
     try:
         cfg, search_path = _load(config)
-        doc = design_file(cfg, out, identification, search_path)
+        with warnings.catch_warnings():  # said once, in the document and on stderr below
+            warnings.simplefilter("ignore", DampingInfeasibleWarning)
+            doc = design_file(cfg, out, identification, search_path)
     except (ConfigError, IdentificationError, PluginError) as e:
         _fail_input(str(e))
     typer.echo(json.dumps(doc, indent=2))
+    if "warning" in doc:
+        typer.echo(f"warning: {doc['warning']}", err=True)
 
 
 @app.command("export-c")

@@ -22,7 +22,8 @@ def design_file(cfg: ExperimentConfig, out: Path, identification: Path | None = 
     """A parameter set for ``cfg``'s ``[nominal]`` model (with the estimates of an
     ``identification.json`` put in, if given) by the config's ``[ocm] design`` method and
     envelope, written to ``out`` (JSON, as ``ocm replay`` and ``ocm export-c`` read it);
-    returns the set's id, the model and the design report."""
+    returns the set's id, the model and the design report's figures, with a ``warning`` where
+    the set does not hold the dead-zone condition."""
     model = cfg.nominal_plant
     taken = {}
     if identification is not None:
@@ -44,6 +45,13 @@ def design_file(cfg: ExperimentConfig, out: Path, identification: Path | None = 
     res = method(ds.NominalPlant.from_plant(model), cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples, env)
     write_text(Path(out), res.parameter_set.model_dump_json(indent=2))
     rep = res.report
-    return {"parameter_set": res.parameter_set.id, "out": str(out), "method": res.method, "identified": taken,
-            "drive_train_damping": rep.drive_train_damping[0], "modulus_margin": rep.modulus_margin[0],
-            "min_damping_1_40_hz": list(rep.min_damping_1_40_hz)}
+    dz = getattr(rep, "dead_zone", None) or {}
+    out_doc = {"parameter_set": res.parameter_set.id, "out": str(out), "method": res.method, "identified": taken,
+               "drive_train_damping": rep.drive_train_damping[0], "modulus_margin": rep.modulus_margin[0],
+               "min_damping_1_40_hz": list(rep.min_damping_1_40_hz)}  # fmt: skip
+    if dz:
+        out_doc["dead_zone"] = {"met": dz["met"], "min_damping": min(dz["min_damping"]), "radius": max(dz["radius"])}
+        if not dz["met"]:
+            out_doc["warning"] = ("the set does not hold the dead-zone condition: the OCM would keep damping off with it "
+                                  "(its validation gate refuses it); " + "; ".join(n for n in rep.notes if "dead-zone" in n))  # fmt: skip
+    return out_doc

@@ -186,10 +186,15 @@ class _Drive:
         cnt = {name: float(v[0]) for name, v in lp.rt_counters(self.loop, self.state).items()}
         self.monitor_state, obs = monitor_step(self.monitor_now, self.monitor_state, sig, cnt)
         if self.supervisor_state.mode == Mode.SHADOW and self.supervisor_state.candidate is not None:
-            if self.shadow is None:  # the candidate's observer, started from the live one's state
+            if self.shadow is None:
+                # the candidate's observer, started from the live one's state at this tick
+                # boundary: it replays the periods from here on (this period's signals came
+                # before the state it starts from; replaying them set a slow observer off by a
+                # period, and a candidate equal to the active set failed its shadow 1.5-fold)
                 self.shadow = start_shadow(self.loop, self.state, self.supervisor_state.candidate, self.monitor_state.sos_wide)
-            self.shadow, rms_a, rms_c = shadow_step(self.shadow, self.monitor_state.sos_wide, sig)
-            obs = dataclasses.replace(obs, innovation_active=rms_a, innovation_candidate=rms_c)
+            else:
+                self.shadow, rms_a, rms_c = shadow_step(self.shadow, self.monitor_state.sos_wide, sig)
+                obs = dataclasses.replace(obs, innovation_active=rms_a, innovation_candidate=rms_c)
         else:
             self.shadow = None
         return obs

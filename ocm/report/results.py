@@ -61,6 +61,8 @@ def results_report(out: Path) -> Path:
              f"<p>mode <b>{html.escape(summary['mode'])}</b>, design method <code>{html.escape(summary['design'])}</code>, "
              f"first mode of the design model {summary['first_mode_hz']:.3f} Hz, initial parameter set "
              f"<code>{html.escape(summary['initial_set'])}</code>.</p>"]  # fmt: skip
+    if summary.get("damping_off"):
+        parts.append(f"<p><b>Damping off:</b> {html.escape(summary['damping_off'])}.</p>")
     # KPI table, one column per scenario (and per fixed / adaptive)
     sc = summary["scenarios"]
     cols, data = [], []
@@ -139,8 +141,12 @@ def results_report(out: Path) -> Path:
         keys = ("drive_train_damping", "drive_train_frequency_hz", "min_damping_1_40_hz", "modulus_margin", "gain_margin",
                 "phase_margin_deg", "max_abs_pole")  # fmt: skip
         rows = [[p] + [dr[k][i] if i < len(dr.get(k) or ()) else None for k in keys] for i, p in enumerate(dr["plants"])]
+        dz = dr.get("dead_zone") or {}
+        dz_text = (f"; dead-zone condition (stiffness x 0.02 .. 1) {'met' if dz['met'] else 'NOT met'}: band damping "
+                   f"{fmt(min(dz['min_damping']))}, radius {fmt(max(dz['radius']))}") if dz else ""  # fmt: skip
         parts += ["<h2>Design report (initial set)</h2>",
-                  f"<p>G_c(1) = {fmt(dr['Gc_at_1'])}; observer spectral radius {fmt(dr['observer_spectral_radius'])}</p>",
+                  f"<p>G_c(1) = {fmt(dr['Gc_at_1'])}; observer spectral radius {fmt(dr['observer_spectral_radius'])}"
+                  f"{dz_text}</p>",
                   table(rows, ["plant"] + list(keys)),
                   img(fig, "root_locus.png", "root locus of the damping loop (seed Fig. 5)"),
                   img(fig, "pareto_front.png", "the designs' objectives, the Pareto front and the target vector's choice"),

@@ -54,6 +54,18 @@ def test_candidates_are_validated_shadowed_switched_and_bad_ones_rejected(setup)
     assert np.max(np.abs(np.diff(Tc))) <= 2.0e4 * TS * (1 + 1e-9)
 
 
+def test_a_candidate_equal_to_the_active_set_passes_its_shadow_run(setup):
+    """The shadow run replays the candidate's observer from the live one's state; a twin of the
+    active set must see the same innovations. Started at the end of its first period and fed
+    that period's signals, the replay was a period behind its state: with the slow observer of
+    the dead-zone design the twin's innovation was 1.5 times the active set's and it failed."""
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    twin = Candidate.from_parameter_set(ps.model_copy(update={"id": "twin"}))
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=5.0), ps, sup, mon, (Injection(3.0, candidate=twin),))
+    assert [t.dst for t in r.transitions] == ["CANDIDATE_VALIDATION", "SHADOW", "CROSSFADE", "NOMINAL"]
+    assert r.active_ids[-1] == "twin"
+
+
 DETECTABLE = ("w2_lost", "w2_nan", "w1_nan", "w1_glitch", "w1_stuck", "T_mot_nan")
 
 
