@@ -22,7 +22,7 @@ and 20 ms, and around 7, 20 and 40 Hz one factor at a time (J1/J2 0.25 and 1, CA
 per case the design report's dead-zone condition and the nonlinear loop's KPIs of the design.
 ``--save`` writes benchmarks/results/damping-grid-DATE.json and docs/figures/damping_grid.png.
 
-Usage: python benchmarks/damping.py [--quick] [--general | --grid [--save]]   (quick: fewer design iterations)
+Usage: python benchmarks/damping.py [--quick] [--general | --grid [--save] | --figure GRID.json]   (quick: fewer design iterations)
 """
 
 from __future__ import annotations
@@ -175,6 +175,7 @@ def grid_figure(res: dict, path: Path) -> None:
     """Band damping (dB) over the first mode, one line per frame period; open markers where the
     design does not hold the dead-zone condition (the OCM keeps damping off there)."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -190,6 +191,7 @@ def grid_figure(res: dict, path: Path) -> None:
             ax.plot(x, y, "o", color=line.get_color(), mfc=line.get_color() if c["dead_zone_met"] else "white")
     ax.axhline(20.0, color="0.5", lw=0.8, ls="--")
     ax.set_xscale("log")
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xticks(GRID_F0)
     ax.set_xticklabels([f"{x:g}" for x in GRID_F0])
     ax.set_xlabel("first mode of the drive train (Hz)")
@@ -205,7 +207,10 @@ def grid_figure(res: dict, path: Path) -> None:
 
 if __name__ == "__main__":
     quick = "--quick" in sys.argv
-    if "--grid" in sys.argv:
+    if "--figure" in sys.argv:  # the figure again from a saved grid: --figure RESULTS.json
+        grid_figure(json.loads(Path(sys.argv[sys.argv.index("--figure") + 1]).read_text()),
+                    Path(__file__).resolve().parent.parent / "docs" / "figures" / "damping_grid.png")  # fmt: skip
+    elif "--grid" in sys.argv:
         res = measure_grid()
         text = json.dumps(res, indent=1)
         print(text)
