@@ -1,4 +1,8 @@
-"""The dead-zone condition of the general-damping issue, measured on the default design as it is.
+"""The dead-zone condition of the general-damping issue, measured on the default design.
+
+``benchmarks/results/dead_zone-before-2026-12-21.json`` is this script's run on the default
+before the condition was built in (commit a38acbc): it failed on every plant. ``--blind``
+measures today's design without the condition (``design_convex(..., dead_zone=False)``).
 
 The backlash's describing function makes the shaft's effective stiffness any fraction kappa of
 C (near 0 while the gap is crossed). For first modes from 2 to 50 Hz (the paper plant with its
@@ -9,7 +13,7 @@ closed-loop |pole| without the free-rolling one (< 1: stable), the smallest damp
 closed-loop modes from 1 to 40 Hz, and the kappas that break "stable and every mode from 1 to
 40 Hz damped at least 0.05".
 
-Usage: python benchmarks/dead_zone.py [--save]   (one JSON object; --save: benchmarks/results/)
+Usage: python benchmarks/dead_zone.py [--blind] [--save]   (one JSON object; --save: benchmarks/results/)
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ def main() -> None:
     for f0 in F0S:
         p = base.scaled(C=(f0 / base.f0_hz) ** 2)
         t0 = time.perf_counter()
-        r = ds.design_convex(p, timing.sample_time_s, 10)
+        r = ds.design_convex(p, timing.sample_time_s, 10, dead_zone="--blind" not in sys.argv)
         row = {"f0_hz": f0, "design_s": round(time.perf_counter() - t0, 1),
                "damping_nominal": r.report.drive_train_damping[0], "modulus_margin": r.report.modulus_margin[0]}  # fmt: skip
         row["plants"] = {name: scan(r.parameter_set, q) for name, q in ds.with_corners(p).items()}
@@ -63,7 +67,8 @@ def main() -> None:
     text = json.dumps(out, indent=1)
     print(text)
     if "--save" in sys.argv:
-        (Path(__file__).resolve().parent / "results" / f"dead_zone-{out['date']}.json").write_text(text + "\n")
+        tag = "-blind" if "--blind" in sys.argv else ""
+        (Path(__file__).resolve().parent / "results" / f"dead_zone{tag}-{out['date']}.json").write_text(text + "\n")
 
 
 if __name__ == "__main__":
