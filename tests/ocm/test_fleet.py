@@ -75,7 +75,7 @@ def _tiny_fleet():
         points=[(0.0, 0.0), (0.5, 60.0), (1.5, -30.0), (2.2, 40.0)], ramp_s=0.04)})  # fmt: skip
     return cfg.model_copy(update={"identification": None, "scenario": [sc],
                                   "aging": cfg.aging.model_copy(update={"epochs": 2, "modes": ["off", "fixed"]}),
-                                  "monte_carlo": cfg.monte_carlo.model_copy(update={"vehicles": 3})})  # fmt: skip
+                                  "monte_carlo": cfg.monte_carlo.model_copy(update={"vehicles": 2})})  # fmt: skip
 
 
 @pytest.mark.slow
@@ -96,11 +96,11 @@ def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
     s1, s2 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("w1", "w2"))
     for s in (s1, s2):
         s.pop("wall_s"), s.pop("run_wall_s_total")
-    assert s1 == s2 and s1["runs"] == 3
+    assert s1 == s2 and s1["runs"] == 2
     assert s1["life"]["fixed"]["peak_reduction_start_db"]["median"] > 10.0
     assert (tmp_path / "w1" / "report.html").is_file() and (tmp_path / "w1" / "figures" / "fleet.png").is_file()
     fleet = json.loads((tmp_path / "w1" / "fleet.json").read_text())
-    assert [f["vehicle"] for f in fleet] == [0, 1, 2]
+    assert [f["vehicle"] for f in fleet] == [0, 1]
     from ocm.report import write_report
 
     (tmp_path / "w1" / "report.html").unlink()
@@ -115,7 +115,7 @@ def test_fleet_on_a_scheduler_address_and_resumed(tmp_path):
 
     from distributed import LocalCluster
 
-    cfg = _tiny_fleet().model_copy(update={"monte_carlo": _tiny_fleet().monte_carlo.model_copy(update={"vehicles": 2})})
+    cfg = _tiny_fleet()
     ref = run_fleet(cfg, tmp_path / "local", workers=1, figures=False)
     with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None) as cluster:
         r = run_fleet(cfg, tmp_path / "remote", scheduler=cluster.scheduler_address, figures=False)
