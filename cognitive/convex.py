@@ -212,7 +212,6 @@ class ConvexDesigner:
         bisection_steps: int = 5,
         min_improvement: float = 0.01,
         check: Callable[[DampingController], bool] | None = None,
-        margins: tuple[float, ...] | None = None,
     ) -> ConvexResult:
         """Design G_c for the plant family whose loop responses ``response(f_hz)`` are
         (n_plants x len(f_hz)) complex (H, the nominal first), from the stabilising ``start``
@@ -231,9 +230,7 @@ class ConvexDesigner:
         spread over the first mode), so the next solve holds it too. ``gain_scale`` is the size of
         the numerator coefficients to expect (the box they stay in is 50 times that).
         ``check(c)``, if given, returns whether a candidate is acceptable (e.g. closed-loop
-        eigenvalues inside the unit circle on every plant). ``margins``: the smallest |1 - G_c H|
-        per plant (default: ``targets.min_modulus_margin`` on the first, the nominal, and
-        ``targets.corner_modulus_margin`` on the others)."""
+        eigenvalues inside the unit circle on every plant)."""
         # warm starts within this design only: Clarabel's persistent solver (cvxpy's solver
         # cache) starts afresh, so that a design does not depend on the designs before it
         for p in self.problems.values():
@@ -243,12 +240,6 @@ class ConvexDesigner:
             raise ValueError(f"gain_scale must be finite and > 0, got {gain_scale}")
         if not f0_hz > 0.0 or f0_hz >= 0.5 / self.ts:
             raise ValueError(f"f0_hz must be in (0, {0.5 / self.ts:g}), got {f0_hz}")
-        if margins is None:
-            plant_margins = [targets.min_modulus_margin] + [targets.corner_modulus_margin] * (self.n_plants - 1)
-        else:
-            plant_margins = [float(m) for m in margins]
-            if len(plant_margins) != self.n_plants or not all(0.0 < m < 1.0 for m in plant_margins):
-                raise ValueError(f"margins must be {self.n_plants} values in (0, 1), got {margins}")
         n_adapt = self.n_grid // 8
         # the adaptive slots start spread over f0/1.5 .. 1.5 f0 (more points on the mode; not on
         # f0 itself, where an undamped plant's response is infinite)
@@ -282,7 +273,8 @@ class ConvexDesigner:
             (``out_of_band``) the nominal plant's out-of-band bound."""
             lo_f, hi_f = f0_hz / targets.band_factor, f0_hz * targets.band_factor
             outside = (fr >= 1.0) & (fr <= 40.0) & ((fr < lo_f) | (fr > hi_f))
-            out = [np.full(fr.size, m) for m in plant_margins]
+            out = [np.full(fr.size, targets.min_modulus_margin if i == 0 else targets.corner_modulus_margin)
+                   for i in range(self.n_plants)]  # fmt: skip
             if out_of_band and targets.max_out_of_band_sensitivity is not None:
                 out[0] = np.where(outside, np.maximum(out[0], 1.0 / targets.max_out_of_band_sensitivity), out[0])
             return out

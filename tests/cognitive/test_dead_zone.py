@@ -4,7 +4,6 @@ a fresh open loop), met by the default design, broken by the design that does no
 and refused by the OCM (damping off) where no design meets it."""
 
 import math
-import warnings
 
 import numpy as np
 import pytest
@@ -90,23 +89,36 @@ def test_the_default_design_meets_it_and_the_blind_one_breaks_it():
 @pytest.mark.slow
 def test_a_drive_no_design_can_damp_safely_is_said_so_and_left_undamped(tmp_path):
     """A 50 Hz drive behind the 40 Hz torque loop and a 10 ms CAN delay: no design holds the
-    condition; the design warns and notes it, and the OCM starts and stays with damping off
-    (T_ctrl = 0) rather than add oscillation at the backlash."""
+    condition. `ocm design` writes the set and says so (in its document and on stderr, exit 0:
+    not a bad input); the design warns and notes it, and the OCM starts and stays with damping
+    off (T_ctrl = 0) rather than add oscillation at the backlash."""
+    import json
+
+    from typer.testing import CliRunner
+
     import ocm
+    from ocm.cli import app
     from ocm.config import parse_config
 
     plant = two_mass(50.0, 0.1, 0.35, damping_Nms_per_rad=0.05, backlash_half_width_rad=0.02)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        r = ds.design_convex(ds.NominalPlant.from_plant(plant), TS, N)
-    assert any(issubclass(w.category, ds.DampingInfeasibleWarning) for w in caught)
-    assert not r.report.dead_zone["met"] and any("dead-zone condition" in n for n in r.report.notes)
+    (tmp_path / "stiff.toml").write_text(
+        "[plant]\n" + "".join(f"{k} = {getattr(plant, k)!r}\n" for k in ("J1_kgm2", "J2_kgm2", "stiffness_Nm_per_rad",
+                                                                         "damping_Nms_per_rad", "backlash_half_width_rad"))
+        + f"[sensors]\nw2_delay_samples = {N}\n[[scenario]]\nname = \"tip\"\nduration_s = 1.0\n")  # fmt: skip
+    r = CliRunner().invoke(app, ["design", str(tmp_path / "stiff.toml"), "--out", str(tmp_path / "set.json")])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output[: r.output.rindex("}") + 1])
+    assert doc["dead_zone"]["met"] is False and "dead-zone condition" in doc["warning"]
+    assert "warning: the set does not hold the dead-zone condition" in r.output
+    assert (tmp_path / "set.json").is_file()
     cfg = parse_config({"plant": plant.model_dump(mode="json"), "sensors": {"w2_delay_samples": N},
                         "ocm": {"mode": "fixed"}, "scenario": [{"name": "tip", "duration_s": 1.0}]})  # fmt: skip
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ds.DampingInfeasibleWarning)
+    # (no other test designs this plant: a first design kept from one in this process would not warn)
+    with pytest.warns(ds.DampingInfeasibleWarning, match="dead-zone condition"):
         res = ocm.run(cfg, tmp_path / "out")
     assert "dead-zone condition" in res.summary["damping_off"]
     assert res.summary["initial_set"] == "off"
+    assert any("dead-zone condition" in n for n in res.summary["design_report"]["notes"])
+    assert res.summary["design_report"]["dead_zone"]["met"] is False
     assert np.all(res.scenarios["tip"].signals["T_ctrl_Nm"] == 0.0)
     assert math.isfinite(res.summary["design_report"]["dead_zone"]["radius"][0])
