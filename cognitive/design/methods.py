@@ -201,11 +201,13 @@ def design_convex(
         tries = [(L, start)]
     w0 = 2.0 * math.pi * nominal.f0_hz
     best = None
-    ran = 0
-    for k, (L_i, start_i) in enumerate(tries):
-        ran += 1
+    for run, (L_i, start_i) in enumerate(tries, 1):
         base = with_parts(template_set(nominal, ts, delay_samples), L=L_i)
         ols = [lin.open_loop(q.linear(ts), base) for q in plants]
+        # the runs are scored on the nominal plant as given (the design plants may have had
+        # damping added); the report of the one kept below
+        pl0 = nominal.linear(ts)
+        ol0 = ols[0] if report_plants[0] is plants[0] else lin.open_loop(pl0, base)
 
         def response(f_hz, ols=ols):
             return np.array([lin.loop_response(ol, 2.0 * math.pi * f_hz) for ol in ols])
@@ -240,19 +242,16 @@ def design_convex(
             ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
             if envelope is not None:
                 ps = ps.model_copy(update={"envelope": envelope})
-            # scored on the nominal plant as given (the design plants may have had damping added);
-            # the report of the one kept below
-            ol0 = ols[0] if report_plants[0] is plants[0] else lin.open_loop(nominal.linear(ts), base)
             margin = float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol0, ps))))
-            damping = float(lin.damping_ratio(lin.drive_train_mode(nominal.linear(ts), ps, ol=ol0), ts))
+            damping = float(lin.damping_ratio(lin.drive_train_mode(pl0, ps, ol=ol0), ts))
             score = (dz is None or dz.holds(res.controller), margin >= targets.min_modulus_margin - 0.005, damping)
             if best is None or score > best[0]:
-                best = (score, float(zr), ps, res, ols, k)
+                best = (score, float(zr), ps, res, ols, run)
         if best[0][0] and best[0][1] and best[0][2] >= GOOD_DAMPING:
             break  # the condition, the margin and a well damped mode: the next observer is not needed
-    _, zr, ps, res, ols, k = best
+    _, zr, ps, res, ols, kept = best
     if len(tries) > 1:
-        how += f"; {ran} run, kept: {'the default gains' if k == len(tries) - 1 else 'screened'}"
+        how += f"; {run} run, kept: {'the default gains' if kept == len(tries) else 'screened'}"
     same = all(a is b for a, b in zip(report_plants, plants))
     rep = design_report(ps, names, ols if same else None)
     if dead_zone and not rep.dead_zone["met"]:
