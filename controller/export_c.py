@@ -29,7 +29,7 @@ from controller.params import RT_FIELDS, ParameterSet, rt_record
 
 __all__ = ["export_c", "c_compiler", "build_shared", "report", "C_INPUTS", "C_OUTPUTS"]
 
-C_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_Nm", "T_driver_Nm")
+C_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm")
 C_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
 
 _HEADER = r"""/* ocm_rt.h: the real-time layer of the OCM damping framework (observer, damping
@@ -38,8 +38,10 @@ _HEADER = r"""/* ocm_rt.h: the real-time layer of the OCM damping framework (obs
  * @PROV@
  *
  * Order at each tick (ocm_rt_step), as in controller/rt.py: inputs w1(k), w2_meas(k) (the CAN
- * value, w2 sampled at k - N) with its validity, T_mot(k), T_driver(k); e1 = w1 - w1_hat(k),
- * e2 = w2_meas - w2_hat(k - N) from the ring; T_gear_hat(k) = C*b(dphi_hat(k)); G_c on its
+ * value, w2 sampled at k - N) with its validity and whether its frame arrived at this tick,
+ * T_mot(k), T_driver(k); e1 = w1 - w1_hat(k), e2 = w2_meas - w2_hat(k - N) from the ring (a
+ * set designed for frames, w2_at_arrival != 0, takes e2 only at the ticks a frame arrives
+ * and 0 in between); T_gear_hat(k) = C*b(dphi_hat(k)); G_c on its
  * difference; observer update to k + 1; envelope (fade, speed fade, saturation, rate limit).
  * A non-finite w1 or T_mot holds the observer and fades the damping out; a non-finite or
  * invalid w2 switches the w2 correction off; a non-finite internal value restarts observer and
@@ -89,9 +91,10 @@ extern const ocm_rt_params ocm_rt_params_default;
  * damping faded out), slot 0 active. */
 void ocm_rt_init(ocm_rt *rt, const ocm_rt_params *p);
 
-/* One tick. in: w1 [rad/s], w2_meas [rad/s], w2_valid (0 or 1), T_mot [Nm], T_driver [Nm].
+/* One tick. in: w1 [rad/s], w2_meas [rad/s], w2_valid (0 or 1), w2_new (1 at the tick its
+ * frame arrived, else 0), T_mot [Nm], T_driver [Nm].
  * out: T_ref = T_driver + T_ctrl, T_ctrl, T_gear_hat [Nm]. in is never modified. */
-void ocm_rt_step(ocm_rt *rt, const ocm_real in[5], ocm_real out[3]);
+void ocm_rt_step(ocm_rt *rt, const ocm_real in[6], ocm_real out[3]);
 
 /* Switch to *p at this tick boundary: atomically (crossfade_s <= 0: the active slot's
  * parameters are replaced, observer and controller carry on) or bumplessly (the other slot
@@ -145,9 +148,10 @@ uint32_t ocm_rt_sizeof(void) { return (uint32_t)sizeof(ocm_rt); }
 
 /* One tick of one slot; returns its T_ctrl, and T_gear_hat through *u_out. */
 static ocm_real slot_step(const ocm_rt_params *P, ocm_rt_slot *S, uint32_t pos, ocm_real w1, ocm_real w2m,
-                          ocm_real w2v, ocm_real Tmot, ocm_real *u_out) {
+                          ocm_real w2v, ocm_real w2new, ocm_real Tmot, ocm_real *u_out) {
     const int bad_in = !(finite_(w1) && finite_(Tmot));
     const int w2ok = w2v != R(0.0) && finite_(w2m) && !bad_in;
+    const int w2fresh = w2ok && (w2new != R(0.0) || P->w2_at_arrival == R(0.0));
     const ocm_real w1h = S->w1h, w2h = S->w2h, dph = S->dphih, tlh = S->tlh;
     ocm_real w2h_del, e1, e2, u, d, y, z1, z2, z3, w1n, w2n, dphn, tln, g, sp, T, last, dmax, tmax;
     int enabled;
@@ -159,7 +163,7 @@ static ocm_real slot_step(const ocm_rt_params *P, ocm_rt_slot *S, uint32_t pos, 
     w2h_del = w2h;
 #endif
     e1 = bad_in ? R(0.0) : w1 - w1h;
-    e2 = w2ok ? w2m - w2h_del : R(0.0);
+    e2 = w2fresh ? w2m - w2h_del : R(0.0);
     u = P->C * (dph - OCM_MIN(OCM_MAX(dph, -P->phiB), P->phiB));
     /* G_c: difference, then DF2T */
     d = u - S->u_prev;
@@ -218,13 +222,13 @@ static ocm_real slot_step(const ocm_rt_params *P, ocm_rt_slot *S, uint32_t pos, 
     return T;
 }
 
-void ocm_rt_step(ocm_rt *rt, const ocm_real in[5], ocm_real out[3]) {
-    const ocm_real w1 = in[0], w2m = in[1], w2v = in[2], Tmot = in[3], Tdrv = in[4];
+void ocm_rt_step(ocm_rt *rt, const ocm_real in[6], ocm_real out[3]) {
+    const ocm_real w1 = in[0], w2m = in[1], w2v = in[2], w2new = in[3], Tmot = in[4], Tdrv = in[5];
     const int a = rt->active, o = 1 - a;
     ocm_real u, uo, T, To, lam, last, dmax;
-    T = slot_step(&rt->p[a], &rt->s[a], rt->pos, w1, w2m, w2v, Tmot, &u);
+    T = slot_step(&rt->p[a], &rt->s[a], rt->pos, w1, w2m, w2v, w2new, Tmot, &u);
     if (rt->lam_step > R(0.0)) {
-        To = slot_step(&rt->p[o], &rt->s[o], rt->pos, w1, w2m, w2v, Tmot, &uo);
+        To = slot_step(&rt->p[o], &rt->s[o], rt->pos, w1, w2m, w2v, w2new, Tmot, &uo);
         lam = OCM_MIN(rt->lam + rt->lam_step, R(1.0));
         T = (R(1.0) - lam) * T + lam * To;
         u = (R(1.0) - lam) * u + lam * uo;
@@ -291,7 +295,7 @@ _BENCH = r"""#define _POSIX_C_SOURCE 199309L
 /* time per tick of ocm_rt_step on a drive-like input (a moving motor torque, w2 valid) */
 int main(void) {
     static ocm_rt rt;
-    ocm_real in[5] = {R0(100.0), R0(100.0), R0(1.0), R0(20.0), R0(30.0)}, out[3];
+    ocm_real in[6] = {R0(100.0), R0(100.0), R0(1.0), R0(1.0), R0(20.0), R0(30.0)}, out[3];
     volatile ocm_real sink = 0;
     struct timespec t0, t1;
     const long n = 20000000L;
@@ -302,7 +306,7 @@ int main(void) {
     for (rep = 0; rep < 3; ++rep) {
         clock_gettime(CLOCK_MONOTONIC, &t0);
         for (k = 0; k < n; ++k) {
-            in[3] = R0(20.0) + (ocm_real)(k & 255) * R0(0.1);
+            in[4] = R0(20.0) + (ocm_real)(k & 255) * R0(0.1);
             in[0] = R0(100.0) + (ocm_real)(k & 63) * R0(0.01);
             ocm_rt_step(&rt, in, out);
             sink += out[1];

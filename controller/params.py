@@ -45,6 +45,12 @@ class ObserverParams(_Model):
     L: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = Field(
         description="gains, rows w1_hat, w2_hat, dphi_hat; columns w1 error, delayed w2 error"
     )
+    w2_frame_period_samples: int = Field(
+        1, ge=1, le=10_000, strict=True,
+        description="the w2 frame period the gains are designed for, in ticks; 1: the w2 correction runs every "
+        "tick on the value received last (the seed's observer); > 1: it runs only at the ticks a frame arrives "
+        "(input w2_new), with gains matched to the period",
+    )
     L_load: tuple[float, float] = Field(
         (0.0, 0.0),
         description="gains of a load-torque estimate T_load_hat (a random walk acting on J2), columns as L; "
@@ -109,7 +115,7 @@ RT_FIELDS = (
     "ts_J1", "ts_J2", "half_ts", "C", "phiB",
     "L11", "L12", "L21", "L22", "L31", "L32", "L41", "L42",
     "n0", "n1", "n2", "a1", "a2", "a3",
-    "T_max", "dT_max", "fade_step", "w_lo", "w_band_inv", "require_w2",
+    "T_max", "dT_max", "fade_step", "w_lo", "w_band_inv", "require_w2", "w2_at_arrival",
 )  # fmt: skip
 
 
@@ -124,7 +130,7 @@ def rt_record(ps: ParameterSet) -> np.ndarray:
          e.T_ctrl_max_Nm, e.rate_limit_Nm_per_s * ts,
          1.0 if e.fade_time_s <= ts else ts / e.fade_time_s,
          lo, (1.0 / (hi - lo)) if hi > lo else (math.inf if hi > 0.0 else 0.0),
-         1.0 if e.require_w2_valid else 0.0],
+         1.0 if e.require_w2_valid else 0.0, 1.0 if o.w2_frame_period_samples > 1 else 0.0],
         dtype=np.float64,
     )  # fmt: skip
     rec.flags.writeable = False

@@ -4,12 +4,16 @@ and a per-tick Python API.
 
 Order at tick k inside :func:`slot_step` (one parameter set):
 
-1. Inputs: w1(k), the CAN value w2_meas(k) (= w2 sampled at k - N) with its validity, the
-   T_mot estimate T_mot(k), T_driver(k). A non-finite w1 or T_mot is a *bad input*: the
-   observer is held, the damping fades out. A non-finite or invalid w2 switches the w2
-   correction off.
+1. Inputs: w1(k), the CAN value w2_meas(k) (= w2 sampled at k - N) with its validity and
+   whether its frame arrived at this tick (``w2_new``), the T_mot estimate T_mot(k),
+   T_driver(k). A non-finite w1 or T_mot is a *bad input*: the observer is held, the damping
+   fades out. A non-finite or invalid w2 switches the w2 correction off.
 2. ``e1 = w1 - w1_hat(k)``; the ring gives ``w2_hat(k-N)`` and stores ``w2_hat(k)``;
-   ``e2 = w2_meas - w2_hat(k-N)``.
+   ``e2 = w2_meas - w2_hat(k-N)``. A set designed for frames (observer
+   ``w2_frame_period_samples > 1``, record field ``w2_at_arrival``) takes e2 only at the
+   ticks a frame arrives (``w2_new != 0``) and 0 in between: the value held between frames is
+   not news, and correcting with it every tick would compare it with estimates of later
+   ticks. A set for frames every tick corrects on every tick (the seed's observer).
 3. ``T_gear_hat(k) = C*b(dphi_hat(k))``; ``d = T_gear_hat(k) - T_gear_hat(k-1)`` (the zero at
    z = 1); DF2T of ``num/den`` on d: ``y = n0*d + z1; z1 = n1*d - a1*y + z2;
    z2 = n2*d - a2*y + z3; z3 = -a3*y``.
@@ -64,11 +68,11 @@ RT_SLOT_STATE = (
 )  # fmt: skip
 RT_XFADE_STATE = ("active", "lam", "lam_step", "n_swaps", "T_last")
 COUNTERS = ("n_saturated", "n_rate_limited", "n_faded", "n_bad_input", "n_bad_state")
-RT_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_Nm", "T_driver_Nm")
+RT_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm")
 RT_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
 
 (TS_J1, TS_J2, HALF_TS, C_, PHIB, L11, L12, L21, L22, L31, L32, L41, L42, N0, N1, N2, A1, A2, A3,
- TMAX, DTMAX, FADE, WLO, WBAND, REQW2) = range(len(RT_FIELDS))  # fmt: skip
+ TMAX, DTMAX, FADE, WLO, WBAND, REQW2, W2ARR) = range(len(RT_FIELDS))  # fmt: skip
 (W1H, W2H, DPHIH, TLH, UPREV, Z1, Z2, Z3, TOUT, G, NSAT, NRATE, NFADE, NBADIN, NBADST) = range(len(RT_SLOT_STATE))
 ACTIVE, LAM, LAM_STEP, NSWAPS, TLAST = range(len(RT_XFADE_STATE))
 NRT = len(RT_FIELDS)
@@ -94,10 +98,11 @@ def gc_step(n0, n1, n2, a1, a2, a3, u_prev, z1, z2, z3, u):
 
 
 @njit(inline="always")
-def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
+def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tmot):
     """One tick of one parameter slot for lane i: returns (T_ctrl of this slot, T_gear_hat)."""
     bad_in = not (_finite(w1) and _finite(Tmot))
     w2ok = w2v != 0.0 and _finite(w2m) and not bad_in
+    w2fresh = w2ok and (w2new != 0.0 or P[lane_at(pb, W2ARR, W, i)] == 0.0)
     w1h = S[lane_at(sb, W1H, W, i)]
     w2h = S[lane_at(sb, W2H, W, i)]
     dph = S[lane_at(sb, DPHIH, W, i)]
@@ -108,7 +113,7 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     else:
         w2h_del = w2h
     e1 = 0.0 if bad_in else w1 - w1h
-    e2 = w2m - w2h_del if w2ok else 0.0
+    e2 = w2m - w2h_del if w2fresh else 0.0
     phiB = P[lane_at(pb, PHIB, W, i)]
     u = P[lane_at(pb, C_, W, i)] * (dph - min(max(dph, -phiB), phiB))
     y, z1, z2, z3 = gc_step(
@@ -177,7 +182,7 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, Tmot):
     return T, u
 
 
-def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, w2v, Tmot, Tdrv):
+def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tmot, Tdrv):
     """One tick of the real-time layer for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 
     Slot bases: parameters p0/p1, states s0/s1, rings r0/r1; ``sx`` the cross-fade state.
@@ -187,11 +192,11 @@ def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w
     other_active = S[lane_at(sx, ACTIVE, W, i)] != 0.0
     pa, sa, ra = (p1, s1, r1) if other_active else (p0, s0, r0)
     po, so, ro = (p0, s0, r0) if other_active else (p1, s1, r1)
-    Ta, u = slot_step(P, pa, S, sa, R, ra, W, i, oslot, n_delay, w1, w2m, w2v, Tmot)
+    Ta, u = slot_step(P, pa, S, sa, R, ra, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tmot)
     T = Ta
     lam_step = S[lane_at(sx, LAM_STEP, W, i)]
     if lam_step > 0.0:
-        To, uo = slot_step(P, po, S, so, R, ro, W, i, oslot, n_delay, w1, w2m, w2v, Tmot)
+        To, uo = slot_step(P, po, S, so, R, ro, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tmot)
         lam = min(S[lane_at(sx, LAM, W, i)] + lam_step, 1.0)
         T = (1.0 - lam) * Ta + lam * To
         u = (1.0 - lam) * u + lam * uo
@@ -234,7 +239,8 @@ _SX = 2 * NRS
 @njit(cache=True, error_model="numpy")
 def _tick(P, S, R, k, n_delay, u, y):
     n = max(n_delay, 1)
-    a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, u[0], u[1], u[2], u[3], u[4])
+    a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, u[0], u[1], u[2], u[3], u[4],
+                             u[5])
     y[0] = a
     y[1] = b
     y[2] = c
@@ -285,11 +291,13 @@ def initial_rt_state(rt: RealTime) -> RealTimeState:
 
 
 def step(rt: RealTime, state: RealTimeState, u: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
-    """One tick: ``u`` = RT_INPUTS (float64, 5), returns RT_OUTPUTS (float64, 3).
+    """One tick: ``u`` = RT_INPUTS (float64, 6), returns RT_OUTPUTS (float64, 3).
 
     The state is advanced in place (state in, state out); ``u`` is never modified; pass ``y``
     to reuse an output array. No allocation when ``y`` is given.
     """
+    if u.shape != (len(RT_INPUTS),):
+        raise ValueError(f"u must hold the {len(RT_INPUTS)} inputs {RT_INPUTS}, got shape {u.shape}")
     if y is None:
         y = np.empty(3)
     _tick(rt.P, state.S, state.R, state.k, rt.n_delay, u, y)
@@ -304,7 +312,7 @@ def _run_kernel(P, S, R, k0, n_delay, U, Y, E):
         active = S[_SX + ACTIVE] != 0.0
         E[j] = U[j, 0] - S[(_S1 if active else 0) + W1H]
         a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, (k0 + j) % n, n_delay, U[j, 0], U[j, 1],
-                                 U[j, 2], U[j, 3], U[j, 4])  # fmt: skip
+                                 U[j, 2], U[j, 3], U[j, 4], U[j, 5])  # fmt: skip
         Y[j, 0] = a
         Y[j, 1] = b
         Y[j, 2] = c

@@ -69,7 +69,8 @@ SENSOR_FIELDS = (
 )
 SENSOR_STATE_FIELDS = ("tm_lag", "last_frame", "accept_tick", "held", "cand_frame", "cand_value")
 #: what `sense` returns, in order
-SENSOR_OUTPUTS = ("w1_meas", "w2_meas", "w2_valid", "T_mot_est", "T_load_meas", "w2_age")
+SENSOR_OUTPUTS = ("w1_meas", "w2_meas", "w2_valid", "T_mot_est", "T_load_meas", "w2_age", "w2_new")
+#: w2_new: 1 at the tick a frame is received (its value is news), 0 while the last one is held
 
 (SD_W1, Q_W1, IQ_W1, SD_W2, Q_W2, IQ_W2, W2_MIN, P_LOSS, TM_GAIN, TM_ALPHA, SD_TL,
  KEY_W1, KEY_W2, KEY_CAN, KEY_TL, FLT_W1, FLT_W1_V, FLT_W2, FLT_W2_V, FLT_TM, FLT_TM_V) = range(len(SENSOR_FIELDS))  # fmt: skip
@@ -223,7 +224,7 @@ def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
     ft = P[at(pb, FLT_TM, W, i)]
     vt = P[at(pb, FLT_TM_V, W, i)]
     tme = vt if ft == 1.0 else (np.nan if ft == 2.0 else tme)
-    return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last
+    return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last, 1.0 if accept else 0.0
 
 
 @njit

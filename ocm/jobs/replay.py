@@ -41,7 +41,9 @@ def _f0(ps: ParameterSet) -> float:
 def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0.1, w1_quantum_rad_s: float = 0.0,
            frame_ticks: dict[str, float] | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict]:  # fmt: skip
     """(per-tick columns, per-period monitor columns, summary) of ``ps`` replayed on ``cols``
-    (``t_s``, ``w1_rad_s``, ``w2_rad_s``, ``T_mot_Nm``, optional ``w2_valid``, ``T_ref_Nm``).
+    (``t_s``, ``w1_rad_s``, ``w2_rad_s``, ``T_mot_Nm``, optional ``w2_valid``, ``w2_frame``,
+    ``T_ref_Nm``). ``w2_frame`` (an imported log's, :mod:`ocm.jobs.canlog`) marks the ticks a
+    wheel-speed frame arrived; without it every row's w2 is taken as a new value.
 
     ``frame_ticks``: the frame period in ticks of ``w1_rad_s``, ``w2_rad_s`` and ``T_mot_Nm``
     (an imported log's): the monitor's stuck and lost detections then wait at least three
@@ -60,7 +62,8 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
     Td = np.asarray(cols.get("T_ref_Nm", cols["T_mot_Nm"]), dtype=np.float64)
     valid = np.asarray(cols.get("w2_valid", np.ones(n)), dtype=np.float64)
     w2 = np.where(valid > 0.5, np.asarray(cols["w2_rad_s"], dtype=np.float64), 0.0)
-    U = np.column_stack([cols["w1_rad_s"], w2, valid, cols["T_mot_Nm"], np.nan_to_num(Td)])
+    new = np.asarray(cols["w2_frame"], dtype=np.float64) if "w2_frame" in cols else np.ones(n)
+    U = np.column_stack([cols["w1_rad_s"], w2, valid, new, cols["T_mot_Nm"], np.nan_to_num(Td)])
     m = max(1, int(round(period_s / ts)))
     t0 = time.perf_counter()
     Y, E, counters = _run_periods(ps, U, m)
@@ -79,8 +82,8 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
     w1 = U[:, 0]
     first = int(np.argmax(np.isfinite(w1))) if np.isfinite(w1).any() else 0
     st = monitor_init(mcfg, float(np.nan_to_num(w1[first])), float(Td[first]) if math.isfinite(Td[first]) else 0.0)
-    sig_all = {"w1_meas_rad_s": w1, "w2_meas_rad_s": w2, "w2_valid": valid, "T_mot_est_Nm": U[:, 3],
-               "T_driver_Nm": U[:, 4], "T_gear_hat_Nm": Y[:, 2], "w1_innovation_rad_s": E}  # fmt: skip
+    sig_all = {"w1_meas_rad_s": w1, "w2_meas_rad_s": w2, "w2_valid": valid, "T_mot_est_Nm": U[:, 4],
+               "T_driver_Nm": U[:, 5], "T_gear_hat_Nm": Y[:, 2], "w1_innovation_rad_s": E}  # fmt: skip
     if "T_ref_Nm" in cols:  # the command the motor had (not T_driver + T_ctrl: that never reached it)
         sig_all["T_ref_Nm"] = Td
     rows = {"t_s": [], "faults": [], "oscillation_gain": [], "drifted": [], "model_error_gain": [], "degraded": []}

@@ -16,13 +16,14 @@ SIGNALS = (
     "T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_gear_hat_Nm", "T_load_Nm",
     "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_load_meas_Nm",
     "T_brake_Nm", "T_dist_Nm", "dphi_rad", "w1_meas_rad_s", "w2_age_samples", "w3_rad_s",
-    "w1_innovation_rad_s",
+    "w1_innovation_rad_s", "w2_new",
 )  # fmt: skip
 STATS = ("max_abs_T_gear_Nm", "max_abs_T_ctrl_Nm")
 #: real-time step in the loop: "none" (T_ref = T_driver), "seed" (the seed's observer and an
 #: expanded G_c(z), the SPEC workload) or "rt" (controller.rt: two parameter slots, envelope)
 CONTROLLERS = {"none": 0, "seed": 1, "rt": 2}
-#: w1_innovation_rad_s: w1_meas - w1_hat of the active observer before its update (NaN without one)
+#: w1_innovation_rad_s: w1_meas - w1_hat of the active observer before its update (NaN without one);
+#: w2_new: 1 at the ticks a wheel-speed frame arrives
 
 PARAM_LAYOUT = Layout.of(
     plant=PLANT_FIELDS, sensors=SENSOR_FIELDS, controller=CTRL_FIELDS, rt0=RT_FIELDS, rt1=RT_FIELDS
@@ -48,7 +49,7 @@ OS_PLANT, OS_SENS, OS_CTRL, OS_RT0, OS_RT1, OS_RTX, OS_SIG, OS_STAT = (
     STATE_LAYOUT[n].offset for n in ("plant", "sensors", "controller", "rt0", "rt1", "rtx", "signals", "stats")
 )
 (G_TDRV, G_TREF, G_TMOT, G_TCTRL, G_TGEAR, G_TGH, G_TLOAD, G_W1, G_W2, G_W2M, G_W2V, G_TME, G_TLM,
- G_TB, G_TDIST, G_DPHI, G_W1M, G_AGE, G_W3, G_INNOV) = range(len(SIGNALS))  # fmt: skip
+ G_TB, G_TDIST, G_DPHI, G_W1M, G_AGE, G_W3, G_INNOV, G_W2NEW) = range(len(SIGNALS))  # fmt: skip
 # where the active observer's w1 estimate lives (for the recorded innovation w1_meas - w1_hat)
 CTRL_NONE, CTRL_SEED, CTRL_RT = 0, 1, 2
 RT_W1H = RT_SLOT_STATE.index("w1h")

@@ -14,8 +14,9 @@ DRIVE_RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm",
                 "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid")  # fmt: skip
 
 #: what a run of the OCM records: the drive's signals and what the reflective layer reads
-#: (the T_mot estimate, the measured w1 and the active observer's w1 innovation)
-OCM_RECORD = DRIVE_RECORD + ("T_mot_est_Nm", "w1_meas_rad_s", "w1_innovation_rad_s")
+#: (the T_mot estimate, the measured w1, the active observer's w1 innovation and the ticks a
+#: wheel-speed frame arrived)
+OCM_RECORD = DRIVE_RECORD + ("T_mot_est_Nm", "w1_meas_rad_s", "w1_innovation_rad_s", "w2_new")
 
 #: columns of ``timeseries/<scenario>.parquet``: the time and the OCM's record
 TIMESERIES_COLUMNS = ("t_s", *OCM_RECORD)
@@ -25,11 +26,11 @@ LIFE_SIGNALS = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm",
                 "w2_rad_s", "w2_meas_rad_s")  # fmt: skip
 
 #: what a cognitive job gets for its window: what the vehicle has, no true states
-WINDOW_SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", "w2_valid")
+WINDOW_SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new")
 
 #: the real-time layer's inputs, in the order of :func:`reflective.monitor.innovations` (the
 #: shadow run replays a candidate's observer on them)
-RT_INPUTS = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm")
+RT_INPUTS = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_est_Nm", "T_driver_Nm")
 
 #: columns of ``events.parquet``
 EVENT_COLUMNS = ("scenario", "t_s", "tick", "kind", "src", "dst", "reason", "active_id", "candidate_id")

@@ -32,11 +32,12 @@ L3 = ((0.36, 0.0022), (0.011, 0.0109), (-0.00085, -0.00045))
 L_LOAD = (-0.22, -0.118)
 
 
-def pset(id="a", N=10, L=L3, L_load=L_LOAD, phiB=0.0, num=(-30.0, -20.0, 22.0), den=(1.0, -0.5, 0.3, 0.05), **env):
+def pset(id="a", N=10, L=L3, L_load=L_LOAD, phiB=0.0, num=(-30.0, -20.0, 22.0), den=(1.0, -0.5, 0.3, 0.05), w2_frames=1,
+         **env):
     return ParameterSet(
         id=id, sample_time_s=0.001,
         observer=ObserverParams(J1_kgm2=0.1, J2_kgm2=1.767, stiffness_Nm_per_rad=183.0, backlash_half_width_rad=phiB,
-                                delay_samples=N, L=L, L_load=L_load),
+                                delay_samples=N, L=L, L_load=L_load, w2_frame_period_samples=w2_frames),
         controller=DampingController(num=num, den=den),
         envelope=Envelope(**({"T_ctrl_max_Nm": 100.0} | env)),
     )  # fmt: skip
@@ -53,7 +54,7 @@ class CLayer:
         lib.ocm_rt_swap.restype = ctypes.c_int
         lib.ocm_rt_swap.argtypes = [ctypes.c_void_p, ctypes.c_void_p, self.ct]
         self.buf = (ctypes.c_double * (lib.ocm_rt_sizeof() // 8 + 1))()
-        self.u = (self.ct * 5)()
+        self.u = (self.ct * len(rt.RT_INPUTS))()
         self.y = (self.ct * 3)()
         self.c = (ctypes.c_uint32 * 6)()
 
@@ -71,7 +72,7 @@ class CLayer:
         return self.lib.ocm_rt_swap(self.buf, self.params(ps), crossfade_s)
 
     def step(self, u):
-        for j in range(5):
+        for j in range(len(rt.RT_INPUTS)):
             self.u[j] = u[j]
         self.lib.ocm_rt_step(self.buf, self.u, self.y)
         self.lib.ocm_rt_counters(self.buf, self.c)
@@ -108,18 +109,22 @@ def run_c(layer, first, U, events):
 # --- recorded input sequences ----------------------------------------------------------------
 
 
-def drive_record(n=6000):
-    """w1, w2_meas, w2_valid, T_mot, T_driver recorded from the paper scenario without control
-    (uneven tip-ins through zero: backlash crossings; CAN delay and quantisation)."""
+RECORDED = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm")
+
+
+def drive_record(n=6000, frame=1):
+    """w1, w2_meas, w2_valid, w2_new, T_mot, T_driver recorded from the paper scenario without
+    control (uneven tip-ins through zero: backlash crossings; CAN delay and quantisation), the
+    wheel speed in frames every ``frame`` ticks."""
     from ocm import loop as lp
     from ocm.evaluate.paper import paper_drive, paper_setup
 
     plant, sensors, timing = paper_setup()
+    sensors = sensors.model_copy(update={"w2_frame_period_samples": frame})
     d = paper_drive(duration_s=n / 1000.0 + 0.001)
-    res = lp.simulate(lp.make_closed_loop(plant, sensors, timing, d, None, observer_delay_samples=10),
-                      record=("w1_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_Nm", "T_driver_Nm"))  # fmt: skip
+    res = lp.simulate(lp.make_closed_loop(plant, sensors, timing, d, None, observer_delay_samples=10), record=RECORDED)
     sig = res.signals
-    return np.column_stack([sig[k][:n, 0] for k in ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_Nm", "T_driver_Nm")])
+    return np.column_stack([sig[k][:n, 0] for k in RECORDED])
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +144,7 @@ def scenarios(rec):
     lost[rng.random(n) < 0.05, 2] = 0.0  # frames lost
     out["w2_loss"] = (pset(fade_time_s=0.02), lost, {})
     bad = rec.copy()
-    for col in (0, 1, 3):
+    for col in (0, 1, 4):
         idx = rng.choice(n, 40, replace=False)
         bad[idx, col] = rng.choice([np.nan, np.inf, -np.inf], 40)
     bad[3000:3050, 0] = np.nan  # a burst
@@ -153,11 +158,14 @@ def scenarios(rec):
     out["crossfade_swaps"] = (pset(), rec, {2000: [(other, 0.08)], 2030: [(pset("c"), 0.05)],  # rejected
                                             4000: [(pset("d", L_load=(0.0, 0.0)), 0.05)]})  # fmt: skip
     out["no_delay"] = (pset(N=0), rec, {3000: [(pset("e", N=0, num=(-10.0, 0.0, 0.0)), 0.02)]})
-    wild = np.column_stack([rng.normal(0, 1e3, n), rng.normal(0, 1e3, n), rng.random(n) < 0.7,
+    wild = np.column_stack([rng.normal(0, 1e3, n), rng.normal(0, 1e3, n), rng.random(n) < 0.7, rng.random(n) < 0.3,
                             rng.normal(0, 1e4, n), rng.normal(0, 1e3, n)])  # fmt: skip
     blow = pset(L=((3.0, 2.0), (2.0, 3.0), (1.0, 1.0)), L_load=(5.0, 5.0))  # unstable: overflows, restarts
     out["wild_and_blow_up"] = (blow, wild, {n // 3: [(pset(), 0.0)], 2 * n // 3: [(blow, 0.1)]})
     out["w2_not_required"] = (pset(require_w2_valid=False), lost, {})
+    framed = drive_record(n, frame=10)
+    at_arrival = pset("f", w2_frames=10)
+    out["frames_at_arrival"] = (at_arrival, framed, {n // 2: [(pset("g"), 0.05)]})  # and to a set for every tick
     return out
 
 
@@ -228,9 +236,9 @@ def test_export_report_and_the_compiled_in_set(tmp_path):
     a, b = CLayer(lib, "double"), CLayer(lib, "double")
     a.init(ps)
     b.lib.ocm_rt_init(b.buf, None)
-    u = [100.0, 99.0, 1.0, 30.0, 40.0]
+    u = [100.0, 99.0, 1.0, 1.0, 30.0, 40.0]
     for k in range(50):
-        u[3] = 30.0 + 10.0 * math.sin(k * 0.3)
+        u[4] = 30.0 + 10.0 * math.sin(k * 0.3)
         assert a.step(u) == b.step(u)
 
 
@@ -283,7 +291,7 @@ def random_set(draw, N):
                fade_time_s=draw(st.sampled_from([0.0, 0.01, 0.1])), require_w2_valid=draw(st.booleans()),
                speed_fade_rad_s=draw(st.sampled_from([(0.0, 0.0), (5.0, 20.0), (10.0, 10.0)])))  # fmt: skip
     return pset(draw(st.text("abc", min_size=1, max_size=4)), N=N, L=L, L_load=Ll, phiB=draw(st.sampled_from([0.0, 0.02])),
-                num=num, den=den, **env)  # fmt: skip
+                num=num, den=den, w2_frames=draw(st.sampled_from([1, 10])), **env)  # fmt: skip
 
 
 @settings(max_examples=200, deadline=None)
@@ -294,10 +302,10 @@ def test_property_random_sets_inputs_and_swaps_give_the_same_bits(compiled, data
     n = 300
     rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
     scale = data.draw(st.sampled_from([1.0, 100.0, 1e4]))
-    U = np.column_stack([rng.normal(50.0, scale, n), rng.normal(50.0, scale, n), rng.random(n) < 0.8,
+    U = np.column_stack([rng.normal(50.0, scale, n), rng.normal(50.0, scale, n), rng.random(n) < 0.8, rng.random(n) < 0.2,
                          rng.normal(0.0, 3.0 * scale, n), rng.normal(0.0, scale, n)])  # fmt: skip
     p_bad = data.draw(st.sampled_from([0.0, 0.02, 0.2]))
-    for col in (0, 1, 3):
+    for col in (0, 1, 4):
         bad = rng.random(n) < p_bad
         U[bad, col] = rng.choice([math.nan, math.inf, -math.inf], bad.sum())
     events = {}

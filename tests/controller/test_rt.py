@@ -73,10 +73,11 @@ def test_controller_from_zpk_keeps_the_zero_at_one():
 def drive_inputs(n, seed=0, nan_every=0):
     rng = np.random.default_rng(seed)
     w1 = 50 + np.cumsum(rng.normal(0, 0.3, n))
-    U = np.column_stack([w1, w1 + rng.normal(0, 0.5, n), np.ones(n), 40 * np.sin(np.arange(n) * 0.05), np.full(n, 30.0)])
+    U = np.column_stack([w1, w1 + rng.normal(0, 0.5, n), np.ones(n), np.ones(n), 40 * np.sin(np.arange(n) * 0.05),
+                         np.full(n, 30.0)])  # fmt: skip
     if nan_every:
         U[::nan_every, 0] = np.nan
-        U[3::nan_every, 3] = np.inf
+        U[3::nan_every, 4] = np.inf
     return U
 
 
@@ -160,7 +161,7 @@ def test_crossfade_is_bumpless_and_switches_the_active_set():
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 anyf = st.one_of(finite, st.just(math.nan), st.just(math.inf), st.just(-math.inf), st.floats(-1e9, 1e9))
-inputs = st.tuples(anyf, anyf, st.sampled_from([0.0, 1.0]), anyf, finite)
+inputs = st.tuples(anyf, anyf, st.sampled_from([0.0, 1.0]), st.sampled_from([0.0, 1.0]), anyf, finite)
 gains = st.tuples(*[st.tuples(st.floats(-2, 2), st.floats(-2, 2))] * 3)
 sets = st.builds(
     lambda i, L, k, tmax, rate, fade: pset(
@@ -205,7 +206,7 @@ def test_load_estimate_removes_the_bias_and_zero_gains_are_the_seeds_observer():
     assert L4.shape == (4, 2) and rho4 < 1.0
     T = 40.0  # motor torque = load = gear torque, constant speed
     w = 100.0
-    U = np.tile([w, w, 1.0, T, 0.0], (6000, 1))
+    U = np.tile([w, w, 1.0, 1.0, T, 0.0], (6000, 1))
     out = {}
     for name, L in (("seed", L3), ("load", L4)):
         ps = ds.with_parts(ds.template_set(p, 0.001, 10), L=L).model_copy(update={"envelope": Envelope(**OPEN)})
@@ -227,10 +228,35 @@ def test_a_crossfade_does_not_count_the_active_slots_interventions_twice():
     a = pset("a", T_ctrl_max_Nm=0.5)  # saturates on every tick of a transient
     r = rt.make_realtime(a)
     s = rt.initial_rt_state(r)
-    U = np.tile([50.0, 50.0, 1.0, 20.0, 30.0], (200, 1))
-    U[:, 3] += 40.0 * np.sin(np.arange(200) * 0.3)
+    U = np.tile([50.0, 50.0, 1.0, 1.0, 20.0, 30.0], (200, 1))
+    U[:, 4] += 40.0 * np.sin(np.arange(200) * 0.3)
     run(r, s, U)
     before = rt.counters(s)
     assert before["n_saturated"] > 10
     r2, s2 = rt.swap(r, s, pset("b", T_ctrl_max_Nm=0.5), crossfade_s=0.05)
     assert rt.counters(s2) == before  # placing the new set changes no count
+
+
+def test_a_set_for_frames_corrects_only_at_arrivals_a_set_for_every_tick_ignores_the_flag():
+    """Observer ``w2_frame_period_samples > 1``: the w2 value between arrivals (``w2_new = 0``)
+    changes nothing; at arrivals it does. A set for frames every tick corrects on every tick,
+    whatever ``w2_new`` says (the seed's observer, bit for bit)."""
+    U = drive_inputs(1500)
+    arrivals = np.arange(1500) % 10 == 3
+    U[:, 3] = arrivals
+    other = U.copy()
+    other[~arrivals, 1] += np.random.default_rng(5).normal(0.0, 3.0, (~arrivals).sum())  # held values: no news
+    framed = pset(**OPEN).model_copy(update={"observer": pset().observer.model_copy(update={"w2_frame_period_samples": 10})})
+    r = rt.make_realtime(framed)
+    a, b = run(r, rt.initial_rt_state(r), U), run(r, rt.initial_rt_state(r), other)
+    np.testing.assert_array_equal(a, b)
+    news = U.copy()
+    news[arrivals, 1] += 3.0
+    assert np.max(np.abs(run(r, rt.initial_rt_state(r), news)[:, 2] - a[:, 2])) > 1e-3
+    every = rt.make_realtime(pset(**OPEN))
+    flagless = U.copy()
+    flagless[:, 3] = 1.0
+    np.testing.assert_array_equal(run(every, rt.initial_rt_state(every), U), run(every, rt.initial_rt_state(every), flagless))
+    assert np.max(np.abs(run(every, rt.initial_rt_state(every), other)[:, 2] - run(every, rt.initial_rt_state(every), U)[:, 2])) > 1e-3
+    with pytest.raises(ValueError, match="6 inputs"):
+        rt.step(every, rt.initial_rt_state(every), U[0, :5])

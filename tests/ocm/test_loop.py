@@ -154,7 +154,8 @@ def test_per_tick_api_equals_the_compiled_loop_across_a_swap(crossfade_s):
     plant, sensors, timing, drive, _ = bench.spec_setup(6.0)
     a, b = _rt_sets()
     loop = lp.make_closed_loop(plant, NOISY, timing, drive, a, seed=4)
-    rec = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm", "T_ctrl_Nm", "T_ref_Nm", "T_gear_hat_Nm")
+    rec = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_est_Nm", "T_driver_Nm", "T_ctrl_Nm", "T_ref_Nm",
+           "T_gear_hat_Nm")  # fmt: skip
     s0 = lp.initial_state(loop)
     s1, r1 = lp.advance(loop, s0, 2500, record=rec)
     loop2, s1b = lp.swap_parameters(loop, s1, b, crossfade_s=crossfade_s)
@@ -162,7 +163,7 @@ def test_per_tick_api_equals_the_compiled_loop_across_a_swap(crossfade_s):
     sig = {k: np.r_[r1[k][:, 0], r2[k][:, 0]] for k in rec}
     R = rt.make_realtime(a)
     S = rt.initial_rt_state(R)
-    U = np.column_stack([sig[k] for k in rec[:5]])
+    U = np.column_stack([sig[k] for k in rec[:6]])
     out = []
     for k in range(U.shape[0]):
         if k == 2500:
