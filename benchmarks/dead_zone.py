@@ -41,7 +41,7 @@ def scan(ps, p) -> dict:
     ts = ps.sample_time_s
     rows = []
     for k in KAPPAS:
-        z = np.linalg.eigvals(lin.closed_loop_matrix(lin.open_loop(p.scaled(C=float(k)).linear(ts), ps), ps.controller))
+        z = lin.loop_poles(lin.open_loop(p.scaled(C=float(k)).linear(ts), ps), ps.controller)
         b = band_poles(z, ts)
         rows.append((float(k), lin.stability_radius(z), float(np.min(lin.damping_ratio(b, ts))) if b.size else 1.0))
     bad = [k for k, r, zeta in rows if r >= 1.0 or zeta < 0.05]

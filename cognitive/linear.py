@@ -41,6 +41,9 @@ __all__ = [
     "controller_state_space",
     "gc_at",
     "closed_loop_matrix",
+    "lifted_poles",
+    "loop_poles",
+    "frame_period",
     "frequency_responses",
     "observer_spectral_radius",
     "resolvent",
@@ -109,6 +112,8 @@ class LoopModel:
     f0_hz: float
     n_plant: int
     ps: ParameterSet
+    frames: int = 1
+    A_frames: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def _sizes(N: int, load: bool = False):
@@ -130,10 +135,12 @@ def _gc_tick(c, u: float, s: np.ndarray, gain: float = 1.0):
 
 
 def _tick(plant: PlantLinear, ps: ParameterSet, xi: np.ndarray, Tdrv: float, v: float | None, gain: float = 1.0,
-          w2_noise: float = 0.0):
+          w2_noise: float = 0.0, w2_weight: float = 1.0):
     """One tick of the linearised loop (the kernels' order); with ``v`` given, T_ctrl = v
     (loop opened at the controller output) and the controller part is left untouched;
-    ``w2_noise`` is added to the delayed w2 measurement."""
+    ``w2_noise`` is added to the delayed w2 measurement; the w2 error is weighted by
+    ``w2_weight`` (1: a frame arrives at this tick, 0: none, 1/P: the average over a frame
+    period of P ticks)."""
     o = ps.observer
     ts = ps.sample_time_s
     N = o.delay_samples
@@ -151,7 +158,7 @@ def _tick(plant: PlantLinear, ps: ParameterSet, xi: np.ndarray, Tdrv: float, v: 
     w2m = (dl[-1] if N > 0 else x[1]) + w2_noise
     # observer error and ring (w2_hat(k-N) is the oldest ring entry)
     e1 = w1 - w1h
-    e2 = w2m - (ring[-1] if N > 0 else w2h)
+    e2 = w2_weight * (w2m - (ring[-1] if N > 0 else w2h))
     u = o.stiffness_Nm_per_rad * dph  # in contact, as a deviation (the backlash offset is a constant)
     if v is None:
         Tc, cz = _gc_tick(ps.controller, u, xi[nx + nd + no + nr :], gain)
@@ -168,17 +175,32 @@ def _tick(plant: PlantLinear, ps: ParameterSet, xi: np.ndarray, Tdrv: float, v: 
     return np.r_[x_n, dl_n, obs_n, ring_n, cz], u
 
 
+def frame_period(ps: ParameterSet) -> int:
+    """The w2 frame period (ticks) the observer of ``ps`` is designed for (1: every tick)."""
+    return ps.observer.w2_frame_period_samples
+
+
 def loop_model(plant: PlantLinear, ps: ParameterSet, gain: float = 1.0) -> LoopModel:
-    """The loop as matrices, built from the tick map; ``gain`` scales G_c (0: no control)."""
+    """The loop as matrices, built from the tick map; ``gain`` scales G_c (0: no control).
+    For an observer designed for frames every P > 1 ticks the matrices are the average over a
+    frame period (the w2 error weighted 1/P every tick, the model of the frequency responses)
+    and ``A_frames`` holds the tick maps with and without an arrival, whose product over a
+    period (:func:`lifted_poles`) decides stability and damping."""
     N = ps.observer.delay_samples
     n = sum(_sizes(N, has_load_estimate(ps)))
     I = np.eye(n)
-    A = np.column_stack([_tick(plant, ps, I[:, j], 0.0, None, gain)[0] for j in range(n)])
+    P = frame_period(ps)
+
+    def closed(weight):
+        return np.column_stack([_tick(plant, ps, I[:, j], 0.0, None, gain, w2_weight=weight)[0] for j in range(n)])
+
+    A = closed(1.0 / P)
+    frames = None if P == 1 else (closed(1.0), closed(0.0))
     B = _tick(plant, ps, np.zeros(n), 1.0, None, gain)[0]
-    Ao = np.column_stack([_tick(plant, ps, I[:, j], 0.0, 0.0)[0] for j in range(n)])
+    Ao = np.column_stack([_tick(plant, ps, I[:, j], 0.0, 0.0, w2_weight=1.0 / P)[0] for j in range(n)])
     Bo = _tick(plant, ps, np.zeros(n), 0.0, 1.0)[0]
     Co = np.array([_tick(plant, ps, I[:, j], 0.0, 0.0)[1] for j in range(n)])
-    return LoopModel(A, B, Ao, Bo, Co, ps.sample_time_s, plant.f0_hz, 5, ps)
+    return LoopModel(A, B, Ao, Bo, Co, ps.sample_time_s, plant.f0_hz, 5, ps, P, frames)
 
 
 @dataclass(frozen=True)
@@ -194,6 +216,10 @@ class OpenLoop:
     E: np.ndarray
     ts: float
     f0_hz: float
+    #: the w2 frame period P of the observer (ticks); for P > 1, A and E are the average over a
+    #: period (the w2 error weighted 1/P) and A_frames the tick maps with and without an arrival
+    frames: int = 1
+    A_frames: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def open_loop(plant: PlantLinear, ps: ParameterSet) -> OpenLoop:
@@ -203,13 +229,21 @@ def open_loop(plant: PlantLinear, ps: ParameterSet) -> OpenLoop:
     n = sum(sizes) - sizes[-1]
     nc = sizes[-1]
     I = np.eye(n + nc)
-    cols = [_tick(plant, ps, I[:, j], 0.0, 0.0) for j in range(n)]
-    A = np.column_stack([c[0][:n] for c in cols])
-    C = np.array([c[1] for c in cols])
+    P = frame_period(ps)
+
+    def tick_map(weight):
+        cols = [_tick(plant, ps, I[:, j], 0.0, 0.0, w2_weight=weight) for j in range(n)]
+        return np.column_stack([c[0][:n] for c in cols]), np.array([c[1] for c in cols])
+
+    A, C = tick_map(1.0 / P)
+    frames = None if P == 1 else (tick_map(1.0)[0], tick_map(0.0)[0])
     z = np.zeros(n + nc)
     B = _tick(plant, ps, z, 0.0, 1.0)[0][:n]
-    E = _tick(plant, ps, z, 0.0, 0.0, w2_noise=1.0)[0][:n]
-    return OpenLoop(A, B, C, E, ps.sample_time_s, plant.f0_hz)
+    # white noise on the frames: one independent value per frame period, taken with the full
+    # gain; the averaged loop takes it every tick with 1/P of it, so the same power per period
+    # needs a per-tick noise std of sqrt(P): the weight 1/sqrt(P)
+    E = _tick(plant, ps, z, 0.0, 0.0, w2_noise=1.0, w2_weight=1.0 / math.sqrt(P))[0][:n]
+    return OpenLoop(A, B, C, E, ps.sample_time_s, plant.f0_hz, P, frames)
 
 
 def with_plant(ol: OpenLoop, plant: PlantLinear) -> OpenLoop:
@@ -218,11 +252,15 @@ def with_plant(ol: OpenLoop, plant: PlantLinear) -> OpenLoop:
     entries of B; nothing else depends on the plant (the observer reads w1, the delayed w2 and
     T_mot from the plant's state). Equal to :func:`open_loop` of that plant, for a fraction of
     its cost (tested); the dead-zone check builds its stiffness family with it."""
-    A = ol.A.copy()
+    def swapped(M):
+        M = M.copy()
+        M[:5, :5] = plant.A
+        return M
+
     B = ol.B.copy()
-    A[:5, :5] = plant.A
     B[:5] = plant.B
-    return OpenLoop(A, B, ol.C, ol.E, ol.ts, plant.f0_hz)
+    frames = None if ol.A_frames is None else tuple(swapped(M) for M in ol.A_frames)
+    return OpenLoop(swapped(ol.A), B, ol.C, ol.E, ol.ts, plant.f0_hz, ol.frames, frames)
 
 
 def controller_state_space(c, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -243,12 +281,34 @@ def controller_state_space(c, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray
     return Ac, Bc, Cc, float(n0)
 
 
-def closed_loop_matrix(ol: OpenLoop, c, gain: float = 1.0) -> np.ndarray:
-    """The closed-loop tick matrix of ``ol`` with G_c = ``c`` (equal to ``loop_model(...).A``)."""
+def closed_loop_matrix(ol: OpenLoop, c, gain: float = 1.0, A: np.ndarray | None = None) -> np.ndarray:
+    """The closed-loop tick matrix of ``ol`` with G_c = ``c`` (equal to ``loop_model(...).A``);
+    ``A``: another open-loop tick map of the same loop instead of ``ol.A`` (one of
+    ``ol.A_frames``)."""
     Ac, Bc, Cc, Dc = controller_state_space(c, gain)
-    top = np.hstack([ol.A + Dc * np.outer(ol.B, ol.C), np.outer(ol.B, Cc)])
+    A = ol.A if A is None else A
+    top = np.hstack([A + Dc * np.outer(ol.B, ol.C), np.outer(ol.B, Cc)])
     bottom = np.hstack([np.outer(Bc, ol.C), Ac])
     return np.vstack([top, bottom])
+
+
+def lifted_poles(M_arrival: np.ndarray, M_between: np.ndarray, P: int) -> np.ndarray:
+    """The poles of a loop whose w2 correction runs every P ticks, as poles per tick: the
+    principal P-th roots of the eigenvalues of one frame period's map
+    ``M_arrival @ M_between^(P-1)`` (stacks of matrices allowed). The decay per tick is exact;
+    the frequency is the principal one, below half the frame rate 1/(2 P ts) (a mode above it
+    shows at its alias, with a damping ratio computed for that lower frequency)."""
+    Phi = M_arrival @ np.linalg.matrix_power(M_between, P - 1) if P > 1 else M_arrival
+    lam = np.linalg.eigvals(Phi).astype(complex)
+    return np.abs(lam) ** (1.0 / P) * np.exp(1j * np.angle(lam) / P)
+
+
+def loop_poles(ol: OpenLoop, c, gain: float = 1.0) -> np.ndarray:
+    """The closed-loop poles (per tick) of ``ol`` with G_c = ``c``: the eigenvalues of the tick
+    matrix, or, for an observer designed for frames, the :func:`lifted_poles` of a frame period."""
+    if ol.A_frames is None:
+        return np.linalg.eigvals(closed_loop_matrix(ol, c, gain))
+    return lifted_poles(*(closed_loop_matrix(ol, c, gain, A) for A in ol.A_frames), ol.frames)
 
 
 def frequency_responses(ol: OpenLoop, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -286,7 +346,10 @@ def stability_radius(z: np.ndarray) -> float:
 
 
 def closed_loop_poles(model: LoopModel) -> np.ndarray:
-    return np.linalg.eigvals(model.A)
+    """The closed-loop poles per tick (:func:`lifted_poles` for an observer designed for frames)."""
+    if model.A_frames is None:
+        return np.linalg.eigvals(model.A)
+    return lifted_poles(*model.A_frames, model.frames)
 
 
 def drive_train_mode(plant: PlantLinear, ps: ParameterSet, steps: int = 60, ol: "OpenLoop | None" = None) -> complex:
@@ -300,7 +363,7 @@ def drive_train_mode(plant: PlantLinear, ps: ParameterSet, steps: int = 60, ol: 
     z = target
     ol = open_loop(plant, ps) if ol is None else ol
     for g in np.linspace(0.0, 1.0, steps + 1):
-        p = np.linalg.eigvals(closed_loop_matrix(ol, ps.controller, g))
+        p = loop_poles(ol, ps.controller, g)
         p = p[(p.imag >= 0) & (np.abs(p) > 1e-12)]
         z = p[np.argmin(np.abs(np.log(p + 0j) - np.log(z + 0j)))]
     return complex(z)
@@ -354,12 +417,13 @@ def has_load_estimate(ps: ParameterSet) -> bool:
     return any(g != 0.0 for g in ps.observer.L_load)
 
 
-def observer_error_matrix(ps: ParameterSet) -> np.ndarray:
+def observer_error_matrix(ps: ParameterSet, w2_weight: float = 1.0) -> np.ndarray:
     """Error dynamics of the observer as implemented, on the nominal model in contact:
     [e_w1, e_w2, e_dphi, (e_T_load,) e_w2(k-1), .., e_w2(k-N)] — the ring holds past *estimates*,
     so the delayed error is that of the estimate made N ticks ago, never corrected afterwards.
     The load error is a state only when the set has a load estimate (else it is not corrected,
-    and :func:`observer_load_bias` gives its effect)."""
+    and :func:`observer_load_bias` gives its effect). ``w2_weight`` weights the w2 error (0: a
+    tick without a frame of an observer designed for frames)."""
     o = ps.observer
     ts, N = ps.sample_time_s, o.delay_samples
     C = o.stiffness_Nm_per_rad
@@ -372,7 +436,7 @@ def observer_error_matrix(ps: ParameterSet) -> np.ndarray:
         e = np.zeros(n)
         e[j] = 1.0
         e1 = e[0]
-        e2 = e[m - 1 + N] if N > 0 else e[1]
+        e2 = w2_weight * (e[m - 1 + N] if N > 0 else e[1])
         eL = e[3] if m == 4 else 0.0
         w1n = e[0] - ts / o.J1_kgm2 * C * e[2] - L[0, 0] * e1 - L[0, 1] * e2
         w2n = e[1] + ts / o.J2_kgm2 * (C * e[2] - eL) - L[1, 0] * e1 - L[1, 1] * e2
@@ -389,18 +453,39 @@ def observer_load_bias(ps: ParameterSet) -> float:
     dynamics of :func:`observer_error_matrix` driven by the load; inf if they are unstable."""
     o = ps.observer
     ts = ps.sample_time_s
-    A = observer_error_matrix(ps)
-    if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
+    if observer_spectral_radius(ps) >= 1.0:
         return math.inf
+    A = observer_error_matrix(ps)
     b = np.zeros(A.shape[0])
     b[1] = -ts / o.J2_kgm2  # the true w2 slows by ts/J2 per Nm of load, its estimate does not
     b[2] = -ts / 2.0 * b[1]  # and the trapezoid of dphi sees it
-    e = np.linalg.solve(np.eye(A.shape[0]) - A, b)
-    return float(abs(o.stiffness_Nm_per_rad * e[2]))
+    P = frame_period(ps)
+    if P == 1:
+        e = np.linalg.solve(np.eye(A.shape[0]) - A, b)
+        return float(abs(o.stiffness_Nm_per_rad * e[2]))
+    # frames: the periodic steady state (from the arrival tick: e' = A e + b, then P - 1 ticks
+    # of A0 e + b), the error averaged over the period's ticks
+    A0 = observer_error_matrix(ps, 0.0)
+    Phi, c = A, b.copy()
+    for _ in range(P - 1):
+        Phi, c = A0 @ Phi, A0 @ c + b
+    e = np.linalg.solve(np.eye(A.shape[0]) - Phi, c)  # the error at an arrival tick
+    total = 0.0
+    for j in range(P):
+        total += e[2]
+        e = (A if j == 0 else A0) @ e + b
+    return float(abs(o.stiffness_Nm_per_rad * total / P))
 
 
 def observer_spectral_radius(ps: ParameterSet) -> float:
-    return float(np.max(np.abs(np.linalg.eigvals(observer_error_matrix(ps)))))
+    """Largest |eigenvalue| of the observer's error dynamics per tick (of a frame period's map,
+    as a rate per tick, for an observer designed for frames)."""
+    A = observer_error_matrix(ps)
+    P = frame_period(ps)
+    if P == 1:
+        return float(np.max(np.abs(np.linalg.eigvals(A))))
+    Phi = A @ np.linalg.matrix_power(observer_error_matrix(ps, 0.0), P - 1)
+    return float(np.max(np.abs(np.linalg.eigvals(Phi)))) ** (1.0 / P)
 
 
 # --- python-control ----------------------------------------------------------------------------

@@ -144,7 +144,7 @@ def evaluate(ps: ParameterSet, plants: dict[str, ds.NominalPlant], w2_noise_rad_
     for j, name in enumerate(names):
         p = plants[name]
         ol = lin.open_loop(p.linear(ts), ps)
-        z = np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))
+        z = lin.loop_poles(ol, ps.controller)
         if lin.stability_radius(z) >= 1.0:
             return {k: math.inf for k in OBJECTIVES} | {"modulus_margin": 0.0, "peak_gear_torque": math.inf, "damping": 0.0}
         probe = _TipIn(p, ts)

@@ -94,21 +94,33 @@ class DeadZoneCheck:
         #: per plant, the open loops over kappa (kappa = 1 last: the plant itself)
         self.loops = [[lin.with_plant(base, p.scaled(C=float(k)).linear(self.ts)) for k in self.kappas]
                       for p in plants.values()]  # fmt: skip
-        self._A = [np.array([ol.A for ol in row]) for row in self.loops]
+        self.frames = base.frames
+        # per plant, the stacked open-loop tick maps over kappa: the one map, or (observer for
+        # frames) the maps with and without an arrival
+        if base.A_frames is None:
+            self._A = [(np.array([ol.A for ol in row]),) for row in self.loops]
+        else:
+            self._A = [tuple(np.array([ol.A_frames[m] for ol in row]) for m in (0, 1)) for row in self.loops]
         self._B = [np.array([ol.B for ol in row]) for row in self.loops]
 
     def _poles(self, c: DampingController, j: int) -> np.ndarray:
         """The closed-loop poles of plant j for every kappa, (n_kappa, n): the batched
-        :func:`cognitive.linear.closed_loop_matrix`."""
+        :func:`cognitive.linear.loop_poles`."""
         Ac, Bc, Cc, Dc = lin.controller_state_space(c)
-        A, B, C = self._A[j], self._B[j], self.C
+        B, C = self._B[j], self.C
         K, n = B.shape
-        M = np.zeros((K, n + 4, n + 4))
-        M[:, :n, :n] = A + Dc * B[:, :, None] * C[None, None, :]
-        M[:, :n, n:] = B[:, :, None] * Cc[None, None, :]
-        M[:, n:, :n] = np.outer(Bc, C)
-        M[:, n:, n:] = Ac
-        return np.linalg.eigvals(M)
+
+        def closed(A):
+            M = np.zeros((K, n + 4, n + 4))
+            M[:, :n, :n] = A + Dc * B[:, :, None] * C[None, None, :]
+            M[:, :n, n:] = B[:, :, None] * Cc[None, None, :]
+            M[:, n:, :n] = np.outer(Bc, C)
+            M[:, n:, n:] = Ac
+            return M
+
+        if len(self._A[j]) == 1:
+            return np.linalg.eigvals(closed(self._A[j][0]))
+        return lin.lifted_poles(closed(self._A[j][0]), closed(self._A[j][1]), self.frames)
 
     def _one(self, c: DampingController, j: int) -> tuple[float, float, float]:
         z = self._poles(c, j)
@@ -182,7 +194,7 @@ def _feasible(c: DampingController, H: np.ndarray, outside: np.ndarray, margins,
 def screen_observers(nominal: NominalPlant, ts: float, delay_samples: int, Ls, plants: dict[str, NominalPlant],
                      margins: tuple[float, ...], max_out_of_band: float | None = None, band_factor: float = math.sqrt(2.0),
                      max_noise_Nm: float | None = None, w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
-                     keep: int = 4) -> list[Start]:
+                     keep: int = 4, frames: int = 1) -> list[Start]:
     """Observers ranked by what a reference damper (:func:`reference_damper`, ratios
     :data:`DAMPER_ZETAS`) reaches with them: first, on the nominal plant and a coarse kappa
     grid, the best dead-zone score of each observer's dampers; then, for the ``keep`` best, the
@@ -190,7 +202,7 @@ def screen_observers(nominal: NominalPlant, ts: float, delay_samples: int, Ls, p
     out-of-band bound on the nominal one, the RMS of T_ctrl from white noise of std
     ``w2_noise_rad_s`` on the wheel speed at most ``max_noise_Nm``). Each observer's best damper (met and feasible,
     then met, then feasible, then the score), the observers best first."""
-    base = template_set(nominal, ts, delay_samples)
+    base = template_set(nominal, ts, delay_samples, frames=frames)
     dampers = [reference_damper(nominal, ts, z) for z in DAMPER_ZETAS]
     first = []
     for i, L in enumerate(Ls):

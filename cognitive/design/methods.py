@@ -96,18 +96,20 @@ def observer_gains(ps) -> np.ndarray:
 
 @single_threaded
 def screened_observers(nominal: NominalPlant, ts: float, delay_samples: int, targets: ConvexTargets | None = None,
-                       robust: bool = True, w1_noise_rad_s: float = 0.05,
-                       w2_noise_rad_s: float = 0.5 / math.sqrt(12.0)) -> tuple[list[tuple[int, np.ndarray, DampingController]], int]:
+                       robust: bool = True, w1_noise_rad_s: float = 0.05, w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
+                       frames: int = 1) -> tuple[list[tuple[int, np.ndarray, DampingController]], int]:
     """The Kalman gains of :func:`kalman_observer_candidates` that
     :func:`cognitive.design.dead_zone.screen_observers` ranks best for ``nominal`` (and its
     corners if ``robust``) under ``targets`` (default :class:`ConvexTargets`): ([(index, gains,
-    the reference damper to start from)], best first; the number of candidates)."""
+    the reference damper to start from)], best first; the number of candidates). ``frames``: the
+    w2 frame period (ticks) the observers are designed for."""
     targets = targets or ConvexTargets()
     plants = with_corners(nominal) if robust else {"nominal": nominal}
     margins = (targets.min_modulus_margin,) + (targets.corner_modulus_margin,) * (len(plants) - 1)
-    Ls = kalman_observer_candidates(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s)
+    Ls = kalman_observer_candidates(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s, frame_period_samples=frames)
     starts = screen_observers(nominal, ts, delay_samples, Ls, plants, margins, targets.max_out_of_band_sensitivity,
-                              targets.band_factor, _max_noise(nominal, targets, w2_noise_rad_s), w2_noise_rad_s)  # fmt: skip
+                              targets.band_factor, _max_noise(nominal, targets, w2_noise_rad_s), w2_noise_rad_s,
+                              frames=frames)  # fmt: skip
     return [(s.index, Ls[s.index], s.controller) for s in starts], len(Ls)
 
 
@@ -135,6 +137,7 @@ def design_convex(
     dead_zone: bool = True,
     observers: int = 1,
     max_iter: int | None = None,
+    frame_period_samples: int = 1,
 ) -> DesignResult:
     """A parameter set by the convex fixed-order design (:mod:`cognitive.convex`): G_c from the
     convex-concave iteration over the nominal plant and, if ``robust``, the uncertainty corners,
@@ -166,6 +169,13 @@ def design_convex(
     ``zeta_ref``: with several values each is run (and kept as above). A re-design from the
     active controller needs one (that of the active design).
 
+    ``frame_period_samples`` P > 1: the wheel speed arrives in frames every P ticks; the set's
+    observer corrects with it at arrivals only (``ObserverParams.w2_frame_period_samples``),
+    its Kalman gains are those of the periodic filter, and stability, damping and the dead-zone
+    condition are judged on the loop over a frame period (:func:`cognitive.linear.lifted_poles`);
+    the frequency responses the iteration shapes are those of the loop averaged over a period.
+    With a given ``L`` the frame period is that of the gains' design (the caller's).
+
     Returns
     -------
     DesignResult
@@ -192,17 +202,19 @@ def design_convex(
     how = "given" if L is not None else "default"
     tries = []
     if L is None and dead_zone:
-        found, n_obs = screened_observers(nominal, ts, delay_samples, targets, robust, w1_noise_rad_s, w2_noise_rad_s)
+        found, n_obs = screened_observers(nominal, ts, delay_samples, targets, robust, w1_noise_rad_s, w2_noise_rad_s,
+                                          frame_period_samples)  # fmt: skip
         tries = [(L_s, start if start is not None else c_s) for _, L_s, c_s in found[:observers]]
         how = f"screened: Kalman gains {[i for i, _, _ in found[:observers]]} of {n_obs}, then the default gains"
     if L is None:  # the default gains from the start given (or none): the design without the screen
-        tries.append((default_kalman_gains(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s), start))
+        tries.append((default_kalman_gains(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s, frame_period_samples),
+                      start))  # fmt: skip
     else:
         tries = [(L, start)]
     w0 = 2.0 * math.pi * nominal.f0_hz
     best = None
     for run, (L_i, start_i) in enumerate(tries, 1):
-        base = with_parts(template_set(nominal, ts, delay_samples), L=L_i)
+        base = with_parts(template_set(nominal, ts, delay_samples, frames=frame_period_samples), L=L_i)
         ols = [lin.open_loop(q.linear(ts), base) for q in plants]
         # the runs are scored on the nominal plant as given (the design plants may have had
         # damping added); the report of the one kept below
@@ -213,7 +225,7 @@ def design_convex(
             return np.array([lin.loop_response(ol, 2.0 * math.pi * f_hz) for ol in ols])
 
         def stable(c: DampingController, ols=ols) -> bool:
-            return all(lin.stability_radius(np.linalg.eigvals(lin.closed_loop_matrix(ol, c))) < 1.0 for ol in ols)
+            return all(lin.stability_radius(lin.loop_poles(ol, c)) < 1.0 for ol in ols)
 
         if start_i is not None and not stable(start_i):
             start_i = None  # the active controller does not stabilise the new plants: start from none
@@ -261,7 +273,8 @@ def design_convex(
                f"damping this drive train would add oscillation at the backlash")  # fmt: skip
         warnings.warn(msg, DampingInfeasibleWarning, stacklevel=2)
         rep = replace(rep, notes=rep.notes + (msg,))
-    prov = (f"cognitive.design.design_convex: nominal {nominal}, ts {ts}, delay {delay_samples}, robust={robust}, "
+    prov = (f"cognitive.design.design_convex: nominal {nominal}, ts {ts}, delay {delay_samples}, "
+            f"frames every {frame_period_samples} ticks, robust={robust}, "
             f"{targets}, zeta_ref {zr} of {zeta_ref}, dead_zone={dead_zone}, observer {how}; {res.iterations} iterations, "
             f"{res.solves} solves, {res.status}")  # fmt: skip
     ps = ps.model_copy(update={"id": parameter_set_id(ps), "provenance": prov})

@@ -44,6 +44,7 @@ def kalman_observer_gains(
     w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
     load_noise_Nm: float | None = None,
     load_walk_Nm: float = 0.0,
+    frame_period_samples: int = 1,
 ) -> tuple[np.ndarray, float]:
     """Steady-state Kalman gains for the observer with the CAN delay line appended to the state.
 
@@ -55,6 +56,14 @@ def kalman_observer_gains(
     is solved by scipy; the gains of the delay-line rows are then dropped (the kernel keeps a
     ring of past *estimates*), so the error dynamics of the gains actually used are checked, and
     their spectral radius is returned beside the 3x2 (or 4x2) gains.
+
+    ``frame_period_samples`` P > 1: the wheel speed arrives in frames every P ticks and the
+    observer corrects with it only then (``ObserverParams.w2_frame_period_samples``). The
+    filter is then periodic: the Riccati recursion is run over the period (w1 every tick, w2 at
+    the arrivals) to its periodic steady state; the w2 gains are those of the arrival tick (the
+    estimate's uncertainty grown over a period: larger than for a fresh value every tick) and the
+    w1 gains their mean over the period's ticks (the kernel has one set), the spectral radius
+    that of the period's error map, per tick.
     """
     F3, _ = observer_model(p, ts)
     N = delay_samples
@@ -83,11 +92,50 @@ def kalman_observer_gains(
     Q[np.ix_(keep, keep)] = noise.Q
     if m == 4:
         Q[3, 3] = load_walk_Nm**2
-    P = solve_discrete_are(F.T, H.T, Q, R)
-    K = F @ P @ H.T @ np.linalg.inv(H @ P @ H.T + R)  # predictor form: x' = F x + G u + K (y - H x)
-    L = K[:m]
-    ps = with_parts(template_set(p, ts, N), L=L)
+    Pf = int(frame_period_samples)
+    if Pf < 1:
+        raise ValueError(f"frame_period_samples must be >= 1, got {frame_period_samples}")
+    if Pf == 1:
+        P = solve_discrete_are(F.T, H.T, Q, R)
+        K = F @ P @ H.T @ np.linalg.inv(H @ P @ H.T + R)  # predictor form: x' = F x + G u + K (y - H x)
+        L = K[:m]
+    else:
+        L = _periodic_kalman(F, H, Q, R, Pf)[:m]
+    ps = with_parts(template_set(p, ts, N, frames=Pf), L=L)
     return L, lin.observer_spectral_radius(ps)
+
+
+def _periodic_kalman(F, H, Q, R, P_frames: int, tol: float = 1e-9, max_periods: int = 2000) -> np.ndarray:
+    """Gains (n x 2) of the periodic steady-state Kalman predictor with both measurements at
+    the arrival tick and the first (w1) alone on the P - 1 ticks between: the w2 column of the
+    arrival tick, the w1 column averaged over the period. The recursion starts from the
+    stationary solution with the w2 noise variance times P (the same information per unit of
+    time, spread over the ticks) and runs period by period until the covariance at the arrival
+    tick settles (relative change < ``tol``)."""
+    H1, R1 = H[:1], R[:1, :1]
+    R_avg = R.copy()
+    R_avg[1, 1] *= P_frames
+    Pc = solve_discrete_are(F.T, H.T, Q, R_avg)
+
+    FT = F.T.copy()
+    i1 = int(np.flatnonzero(H1[0])[0])  # w1 is a state: H1 P = P[i1] (a scalar innovation)
+    r1 = float(R1[0, 0])
+
+    for _ in range(max_periods):
+        P0 = Pc
+        S = H @ Pc @ H.T + R
+        K0 = F @ Pc @ H.T @ np.linalg.inv(S)
+        Pc = F @ Pc @ FT + Q - K0 @ S @ K0.T
+        k1 = np.zeros(F.shape[0])
+        for _ in range(P_frames - 1):
+            s1 = Pc[i1, i1] + r1
+            K = F @ Pc[:, i1] / s1
+            Pc = F @ Pc @ FT + Q - s1 * np.outer(K, K)
+            k1 += K
+        Pc = 0.5 * (Pc + Pc.T)
+        if np.max(np.abs(Pc - P0)) <= tol * np.max(np.abs(Pc)):
+            break
+    return np.column_stack([(K0[:, 0] + k1) / P_frames, K0[:, 1]])
 
 
 def observer_noise_Nm(ps: ParameterSet, w2_noise_rad_s: float) -> float:
@@ -159,7 +207,7 @@ def kalman_observer_candidates(p: NominalPlant, ts: float, delay_samples: int,
                                load_ratio: tuple[float, ...] = (1.0, 10.0, 100.0),
                                w2_distrust: tuple[float, ...] = (1.0, 4.0, 16.0),
                                load_walk: tuple[float, ...] = (0.01, 0.1, 1.0),
-                               max_load_bias: float | None = None) -> list[np.ndarray]:
+                               max_load_bias: float | None = None, frame_period_samples: int = 1) -> list[np.ndarray]:
     """Steady-state Kalman gains over a grid: the process-noise torque on J1 (scaled to the
     plant: J1 w0 times the w1 noise, times 10**decades), that on J2 (times ``load_ratio``: the
     load the observer's model omits acts there) and the w2 noise std (times ``w2_distrust``);
@@ -184,24 +232,26 @@ def kalman_observer_candidates(p: NominalPlant, ts: float, delay_samples: int,
             for d in decades:
                 tn = scale * 10.0**d
                 L, rho = kalman_observer_gains(p, ts, delay_samples, tn, w1_noise_rad_s,
-                                               max(w2_noise_rad_s, 1e-6) * m, tn * r, scale * q)
+                                               max(w2_noise_rad_s, 1e-6) * m, tn * r, scale * q, frame_period_samples)
                 if rho >= 0.999:
                     continue
                 if max_load_bias is not None:
-                    if lin.observer_load_bias(with_parts(template_set(p, ts, delay_samples), L=L)) > max_load_bias:
+                    ps = with_parts(template_set(p, ts, delay_samples, frames=frame_period_samples), L=L)
+                    if lin.observer_load_bias(ps) > max_load_bias:
                         continue
                 out.append(L)
     return out
 
 
 def default_kalman_gains(p: NominalPlant, ts: float, delay_samples: int, w1_noise_rad_s: float = 0.05,
-                         w2_noise_rad_s: float = 0.5 / math.sqrt(12.0)) -> np.ndarray:
+                         w2_noise_rad_s: float = 0.5 / math.sqrt(12.0), frame_period_samples: int = 1) -> np.ndarray:
     """Steady-state Kalman gains with the delay line for a plant family: process-noise torque
     J1 w0 sigma_w1 sqrt(10) on each inertia (the middle of the grid of
     :func:`kalman_observer_candidates`, the point of the grid that served the convex design
     best over the first modes of benchmarks/cognitive.py)."""
     tn = p.J1_kgm2 * 2.0 * math.pi * p.f0_hz * max(w1_noise_rad_s, 1e-6) * math.sqrt(10.0)
-    L, rho = kalman_observer_gains(p, ts, delay_samples, tn, w1_noise_rad_s, max(w2_noise_rad_s, 1e-6), tn)
+    L, rho = kalman_observer_gains(p, ts, delay_samples, tn, w1_noise_rad_s, max(w2_noise_rad_s, 1e-6), tn,
+                                   frame_period_samples=frame_period_samples)
     if rho >= 1.0:
         raise ValueError(f"the Kalman observer for {p} with a delay of {delay_samples} ticks is unstable as run")
     return L

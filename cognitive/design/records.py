@@ -171,14 +171,15 @@ def _gains(L) -> dict:
 
 
 def template_set(p: NominalPlant, ts: float, N: int, L=((0, 0), (0, 0), (0, 0)), num=(0.0, 0.0, 0.0),
-                 den=(1.0, 0.0, 0.0, 0.0)) -> ParameterSet:
-    """A parameter set to design on: the observer of ``p`` with the CAN delay ``N`` and the gains
-    ``L``, G_c = num/den (default none), id ``design``."""
+                 den=(1.0, 0.0, 0.0, 0.0), frames: int = 1) -> ParameterSet:
+    """A parameter set to design on: the observer of ``p`` with the CAN delay ``N``, the gains
+    ``L`` and the w2 frame period ``frames`` (ticks), G_c = num/den (default none), id ``design``."""
     return ParameterSet(
         id="design",
         sample_time_s=ts,
         observer=ObserverParams(J1_kgm2=p.J1_kgm2, J2_kgm2=p.J2_kgm2, stiffness_Nm_per_rad=p.stiffness_Nm_per_rad,
-                                backlash_half_width_rad=p.backlash_half_width_rad, delay_samples=N, **_gains(L)),
+                                backlash_half_width_rad=p.backlash_half_width_rad, delay_samples=N,
+                                w2_frame_period_samples=int(frames), **_gains(L)),
         controller=DampingController(num=tuple(float(v) for v in num), den=tuple(float(v) for v in den)),
     )
 

@@ -27,7 +27,7 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=
     for j, (name, p) in enumerate(plants.items()):
         pl = p.linear(ts)
         ol = lin.open_loop(pl, ps) if open_loops is None else open_loops[j]  # poles, locus, margins from it
-        z = np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))
+        z = lin.loop_poles(ol, ps.controller)
         zd = lin.drive_train_mode(pl, ps, ol=ol)
         band = band_poles(z, ts)
         dd.append(float(lin.damping_ratio(zd, ts)))

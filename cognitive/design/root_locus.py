@@ -69,7 +69,7 @@ def design_root_locus(
     for j in order:
         g = float(gains[j])
         c = controller_matched(zs, ps_, g, ts)
-        z = np.linalg.eigvals(lin.closed_loop_matrix(ol, c))
+        z = lin.loop_poles(ol, c)
         prev = tracked.get(np.sign(g), z_open)
         zu = z[(z.imag >= 0) & (np.abs(z) > 1e-12)]
         zd = zu[np.argmin(np.abs(np.log(zu + 0j) - np.log(prev + 0j)))]

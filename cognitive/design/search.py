@@ -136,7 +136,7 @@ def design_controller(
             drift = abs(sum(c.num) / sum(c.den)) * ts
             pen += max(0.0, drift / t.max_drift_gain_s - 1.0)
         for j, (ol, H) in enumerate(zip(cand.loops[:n_plants], cand.H[:n_plants])):
-            z = np.linalg.eigvals(lin.closed_loop_matrix(ol, c))
+            z = lin.loop_poles(ol, c)
             r = lin.stability_radius(z)
             if r >= 1.0:
                 return 5.0 + r

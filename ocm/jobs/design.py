@@ -41,7 +41,8 @@ def design_file(cfg: ExperimentConfig, out: Path, identification: Path | None = 
         model = identified_plant(model, taken)
     oc = cfg.ocm
     env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
-    method = design_method(oc.design, TargetVector(**oc.target.model_dump()), user_objectives(cfg, search_path), search_path)
+    method = design_method(oc.design, TargetVector(**oc.target.model_dump()), user_objectives(cfg, search_path), search_path,
+                           cfg.sensors.w2_frame_period_samples)  # fmt: skip
     res = method(ds.NominalPlant.from_plant(model), cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples, env)
     write_text(Path(out), res.parameter_set.model_dump_json(indent=2))
     rep = res.report

@@ -80,7 +80,8 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
     target = TargetVector(**oc.target.model_dump())
     objectives = user_objectives(cfg, search_path)
-    design = design_method(oc.design, target, objectives, search_path)
+    frames = cfg.sensors.w2_frame_period_samples
+    design = design_method(oc.design, target, objectives, search_path, frames)
     believed = cfg.nominal_plant
     ident = ident_doc = None
     if cfg.identification is not None:
@@ -94,7 +95,7 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     pareto = None
     damping_off = None
     if oc.mode != "off" or any(s.candidates for s in cfg.scenario):
-        first = _first_design(oc.design, design, nominal, ts, N, env)
+        first = _first_design(oc.design, design, nominal, ts, N, env, frames)
         ps0, rep, pareto = first.parameter_set, first.report, first.pareto  # pareto: the front of design = "pareto"
         dz = getattr(rep, "dead_zone", None) or {}
         if oc.mode != "off" and dz and not dz.get("met", True):
@@ -105,7 +106,7 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
                            f"0.02 .. 1): damping stays off")  # fmt: skip
             ps0 = off_set(ps0)
     else:  # damping off throughout: the default observer and no controller
-        ps0 = _template(nominal, ts, N, env)
+        ps0 = _template(nominal, ts, N, env, frames)
     used = None  # the objectives of the design used, when it is not one of the Pareto set's
     if pareto is None and oc.pareto_report and oc.mode != "off":
         pareto, used, timings["pareto_report"] = _pareto_beside(nominal, ts, N, env, ps0, target, objectives)
@@ -128,19 +129,20 @@ def user_objectives(cfg: ExperimentConfig, search_path=()) -> dict:
     return {n: (load_callable(o.function, f"objective {n!r}", search_path), o.weight)
             for n, o in cfg.ocm.objectives.items()}  # fmt: skip
 
-_FIRST_DESIGNS: dict = {}  # (name, nominal, ts, N, envelope) -> DesignResult
+_FIRST_DESIGNS: dict = {}  # (name, nominal, ts, N, frames, envelope) -> DesignResult
 
 
-def _first_design(name: str, design, nominal: ds.NominalPlant, ts: float, N: int, env: Envelope) -> ds.DesignResult:
+def _first_design(name: str, design, nominal: ds.NominalPlant, ts: float, N: int, env: Envelope,
+                  frames: int = 1) -> ds.DesignResult:  # fmt: skip
     """A built-in method's first design, kept per process and keyed by everything it depends
-    on (the method's name, the model, the clock, the delay, the envelope): the built-in designs
+    on (the method's name, the model, the clock, the delay and frame period, the envelope): the built-in designs
     are deterministic (the same inputs give the same set in a fresh process or after others,
     on one BLAS thread: tests/ocm/test_determinism.py), so the runs of a fleet on the same
     design model share it. User methods (``module:function``) and ``pareto`` (its target and
     objectives are the method's own) are always called."""
     if name not in BUILTIN_DESIGNS or name == "pareto":
         return design(nominal, ts, N, env)
-    key = (name, nominal, ts, N, env)
+    key = (name, nominal, ts, N, frames, env)
     if key not in _FIRST_DESIGNS:
         if len(_FIRST_DESIGNS) > 64:
             _FIRST_DESIGNS.clear()
@@ -159,9 +161,11 @@ def _pareto_beside(nominal, ts, N, env, ps0, target, objectives=None):
     return pareto, used, time.perf_counter() - t0
 
 
-def _template(nominal: ds.NominalPlant, ts: float, N: int, env: Envelope) -> ParameterSet:
-    """The set of mode ``off``: the default observer (it only estimates), G_c = 0."""
-    ps = ds.template_set(nominal, ts, N, L=ds.default_kalman_gains(nominal, ts, N)).model_copy(update={"envelope": env})
+def _template(nominal: ds.NominalPlant, ts: float, N: int, env: Envelope, frames: int = 1) -> ParameterSet:
+    """The set of mode ``off``: the default observer (it only estimates), G_c = 0; for frames
+    every ``frames`` > 1 ticks, the observer for them."""
+    L = ds.default_kalman_gains(nominal, ts, N, frame_period_samples=frames)
+    ps = ds.template_set(nominal, ts, N, L=L, frames=frames).model_copy(update={"envelope": env})
     return off_set(ps)
 
 

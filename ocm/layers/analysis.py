@@ -48,7 +48,7 @@ class ModelAnalysis:
         dz = ds.DeadZoneCheck(ps, self.plants)
         for j, name in enumerate(self.plants):
             ol = dz.loops[j][-1]  # kappa = 1: the plant itself
-            z = np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))
+            z = lin.loop_poles(ol, ps.controller)
             mm = float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol, ps))))
             out[name] = (lin.stability_radius(z), mm)
         d = dz(ps.controller)

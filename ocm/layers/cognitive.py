@@ -207,7 +207,7 @@ class Reidentify:
         if active.id != "off":
             # the active set's observer gains on the new model, from its controller: a local re-design
             r = ds.design_convex(nominal, ts, N, L=ds.observer_gains(active), start=active.controller, zeta_ref=1.0,
-                                 envelope=self.envelope)  # fmt: skip
+                                 envelope=self.envelope, frame_period_samples=active.observer.w2_frame_period_samples)  # fmt: skip
             options["from_active"] = (r.parameter_set, r.report)
             options["active"] = (active, ds.design_report(active, plants))
         scores = {name: self.score(ps_, rep_, model, nominal.f0_hz) for name, (ps_, rep_) in options.items()}

@@ -1,13 +1,17 @@
 """Design methods by name: how the OCM designs a parameter set for a model.
 
 A design method is a callable ``f(nominal, sample_time_s, delay_samples, envelope)`` that
-returns a :class:`cognitive.design.DesignResult`. The built-in ones are :data:`BUILTIN_METHODS`;
+returns a :class:`cognitive.design.DesignResult`. Where the wheel speed arrives in frames every
+P > 1 ticks, :func:`design_method` binds P to ``convex`` (its observer then corrects at the
+frames' arrivals, with gains matched to the period); the other methods, plug-ins included,
+design for a fresh value every tick (their observer corrects every tick with the value held). The built-in ones are :data:`BUILTIN_METHODS`;
 :func:`design_method` resolves a name, or ``package.module:function`` for a plug-in (which may
 return a ``DesignResult`` or the pair ``(ParameterSet, DesignReport)``).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Callable, Mapping
@@ -23,8 +27,8 @@ __all__ = ["DesignMethod", "BUILTIN_METHODS", "ParetoDesign", "PluginDesign", "d
 DesignMethod = Callable[[ds.NominalPlant, float, int, Envelope], ds.DesignResult]
 
 
-def _convex(nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
-    return ds.design_convex(nominal, ts, N, envelope=envelope)
+def _convex(nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope, frame_period_samples: int = 1) -> ds.DesignResult:
+    return ds.design_convex(nominal, ts, N, envelope=envelope, frame_period_samples=frame_period_samples)
 
 
 def _evolution(nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
@@ -83,7 +87,7 @@ class PluginDesign:
 
 
 def design_method(name: str, target: TargetVector | None = None, objectives: dict | None = None,
-                  search_path=()) -> DesignMethod:  # fmt: skip
+                  search_path=(), frame_period_samples: int = 1) -> DesignMethod:  # fmt: skip
     """The design method ``name``.
 
     Parameters
@@ -97,6 +101,9 @@ def design_method(name: str, target: TargetVector | None = None, objectives: dic
         Extra objectives of the ``pareto`` method, name -> (function, weight).
     search_path
         The folders a plug-in's module is looked up in first (the config's folder).
+    frame_period_samples
+        The wheel speed's CAN frame period in ticks (``[sensors] w2_frame_period_samples``):
+        ``convex`` designs for it (see the module's docstring).
 
     Returns
     -------
@@ -105,6 +112,8 @@ def design_method(name: str, target: TargetVector | None = None, objectives: dic
     """
     if name == "pareto":
         return ParetoDesign(target or TargetVector(), objectives=dict(objectives or {}))
+    if name == "convex" and frame_period_samples > 1:
+        return functools.partial(_convex, frame_period_samples=frame_period_samples)
     if name in BUILTIN_METHODS:
         return BUILTIN_METHODS[name]
     if ":" not in name:

@@ -25,6 +25,41 @@ def test_kalman_gains_with_delay_and_the_check_of_the_gains_used():
     assert rho_big > 1.0
 
 
+def test_kalman_gains_for_frames_the_periodic_filter():
+    """Frames every P ticks: the periodic recursion with P = 1 is the stationary filter (scipy's
+    Riccati solution); for P = 10 the gains are stable as run (the period's error map), the w2
+    gains larger than for a fresh value every tick (the estimate's uncertainty grows between
+    frames), and the load bias is that of a simulation of the periodic error dynamics."""
+    from scipy.linalg import solve_discrete_are
+
+    from cognitive.design.observer import _periodic_kalman
+
+    rng = np.random.default_rng(2)
+    F = np.eye(4) + 0.01 * rng.normal(size=(4, 4))
+    F[0, 0] = 0.95
+    H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    Q, R = np.diag([1.0, 0.5, 0.2, 0.1]), np.diag([0.3, 0.7])
+    Pc = solve_discrete_are(F.T, H.T, Q, R)
+    K = F @ Pc @ H.T @ np.linalg.inv(H @ Pc @ H.T + R)
+    np.testing.assert_allclose(_periodic_kalman(F, H, Q, R, 1), K, rtol=1e-7, atol=1e-10)
+    p = plant(7.0)
+    L1, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0)
+    L10, rho = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0, frame_period_samples=10)
+    ps = ds.with_parts(ds.template_set(p, 0.001, 10, frames=10), L=L10)
+    assert ps.observer.w2_frame_period_samples == 10 and rho == pytest.approx(lin.observer_spectral_radius(ps)) and rho < 1.0
+    assert np.all(np.abs(L10[:, 1]) > np.abs(L1[:, 1]))
+    A, A0 = lin.observer_error_matrix(ps), lin.observer_error_matrix(ps, 0.0)
+    b = np.zeros(A.shape[0])
+    b[1] = -0.001 / p.J2_kgm2
+    b[2] = 0.0005 * 0.001 / p.J2_kgm2
+    e, tail = np.zeros(A.shape[0]), []
+    for k in range(40000):
+        e = (A if k % 10 == 0 else A0) @ e + b * 10.0  # a load of 10 Nm
+        if k >= 40000 - 10:
+            tail.append(e[2])
+    assert abs(p.stiffness_Nm_per_rad * np.mean(tail)) / 10.0 == pytest.approx(lin.observer_load_bias(ps), rel=1e-6)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("f0, N", [(2.0, 10), (7.0, 10), (20.0, 5)])
 def test_designed_observer_is_stable_and_beats_kalman(f0, N):

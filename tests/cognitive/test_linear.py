@@ -61,14 +61,18 @@ def test_no_controller_means_margin_one_and_the_open_plant_mode():
 
 
 @pytest.mark.slow
-def test_linear_loop_equals_the_compiled_loop_in_contact():
+@pytest.mark.parametrize("frames", [1, 10])
+def test_linear_loop_equals_the_compiled_loop_in_contact(frames):
     """Backlash closed, no quantisation, no load offset: the compiled nonlinear loop is linear,
-    and its T_gear_hat follows the matrices (RK4 with 8 substeps versus the exact ZOH)."""
+    and its T_gear_hat follows the matrices (RK4 with 8 substeps versus the exact ZOH). With the
+    wheel speed in frames every 10 ticks and an observer designed for them: the tick map with
+    an arrival at the frames' ticks (N, N + 10, ..), the one without in between."""
     ps = spec_set()
+    ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"w2_frame_period_samples": frames})})
     plant = PlantConfig(J1_kgm2=0.1, J2_kgm2=0.35, stiffness_Nm_per_rad=C_SPEC, damping_Nms_per_rad=0.05,
                         backlash_half_width_rad=0.0, load=CoefficientLoadConfig(linear_Nms_per_rad=0.5))
     drive = DriveConfig(duration_s=1.0, driver=StepsProfile(points=[(0.0, 0.0), (0.1, 30.0), (0.5, -10.0)], ramp_s=0.02))
-    sens = SensorConfig(w2_delay_samples=10, w2_quantisation_rad_s=0.0)
+    sens = SensorConfig(w2_delay_samples=10, w2_quantisation_rad_s=0.0, w2_frame_period_samples=frames)
     env = ps.envelope.model_copy(update=dict(T_ctrl_max_Nm=1e4, rate_limit_Nm_per_s=1e9, fade_time_s=0.0,
                                              require_w2_valid=False))
     ps = ps.model_copy(update={"envelope": env})
@@ -82,7 +86,11 @@ def test_linear_loop_equals_the_compiled_loop_in_contact():
     for k in range(Td.size):
         # outputs of tick k are functions of the state at k (T_gear_hat = C*dphi_hat)
         tgh.append(C_SPEC * xi[5 + 10 + 2])
-        xi = model.A @ xi + model.B * Td[k]
+        if frames == 1:
+            A = model.A
+        else:
+            A = model.A_frames[0] if k >= 10 and (k - 10) % frames == 0 else model.A_frames[1]
+        xi = A @ xi + model.B * Td[k]
     tgh = np.array(tgh)
     scale = np.max(np.abs(tgh))
     assert np.max(np.abs(tgh - res.signals["T_gear_hat_Nm"][:, 0])) < 1e-5 * scale
@@ -94,3 +102,33 @@ def test_the_free_rolling_mode_is_not_counted_as_instability():
     z = np.array([1.0 + 1e-12, 0.5 + 0.3j, 0.5 - 0.3j])
     assert lin.stability_radius(z) == pytest.approx(abs(0.5 + 0.3j))
     assert lin.stability_radius(np.array([1.001, 0.2])) == pytest.approx(1.001)
+
+
+def test_lifted_poles_are_the_decay_of_the_periodic_loop():
+    """For frames every P ticks the poles per tick are the P-th roots of a period's map: P = 1
+    gives the tick matrix's eigenvalues; for P = 10 the state of the loop run tick by tick
+    (arrival map, then P - 1 maps without) decays at the rate of the largest lifted pole, and
+    loop_poles of the open loop equals closed_loop_poles of the loop model."""
+    ps = spec_set()
+    pl = spec_plant()
+    ol = lin.open_loop(pl, ps)
+    np.testing.assert_allclose(np.sort_complex(lin.loop_poles(ol, ps.controller)),
+                               np.sort_complex(np.linalg.eigvals(lin.closed_loop_matrix(ol, ps.controller))))
+    framed = ps.model_copy(update={"observer": ps.observer.model_copy(update={"w2_frame_period_samples": 10})})
+    olf = lin.open_loop(pl, framed)
+    assert olf.frames == 10 and olf.A_frames is not None
+    z = lin.loop_poles(olf, framed.controller)
+    # (the many poles near 0 of the delay lines are roots of rounding noise: compared above 0.5)
+    big = np.sort(np.abs(z))[np.sort(np.abs(z)) > 0.5]
+    other = np.sort(np.abs(lin.closed_loop_poles(lin.loop_model(pl, framed))))
+    np.testing.assert_allclose(big, other[other > 0.5], rtol=1e-8)
+    r = lin.stability_radius(z)
+    Ma, Mb = (lin.closed_loop_matrix(olf, framed.controller, A=A) for A in olf.A_frames)
+    x = np.random.default_rng(0).normal(size=Ma.shape[0])
+    norms = []
+    for k in range(4000):
+        x = (Ma if k % 10 == 0 else Mb) @ x
+        if k % 10 == 9:
+            norms.append(np.linalg.norm(x))
+    rate = (norms[-1] / norms[-101]) ** (1.0 / 1000.0)
+    assert rate == pytest.approx(r, abs=2e-4)
