@@ -124,7 +124,8 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
     """One drive train of the grid: the paper's with its first mode at ``f0`` (stiffness
     scaled), J1 = ``ratio`` times the effective J2 if given, the CAN delay, frame period and
     jitter of the wheel speed, the torque loop's bandwidth and the backlash; the default design
-    (``convex``, on the true model, no identification) and the nonlinear loop's KPIs."""
+    (``convex``, on the true model and the frame period, no identification: with frames of
+    more than a tick its observer corrects at their arrivals) and the nonlinear loop's KPIs."""
     import warnings
 
     from sim.plant import effective_J2, first_mode_hz
@@ -141,7 +142,7 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ds.DampingInfeasibleWarning)
         found = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, delay,
-                                 envelope=Envelope(T_ctrl_max_Nm=100.0))  # fmt: skip
+                                 envelope=Envelope(T_ctrl_max_Nm=100.0), frame_period_samples=frame)  # fmt: skip
     design_s = time.perf_counter() - t0
     rep = found.report
     res = {"f0_hz": f0, "frame_ms": frame, "jitter_ms": jitter, "J1_over_J2": plant.J1_kgm2 / effective_J2(plant),

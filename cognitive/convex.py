@@ -49,7 +49,11 @@ class ConvexTargets:
     ``max_effort``: the RMS of T_ctrl that white noise on the CAN wheel speed causes (its
     quantisation) on the nominal plant, in units of J1 w0 sigma_w2, as
     ``DesignTargets.max_effort`` (checked on each candidate by :func:`cognitive.design.design_convex`;
-    None: unbounded)."""
+    None: unbounded). ``max_shaft_noise``: the peak of the shaft torque's response to noise on
+    the CAN wheel speed (:class:`cognitive.design.frequency.ShaftNoise`, in units of C / w0) on
+    the nominal plant, checked on each candidate and on the observer screen's starts (None, the
+    default: unbounded; 0.5 keeps the 20 Hz drive with 10 ms frames quiet but costs the paper
+    plant 2.4 dB and a 3.2 dB out-of-band rise, see the README)."""
 
     min_modulus_margin: float = 0.5
     corner_modulus_margin: float = 0.45
@@ -57,6 +61,7 @@ class ConvexTargets:
     max_effort_gain: float | None = None
     band_factor: float = math.sqrt(2.0)
     max_effort: float | None = 2.0
+    max_shaft_noise: float | None = None
 
     def __post_init__(self):
         if not 0.0 < self.min_modulus_margin < 1.0 or not 0.0 < self.corner_modulus_margin < 1.0:
@@ -67,6 +72,8 @@ class ConvexTargets:
             raise ValueError(f"max_effort_gain must be > 0, got {self.max_effort_gain}")
         if self.max_effort is not None and self.max_effort <= 0.0:
             raise ValueError(f"max_effort must be > 0, got {self.max_effort}")
+        if self.max_shaft_noise is not None and self.max_shaft_noise <= 0.0:
+            raise ValueError(f"max_shaft_noise must be > 0, got {self.max_shaft_noise}")
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cognitive import linear as lin
-from cognitive.design.frequency import DESIGN_GRID, NoiseFigure
+from cognitive.design.frequency import DESIGN_GRID, NoiseFigure, ShaftNoise
 from cognitive.design.records import NominalPlant, template_set, with_parts
 from controller.params import DampingController, ParameterSet
 
@@ -194,13 +194,16 @@ def _feasible(c: DampingController, H: np.ndarray, outside: np.ndarray, margins,
 def screen_observers(nominal: NominalPlant, ts: float, delay_samples: int, Ls, plants: dict[str, NominalPlant],
                      margins: tuple[float, ...], max_out_of_band: float | None = None, band_factor: float = math.sqrt(2.0),
                      max_noise_Nm: float | None = None, w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
-                     keep: int = 4, frames: int = 1) -> list[Start]:
+                     keep: int = 4, frames: int = 1, max_shaft_noise: float | None = None) -> list[Start]:
     """Observers ranked by what a reference damper (:func:`reference_damper`, ratios
     :data:`DAMPER_ZETAS`) reaches with them: first, on the nominal plant and a coarse kappa
-    grid, the best dead-zone score of each observer's dampers; then, for the ``keep`` best, the
+    grid, the best dead-zone score of each observer's dampers and of its quiet dampers (those
+    within ``max_shaft_noise``); then, for the ``keep`` best by all dampers and the ``keep // 2``
+    best by their quiet ones, the
     full check on every plant of ``plants`` and the design's bounds (``margins`` per plant, the
     out-of-band bound on the nominal one, the RMS of T_ctrl from white noise of std
-    ``w2_noise_rad_s`` on the wheel speed at most ``max_noise_Nm``). Each observer's best damper (met and feasible,
+    ``w2_noise_rad_s`` on the wheel speed at most ``max_noise_Nm``, the peak response of the
+    shaft torque to it at most ``max_shaft_noise``, :class:`ShaftNoise`). Each observer's best damper (met and feasible,
     then met, then feasible, then the score), the observers best first."""
     base = template_set(nominal, ts, delay_samples, frames=frames)
     dampers = [reference_damper(nominal, ts, z) for z in DAMPER_ZETAS]
@@ -208,20 +211,32 @@ def screen_observers(nominal: NominalPlant, ts: float, delay_samples: int, Ls, p
     for i, L in enumerate(Ls):
         ps = with_parts(base, L=L)
         coarse = DeadZoneCheck(ps, {"nominal": nominal}, SCREEN_KAPPAS)
-        first.append((max(coarse(c).score for c in dampers), i))
-    first.sort(key=lambda t: (-t[0], t[1]))
+        scores = [coarse(c).score for c in dampers]
+        if max_shaft_noise is None:
+            quiet = max(scores)
+        else:
+            shaft = ShaftNoise(coarse.loops[0][-1], nominal)
+            quiet = max((sc for sc, c in zip(scores, dampers) if shaft(c) <= max_shaft_noise), default=-math.inf)
+        first.append((quiet, max(scores), i))
+    by_quiet = [t[2] for t in sorted(first, key=lambda t: (-t[0], t[2]))]
+    by_score = [t[2] for t in sorted(first, key=lambda t: (-t[1], t[2]))]
+    chosen = by_score[:keep]
+    if max_shaft_noise is not None:
+        chosen += [i for i in by_quiet if i not in chosen][: keep // 2]
     w = lin.margin_grid(ts, DESIGN_GRID)  # a screen: the design holds the bounds on the fine grid
     f = w / (2.0 * math.pi)
     outside = (f >= 1.0) & (f <= 40.0) & ((f < nominal.f0_hz / band_factor) | (f > nominal.f0_hz * band_factor))
     out = []
-    for _, i in first[:keep]:
+    for i in chosen:
         ps = with_parts(base, L=Ls[i])
         check = DeadZoneCheck(ps, plants)
         # kappa = 1: the plants themselves
         H = np.array([lin.loop_response(row[-1], w) for row in check.loops])
         noise = NoiseFigure(check.loops[0][-1], w2_noise_rad_s)
+        shaft = ShaftNoise(check.loops[0][-1], nominal)
         cands = [Start(i, c, check(c), _feasible(c, H, outside, margins, ts, max_out_of_band) and
-                       (max_noise_Nm is None or noise(c) <= max_noise_Nm))
+                       (max_noise_Nm is None or noise(c) <= max_noise_Nm) and
+                       (max_shaft_noise is None or shaft(c) <= max_shaft_noise))
                  for c in dampers]  # fmt: skip
         out.append(max(cands, key=lambda s: s.rank))
     out.sort(key=lambda s: s.rank, reverse=True)

@@ -15,7 +15,7 @@ from sim.analysis import decay_time, mode_filter_sos, peak_envelope
 
 __all__ = ["DESIGN_GRID", "grid_rms", "noise_to_ctrl", "band_poles", "loop_margins", "gear_torque_row",
            "plant_torque_response", "grid_response", "tip_in_grid", "SettlingProbe", "reference_weight",
-           "control_noise_rms", "NoiseFigure"]  # fmt: skip
+           "control_noise_rms", "NoiseFigure", "ShaftNoise"]  # fmt: skip
 
 
 #: points of the design's frequency grid from 0 to the Nyquist frequency (the noise RMS,
@@ -53,6 +53,29 @@ class NoiseFigure:
 
     def __call__(self, c) -> float:
         return grid_rms(noise_to_ctrl(lin.gc_at(c, self.q), self.H, self.Nv)) * self.sigma
+
+
+class ShaftNoise:
+    """How much of the noise on the CAN wheel speed the closed loop puts into the shaft torque:
+    the peak over frequency of |T_gear / v| = |P_gear G_c Nv / (1 - G_c H)| (P_gear: T_ref ->
+    T_gear of the plant ``p``; v: noise on the w2 the observer reads), in units of C / w0 (Nm
+    per rad/s: the torque of the shaft twisted by the speed error over a radian of the mode).
+
+    The wheel speed's quantisation is not white where it matters: while the car accelerates the
+    quantised value steps at a steady rate, a sawtooth that frames of 10 - 20 ms alias to any
+    frequency below half their rate, the first mode's included; a loop that passes w2 noise at
+    the mode into the shaft then holds a forced oscillation of the mode (the RMS of T_ctrl,
+    :class:`NoiseFigure`, does not see it). The responses on the design's grid are computed once."""
+
+    def __init__(self, ol: lin.OpenLoop, p: NominalPlant):
+        w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
+        self.H, self.Nv = lin.frequency_responses(ol, w)
+        self.q = np.exp(-1j * w * ol.ts)
+        self.Pg = plant_torque_response(p, ol.ts, w)
+        self.unit = p.stiffness_Nm_per_rad / (2.0 * math.pi * p.f0_hz)
+
+    def __call__(self, c) -> float:
+        return float(np.max(np.abs(self.Pg * noise_to_ctrl(lin.gc_at(c, self.q), self.H, self.Nv)))) / self.unit
 
 
 def band_poles(z: np.ndarray, ts: float, lo: float = 1.0, hi: float = 40.0) -> np.ndarray:

@@ -19,7 +19,7 @@ from cognitive import linear as lin
 from cognitive.blas import single_threaded
 from cognitive.convex import ConvexTargets, designer_for
 from cognitive.design.dead_zone import MIN_DAMPING, DeadZoneCheck, screen_observers
-from cognitive.design.frequency import NoiseFigure, reference_weight
+from cognitive.design.frequency import NoiseFigure, ShaftNoise, reference_weight
 from cognitive.design.observer import default_kalman_gains, kalman_observer_candidates
 from cognitive.design.records import (DesignResult, DesignTargets, NominalPlant, parameter_set_id, template_set,
                                       uncertainty_corners, with_corners, with_min_damping, with_parts)  # fmt: skip
@@ -109,7 +109,7 @@ def screened_observers(nominal: NominalPlant, ts: float, delay_samples: int, tar
     Ls = kalman_observer_candidates(nominal, ts, delay_samples, w1_noise_rad_s, w2_noise_rad_s, frame_period_samples=frames)
     starts = screen_observers(nominal, ts, delay_samples, Ls, plants, margins, targets.max_out_of_band_sensitivity,
                               targets.band_factor, _max_noise(nominal, targets, w2_noise_rad_s), w2_noise_rad_s,
-                              frames=frames)  # fmt: skip
+                              frames=frames, max_shaft_noise=targets.max_shaft_noise)  # fmt: skip
     return [(s.index, Ls[s.index], s.controller) for s in starts], len(Ls)
 
 
@@ -236,9 +236,14 @@ def design_convex(
         hold = dz is not None and dz(c0).met
         noise = NoiseFigure(ols[0], w2_noise_rad_s)
         noise_cap = None if max_noise is None else max(max_noise, 1.001 * noise(c0))
+        shaft = ShaftNoise(ols[0], plants[0])
+        shaft_cap = None if targets.max_shaft_noise is None else max(targets.max_shaft_noise, 1.001 * shaft(c0))
 
-        def check(c: DampingController, ols=ols, dz=dz, hold=hold, noise=noise, noise_cap=noise_cap) -> bool:
+        def check(c: DampingController, ols=ols, dz=dz, hold=hold, noise=noise, noise_cap=noise_cap, shaft=shaft,
+                  shaft_cap=shaft_cap) -> bool:  # fmt: skip
             if noise_cap is not None and noise(c) > noise_cap:
+                return False
+            if shaft_cap is not None and shaft(c) > shaft_cap:
                 return False
             return stable(c, ols) and (not hold or dz.holds(c))
 

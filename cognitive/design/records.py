@@ -70,7 +70,10 @@ class DesignReport:
     condition on these plants (:mod:`cognitive.design.dead_zone`: stable and every mode in the
     band damped at least 0.05 with the stiffness scaled by any kappa in 0.02 .. 1), as
     :meth:`cognitive.design.dead_zone.DeadZoneResult.as_dict` (``met``, per plant the radius, the
-    smallest damping and the worst kappa)."""
+    smallest damping and the worst kappa). ``shaft_noise``: the peak response of the shaft torque
+    to noise on the CAN wheel speed, in units of C / w0 (:class:`cognitive.design.frequency.ShaftNoise`:
+    above about 1 the quantised wheel speed, aliased by its frames, can hold a forced
+    oscillation of the first mode)."""
 
     plants: tuple[str, ...]
     drive_train_damping: tuple[float, ...]
@@ -87,6 +90,7 @@ class DesignReport:
     notes: tuple[str, ...] = field(default_factory=tuple)
     T_ctrl_noise_Nm: tuple[float, ...] = ()
     dead_zone: dict = field(default_factory=dict)
+    shaft_noise: tuple[float, ...] = ()
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}

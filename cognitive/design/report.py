@@ -9,7 +9,7 @@ import numpy as np
 from cognitive import linear as lin
 from cognitive.blas import single_threaded
 from cognitive.design.dead_zone import DeadZoneCheck
-from cognitive.design.frequency import band_poles, control_noise_rms, loop_margins
+from cognitive.design.frequency import ShaftNoise, band_poles, control_noise_rms, loop_margins
 from cognitive.design.records import DesignReport, NominalPlant
 from controller.params import ParameterSet
 
@@ -23,7 +23,7 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=
     w2 noise of std ``w2_noise_rad_s``) and the dead-zone condition on each plant; ``open_loops``: the plants'
     :class:`cognitive.linear.OpenLoop` with ``ps``'s observer, if already built."""
     ts = ps.sample_time_s
-    dd, df, bd, mm, mp, gm, pm, poles, noise = [], [], [], [], [], [], [], [], []
+    dd, df, bd, mm, mp, gm, pm, poles, noise, shaft = [], [], [], [], [], [], [], [], [], []
     for j, (name, p) in enumerate(plants.items()):
         pl = p.linear(ts)
         ol = lin.open_loop(pl, ps) if open_loops is None else open_loops[j]  # poles, locus, margins from it
@@ -39,6 +39,7 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=
         pm.append(ph)
         mp.append(lin.stability_radius(z))
         noise.append(control_noise_rms(ol, ps.controller, w2_noise_rad_s))
+        shaft.append(ShaftNoise(ol, p)(ps.controller))
         poles.append(tuple((round(float(f), 4), round(float(zeta), 4)) for f, zeta in
                            sorted(zip(lin.mode_frequency_hz(band, ts), lin.damping_ratio(band, ts)))))  # fmt: skip
     b = np.convolve([1.0, -1.0], ps.controller.num)
@@ -47,4 +48,4 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=
     return DesignReport(tuple(plants), tuple(dd), tuple(df), tuple(bd), tuple(mm), tuple(mp),
                         lin.observer_spectral_radius(ps), float(np.sum(b) / np.sum(ps.controller.den)),
                         tuple(gm), tuple(pm), tuple(poles), params, T_ctrl_noise_Nm=tuple(noise),
-                        dead_zone=DeadZoneCheck(ps, plants)(ps.controller).as_dict())
+                        dead_zone=DeadZoneCheck(ps, plants)(ps.controller).as_dict(), shaft_noise=tuple(shaft))
