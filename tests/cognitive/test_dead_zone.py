@@ -35,9 +35,13 @@ def test_the_plant_swap_gives_the_open_loop_of_that_plant():
         assert a.f0_hz == b.f0_hz
 
 
-def test_batched_poles_are_the_closed_loops_eigenvalues_and_the_figures_follow():
+@pytest.mark.parametrize("frames", [1, 10])
+def test_batched_poles_are_the_closed_loops_eigenvalues_and_the_figures_follow(frames):
+    """Also for an observer designed for frames every 10 ticks: the batched poles are the
+    lifted poles of each loop (cognitive.linear.loop_poles)."""
     p = _paper()
-    ps = ds.with_parts(ds.template_set(p, TS, N), L=ds.default_kalman_gains(p, TS, N))
+    L = ds.default_kalman_gains(p, TS, N, frame_period_samples=frames)
+    ps = ds.with_parts(ds.template_set(p, TS, N, frames=frames), L=L)
     c = reference_damper(p, TS, 0.3)
     chk = DeadZoneCheck(ps, ds.with_corners(p))
     lo, hi = band(p.f0_hz, TS)
@@ -46,9 +50,10 @@ def test_batched_poles_are_the_closed_loops_eigenvalues_and_the_figures_follow()
         batched = chk._poles(c, j)
         r_j, z_j = 0.0, 1.0
         for k, ol in enumerate(loops):
-            z = np.linalg.eigvals(lin.closed_loop_matrix(ol, c))
-            # (the delay lines' poles at 0 are defective: rounding moves them by 1e-4 either way)
-            big = lambda x: np.sort_complex(x[np.abs(x) > 0.05])  # noqa: E731
+            z = lin.loop_poles(ol, c)
+            # (the delay lines' poles at 0 are defective: rounding moves them by 1e-4 either way,
+            # and a frame period's P-th root lifts that rounding to ~0.2)
+            big = lambda x: np.sort_complex(x[np.abs(x) > (0.05 if frames == 1 else 0.5)])  # noqa: E731
             assert np.allclose(big(batched[k]), big(z), atol=1e-9)
             r_j = max(r_j, lin.stability_radius(z))
             b = ds.band_poles(z, TS, lo, hi)
@@ -122,3 +127,31 @@ def test_a_drive_no_design_can_damp_safely_is_said_so_and_left_undamped(tmp_path
     assert res.summary["design_report"]["dead_zone"]["met"] is False
     assert np.all(res.scenarios["tip"].signals["T_ctrl_Nm"] == 0.0)
     assert math.isfinite(res.summary["design_report"]["dead_zone"]["radius"][0])
+
+
+@pytest.mark.slow
+def test_ocm_design_with_frames_designs_for_them(tmp_path):
+    """`ocm design` of a drive whose wheel speed arrives every 10 ms: the set's observer is for
+    those frames (it corrects at their arrivals), holds the dead-zone condition judged on the
+    loop over a frame period, and the report says so."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from controller.params import ParameterSet
+    from ocm.cli import app
+
+    plant = two_mass(7.0, 0.1, 0.35, damping_Nms_per_rad=0.05, backlash_half_width_rad=0.02)
+    (tmp_path / "framed.toml").write_text(
+        "[plant]\n" + "".join(f"{k} = {getattr(plant, k)!r}\n" for k in ("J1_kgm2", "J2_kgm2", "stiffness_Nm_per_rad",
+                                                                         "damping_Nms_per_rad", "backlash_half_width_rad"))
+        + f"[sensors]\nw2_delay_samples = {N}\nw2_frame_period_samples = 10\n"
+        + "[[scenario]]\nname = \"tip\"\nduration_s = 1.0\n")  # fmt: skip
+    r = CliRunner().invoke(app, ["design", str(tmp_path / "framed.toml"), "--out", str(tmp_path / "set.json")])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output[: r.output.rindex("}") + 1])
+    ps = ParameterSet.model_validate_json((tmp_path / "set.json").read_text())
+    assert ps.observer.w2_frame_period_samples == 10 and ps.id == doc["parameter_set"]
+    assert doc["dead_zone"]["met"] is True and "warning" not in doc
+    chk = DeadZoneCheck(ps, ds.with_corners(ds.NominalPlant.from_plant(plant)))
+    assert chk.frames == 10 and chk(ps.controller).met
