@@ -170,12 +170,14 @@ def test_load_bias_of_the_observer_is_what_a_simulation_of_its_error_shows():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("f0, J1, J2, N, zeta_min", [(7.0, 0.1, 0.35, 10, 0.5), (15.0, 0.3, 0.2, 5, 0.4),
-                                                     (3.0, 0.2, 1.0, 20, 0.5)])
-def test_default_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min):
-    """The real-time issue's nominal and corner targets on the paper's plant (7 Hz, a 40 Hz torque
-    loop, 10 ticks of CAN delay); on other plants the margins hold and the mode is well damped
-    (a 15 Hz mode behind a 40 Hz torque loop cannot reach 0.5 at a margin of 0.5)."""
+@pytest.mark.parametrize("f0, J1, J2, N, zeta_min", [(7.0, 0.1, 0.35, 10, 0.5), (15.0, 0.3, 0.2, 5, 0.4)])
+def test_evolution_robust_design_meets_its_linear_targets(f0, J1, J2, N, zeta_min):
+    """The differential-evolution design (method ``evolution``, reported beside the default):
+    the real-time issue's nominal and corner targets on the paper's plant (7 Hz, a 40 Hz torque
+    loop, 10 ticks of CAN delay); on a stiffer plant with another inertia ratio and delay the
+    margins hold and the mode is well damped (a 15 Hz mode behind a 40 Hz torque loop cannot
+    reach 0.5 at a margin of 0.5). (The default method's plants from 2 to 20 Hz are
+    tests/cognitive/test_convex.py's.)"""
     p = plant(f0, J1, J2)
     found = ds.design_parameter_set(p, 0.001, N, maxiter=30)
     ps, rep = found.parameter_set, found.report
@@ -255,13 +257,18 @@ def test_control_noise_rms_equals_the_simulated_loop_with_white_w2_noise():
 
 @pytest.mark.slow
 def test_design_is_deterministic_and_its_id_names_its_content():
+    """The default method twice in one process (the designer reused: a design does not depend on
+    the ones before it), and the evolution method's short search (its property here is that the
+    same inputs give the same set, not its quality); other processes and CPUs:
+    tests/ocm/test_determinism.py."""
     p = plant(7.0)
-    # a short search: the property is that the same inputs give the same set, not its quality
-    found = ds.design_parameter_set(p, 0.001, 10, maxiter=2)
-    a, ra = found.parameter_set, found.report
-    found = ds.design_parameter_set(p, 0.001, 10, maxiter=2)
-    b, rb = found.parameter_set, found.report
-    assert a == b and ra == rb and a.id.startswith("ps-")
+    for design in (lambda: ds.design_convex(p, 0.001, 10),
+                   lambda: ds.design_parameter_set(p, 0.001, 10, maxiter=2, robust=False)):  # fmt: skip
+        found = design()
+        a, ra = found.parameter_set, found.report
+        found = design()
+        b, rb = found.parameter_set, found.report
+        assert a == b and ra == rb and a.id.startswith("ps-")
     # the id is a hash of the content: another content, another id
     other = a.model_copy(update={"envelope": a.envelope.model_copy(update={"T_ctrl_max_Nm": 12.0})})
     assert ds.parameter_set_id(other) != a.id == ds.parameter_set_id(a)
