@@ -25,8 +25,10 @@ re-design for new plants (a re-identification) only re-solves it.
 from __future__ import annotations
 
 import math
+import threading
 import time
 import warnings
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -145,6 +147,7 @@ class ConvexDesigner:
         if not all(p.is_dpp() for p in self.problems.values()):  # pragma: no cover - a programming error
             raise RuntimeError("the convex design problem is not DPP")
         self._solves = 0
+        self._lock = threading.Lock()
         self.set_grid(self.grid(1.0))
 
     def grid(self, f0_hz: float, n: int | None = None) -> np.ndarray:
@@ -197,9 +200,14 @@ class ConvexDesigner:
 
     def _solve(self) -> np.ndarray | None:
         self._solves += 1
+        # an inaccurate solution is checked like any other: its warning is silenced here on the
+        # main thread, and by the caller around the threads (catch_warnings changes the filters
+        # of the whole process: used from two threads at once it could leave one behind)
+        main = threading.current_thread() is threading.main_thread()
         try:
-            with warnings.catch_warnings():  # an inaccurate solution is checked like any other
-                warnings.simplefilter("ignore", UserWarning)
+            with warnings.catch_warnings() if main else nullcontext():
+                if main:
+                    warnings.simplefilter("ignore", UserWarning)
                 self.problem.solve(solver=cp.CLARABEL, warm_start=True)
         except cp.SolverError:
             return None
@@ -207,7 +215,12 @@ class ConvexDesigner:
             return None
         return np.array(self.v.value, dtype=float) * self.s
 
-    def design(
+    def design(self, *args, **kwargs) -> ConvexResult:
+        """:meth:`_design`, one design at a time on this designer (its lock)."""
+        with self._lock:
+            return self._design(*args, **kwargs)
+
+    def _design(
         self,
         response: Callable[[np.ndarray], np.ndarray],
         weight: Callable[[np.ndarray], np.ndarray],
@@ -383,13 +396,14 @@ class ConvexDesigner:
 
 
 
-_DESIGNERS: dict[tuple[float, int, int], "ConvexDesigner"] = {}
+_DESIGNERS: dict[tuple[float, int, int, int], "ConvexDesigner"] = {}
 
 
-def designer_for(ts: float, n_plants: int, n_grid: int = 160) -> "ConvexDesigner":
-    """A :class:`ConvexDesigner` for these sizes, built once per process and then re-solved
-    (its Parameters are set before every solve; not for concurrent use from threads)."""
-    key = (float(ts), int(n_plants), int(n_grid))
+def designer_for(ts: float, n_plants: int, n_grid: int = 160, replica: int = 0) -> "ConvexDesigner":
+    """A :class:`ConvexDesigner` for these sizes, built once per process (per ``replica``: one
+    per thread that designs at the same time) and then re-solved (its Parameters are set before
+    every solve; its lock lets one design at a time use it)."""
+    key = (float(ts), int(n_plants), int(n_grid), int(replica))
     if key not in _DESIGNERS:
         _DESIGNERS[key] = ConvexDesigner(ts, n_plants, n_grid)
     return _DESIGNERS[key]

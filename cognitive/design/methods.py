@@ -10,7 +10,11 @@
 from __future__ import annotations
 
 import math
+import os
+import threading
 import warnings
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import replace
 
 import numpy as np
@@ -191,11 +195,15 @@ def design_convex(
     # marginally stable, so the design plants get at least a modal damping of 0.5 % (the
     # report is on the plants as given)
     plants = [with_min_damping(q, 0.005) for q in report_plants]
-    if designer is None:
-        designer = designer_for(ts, len(plants))
-    if designer.n_plants != len(plants) or designer.ts != ts:
-        raise ValueError(f"the designer was built for {designer.n_plants} plants at ts = {designer.ts}; "
-                         f"this design has {len(plants)} at ts = {ts}")
+    zrs = tuple(float(z) for z in ((zeta_ref,) if np.isscalar(zeta_ref) else zeta_ref))
+    # the runs of the reference dampings are independent: without a designer given, each thread
+    # of design_threads() gets one of its own (Clarabel releases the GIL while it solves)
+    designers = [designer] if designer is not None else [designer_for(ts, len(plants), replica=j)
+                                                         for j in range(min(len(zrs), design_threads()))]  # fmt: skip
+    for d in designers:
+        if d.n_plants != len(plants) or d.ts != ts:
+            raise ValueError(f"the designer was built for {d.n_plants} plants at ts = {d.ts}; "
+                             f"this design has {len(plants)} at ts = {ts}")
     max_noise = _max_noise(nominal, targets, w2_noise_rad_s)
     if max_iter is None:
         max_iter = 4 if start is not None else 15
@@ -247,9 +255,11 @@ def design_convex(
                 return False
             return stable(c, ols) and (not hold or dz.holds(c))
 
-        for zr in (zeta_ref,) if np.isscalar(zeta_ref) else tuple(zeta_ref):
+        def one(zr: float, designer, base=base, response=response, check=check, start_i=start_i, ol0=ol0, pl0=pl0,
+                dz=dz):  # fmt: skip
+            """The iteration with the reference damping ``zr`` on ``designer``: (score, set, result)."""
 
-            def weight(f_hz, zr=float(zr)):
+            def weight(f_hz):
                 return np.array([reference_weight(q, ts, 2.0 * math.pi * f_hz, zr) for q in plants])
 
             res = designer.design(response, weight, nominal.f0_hz, targets, start=start_i, check=check,
@@ -262,8 +272,11 @@ def design_convex(
             margin = float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol0, ps))))
             damping = float(lin.damping_ratio(lin.drive_train_mode(pl0, ps, ol=ol0), ts))
             score = (dz is None or dz.holds(res.controller), margin >= targets.min_modulus_margin - 0.005, damping)
+            return score, ps, res
+
+        for zr, (score, ps, res) in zip(zrs, _each(one, zrs, designers)):
             if best is None or score > best[0]:
-                best = (score, float(zr), ps, res, ols, run)
+                best = (score, zr, ps, res, ols, run)
         if best[0][0] and best[0][1] and best[0][2] >= GOOD_DAMPING:
             break  # the condition, the margin and a well damped mode: the next observer is not needed
     _, zr, ps, res, ols, kept = best
@@ -284,6 +297,46 @@ def design_convex(
             f"{res.solves} solves, {res.status}")  # fmt: skip
     ps = ps.model_copy(update={"id": parameter_set_id(ps), "provenance": prov})
     return DesignResult(ps, rep, "convex", {"convex": replace(res, zeta_ref=zr), "observer": how})
+
+
+def design_threads() -> int:
+    """Threads the convex design runs its reference dampings on: the CPUs this process may use,
+    at most 4 (``OCM_DESIGN_THREADS`` overrides; 1: one after the other). The result does not
+    depend on it (tests/cognitive/test_convex.py)."""
+    env = os.environ.get("OCM_DESIGN_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
+def _each(fn, zrs: tuple[float, ...], designers: list) -> list:
+    """``fn(zr, designer)`` for every ``zr``, in order: one after the other on one designer, or
+    the runs dealt round-robin to the designers, each designer's runs one after the other on a
+    thread of its own (a designer is never used by two runs at once). On the main thread the
+    inaccurate-solution warnings of cvxpy are silenced here, once, for the runs' threads (the
+    solutions are checked; ``warnings.catch_warnings`` changes the whole process's filters, so
+    it is not entered from two threads at once)."""
+    if len(designers) == 1:
+        return [fn(z, designers[0]) for z in zrs]
+    n = len(designers)
+
+    def chunk(j):
+        return [fn(z, designers[j]) for z in zrs[j::n]]
+
+    main = threading.current_thread() is threading.main_thread()
+    with warnings.catch_warnings() if main else nullcontext():
+        if main:
+            warnings.simplefilter("ignore", UserWarning)
+        with ThreadPoolExecutor(n, thread_name_prefix="ocm-design") as ex:
+            parts = list(ex.map(chunk, range(n)))
+    out = [None] * len(zrs)
+    for j, part in enumerate(parts):
+        out[j::n] = part
+    return out
 
 
 @single_threaded

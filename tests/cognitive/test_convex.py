@@ -47,6 +47,35 @@ def test_the_per_process_designer_gives_the_bits_of_a_fresh_one():
 
 
 @pytest.mark.slow
+def test_the_reference_dampings_on_threads_give_the_design_of_one_thread(monkeypatch):
+    """design_convex runs its reference dampings on design_threads() threads, a designer each:
+    the set and the report are those of the runs one after the other on one designer, and the
+    designers' locks keep two designs from sharing one."""
+    import threading
+
+    from cognitive.design.methods import design_threads
+
+    monkeypatch.setenv("OCM_DESIGN_THREADS", "1")
+    one = ds.design_convex(plant(7.0), TS, N, max_iter=4)
+    monkeypatch.setenv("OCM_DESIGN_THREADS", "3")
+    assert design_threads() == 3
+    many = ds.design_convex(plant(7.0), TS, N, max_iter=4)
+    assert many.parameter_set == one.parameter_set and many.report == one.report
+    # two designs at once from two threads (the per-process designers shared): the same sets
+    out = [None, None]
+
+    def run(j):
+        out[j] = ds.design_convex(plant(7.0), TS, N, max_iter=4).parameter_set
+
+    th = [threading.Thread(target=run, args=(j,)) for j in (0, 1)]
+    for t in th:
+        t.start()
+    for t in th:
+        t.join()
+    assert out[0] == out[1] == one.parameter_set
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("f0, J1, J2", [(2.0, 0.1, 1.717), (7.0, 0.1, 1.717), (12.0, 0.05, 0.2), (20.0, 0.1, 1.717)])
 def test_designs_from_2_to_20_hz_reach_damping_and_margin(designer, f0, J1, J2):
     p = plant(f0, J1, J2)
