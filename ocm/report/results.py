@@ -18,6 +18,19 @@ __all__ = ["KPI_ROWS", "results_figures", "results_report"]
 
 KPI_ROWS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "settling_time_s",
             "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm", "f0_hz")  # fmt: skip
+#: what the report calls them (the summary's keys beside): the scenario's settling time is the
+#: longest after any of its tip-ins and tip-outs, with whatever else the drive does then (uneven
+#: pedal, zero crossings, braking), not the clean tip-in's of "At the end of each scenario"
+KPI_LABELS = {
+    "peak_reduction_db": "peak reduction in the band [dB]",
+    "peak_reduction_at_f0_db": "reduction at the uncontrolled peak [dB]",
+    "out_of_band_excess_db": "rise outside the band, 1 - 40 Hz [dB]",
+    "settling_time_s": "scenario settling: longest after its tip-ins/outs [s]",
+    "settling_time_uncontrolled_s": "the same without control [s]",
+    "stationary_torque_change": "stationary torque change (relative)",
+    "max_abs_T_ctrl_Nm": "largest |T_ctrl| [Nm]",
+    "f0_hz": "first mode [Hz]",
+}
 
 
 def results_figures(res, fig: Path) -> None:
@@ -72,7 +85,7 @@ def results_report(out: Path) -> Path:
         if "kpis_fixed" in e:
             cols.append(f"{name} (fixed)")
             data.append(e["kpis_fixed"])
-    rows = [[k] + [d.get(k) for d in data] for k in KPI_ROWS if any(k in d for d in data)]
+    rows = [[f"{KPI_LABELS[k]} ({k})"] + [d.get(k) for d in data] for k in KPI_ROWS if any(k in d for d in data)]
     parts += ["<h2>KPIs per scenario</h2>", "<p>Against the same drive without control (same driver input, noise and drift).</p>",
               table(rows, ["KPI"] + cols)]  # fmt: skip
     rows = []
@@ -86,7 +99,7 @@ def results_report(out: Path) -> Path:
         parts += ["<h2>At the end of each scenario</h2>", "<p>The set active at the end on the drive train as it is "
                   "then (after any drift): the linearised loop's drive-train damping ratio and modulus margin, and the "
                   "settling time after a clean tip-in.</p>",
-                  table(rows, ["scenario", "set", "damping ratio", "modulus margin", "tip-in settling [s]",
+                  table(rows, ["scenario", "set", "damping ratio", "modulus margin", "clean tip-in settling [s]",
                                 "uncontrolled [s]"])]  # fmt: skip
     after = {n: e["after_last_switch"] for n, e in sc.items() if "after_last_switch" in e}
     if after:

@@ -75,6 +75,9 @@ def test_report_is_rebuilt_from_the_folder_alone(results, tmp_path):
     write_report(out)
     text = (out / "report.html").read_text()
     assert "KPIs per scenario" in text and "figures/spectrum_tips.png" in text and "FALLBACK" in text
+    # the scenario's settling and the clean tip-in's are named apart
+    assert "scenario settling: longest after its tip-ins/outs [s] (settling_time_s)" in text
+    assert "clean tip-in settling [s]" in text
     r = CliRunner().invoke(app, ["report", str(tmp_path)])
     assert r.exit_code == 2 and "missing summary.json" in r.output
 
