@@ -72,8 +72,9 @@ class DesignReport:
     :meth:`cognitive.design.dead_zone.DeadZoneResult.as_dict` (``met``, per plant the radius, the
     smallest damping and the worst kappa). ``shaft_noise``: the peak response of the shaft torque
     to noise on the CAN wheel speed, in units of C / w0 (:class:`cognitive.design.frequency.ShaftNoise`:
-    above about 1 the quantised wheel speed, aliased by its frames, can hold a forced
-    oscillation of the first mode)."""
+    the larger, the more of the quantised wheel speed's steps, aliased by its frames, reach the
+    shaft; 4.3 on the 20 Hz drive with 10 ms frames, which then holds a forced oscillation of 5 %
+    of a tip-in's first peak, 1.4 on the paper drive, which settles)."""
 
     plants: tuple[str, ...]
     drive_train_damping: tuple[float, ...]
