@@ -233,7 +233,7 @@ def screen_observers(nominal: NominalPlant, ts: float, delay_samples: int, Ls, p
         # kappa = 1: the plants themselves
         H = np.array([lin.loop_response(row[-1], w) for row in check.loops])
         noise = NoiseFigure(check.loops[0][-1], w2_noise_rad_s)
-        shaft = ShaftNoise(check.loops[0][-1], nominal)
+        shaft = ShaftNoise(check.loops[0][-1], nominal, noise)
         cands = [Start(i, c, check(c), _feasible(c, H, outside, margins, ts, max_out_of_band) and
                        (max_noise_Nm is None or noise(c) <= max_noise_Nm) and
                        (max_shaft_noise is None or shaft(c) <= max_shaft_noise))

@@ -67,10 +67,12 @@ class ShaftNoise:
     the mode into the shaft then holds a forced oscillation of the mode (the RMS of T_ctrl,
     :class:`NoiseFigure`, does not see it). The responses on the design's grid are computed once."""
 
-    def __init__(self, ol: lin.OpenLoop, p: NominalPlant):
+    def __init__(self, ol: lin.OpenLoop, p: NominalPlant, noise: NoiseFigure | None = None):
+        """``noise``: a :class:`NoiseFigure` of the same open loop, whose responses it shares."""
         w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
-        self.H, self.Nv = lin.frequency_responses(ol, w)
-        self.q = np.exp(-1j * w * ol.ts)
+        if noise is None:
+            noise = NoiseFigure(ol, 1.0)
+        self.H, self.Nv, self.q = noise.H, noise.Nv, noise.q
         self.Pg = plant_torque_response(p, ol.ts, w)
         self.unit = p.stiffness_Nm_per_rad / (2.0 * math.pi * p.f0_hz)
 

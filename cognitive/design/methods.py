@@ -244,7 +244,7 @@ def design_convex(
         hold = dz is not None and dz(c0).met
         noise = NoiseFigure(ols[0], w2_noise_rad_s)
         noise_cap = None if max_noise is None else max(max_noise, 1.001 * noise(c0))
-        shaft = ShaftNoise(ols[0], plants[0])
+        shaft = ShaftNoise(ols[0], plants[0], noise)
         shaft_cap = None if targets.max_shaft_noise is None else max(targets.max_shaft_noise, 1.001 * shaft(c0))
 
         def check(c: DampingController, ols=ols, dz=dz, hold=hold, noise=noise, noise_cap=noise_cap, shaft=shaft,

@@ -9,7 +9,7 @@ import numpy as np
 from cognitive import linear as lin
 from cognitive.blas import single_threaded
 from cognitive.design.dead_zone import DeadZoneCheck
-from cognitive.design.frequency import ShaftNoise, band_poles, control_noise_rms, loop_margins
+from cognitive.design.frequency import NoiseFigure, ShaftNoise, band_poles, control_noise_rms, loop_margins
 from cognitive.design.records import DesignReport, NominalPlant
 from controller.params import ParameterSet
 
@@ -38,8 +38,9 @@ def design_report(ps: ParameterSet, plants: dict[str, NominalPlant], open_loops=
         gm.append(g)
         pm.append(ph)
         mp.append(lin.stability_radius(z))
-        noise.append(control_noise_rms(ol, ps.controller, w2_noise_rad_s))
-        shaft.append(ShaftNoise(ol, p)(ps.controller))
+        nf = NoiseFigure(ol, w2_noise_rad_s)
+        noise.append(nf(ps.controller))
+        shaft.append(ShaftNoise(ol, p, nf)(ps.controller))
         poles.append(tuple((round(float(f), 4), round(float(zeta), 4)) for f, zeta in
                            sorted(zip(lin.mode_frequency_hz(band, ts), lin.damping_ratio(band, ts)))))  # fmt: skip
     b = np.convolve([1.0, -1.0], ps.controller.num)

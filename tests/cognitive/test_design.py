@@ -272,3 +272,27 @@ def test_design_is_deterministic_and_its_id_names_its_content():
     # the id is a hash of the content: another content, another id
     other = a.model_copy(update={"envelope": a.envelope.model_copy(update={"T_ctrl_max_Nm": 12.0})})
     assert ds.parameter_set_id(other) != a.id == ds.parameter_set_id(a)
+
+
+def test_shaft_noise_is_the_closed_loops_response_from_w2_noise_to_the_shaft_torque():
+    """ShaftNoise (G_c Nv / (1 - G_c H) through the plant's T_ref -> T_gear) equals the closed
+    loop's state-space response from the noise on the delayed w2 to T_gear, on its whole grid,
+    and its peak is the report's shaft_noise."""
+    from cognitive.design.frequency import DESIGN_GRID, ShaftNoise, gear_torque_row
+
+    p = plant(7.0)
+    L, _ = ds.kalman_observer_gains(p, 0.001, 10, torque_noise_Nm=3.0)
+    c = ds.controller_from_vector([-20.0, 1.3, -0.65, 0.2, -0.25, 0.2])
+    ps = ds.with_parts(ds.template_set(p, 0.001, 10, L=L), controller=c)
+    ol = lin.open_loop(p.linear(0.001), ps)
+    sn = ShaftNoise(ol, p)
+    M = lin.closed_loop_matrix(ol, c)
+    E = np.r_[ol.E, np.zeros(M.shape[0] - ol.E.size)]
+    row = np.r_[gear_torque_row(p), np.zeros(M.shape[0] - 5)]
+    w = np.linspace(1e-3, math.pi / 0.001, DESIGN_GRID)
+    direct = np.abs(lin.resolvent(M, E, row, np.exp(1j * w * 0.001))) / sn.unit
+    via_loop = np.abs(sn.Pg * ds.noise_to_ctrl(lin.gc_at(c, sn.q), sn.H, sn.Nv)) / sn.unit
+    np.testing.assert_allclose(via_loop[1:], direct[1:], rtol=1e-6)
+    assert sn(c) == pytest.approx(float(via_loop.max()))
+    rep = ds.design_report(ps, {"nominal": p})
+    assert rep.shaft_noise[0] == pytest.approx(sn(c)) and sn(c) > 0.0
