@@ -47,6 +47,9 @@ def test_the_per_process_designer_gives_the_bits_of_a_fresh_one():
 
 
 @pytest.mark.slow
+# designs started from threads other than the main one leave cvxpy's inaccurate-solution
+# warning on (catch_warnings is process-wide); the two concurrent designs below are such
+@pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")
 def test_the_reference_dampings_on_threads_give_the_design_of_one_thread(monkeypatch):
     """design_convex runs its reference dampings on design_threads() threads, a designer each:
     the set and the report are those of the runs one after the other on one designer, and the
