@@ -303,9 +303,11 @@ def design_threads() -> int:
     """Threads the convex design runs its reference dampings on: the CPUs this process may use,
     at most 4 (``OCM_DESIGN_THREADS`` overrides; 1: one after the other). The result does not
     depend on it (tests/cognitive/test_convex.py)."""
-    env = os.environ.get("OCM_DESIGN_THREADS")
+    env = os.environ.get("OCM_DESIGN_THREADS", "").strip()
     if env:
-        return max(1, int(env))
+        if not env.isdigit() or int(env) < 1:
+            raise ValueError(f"OCM_DESIGN_THREADS must be a whole number >= 1, got {env!r}")
+        return int(env)
     try:
         n = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux

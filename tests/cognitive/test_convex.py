@@ -60,6 +60,9 @@ def test_the_reference_dampings_on_threads_give_the_design_of_one_thread(monkeyp
 
     monkeypatch.setenv("OCM_DESIGN_THREADS", "1")
     one = ds.design_convex(plant(7.0), TS, N, max_iter=4)
+    monkeypatch.setenv("OCM_DESIGN_THREADS", "zwei")
+    with pytest.raises(ValueError, match="OCM_DESIGN_THREADS must be a whole number >= 1, got 'zwei'"):
+        design_threads()
     monkeypatch.setenv("OCM_DESIGN_THREADS", "3")
     assert design_threads() == 3
     many = ds.design_convex(plant(7.0), TS, N, max_iter=4)
