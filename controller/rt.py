@@ -230,6 +230,8 @@ rt_step_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wr
 # per-tick API (one vehicle, W = 1)
 # ---------------------------------------------------------------------------------------------
 
+_U_SHAPE = (len(RT_INPUTS),)
+
 # layouts of the per-tick records: params [slot 0 | slot 1], state [slot 0 | slot 1 | xfade]
 _P1 = NRT
 _S1 = NRS
@@ -296,7 +298,7 @@ def step(rt: RealTime, state: RealTimeState, u: np.ndarray, y: np.ndarray | None
     The state is advanced in place (state in, state out); ``u`` is never modified; pass ``y``
     to reuse an output array. No allocation when ``y`` is given.
     """
-    if u.shape != (len(RT_INPUTS),):
+    if u.shape != _U_SHAPE:
         raise ValueError(f"u must hold the {len(RT_INPUTS)} inputs {RT_INPUTS}, got shape {u.shape}")
     if y is None:
         y = np.empty(3)
