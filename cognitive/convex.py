@@ -28,7 +28,7 @@ import math
 import threading
 import time
 import warnings
-from contextlib import nullcontext
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -89,6 +89,21 @@ class ConvexResult:
     history: tuple[float, ...] = field(default_factory=tuple)
     status: str = ""
     zeta_ref: float | None = None  # set by cognitive.design.design_convex
+
+
+@contextmanager
+def quiet_solver():
+    """cvxpy's inaccurate-solution warnings silenced inside (an inaccurate solution is checked
+    like any other), on the main thread only: ``warnings.catch_warnings`` changes the filters of
+    the whole process, and entered from two threads at once it could leave one behind. Threads
+    a design starts get it from the main thread around them
+    (:func:`cognitive.design.methods.design_convex`)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        yield
 
 
 def _v(c: DampingController) -> np.ndarray:
@@ -200,14 +215,8 @@ class ConvexDesigner:
 
     def _solve(self) -> np.ndarray | None:
         self._solves += 1
-        # an inaccurate solution is checked like any other: its warning is silenced here on the
-        # main thread, and by the caller around the threads (catch_warnings changes the filters
-        # of the whole process: used from two threads at once it could leave one behind)
-        main = threading.current_thread() is threading.main_thread()
         try:
-            with warnings.catch_warnings() if main else nullcontext():
-                if main:
-                    warnings.simplefilter("ignore", UserWarning)
+            with quiet_solver():
                 self.problem.solve(solver=cp.CLARABEL, warm_start=True)
         except cp.SolverError:
             return None

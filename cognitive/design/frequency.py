@@ -46,9 +46,9 @@ class NoiseFigure:
     design's grid computed once."""
 
     def __init__(self, ol: lin.OpenLoop, w2_noise_rad_s: float):
-        w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
-        self.H, self.Nv = lin.frequency_responses(ol, w)
-        self.q = np.exp(-1j * w * ol.ts)
+        self.w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
+        self.H, self.Nv = lin.frequency_responses(ol, self.w)
+        self.q = np.exp(-1j * self.w * ol.ts)
         self.sigma = w2_noise_rad_s
 
     def __call__(self, c) -> float:
@@ -69,11 +69,10 @@ class ShaftNoise:
 
     def __init__(self, ol: lin.OpenLoop, p: NominalPlant, noise: NoiseFigure | None = None):
         """``noise``: a :class:`NoiseFigure` of the same open loop, whose responses it shares."""
-        w = np.linspace(1e-3, math.pi / ol.ts, DESIGN_GRID)
         if noise is None:
             noise = NoiseFigure(ol, 1.0)
         self.H, self.Nv, self.q = noise.H, noise.Nv, noise.q
-        self.Pg = plant_torque_response(p, ol.ts, w)
+        self.Pg = plant_torque_response(p, ol.ts, noise.w)
         self.unit = p.stiffness_Nm_per_rad / (2.0 * math.pi * p.f0_hz)
 
     def __call__(self, c) -> float:

@@ -11,17 +11,15 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import nullcontext
 from dataclasses import replace
 
 import numpy as np
 
 from cognitive import linear as lin
 from cognitive.blas import single_threaded
-from cognitive.convex import ConvexTargets, designer_for
+from cognitive.convex import ConvexTargets, designer_for, quiet_solver
 from cognitive.design.dead_zone import MIN_DAMPING, DeadZoneCheck, screen_observers
 from cognitive.design.frequency import NoiseFigure, ShaftNoise, reference_weight
 from cognitive.design.observer import default_kalman_gains, kalman_observer_candidates
@@ -318,10 +316,8 @@ def design_threads() -> int:
 def _each(fn, zrs: tuple[float, ...], designers: list) -> list:
     """``fn(zr, designer)`` for every ``zr``, in order: one after the other on one designer, or
     the runs dealt round-robin to the designers, each designer's runs one after the other on a
-    thread of its own (a designer is never used by two runs at once). On the main thread the
-    inaccurate-solution warnings of cvxpy are silenced here, once, for the runs' threads (the
-    solutions are checked; ``warnings.catch_warnings`` changes the whole process's filters, so
-    it is not entered from two threads at once)."""
+    thread of its own (a designer is never used by two runs at once), inside
+    :func:`cognitive.convex.quiet_solver` for the runs' threads."""
     if len(designers) == 1:
         return [fn(z, designers[0]) for z in zrs]
     n = len(designers)
@@ -329,12 +325,8 @@ def _each(fn, zrs: tuple[float, ...], designers: list) -> list:
     def chunk(j):
         return [fn(z, designers[j]) for z in zrs[j::n]]
 
-    main = threading.current_thread() is threading.main_thread()
-    with warnings.catch_warnings() if main else nullcontext():
-        if main:
-            warnings.simplefilter("ignore", UserWarning)
-        with ThreadPoolExecutor(n, thread_name_prefix="ocm-design") as ex:
-            parts = list(ex.map(chunk, range(n)))
+    with quiet_solver(), ThreadPoolExecutor(n, thread_name_prefix="ocm-design") as ex:
+        parts = list(ex.map(chunk, range(n)))
     out = [None] * len(zrs)
     for j, part in enumerate(parts):
         out[j::n] = part
