@@ -197,3 +197,19 @@ def test_loop_margins_agree_with_python_control_on_a_design(designer):
     assert mm == pytest.approx(sm, rel=1e-3)
     assert gm_ours == pytest.approx(gm, rel=2e-2)
     assert pm_ours == pytest.approx(abs(pm), abs=1.0)
+
+
+@pytest.mark.slow
+def test_the_shaft_noise_bound_is_held_where_asked():
+    """ConvexTargets.max_shaft_noise (off by default): on the paper-like 7 Hz drive the default
+    design passes w2 noise into the shaft at 1.4 C/w0; bounded at 0.5 the screen starts from a
+    quiet observer and damper and every candidate keeps within it, the dead-zone condition held."""
+    from cognitive.convex import ConvexTargets
+
+    p = plant(7.0)
+    free = ds.design_convex(p, TS, N)
+    bounded = ds.design_convex(p, TS, N, targets=ConvexTargets(max_shaft_noise=0.5))
+    assert free.report.shaft_noise[0] > 1.0
+    assert bounded.report.shaft_noise[0] <= 0.5 and bounded.report.dead_zone["met"]
+    with pytest.raises(ValueError, match="max_shaft_noise must be > 0"):
+        ConvexTargets(max_shaft_noise=0.0)
