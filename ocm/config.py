@@ -162,9 +162,15 @@ class LifeConfig(AgingConfig):
     """``[aging]``: a vehicle's life (see :class:`sim.aging.AgingConfig`), each epoch one drive
     of the experiment's single ``[[scenario]]`` (its seed changes per epoch), run in each of
     ``modes`` on the same aged drive train: ``off`` (no damping), ``fixed`` (the start-of-life
-    design kept, supervised), ``adaptive`` (the OCM re-identifies when its monitor asks)."""
+    design kept, supervised), ``adaptive`` (the OCM re-identifies when its monitor asks),
+    ``oracle`` (the ``[ocm] design`` method's set for the true aged drive train, re-designed
+    whenever the truth has moved by more than ``oracle_threshold`` since its last design: what
+    a perfect cognitive layer would have switched in; the reference of every mode's loss)."""
 
-    modes: list[Literal["off", "fixed", "adaptive"]] = Field(default_factory=lambda: ["off", "fixed", "adaptive"], min_length=1)
+    modes: list[Literal["off", "fixed", "adaptive", "oracle"]] = Field(default_factory=lambda: ["off", "fixed", "adaptive"],
+                                                                      min_length=1)  # fmt: skip
+    oracle_threshold: float = Field(0.1, gt=0.0, le=10.0, description="relative change of the true J2, stiffness or "
+                                    "backlash since the oracle's last design that makes it re-design")  # fmt: skip
     law: str | None = Field(None, pattern=_PLUGIN, description="'package.module:function' with the signature of "
                             "sim.aging.plant_at; default: sim.aging.plant_at")  # fmt: skip
     fatigue: FatigueConfig = FatigueConfig()

@@ -10,13 +10,24 @@ manufacturing spread, its age and the energy the gears have transmitted so far
   age, ``1 + hardening (1 - exp(-age / time_constant))``, and is stiffer when cold,
   ``1 + temperature_coeff (T_ref - T)``, with a seasonal ambient temperature (a cosine over the
   year, coldest on ``coldest_day``);
+- a torsional damper (:class:`TorsionalDamper`, optional: ``compliance_share`` 0 leaves it
+  out), a third elastomer in series that *softens*: with heat aging (towards ``1 -
+  heat_softening`` with its time constant), with the load cycles it has carried (towards ``1 -
+  cycle_softening`` over the transmitted work, ``cycle_scale_MJ``) and when hot;
 - backlash: gear wear proportional to the transmitted work (Archard's law: wear volume per
-  load times sliding distance, here per MJ transmitted by the gears);
+  load times sliding distance, here per MJ transmitted by the gears), and, with
+  ``backlash_growth_per_MJ`` g > 0, the impact wear of a wider gap (the flanks meet faster
+  through it): db/dW = k + g b, so b(W) = (b0 + k/g) e^(g W) - k/g, several-fold at high
+  mileage;
 - shaft damping: a relative change per year (rubber loses or gains damping as it ages);
+- sudden events (:class:`AgingEvent`): from a mileage on, an element's stiffness scaled (a
+  failed damper or mount), the damping scaled, the backlash widened;
 - manufacturing spread: per vehicle, log-normal factors on J2, stiffness, damping and backlash
   (:func:`vehicle_spread`), drawn from the vehicle's seed.
 
-Everything is deterministic from the configuration and the seed.
+The defaults are the gentle law (no damper, linear wear, no events): it never takes the drive
+train out of a robust first design's range. Everything is deterministic from the
+configuration and the seed.
 """
 
 from __future__ import annotations
@@ -24,12 +35,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import Field
+from typing import Literal
+
+from pydantic import Field, model_validator
 
 from sim.config import Model, PlantConfig
 
-__all__ = ["SeasonalTemperature", "ElastomerAging", "ManufacturingSpread", "AgingConfig", "VehicleSpread",
-           "vehicle_spread", "ambient_temperature_C", "elastomer_factor", "plant_at", "epoch_ages_years"]  # fmt: skip
+__all__ = ["SeasonalTemperature", "ElastomerAging", "TorsionalDamper", "AgingEvent", "ManufacturingSpread",
+           "AgingConfig", "VehicleSpread", "vehicle_spread", "ambient_temperature_C", "elastomer_factor",
+           "damper_factor", "backlash_at", "km_at", "events_at", "plant_at", "epoch_ages_years"]  # fmt: skip
 
 DAYS_PER_YEAR = 365.25
 
@@ -51,6 +65,37 @@ class ElastomerAging(Model):
     time_constant_years: float = Field(8.0, gt=0.0, le=1000.0)
     temperature_coeff_per_K: float = Field(0.004, ge=0.0, le=0.05)
     reference_temperature_C: float = Field(20.0, ge=-60.0, le=60.0)
+
+
+class TorsionalDamper(Model):
+    """A torsional damper in series with the shaft (rubber): ``compliance_share`` of the
+    torsional compliance at the start of life (0: there is none). Its stiffness relative to the
+    new part: ``(1 - heat_softening (1 - exp(-age / heat_time_constant_years))) (1 -
+    cycle_softening (1 - exp(-W / cycle_scale_MJ))) (1 + temperature_coeff_per_K (T_ref - T))``
+    with W the work the drive train has transmitted (softer when hot, stiffer when cold)."""
+
+    compliance_share: float = Field(0.0, ge=0.0, le=0.95, description="of the torsional compliance, at start of life")
+    heat_softening: float = Field(0.3, ge=0.0, le=0.95, description="relative stiffness loss by heat aging, at saturation")
+    heat_time_constant_years: float = Field(6.0, gt=0.0, le=1000.0)
+    cycle_softening: float = Field(0.3, ge=0.0, le=0.95, description="relative stiffness loss by load cycles, at saturation")
+    cycle_scale_MJ: float = Field(2.0e5, gt=0.0, le=1.0e9, description="transmitted work of the cycle softening's time "
+                                  "constant (a car transmits some 1e5 - 1e6 MJ over its life)")  # fmt: skip
+    temperature_coeff_per_K: float = Field(0.006, ge=0.0, le=0.05)
+    reference_temperature_C: float = Field(20.0, ge=-60.0, le=60.0)
+
+
+class AgingEvent(Model):
+    """A sudden change from ``at_km`` on: the stiffness of one series ``element`` scaled by
+    ``stiffness_factor`` (a damper's rubber torn: the damper's; a mount broken: the mount's),
+    the shaft damping by ``damping_factor``, the backlash half width widened by
+    ``backlash_add_rad``."""
+
+    name: str = Field(..., min_length=1, max_length=80)
+    at_km: float = Field(..., ge=0.0, le=1.0e7)
+    element: Literal["shaft", "mount", "damper"] = "damper"
+    stiffness_factor: float = Field(1.0, gt=0.0, le=100.0)
+    damping_factor: float = Field(1.0, ge=0.0, le=100.0)
+    backlash_add_rad: float = Field(0.0, ge=0.0, le=1.0)
 
 
 class ManufacturingSpread(Model):
@@ -77,8 +122,25 @@ class AgingConfig(Model):
     mount: ElastomerAging = ElastomerAging(hardening=0.4, time_constant_years=6.0, temperature_coeff_per_K=0.006)
     mount_compliance_share: float = Field(0.3, ge=0.0, le=0.99, description="of the torsional compliance, at start of life")
     backlash_wear_rad_per_MJ: float = Field(4.0e-8, ge=0.0, le=1.0, description="growth of the half width per MJ transmitted")
+    backlash_growth_per_MJ: float = Field(0.0, ge=0.0, le=1.0, description="impact wear: the growth rate per rad of half "
+                                          "width, per MJ (db/dW = wear + growth b)")  # fmt: skip
+    damper: TorsionalDamper = TorsionalDamper()
+    events: list[AgingEvent] = Field(default_factory=list, max_length=100)
     damping_change_per_year: float = Field(-0.02, ge=-0.2, le=10.0, description="relative, linear in age")
     spread: ManufacturingSpread = ManufacturingSpread()
+
+    @model_validator(mode="after")
+    def _shares(self) -> "AgingConfig":
+        if self.mount_compliance_share + self.damper.compliance_share >= 1.0:
+            raise ValueError(f"mount_compliance_share ({self.mount_compliance_share}) and damper.compliance_share "
+                             f"({self.damper.compliance_share}) leave no compliance to the shaft: their sum must be < 1")  # fmt: skip
+        if any(ev.element == "damper" for ev in self.events) and self.damper.compliance_share == 0.0:
+            names = [ev.name for ev in self.events if ev.element == "damper"]
+            raise ValueError(f"events {names} change the damper, but there is none (damper.compliance_share = 0)")
+        for ev in self.events:
+            if ev.at_km > self.km:
+                raise ValueError(f"event {ev.name!r} at {ev.at_km:g} km is beyond the life's {self.km:g} km")
+        return self
 
     @property
     def years_per_epoch(self) -> float:
@@ -124,6 +186,33 @@ def elastomer_factor(a: ElastomerAging, age_years: float, temperature_C: float) 
     return max(aged * cold, 0.05)
 
 
+def damper_factor(d: TorsionalDamper, age_years: float, transmitted_MJ: float, temperature_C: float) -> float:
+    """The damper's stiffness relative to the new part at the reference temperature (at least 0.02)."""
+    heat = 1.0 - d.heat_softening * (1.0 - math.exp(-age_years / d.heat_time_constant_years))
+    cycles = 1.0 - d.cycle_softening * (1.0 - math.exp(-transmitted_MJ / d.cycle_scale_MJ))
+    warm = 1.0 + d.temperature_coeff_per_K * (d.reference_temperature_C - temperature_C)
+    return max(heat * cycles * warm, 0.02)
+
+
+def backlash_at(b0: float, wear_per_MJ: float, growth_per_MJ: float, transmitted_MJ: float) -> float:
+    """The half width after ``transmitted_MJ`` from ``b0``: db/dW = wear + growth b."""
+    if growth_per_MJ == 0.0:
+        return b0 + wear_per_MJ * transmitted_MJ
+    e = math.expm1(growth_per_MJ * transmitted_MJ)
+    return b0 + (b0 + wear_per_MJ / growth_per_MJ) * e
+
+
+def km_at(aging: AgingConfig, age_years: float) -> float:
+    """The mileage at ``age_years`` (driven at a steady rate over the life)."""
+    return age_years / aging.years * aging.km
+
+
+def events_at(aging: AgingConfig, age_years: float) -> list[AgingEvent]:
+    """The events that have happened by ``age_years``."""
+    km = km_at(aging, age_years)
+    return [ev for ev in aging.events if km >= ev.at_km]
+
+
 def epoch_ages_years(aging: AgingConfig) -> np.ndarray:
     """The age at the middle of each epoch."""
     return (np.arange(aging.epochs) + 0.5) * aging.years_per_epoch
@@ -138,12 +227,19 @@ def plant_at(base: PlantConfig, aging: AgingConfig, vehicle: VehicleSpread, age_
     if not (math.isfinite(transmitted_MJ) and transmitted_MJ >= 0.0):
         raise ValueError(f"transmitted_MJ must be finite and >= 0, got {transmitted_MJ}")
     T = ambient_temperature_C(aging.temperature, age_years)
-    s = aging.mount_compliance_share
-    f_shaft = elastomer_factor(aging.shaft, age_years, T)
-    f_mount = elastomer_factor(aging.mount, age_years, T)
-    # shaft and mounts in series: compliances add, each scaled by its own aging
-    stiffness = base.stiffness_Nm_per_rad * vehicle.stiffness / ((1.0 - s) / f_shaft + s / f_mount)
-    backlash = base.backlash_half_width_rad * vehicle.backlash + aging.backlash_wear_rad_per_MJ * transmitted_MJ
-    damping = base.damping_Nms_per_rad * vehicle.damping * max(0.0, 1.0 + aging.damping_change_per_year * age_years)
+    s, sd = aging.mount_compliance_share, aging.damper.compliance_share
+    f = {"shaft": elastomer_factor(aging.shaft, age_years, T), "mount": elastomer_factor(aging.mount, age_years, T),
+         "damper": damper_factor(aging.damper, age_years, transmitted_MJ, T) if sd > 0.0 else 1.0}  # fmt: skip
+    damping_f, backlash_add = 1.0, 0.0
+    for ev in events_at(aging, age_years):
+        f[ev.element] *= ev.stiffness_factor
+        damping_f *= ev.damping_factor
+        backlash_add += ev.backlash_add_rad
+    # shaft, mounts and damper in series: compliances add, each scaled by its own aging
+    compliance = (1.0 - s - sd) / f["shaft"] + s / f["mount"] + (sd / f["damper"] if sd > 0.0 else 0.0)
+    stiffness = base.stiffness_Nm_per_rad * vehicle.stiffness / compliance
+    backlash = backlash_at(base.backlash_half_width_rad * vehicle.backlash, aging.backlash_wear_rad_per_MJ,
+                           aging.backlash_growth_per_MJ, transmitted_MJ) + backlash_add  # fmt: skip
+    damping = base.damping_Nms_per_rad * vehicle.damping * max(0.0, 1.0 + aging.damping_change_per_year * age_years) * damping_f
     return base.model_copy(update={"J2_kgm2": base.J2_kgm2 * vehicle.J2, "stiffness_Nm_per_rad": stiffness,
                                    "backlash_half_width_rad": min(backlash, 1.0), "damping_Nms_per_rad": damping})

@@ -1,16 +1,29 @@
 """KPIs over a vehicle's life: the shaft's fatigue damage, the oscillation left in the first
-mode's band, and the life's summary per mode from its epoch tables."""
+mode's band, the clean tip-in probe of each epoch (settling and the damping ratio it
+corresponds to), each mode's loss against the oracle, and the life's summary per mode from its
+epoch tables."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
+from ocm import loop as lp
 from ocm.config import ExperimentConfig
-from ocm.evaluate.kpi import band_of
+from ocm.evaluate.kpi import band_of, run_settling_times
+from ocm.evaluate.paper import tip_in_drive
+from ocm.store.columns import DRIVE_RECORD
 from sim.analysis import miner_sum
+from sim.plant import effective_J2
 
-__all__ = ["fatigue_damage", "band_rms", "life_summary"]
+__all__ = ["fatigue_damage", "band_rms", "tip_in_probe", "equivalent_damping_ratio", "SETTLING_LEVEL", "PROBE_RAMP_S", "life_summary"]
+
+#: the settling time's threshold (of the first peak; :func:`ocm.evaluate.kpi.settling_times`)
+SETTLING_LEVEL = 0.05
+#: the ramp of the probe's tip-in
+PROBE_RAMP_S = 0.04
 
 
 def fatigue_damage(T_gear: np.ndarray, fatigue, repetitions: float = 1.0) -> float:
@@ -39,10 +52,51 @@ def band_rms(T_gear: np.ndarray, ts: float, f0: float) -> float:
     return float(np.sqrt(np.mean(y * y)))
 
 
+def tip_in_probe(plant, sensors, timing, sets: dict, f0_hz: float, seed: int = 0) -> dict[str, float]:
+    """The settling time after one clean tip-in (:func:`ocm.evaluate.paper.tip_in_drive`: 60 Nm
+    at 0.5 s, no uneven pedal) on ``plant`` with each set of ``sets`` (name -> ParameterSet;
+    a set with id ``off`` and the name ``off``: without control), the same noise for all. A
+    drive that does not settle within the probe reads the time from the step to two periods
+    before the probe's end (about 3.5 s): long, not missing."""
+    drive = tip_in_drive(ramp_s=PROBE_RAMP_S)
+    ts = timing.sample_time_s
+    inertias = (plant.J1_kgm2, effective_J2(plant))
+    out: dict[str, float] = {}
+    done: dict[str, float] = {}  # by set id: modes with the same set active share a run
+    for name, ps in sets.items():
+        if ps.id in done:
+            out[name] = done[ps.id]
+            continue
+        c = None if ps.id == "off" else ps
+        loop = lp.make_closed_loop(plant, sensors, timing, drive, c, seed=seed, observer_delay_samples=ps.observer.delay_samples)
+        res = lp.simulate(loop, lp.initial_state(loop), record=DRIVE_RECORD)
+        st = run_settling_times({k: v[:, 0] for k, v in res.signals.items()}, ts, f0_hz, inertias)
+        out[name] = done[ps.id] = float(st.max()) if st.size else math.nan
+    return out
+
+
+def equivalent_damping_ratio(settling_s: float, f0_hz: float, ramp_s: float = PROBE_RAMP_S) -> float:
+    """The damping ratio of a mode at ``f0_hz`` whose envelope ``exp(-zeta 2 pi f0 t)`` falls
+    from its first peak to :data:`SETTLING_LEVEL` of it in the probe's ``settling_s``: the
+    settling counts from the step's start, the decay from the first peak, a quarter period
+    after the ramp, so ``zeta = ln(1 / level) / (2 pi f0 (settling - ramp - 1 / (4 f0)))``, at
+    most 1 (a measure of the damping the driver feels; the settling time says the same in
+    seconds)."""
+    if not (math.isfinite(settling_s) and settling_s > 0.0 and f0_hz > 0.0):
+        return math.nan
+    decay = settling_s - ramp_s - 0.25 / f0_hz
+    if decay <= 0.0:
+        return 1.0
+    return min(1.0, math.log(1.0 / SETTLING_LEVEL) / (2.0 * math.pi * f0_hz * decay))
+
+
 def life_summary(cfg: ExperimentConfig, ep: dict[str, np.ndarray]) -> dict:
     """Per mode over the life: peak reduction at the start and the end (mean over the first and
-    the last tenth of the epochs) and the share kept, the residual oscillation, damage, switches,
-    fallbacks, re-identifications; the drive train at the start and the end."""
+    the last tenth of the epochs) and the share kept, the residual oscillation, the probe's
+    settling and damping ratio, the loss against the oracle (at the end and over the life), damage, switches,
+    fallbacks, re-identifications, the oracle's designs; the drive train at the start and the
+    end; with an oracle beside fixed and adaptive, ``regret``: the adaptive mode's damping ratio
+    at the end against the oracle's, and the share of the fixed mode's loss it recovers."""
     out: dict = {"kind": "life", "epochs_committed": int(np.unique(ep["epoch"]).size) if ep["epoch"].size else 0,
                  "epochs": cfg.aging.epochs, "years": cfg.aging.years, "km": cfg.aging.km, "modes": {}}  # fmt: skip
     if not ep["epoch"].size:
@@ -62,11 +116,26 @@ def life_summary(cfg: ExperimentConfig, ep: dict[str, np.ndarray]) -> dict:
             "peak_reduction_kept": end / start if start and end is not None and start > 0 else None,
             "residual_oscillation_start_Nm": mean_of("residual_oscillation_Nm", 0, w),
             "residual_oscillation_end_Nm": mean_of("residual_oscillation_Nm", n - w, n),
-            "settling_end_s": mean_of("settling_time_s", n - w, n),
+            "probe_settling_start_s": mean_of("probe_settling_s", 0, w), "probe_settling_end_s": mean_of("probe_settling_s", n - w, n),
+            "damping_ratio_start": mean_of("probe_damping_ratio", 0, w), "damping_ratio_end": mean_of("probe_damping_ratio", n - w, n),
+            "loss_end_db": mean_of("loss_peak_reduction_db", n - w, n),
+            "loss_end_settling_s": mean_of("loss_probe_settling_s", n - w, n),
+            "loss_end_damping_ratio": mean_of("loss_damping_ratio", n - w, n),
+            "loss_life_damping_ratio": mean_of("loss_damping_ratio", 0, n),
+            "oracle_designs": int(ep["oracle_designs"][sel].sum()),
             "damage_total": float(ep["damage_total"][sel][-1]),
             "switches": int(ep["switches"][sel].sum()), "fallbacks": int(ep["fallbacks"][sel].sum()),
             "rollbacks": int(ep["rollbacks"][sel].sum()), "reidentifications": int(ep["reidentifications"][sel].sum()),
             "final_set": str(ep["active_set"][sel][-1]),
+        }  # fmt: skip
+    m = out["modes"]
+    if {"fixed", "adaptive", "oracle"} <= set(m):
+        zo, za, lf = m["oracle"]["damping_ratio_end"], m["adaptive"]["damping_ratio_end"], m["fixed"]["loss_end_damping_ratio"]
+        la = m["adaptive"]["loss_end_damping_ratio"]
+        out["regret"] = {
+            "adaptive_of_oracle_damping_ratio": za / zo if za is not None and zo else None,
+            "fixed_of_oracle_damping_ratio": m["fixed"]["damping_ratio_end"] / zo if m["fixed"]["damping_ratio_end"] is not None and zo else None,
+            "fixed_loss_recovered": 1.0 - la / lf if la is not None and lf is not None and lf > 0 else None,
         }  # fmt: skip
     first = ep["epoch"] == ep["epoch"].min()
     last = ep["epoch"] == ep["epoch"].max()

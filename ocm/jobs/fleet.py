@@ -249,8 +249,12 @@ def fleet_summary(runs: list[Run], summaries: dict[str, dict]) -> dict:
         modes = sorted({m for s in lives for m in s["modes"]})
         out["life"] = {m: {k: _quantiles([s["modes"][m].get(k) for s in lives if m in s["modes"]])
                            for k in ("peak_reduction_start_db", "peak_reduction_end_db", "peak_reduction_kept",
-                                     "residual_oscillation_end_Nm", "damage_total", "reidentifications", "switches",
-                                     "fallbacks")} for m in modes}  # fmt: skip
+                                     "residual_oscillation_end_Nm", "damping_ratio_end", "probe_settling_end_s",
+                                     "loss_end_db", "loss_end_damping_ratio", "damage_total", "reidentifications",
+                                     "switches", "fallbacks")} for m in modes}  # fmt: skip
+        regrets = [s["regret"] for s in lives if "regret" in s]
+        if regrets:  # the adaptive mode's regret and the fixed mode's loss over the vehicles
+            out["regret"] = {k: _quantiles([r.get(k) for r in regrets]) for k in regrets[0]}
     exps = [(r, summaries[r.id]) for r in runs if summaries[r.id].get("kind") != "life"]
     if exps:
         names = sorted({n for _, s in exps for n in s.get("scenarios", {})})

@@ -6,7 +6,18 @@ spread), and the experiment's one scenario is driven at the full rate (its seed 
 epoch) without damping (the reference) and in each mode:
 
 - ``fixed``: the start-of-life design, supervised (monitor and supervisor; no cognitive layer);
-- ``adaptive``: the OCM, re-identifying and re-designing when its monitor asks.
+- ``adaptive``: the OCM, re-identifying and re-designing when its monitor asks;
+- ``oracle``: what a perfect cognitive layer would propose: the ``[ocm] design`` method's set
+  for the true aged drive train, re-designed (a convex design warm-started from the oracle's
+  last controller) whenever the truth's J2, stiffness or backlash has moved by more than
+  ``oracle_threshold`` since its last design, active from each epoch's start and supervised
+  on the truth (:meth:`ocm.jobs.setup.Setup.oracle_ocm`).
+
+After each epoch's drive, a clean tip-in probe on the epoch's drive train with the set each mode
+has active at the end (:func:`ocm.evaluate.life.tip_in_probe`) gives the settling time the
+driver feels and its equivalent damping ratio; with an oracle in the life, every mode's loss
+against it (in dB of peak reduction, in seconds of probe settling, in damping ratio) is in the
+epoch table, and the summary has each mode's regret at the end of life.
 
 The modes drive the same drive train: the wear follows the transmitted work of the drive
 without damping (the damping, with G_c(1) = 0, moves no mean torque), so the lives are
@@ -43,14 +54,18 @@ import numpy as np
 from cognitive.blas import single_threaded
 from ocm.config import ExperimentConfig, load_config
 from ocm.evaluate.kpi import damping_kpis, run_settling_times
-from ocm.evaluate.life import band_rms, fatigue_damage, life_summary
+from ocm.evaluate.life import band_rms, equivalent_damping_ratio, fatigue_damage, life_summary, tip_in_probe
 from ocm.evaluate.paper import mode_hz
+from cognitive import design as ds
+from controller.params import ParameterSet
 from ocm.jobs.setup import setup, uncontrolled
+from ocm.layers.methods import as_design_result
 from ocm.layers.records import LayersState
 from ocm.plugins import PluginError, import_plugins, load_callable, search_path_of
 from ocm.report.life import life_report
 from ocm.store.files import ResultsFolderError, config_bytes, write_atomic
 from ocm.store.life import FORMAT, MANIFEST, ResumeError, epoch_table_bytes, read_epochs, read_manifest
+from reflective.supervisor import off_set
 from sim.aging import ambient_temperature_C, plant_at, vehicle_spread
 from sim.config import PlantConfig
 from sim.plant import effective_J2
@@ -67,12 +82,56 @@ class LifeResults:
 
 
 @dataclass(frozen=True)
+class OracleDesign:
+    """The oracle's set and the true drive train it was designed for (the design model), and
+    how many designs it has made over the life."""
+
+    parameter_set: ParameterSet
+    model: ds.NominalPlant
+    designs: int = 1
+
+
+@dataclass(frozen=True)
 class ModeState:
     """What a mode carries from epoch to epoch (a value; the checkpoint holds it): where its OCM
-    left off (the cognitive layer's state included) and the shaft's accumulated damage."""
+    left off (the cognitive layer's state included), the shaft's accumulated damage, and for
+    the oracle its design."""
 
     end: LayersState | None = None
     damage: float = 0.0
+    oracle: OracleDesign | None = None
+
+
+def moved(was: ds.NominalPlant, now: ds.NominalPlant) -> float:
+    """The largest relative change of J2, stiffness and backlash from ``was`` to ``now`` (the
+    parameters the cognitive layer identifies)."""
+    pairs = ((was.J2_kgm2, now.J2_kgm2), (was.stiffness_Nm_per_rad, now.stiffness_Nm_per_rad),
+             (was.backlash_half_width_rad, now.backlash_half_width_rad))  # fmt: skip
+    return max(abs(b / a - 1.0) if a > 0 else (math.inf if b > 0 else 0.0) for a, b in pairs)
+
+
+def oracle_design(su, truth: PlantConfig, prev: OracleDesign | None) -> OracleDesign:
+    """The oracle's set for ``truth``: ``prev`` while the truth is within ``oracle_threshold``
+    of the model it was designed for; else a new design by the setup's method on the truth (a
+    convex design starts from ``prev``'s controller, as the cognitive layer's re-design from the
+    active set does). A design that does not hold the dead-zone condition leaves damping off,
+    as the OCM would."""
+    cfg = su.config
+    nominal = ds.NominalPlant.from_plant(truth)
+    if prev is not None and moved(prev.model, nominal) <= cfg.aging.oracle_threshold:
+        return prev
+    ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
+    frames = cfg.sensors.w2_frame_period_samples
+    if cfg.ocm.design == "convex" and prev is not None and prev.parameter_set.id != "off":
+        r = ds.design_convex(nominal, ts, N, start=prev.parameter_set.controller, envelope=su.envelope,
+                             frame_period_samples=frames)  # fmt: skip
+    else:
+        r = as_design_result(su.design(nominal, ts, N, su.envelope), cfg.ocm.design)
+    ps = r.parameter_set
+    dz = getattr(r.report, "dead_zone", None) or {}
+    if dz and not dz.get("met", True):
+        ps = off_set(ps)
+    return OracleDesign(ps, nominal, (prev.designs if prev is not None else 0) + 1)
 
 
 def _epoch_seed(seed: int, epoch: int) -> int:
@@ -267,16 +326,25 @@ def _epoch(cfg: ExperimentConfig, su, law, e: int, age: float, transmitted: floa
               "true_damping_Nms_per_rad": plant.damping_Nms_per_rad, "true_f0_hz": f0}  # fmt: skip
     rows = []
     memo: dict = {}  # the reference's spectrum and settling, once for all modes
+    ends: dict[str, ParameterSet] = {}  # the set each mode has active at the end of the drive
     for mode in ag.modes:
         st = states[mode]
         row = dict(common, mode=mode)
+        orc = None
         if mode == "off":
             on, r = off, None
+        elif mode == "oracle":
+            orc = oracle_design(su, plant, st.oracle)
+            r = su.oracle_ocm(orc.parameter_set, plant).run(plant, cfg.sensors, cfg.timing, sc, seed=seed)
+            on = r.columns()
         else:
             vehicle_ocm = su.fixed_ocm() if mode == "fixed" else dataclasses.replace(su.fixed_ocm(), cognitive=su.cognitive())
             r = vehicle_ocm.run(plant, cfg.sensors, cfg.timing, sc, seed=seed, start=st.end)
             on = r.columns()
-        believed = r.end.cognitive.model if mode == "adaptive" else su.model if mode == "fixed" else None
+        ends[mode] = r.end.supervisor_state.active if r is not None else off_set(su.ps0)
+        row["oracle_designs"] = orc.designs - (st.oracle.designs if st.oracle is not None else 0) if orc is not None else 0
+        believed = {"adaptive": lambda: r.end.cognitive.model, "fixed": lambda: su.model,
+                    "oracle": lambda: plant}.get(mode, lambda: None)()  # fmt: skip
         row.update({"identified_J2_kgm2": effective_J2(believed) if believed is not None else math.nan,
                     "identified_stiffness_Nm_per_rad": believed.stiffness_Nm_per_rad if believed is not None else math.nan,
                     "identified_backlash_half_width_rad": believed.backlash_half_width_rad if believed is not None else math.nan,
@@ -300,7 +368,8 @@ def _epoch(cfg: ExperimentConfig, su, law, e: int, age: float, transmitted: floa
         row["rollbacks"] = sum(t.reason.startswith("rollback") for t in tr)
         row["reidentifications"] = sum(j.done >= 0 for j in r.jobs) if r is not None else 0
         dmg = fatigue_damage(on["T_gear_Nm"], ag.fatigue, reps)
-        states[mode] = ModeState(r.end if r is not None else st.end, st.damage + dmg)
+        # the oracle starts each epoch afresh with its set; the others carry their OCM over
+        states[mode] = ModeState(r.end if r is not None and mode != "oracle" else st.end, st.damage + dmg, orc)
         row["damage_epoch"], row["damage_total"] = dmg, states[mode].damage
         rows.append(row)
         if mode in arrays:  # one chunk per mode and epoch: the stored signals decimated
@@ -309,4 +378,14 @@ def _epoch(cfg: ExperimentConfig, su, law, e: int, age: float, transmitted: floa
                 x = np.asarray(on[name][:: ag.timeseries_decimation], dtype=np.float32)[:n_dec]
                 buf[i, : x.size] = x
             arrays[mode][e] = buf
+    probe = tip_in_probe(plant, cfg.sensors, cfg.timing, ends, f0, seed=seed)
+    for row in rows:
+        row["probe_settling_s"] = probe[row["mode"]]
+        row["probe_damping_ratio"] = equivalent_damping_ratio(probe[row["mode"]], f0)
+    ref = next((x for x in rows if x["mode"] == "oracle"), None)
+    for row in rows:  # the loss against the oracle (positive: worse than it)
+        has = ref is not None  # (off has no peak reduction: its loss in dB is NaN)
+        row["loss_peak_reduction_db"] = ref["peak_reduction_db"] - row["peak_reduction_db"] if has else math.nan
+        row["loss_probe_settling_s"] = row["probe_settling_s"] - ref["probe_settling_s"] if has else math.nan
+        row["loss_damping_ratio"] = ref["probe_damping_ratio"] - row["probe_damping_ratio"] if has else math.nan
     return rows, transmitted + work

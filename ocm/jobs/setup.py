@@ -61,6 +61,16 @@ class Setup:
         return OCM(self.ps0, Supervisor(self.supervisor_config, self.analysis), self.monitor, None,
                    self.config.ocm.supervisor_period_samples)  # fmt: skip
 
+    def oracle_ocm(self, ps: ParameterSet, truth: PlantConfig) -> OCM:
+        """The OCM of a life's mode ``oracle``: ``ps`` (designed on ``truth``) active from the
+        start, the supervisor's analysis and the monitor on ``truth`` (what a perfect cognitive
+        layer would have switched in, and would watch with); no cognitive layer."""
+        cfg = self.config
+        nominal = ds.NominalPlant.from_plant(truth)
+        analysis = ModelAnalysis(nominal, truth, cfg.sensors, cfg.timing, spread=cfg.ocm.uncertainty_spread)
+        mon = dataclasses.replace(self.monitor, f0_hz=nominal.f0_hz, max_twist_rad=_max_twist(cfg, nominal))
+        return OCM(ps, Supervisor(self.supervisor_config, analysis), mon, None, cfg.ocm.supervisor_period_samples)
+
     def cognitive(self) -> Reidentify:
         """The cognitive layer (mode ``adaptive``); it knows the first design and its model."""
         oc = self.config.ocm

@@ -286,7 +286,8 @@ def plot_pareto(pareto, path: Path, used=None) -> Path:
     return path
 
 
-_MODE_STYLE = {"off": dict(color="0.5", ls=":"), "fixed": dict(color="tab:orange"), "adaptive": dict(color="tab:blue")}
+_MODE_STYLE = {"off": dict(color="0.5", ls=":"), "fixed": dict(color="tab:orange"), "adaptive": dict(color="tab:blue"),
+               "oracle": dict(color="k", ls="--")}  # fmt: skip
 
 
 def _by_mode(ep: dict, mode: str, col: str):
@@ -295,11 +296,12 @@ def _by_mode(ep: dict, mode: str, col: str):
 
 
 def _save_life_grid(fig, axes, title: str, path: Path) -> Path:
-    """A 2 x 2 grid over the age: grids, legends, the age axis below, the title; saved."""
+    """A grid of panels over the age: grids, legends, the age axis below, the title; saved."""
     for ax in axes.flat:
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    for ax in axes[1]:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    for ax in axes[-1]:
         ax.set_xlabel("age [years]")
     fig.suptitle(title)
     fig.tight_layout()
@@ -321,7 +323,7 @@ def plot_life_parameters(ep: dict, modes, path: Path) -> Path:
         ax.plot(age, ep[true][first], color="k", lw=1.2, label="true")
         if ident is not None:
             for m in modes:
-                if m != "off":
+                if m not in ("off", "oracle"):  # the oracle believes the truth
                     a, v = _by_mode(ep, m, ident)
                     ax.plot(a, v, lw=1.0, drawstyle="steps-post", label=f"believed ({m})", **_MODE_STYLE[m])
         ax.set_ylabel(label)
@@ -329,12 +331,16 @@ def plot_life_parameters(ep: dict, modes, path: Path) -> Path:
 
 
 def plot_life_kpis(ep: dict, modes, path: Path) -> Path:
-    """KPIs over the life per mode: peak reduction, residual oscillation, settling, effort."""
-    fig, axes = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
-    for ax, (col, label) in zip(axes.flat, (("peak_reduction_db", "peak reduction [dB]"),
+    """KPIs over the life per mode: peak reduction in the epoch's drive, the clean tip-in
+    probe's damping ratio and settling time, the residual oscillation, the effort, and each
+    mode's loss of damping ratio against the oracle (when the life has one)."""
+    fig, axes = plt.subplots(3, 2, figsize=(12, 10), sharex=True)
+    for ax, (col, label) in zip(axes.flat, (("peak_reduction_db", "peak reduction in the drive [dB]"),
+                                            ("probe_damping_ratio", "damping ratio (clean tip-in probe)"),
+                                            ("probe_settling_s", "settling after a clean tip-in [s]"),
                                             ("residual_oscillation_Nm", "residual oscillation of T_gear [Nm RMS]"),
-                                            ("settling_time_s", "settling after tip-ins [s]"),
-                                            ("effort_rms_Nm", "effort: T_ctrl [Nm RMS]"))):  # fmt: skip
+                                            ("effort_rms_Nm", "effort: T_ctrl [Nm RMS]"),
+                                            ("loss_damping_ratio", "loss of damping ratio against the oracle"))):  # fmt: skip
         for m in modes:
             a, v = _by_mode(ep, m, col)
             if np.isfinite(v).any():
@@ -365,7 +371,7 @@ def plot_fleet(lives: dict[str, dict], path: Path) -> Path:
     """A fleet over the life: per mode the median and the 10-90 % band over vehicles of the
     peak reduction and of the accumulated damage; beside it the spread of the end-of-life values."""
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
-    modes = [m for m in ("off", "fixed", "adaptive") if any(m in set(ep["mode"]) for ep in lives.values())]
+    modes = [m for m in ("off", "fixed", "adaptive", "oracle") if any(m in set(ep["mode"]) for ep in lives.values())]
     for m in modes:
         for ax, col in ((axes[0], "peak_reduction_db"), (axes[1], "damage_total")):
             series = [_by_mode(ep, m, col) for ep in lives.values()]

@@ -35,7 +35,9 @@ RT_INPUTS = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_est_
 #: columns of ``events.parquet``
 EVENT_COLUMNS = ("scenario", "t_s", "tick", "kind", "src", "dst", "reason", "active_id", "candidate_id")
 
-#: columns of a life's epoch table, one row per mode
+#: columns of a life's epoch table, one row per mode: the epoch and its drive train, what the
+#: mode's OCM believes, the KPIs of the epoch's drive, the clean tip-in probe of the set active
+#: at its end, the oracle's re-designs, and the mode's loss against the oracle (NaN without one)
 EPOCH_COLUMNS = (
     "epoch", "mode", "age_years", "km", "ambient_C", "transmitted_MJ",
     "true_J2_kgm2", "true_stiffness_Nm_per_rad", "true_backlash_half_width_rad", "true_damping_Nms_per_rad", "true_f0_hz",
@@ -43,4 +45,6 @@ EPOCH_COLUMNS = (
     "active_set", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "settling_time_s",
     "residual_oscillation_Nm", "effort_rms_Nm", "max_abs_T_ctrl_Nm", "stationary_torque_change",
     "switches", "fallbacks", "rollbacks", "reidentifications", "damage_epoch", "damage_total",
+    "probe_settling_s", "probe_damping_ratio", "oracle_designs",
+    "loss_peak_reduction_db", "loss_probe_settling_s", "loss_damping_ratio",
 )  # fmt: skip

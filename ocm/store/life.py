@@ -16,12 +16,13 @@ from ocm.store.columns import EPOCH_COLUMNS
 __all__ = ["MANIFEST", "FORMAT", "ResumeError", "read_manifest", "read_epochs", "epoch_table_bytes"]
 
 MANIFEST = "manifest.json"
-#: the folder's format (2: the checkpoint holds the layers' state values, the cognitive layer's too)
-FORMAT = "ocm-life/2"
+#: the folder's format (2: the checkpoint holds the layers' state values, the cognitive layer's
+#: too; 3: the probe, the oracle and the losses in the epoch tables)
+FORMAT = "ocm-life/3"
 
 #: the integer and text columns of an epoch table; the others are float64
 _TYPES = {"epoch": pa.int64(), "mode": pa.string(), "active_set": pa.string(), "switches": pa.int64(),
-          "fallbacks": pa.int64(), "rollbacks": pa.int64(), "reidentifications": pa.int64()}  # fmt: skip
+          "fallbacks": pa.int64(), "rollbacks": pa.int64(), "reidentifications": pa.int64(), "oracle_designs": pa.int64()}  # fmt: skip
 
 
 class ResumeError(ValueError):

@@ -1,13 +1,14 @@
 """Aging laws: monotone hardening and wear, the seasonal temperature, the series stiffness of
-shaft and mounts, the manufacturing spread's determinism, and bad inputs named."""
+shaft, mounts and damper, the damper's softening, impact wear, sudden events, the manufacturing spread's determinism, and bad inputs named."""
 
 import math
 
 import pytest
 from pydantic import ValidationError
 
-from sim.aging import (AgingConfig, ElastomerAging, ManufacturingSpread, SeasonalTemperature, VehicleSpread,
-                       ambient_temperature_C, elastomer_factor, plant_at, vehicle_spread)
+from sim.aging import (AgingConfig, AgingEvent, ElastomerAging, ManufacturingSpread, SeasonalTemperature,
+                       TorsionalDamper, VehicleSpread, ambient_temperature_C, backlash_at, damper_factor, elastomer_factor,
+                       events_at, km_at, plant_at, vehicle_spread)
 from sim.config import PlantConfig
 
 
@@ -64,3 +65,86 @@ def test_bad_inputs_are_named():
         plant_at(PlantConfig(), AgingConfig(), VehicleSpread(), -1.0, 0.0)
     with pytest.raises(ValueError, match="transmitted_MJ"):
         plant_at(PlantConfig(), AgingConfig(), VehicleSpread(), 1.0, math.nan)
+
+
+def _still(**kw):
+    """An aging without season and elastomer hardening, the rest from ``kw``."""
+    base = dict(temperature=SeasonalTemperature(amplitude_K=0.0, mean_C=20.0), shaft=ElastomerAging(hardening=0.0, temperature_coeff_per_K=0.0),
+                mount=ElastomerAging(hardening=0.0, temperature_coeff_per_K=0.0), backlash_wear_rad_per_MJ=0.0,
+                damping_change_per_year=0.0)  # fmt: skip
+    return AgingConfig(**(base | kw))
+
+
+def test_damper_softens_with_heat_and_cycles_and_is_in_series():
+    d = TorsionalDamper(compliance_share=0.5, heat_softening=0.4, heat_time_constant_years=1e-6, cycle_softening=0.5,
+                        cycle_scale_MJ=100.0, temperature_coeff_per_K=0.0)  # fmt: skip
+    assert damper_factor(d, 0.0, 0.0, 20.0) == 1.0
+    assert damper_factor(d, 5.0, 0.0, 20.0) == pytest.approx(0.6)  # heat alone, saturated
+    assert damper_factor(d, 5.0, 100.0, 20.0) == pytest.approx(0.6 * (1.0 - 0.5 * (1.0 - math.exp(-1.0))))
+    assert damper_factor(d, 5.0, 1e9, 20.0) == pytest.approx(0.3)  # both saturated
+    hot = TorsionalDamper(compliance_share=0.5, heat_softening=0.0, cycle_softening=0.0, temperature_coeff_per_K=0.01)
+    assert damper_factor(hot, 0.0, 0.0, 40.0) == pytest.approx(0.8)  # softer when hot
+    ag = _still(mount_compliance_share=0.2, damper=d)
+    base, one = PlantConfig(), VehicleSpread()
+    assert plant_at(base, ag, one, 0.0, 0.0).stiffness_Nm_per_rad == pytest.approx(base.stiffness_Nm_per_rad)
+    # the damper (half the compliance) at 0.3 of its stiffness: 1 / (0.3 + 0.2 + 0.5 / 0.3)
+    old = plant_at(base, ag, one, 5.0, 1e9)
+    assert old.stiffness_Nm_per_rad == pytest.approx(base.stiffness_Nm_per_rad / (0.5 + 0.5 / 0.3))
+
+
+def test_backlash_impact_growth_solves_its_wear_equation():
+    b0, k, g = 0.02, 1e-5, 2e-3
+    for W in (0.0, 10.0, 500.0, 2000.0):
+        b = backlash_at(b0, k, g, W)
+        assert b == pytest.approx((b0 + k / g) * math.exp(g * W) - k / g, rel=1e-12)
+    # db/dW = k + g b, numerically
+    W, h = 700.0, 1e-3
+    slope = (backlash_at(b0, k, g, W + h) - backlash_at(b0, k, g, W - h)) / (2 * h)
+    assert slope == pytest.approx(k + g * backlash_at(b0, k, g, W), rel=1e-6)
+    assert backlash_at(b0, k, 0.0, 300.0) == pytest.approx(b0 + 300.0 * k)  # Archard alone: linear
+    ag = _still(backlash_wear_rad_per_MJ=k, backlash_growth_per_MJ=g)
+    base = PlantConfig()
+    old = plant_at(base, ag, VehicleSpread(), 10.0, 1000.0)
+    assert old.backlash_half_width_rad == pytest.approx(backlash_at(base.backlash_half_width_rad, k, g, 1000.0))
+    assert old.backlash_half_width_rad > 5 * base.backlash_half_width_rad  # several-fold
+
+
+def test_sudden_event_changes_the_drive_train_from_its_mileage_on():
+    d = TorsionalDamper(compliance_share=0.4, heat_softening=0.0, cycle_softening=0.0, temperature_coeff_per_K=0.0)
+    ev = AgingEvent(name="damper torn", at_km=150000.0, element="damper", stiffness_factor=0.25, damping_factor=0.5,
+                    backlash_add_rad=0.01)  # fmt: skip
+    ag = _still(years=15.0, km=300000.0, damper=d, events=[ev])
+    base, one = PlantConfig(), VehicleSpread()
+    assert km_at(ag, 7.5) == pytest.approx(150000.0)
+    before, after = plant_at(base, ag, one, 7.49, 0.0), plant_at(base, ag, one, 7.5, 0.0)
+    assert events_at(ag, 7.49) == [] and events_at(ag, 7.5) == [ev]
+    assert before.stiffness_Nm_per_rad == pytest.approx(base.stiffness_Nm_per_rad)
+    assert after.stiffness_Nm_per_rad == pytest.approx(base.stiffness_Nm_per_rad / (0.6 + 0.4 / 0.25))
+    assert after.damping_Nms_per_rad == pytest.approx(0.5 * base.damping_Nms_per_rad)
+    assert after.backlash_half_width_rad == pytest.approx(base.backlash_half_width_rad + 0.01)
+
+
+def test_the_default_law_is_the_gentle_one():
+    """No damper, linear wear, no events by default: a config without the new keys ages as before."""
+    ag = AgingConfig()
+    assert ag.damper.compliance_share == 0.0 and ag.backlash_growth_per_MJ == 0.0 and ag.events == []
+    base = PlantConfig()
+    p = plant_at(base, ag, VehicleSpread(), 15.0, 1000.0)
+    T = ambient_temperature_C(ag.temperature, 15.0)
+    s = ag.mount_compliance_share
+    C = base.stiffness_Nm_per_rad / ((1 - s) / elastomer_factor(ag.shaft, 15.0, T) + s / elastomer_factor(ag.mount, 15.0, T))
+    assert p.stiffness_Nm_per_rad == pytest.approx(C, rel=1e-14)
+    assert p.backlash_half_width_rad == pytest.approx(base.backlash_half_width_rad + 1000.0 * ag.backlash_wear_rad_per_MJ)
+
+
+def test_bad_aging_laws_are_named():
+    with pytest.raises(ValidationError, match="leave no compliance to the shaft"):
+        AgingConfig(mount_compliance_share=0.5, damper=TorsionalDamper(compliance_share=0.5))
+    with pytest.raises(ValidationError, match=r"events \['torn'\] change the damper, but there is none"):
+        AgingConfig(events=[AgingEvent(name="torn", at_km=1000.0)])
+    with pytest.raises(ValidationError, match="event 'late' at 4e\\+06 km is beyond the life's 300000 km"):
+        AgingConfig(events=[AgingEvent(name="late", at_km=4.0e6, element="mount")])
+    with pytest.raises(ValidationError, match="stiffness_factor"):
+        AgingEvent(name="x", at_km=1.0, stiffness_factor=0.0)
+    with pytest.raises(ValidationError, match="element"):
+        AgingEvent(name="x", at_km=1.0, element="tyre")
