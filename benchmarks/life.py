@@ -3,8 +3,10 @@
 1. One vehicle, 15 years, 300 epochs of 60 s at 1 kHz (18 M ticks), adaptive OCM only
    (examples/aging.toml with 300 epochs): wall clock, target <= 60 s. Cold JIT caches are not
    included (the caches are warm after the first run of the tool).
-2. The same life in the three modes (off, fixed, adaptive): the peak reduction kept at the end
-   of life (adaptive target >= 90 %), the fixed design's loss beside it, the shaft's damage.
+2. The same life in the four modes (off, fixed, adaptive, oracle): the damping ratio of the
+   clean tip-in probe at the end of life per mode, the fixed mode's loss and the adaptive mode's
+   regret against the oracle (target: adaptive within 10 % of the oracle), the peak reduction
+   kept, the shaft's damage, the oracle's designs.
 3. kill -9 at a random point of a life run through the CLI, then ``--resume``: every committed
    epoch kept and the epoch tables and Zarr chunks byte-identical to a run straight through.
 4. A 100-vehicle fleet (examples/fleet.toml, 100 vehicles, 10 epochs each, no end-of-line
@@ -53,12 +55,12 @@ def bench_life(tmp: Path) -> dict:
     out["adaptive_only"] = {"epochs": 300, "ticks": 300 * 60000, "wall_s": time.perf_counter() - t,
                             "target_wall_s": 60.0, "summary": r.summary["modes"]["adaptive"]}  # fmt: skip
     t = time.perf_counter()
-    r = run_life(_life_cfg(300, ["off", "fixed", "adaptive"]), tmp / "three", figures=True)
+    r = run_life(_life_cfg(300, ["off", "fixed", "adaptive", "oracle"]), tmp / "four", figures=True)
     m = r.summary["modes"]
-    out["three_modes"] = {"wall_s": time.perf_counter() - t, "drive_train": r.summary["drive_train"],
-                          "adaptive_kept": m["adaptive"]["peak_reduction_kept"],
-                          "fixed_kept": m["fixed"]["peak_reduction_kept"], "target_adaptive_kept": 0.9,
-                          "modes": m}  # fmt: skip
+    out["four_modes"] = {"wall_s": time.perf_counter() - t, "drive_train": r.summary["drive_train"],
+                         "regret": r.summary.get("regret"), "target_adaptive_of_oracle_damping_ratio": 0.9,
+                         "damping_ratio_end": {k: v["damping_ratio_end"] for k, v in m.items()},
+                         "oracle_designs": m["oracle"]["oracle_designs"], "modes": m}  # fmt: skip
     return out
 
 
