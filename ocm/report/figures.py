@@ -369,7 +369,8 @@ def plot_life_damage(ep: dict, modes, path: Path) -> Path:
 
 def plot_fleet(lives: dict[str, dict], path: Path) -> Path:
     """A fleet over the life: per mode the median and the 10-90 % band over vehicles of the
-    peak reduction and of the accumulated damage; beside it the spread of the end-of-life values."""
+    peak reduction and of the accumulated damage; beside it the spread over the vehicles of the
+    end-of-life damping ratio (the clean tip-in probe's) per mode."""
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     modes = [m for m in ("off", "fixed", "adaptive", "oracle") if any(m in set(ep["mode"]) for ep in lives.values())]
     for m in modes:
@@ -392,10 +393,11 @@ def plot_fleet(lives: dict[str, dict], path: Path) -> Path:
         ax.set_xlabel("age [years]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    ends = {m: [float(_by_mode(ep, m, "peak_reduction_db")[1][-1]) for ep in lives.values()] for m in modes if m != "off"}
+    # the end of life per mode: the damping ratio of the clean tip-in probe (what the regret is measured in)
+    ends = {m: [float(_by_mode(ep, m, "probe_damping_ratio")[1][-1]) for ep in lives.values()] for m in modes}
     if ends:
         axes[2].boxplot(list(ends.values()), tick_labels=list(ends))
-    axes[2].set_ylabel("peak reduction at end of life [dB]")
+    axes[2].set_ylabel("damping ratio at end of life (clean tip-in probe)")
     axes[2].grid(alpha=0.3)
     fig.suptitle(f"fleet of {len(lives)} runs: median and 10-90 % over vehicles")
     fig.tight_layout()

@@ -31,6 +31,13 @@ def fleet_report(out: Path, runs: list[Run], summary: dict) -> Path:
     for m, d in summary.get("life", {}).items():
         rows = [[k] + [q.get(x) if q else None for x in ("min", "p10", "median", "p90", "max")] for k, q in d.items()]
         parts += [f"<h2>Lives, mode {html.escape(m)}</h2>", table(rows, ["KPI", "min", "p10", "median", "p90", "max"])]
+    if summary.get("regret"):
+        rows = [[k] + [q.get(x) if q else None for x in ("min", "p10", "median", "p90", "max")]
+                for k, q in summary["regret"].items()]  # fmt: skip
+        parts += ["<h2>Regret over the vehicles (end of life, against the oracle)</h2>",
+                  "<p>The adaptive and the fixed mode's damping ratio of the clean tip-in probe, of the oracle's, "
+                  "and the share of the fixed mode's loss the adaptive mode recovers.</p>",
+                  table(rows, ["", "min", "p10", "median", "p90", "max"])]
     for n, d in summary.get("scenarios", {}).items():
         rows = [[k] + [q.get(x) if q else None for x in ("min", "p10", "median", "p90", "max")] for k, q in d.items()]
         parts += [f"<h2>Scenario {html.escape(n)}</h2>", table(rows, ["KPI", "min", "p10", "median", "p90", "max"])]

@@ -153,3 +153,18 @@ def test_regret_in_the_summary():
     assert r["adaptive_of_oracle_damping_ratio"] == pytest.approx(0.9)
     assert r["fixed_of_oracle_damping_ratio"] == pytest.approx(0.5)
     assert r["fixed_loss_recovered"] == pytest.approx(1.0 - 0.04 / 0.2)
+
+
+def test_fleet_summary_gives_the_regret_over_the_vehicles():
+    from ocm.jobs.fleet import fleet_summary
+    from ocm.store.fleet import Run
+
+    lives = {f"v{i}": {"kind": "life", "modes": {m: {"damping_ratio_end": z} for m, z in
+                                                 (("fixed", 0.2 + 0.01 * i), ("adaptive", 0.5), ("oracle", 0.5))},
+                       "regret": {"adaptive_of_oracle_damping_ratio": 0.9 + 0.01 * i, "fixed_of_oracle_damping_ratio": 0.5,
+                                  "fixed_loss_recovered": 0.8}} for i in range(11)}  # fmt: skip
+    runs = [Run(id=k, config=None, labels={}) for k in lives]
+    s = fleet_summary(runs, lives)
+    q = s["regret"]["adaptive_of_oracle_damping_ratio"]
+    assert q["n"] == 11 and q["min"] == pytest.approx(0.9) and q["median"] == pytest.approx(0.95) and q["max"] == pytest.approx(1.0)
+    assert s["life"]["fixed"]["damping_ratio_end"]["median"] == pytest.approx(0.25)
