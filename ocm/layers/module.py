@@ -32,10 +32,11 @@ class OCM:
 
     def run(self, plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, drive: DriveConfig, *,
             injections=(), plant_changes=(), seed: int = 0, enabled: bool = True, progress=None,
-            start: LayersState | None = None) -> SupervisedRun:  # fmt: skip
+            start: LayersState | None = None, quiet_chunks: bool = True) -> SupervisedRun:  # fmt: skip
         """The drive with the OCM in the loop (the arguments of
         :func:`ocm.layers.runner.run_layers`); ``start``: the ``end`` of the vehicle's previous
         drive."""
         return run_layers(plant, sensors, timing, drive, self.initial, self.supervisor, self.monitor,
                           injections=injections, period_ticks=self.period_ticks, seed=seed, enabled=enabled,
-                          plant_changes=plant_changes, cognitive=self.cognitive, progress=progress, start=start)  # fmt: skip
+                          plant_changes=plant_changes, cognitive=self.cognitive, progress=progress, start=start,
+                          quiet_chunks=quiet_chunks)  # fmt: skip

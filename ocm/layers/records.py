@@ -125,8 +125,8 @@ class SupervisedRun:
     (:data:`ocm.store.columns.OCM_RECORD`) and their time axis, the final mode, the active set
     per supervisor period, the envelope counters, the sets rejected and validated, the
     re-identification requests (ticks), the faults injected (name, first tick, end tick), the
-    proposals not taken (tick, id, why), the cognitive jobs, and where the vehicle's next drive
-    starts (``end``)."""
+    proposals not taken (tick, id, why), the cognitive jobs, where the vehicle's next drive
+    starts (``end``), and how many of its periods ran in quiet chunks (``quiet_periods``)."""
 
     transitions: tuple
     signals: dict[str, np.ndarray]
@@ -142,6 +142,7 @@ class SupervisedRun:
     ignored: tuple[tuple[int, str, str], ...] = field(default_factory=tuple)
     jobs: tuple[Job, ...] = field(default_factory=tuple)
     end: LayersState | None = None
+    quiet_periods: int = 0
 
     def columns(self) -> dict[str, np.ndarray]:
         """The drive as the results folder's time series holds it (:data:`TIMESERIES_COLUMNS`)."""

@@ -12,6 +12,16 @@ now, the compiled loop over the period, the cognitive job's window, the monitor 
 shadow run), the supervisor and its actions, the monitor's band. Each is a step of
 :class:`_Drive`, the working state of one drive (nothing of it outlives the call but the
 :class:`ocm.layers.records.LayersState` it ends with).
+
+Quiet periods in one call (:meth:`_Drive.quiet_periods`): while the supervisor is NOMINAL with
+nothing pending (no job, no shadow, no band to re-centre, no rollback watch, no event due) and
+the real-time layer's counters do not move, a period changes nothing but the monitor's state.
+Then up to :data:`QUIET_CHUNK_PERIODS` periods run in one compiled call, and the monitor and the
+supervisor see them one by one from the recording (the same values a period-by-period run
+records: the loop's chunked run is bit for bit its per-period run); at the first period in
+which the supervisor would act or change its state, the loop is run again from the chunk's
+start to that period's start, and the period-by-period path takes over there. The per-period
+path is the specification: ``quiet_chunks=False`` runs it alone (the tests compare both).
 """
 
 from __future__ import annotations
@@ -29,10 +39,15 @@ from ocm.layers.records import FAULTS, Job, LayersState, Proposal, Recentre, Sup
 from ocm.layers.shadow import Shadow, shadow_step, start_shadow
 from ocm.store.columns import OCM_RECORD, WINDOW_SIGNALS
 from reflective.monitor import MonitorConfig, monitor_init, monitor_restart, monitor_retune, monitor_step, reset_baseline
-from reflective.supervisor import Mode, Observe, Propose, RequestReidentification, Supervisor, Swap
+from reflective.supervisor import Mode, Observe, Propose, RequestReidentification, Supervisor, SupervisorState, Swap
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 
-__all__ = ["run_layers"]
+__all__ = ["run_layers", "QUIET_CHUNK_PERIODS"]
+
+_SUPERVISOR_FIELDS = tuple(f.name for f in dataclasses.fields(SupervisorState))
+
+#: the most supervisor periods run in one compiled call while nothing happens
+QUIET_CHUNK_PERIODS = 32
 
 #: the signal a stuck sensor holds, per sensor of reflective.faults
 _STUCK_SIGNAL = {"w1": "w1_meas_rad_s", "w2": "w2_meas_rad_s", "T_mot": "T_mot_est_Nm"}
@@ -45,12 +60,23 @@ def _last_levels(sig: dict | None) -> tuple[float, float]:
     return float(np.nan_to_num(sig["w1_meas_rad_s"][-1])), float(np.nan_to_num(sig["T_driver_Nm"][-1]))
 
 
+def _same_counters(a: dict, b: dict) -> bool:
+    return all(np.array_equal(a[c], b[c]) for c in a)
+
+
+def _same_fields(a, b) -> bool:
+    """Two supervisor states hold the same objects in every field (``replace`` with values that
+    did not change makes a new state of the same fields: nothing was decided)."""
+    return a is b or all(getattr(a, f) is getattr(b, f) for f in _SUPERVISOR_FIELDS)
+
+
 class _Drive:
     """The working state of one drive of :func:`run_layers` and its steps (mutated in place)."""
 
     def __init__(self, plant, sensors, timing, drive, initial, supervisor, monitor, injections, period_ticks, seed,
-                 enabled, plant_changes, cognitive, progress, start):  # fmt: skip
+                 enabled, plant_changes, cognitive, progress, start, quiet_chunks=True):  # fmt: skip
         self.timing, self.ts, self.period_ticks = timing, timing.sample_time_s, period_ticks
+        self.quiet_chunks, self.n_quiet = quiet_chunks, 0
         self.cognitive, self.progress = cognitive, progress
         ts = self.ts
         if start is None:
@@ -253,6 +279,67 @@ class _Drive:
 
     # --- the drive ------------------------------------------------------------------------
 
+    def next_event(self, k: int) -> int:
+        """The first tick after ``k`` (on the drive's clock) at which a drive-train change, a
+        fault's start or end, or a proposal is due."""
+        ticks = [c[0] for c in self.changes] + [p.tick - self.tick0 for p in self.props]
+        ticks += [t for a, b, _, _ in self.faults for t in (a, b)]
+        return min((t for t in ticks if t > k), default=math.inf)
+
+    def quiet_periods(self, n_total: int) -> int:
+        """Run the quiet periods from here (see the module docstring); the number run (0: this
+        period is not known to be quiet, the per-period path runs it)."""
+        k, p, sup = self.state.k, self.period_ticks, self.supervisor_state
+        if not self.quiet_chunks or sup.mode != Mode.NOMINAL or self.job is not None or self.shadow is not None or \
+                self.recentre is not None or self.widened or self.faults_on or self.loop.fmu is not None:  # fmt: skip
+            return 0  # (an FMU's state lives in its instance: its loop cannot be run again from a state)
+        if sup.rollback_until >= 0:
+            return 0
+        # whole periods only, and no event at the boundaries inside the chunk
+        K = min(QUIET_CHUNK_PERIODS, (n_total - k) // p)
+        ev = self.next_event(k)
+        if ev != math.inf:
+            K = min(K, (int(ev) - k - 1) // p + 1)
+        if K < 2:
+            return 0
+        cnt0 = lp.rt_counters(self.loop, self.state)
+        end, rec = lp.advance(self.loop, self.state, K * p, record=OCM_RECORD)
+        n_ok = K
+        if not _same_counters(cnt0, lp.rt_counters(self.loop, end)):
+            # an envelope intervention in the chunk: the monitor must see the counters of the
+            # periods from it on; the periods before it (found by bisection) have the start's
+            lo, hi = 0, K
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if _same_counters(cnt0, lp.rt_counters(self.loop, lp.advance(self.loop, self.state, mid * p)[0])):
+                    lo = mid
+                else:
+                    hi = mid
+            n_ok = lo
+        cnt = {name: float(v[0]) for name, v in cnt0.items()}
+        cols = {name: rec[name][:, 0] for name in OCM_RECORD}
+        done = 0
+        for j in range(n_ok):
+            sig = {name: v[j * p : (j + 1) * p] for name, v in cols.items()}
+            g = self.tick0 + k + (j + 1) * p
+            mon, obs = monitor_step(self.monitor_now, self.monitor_state, sig, cnt)
+            new, actions = self.supervisor.handle(self.supervisor_state, Observe(g, obs))
+            if actions or not _same_fields(new, self.supervisor_state):
+                break  # the supervisor decides something here: the per-period path runs this period
+            self.monitor_state = mon
+            self.active_ids.append(self.supervisor_state.active.id)
+            self.last_sig = sig
+            done += 1
+            if self.progress is not None:
+                self.progress(p)
+        if done == 0:
+            return 0
+        for name, v in cols.items():
+            self.parts[name].append(v[: done * p].copy())
+        self.state = end if done == K else lp.advance(self.loop, self.state, done * p)[0]
+        self.n_quiet += done
+        return done
+
     def run(self) -> SupervisedRun:
         n_total = self.loop.n_ticks
         while self.state.k < n_total:
@@ -260,6 +347,8 @@ class _Drive:
             self.apply_plant_changes(k)
             self.apply_faults(k)
             self.take_proposals(k)
+            if self.quiet_periods(n_total):
+                continue
             sig = self.advance(min(self.period_ticks, n_total - k))
             g = self.tick0 + self.state.k  # the supervisor's clock
             self.cognitive_step(sig, g)
@@ -280,7 +369,7 @@ class _Drive:
         jobs = tuple(self.jobs) + ((self.job,) if self.job is not None else ())
         return SupervisedRun(sup.log[self.n_log :], signals, t, sup.mode, tuple(self.active_ids), self.period_ticks, cnt,
                              sup.rejected, sup.validated, tuple(self.reid), tuple((f[2], f[0], f[1]) for f in self.faults),
-                             sup.ignored, jobs, end)  # fmt: skip
+                             sup.ignored, jobs, end, self.n_quiet)  # fmt: skip
 
 
 def run_layers(
@@ -300,6 +389,7 @@ def run_layers(
     cognitive: CognitiveLayer | None = None,
     progress=None,
     start: LayersState | None = None,
+    quiet_chunks: bool = True,
 ) -> SupervisedRun:
     """The three layers on one clock over ``drive``.
 
@@ -338,6 +428,9 @@ def run_layers(
         starts at rest with the active set of then (``initial``, ``supervisor`` and ``monitor``
         are not used), and the supervisor's ticks continue from ``start.tick`` (the run's
         transitions and jobs are on that clock).
+    quiet_chunks
+        Run quiet periods several in one compiled call (see the module docstring); False: every
+        period on its own (the specification; the same result).
 
     Returns
     -------
@@ -346,4 +439,4 @@ def run_layers(
     if period_ticks < 1:
         raise ValueError(f"period_ticks must be >= 1, got {period_ticks}")
     return _Drive(plant, sensors, timing, drive, initial, supervisor, monitor, injections, period_ticks, seed, enabled,
-                  plant_changes, cognitive, progress, start).run()  # fmt: skip
+                  plant_changes, cognitive, progress, start, quiet_chunks).run()  # fmt: skip
