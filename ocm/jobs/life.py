@@ -330,21 +330,20 @@ def _epoch(cfg: ExperimentConfig, su, law, e: int, age: float, transmitted: floa
     for mode in ag.modes:
         st = states[mode]
         row = dict(common, mode=mode)
-        orc = None
+        orc, believed, designs = None, None, 0  # believed: the model the mode's set is for
         if mode == "off":
             on, r = off, None
         elif mode == "oracle":
             orc = oracle_design(su, plant, st.oracle)
+            designs = orc.designs - (st.oracle.designs if st.oracle is not None else 0)
             r = su.oracle_ocm(orc.parameter_set, plant).run(plant, cfg.sensors, cfg.timing, sc, seed=seed)
-            on = r.columns()
+            on, believed = r.columns(), plant
         else:
             vehicle_ocm = su.fixed_ocm() if mode == "fixed" else dataclasses.replace(su.fixed_ocm(), cognitive=su.cognitive())
             r = vehicle_ocm.run(plant, cfg.sensors, cfg.timing, sc, seed=seed, start=st.end)
-            on = r.columns()
+            on, believed = r.columns(), (r.end.cognitive.model if mode == "adaptive" else su.model)
         ends[mode] = r.end.supervisor_state.active if r is not None else off_set(su.ps0)
-        row["oracle_designs"] = orc.designs - (st.oracle.designs if st.oracle is not None else 0) if orc is not None else 0
-        believed = {"adaptive": lambda: r.end.cognitive.model, "fixed": lambda: su.model,
-                    "oracle": lambda: plant}.get(mode, lambda: None)()  # fmt: skip
+        row["oracle_designs"] = designs
         row.update({"identified_J2_kgm2": effective_J2(believed) if believed is not None else math.nan,
                     "identified_stiffness_Nm_per_rad": believed.stiffness_Nm_per_rad if believed is not None else math.nan,
                     "identified_backlash_half_width_rad": believed.backlash_half_width_rad if believed is not None else math.nan,
