@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from cognitive.blas import single_threaded
-from ocm.config import ExperimentConfig, load_config
+from ocm.config import BUILTIN_DESIGNS, ExperimentConfig, load_config
 from ocm.evaluate.kpi import damping_kpis, run_settling_times
 from ocm.evaluate.life import band_rms, equivalent_damping_ratio, fatigue_damage, life_summary, tip_in_probe
 from ocm.evaluate.paper import mode_hz
@@ -122,16 +122,31 @@ def oracle_design(su, truth: PlantConfig, prev: OracleDesign | None) -> OracleDe
         return prev
     ts, N = cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples
     frames = cfg.sensors.w2_frame_period_samples
-    if cfg.ocm.design == "convex" and prev is not None and prev.parameter_set.id != "off":
-        r = ds.design_convex(nominal, ts, N, start=prev.parameter_set.controller, envelope=su.envelope,
-                             frame_period_samples=frames)  # fmt: skip
-    else:
-        r = as_design_result(su.design(nominal, ts, N, su.envelope), cfg.ocm.design)
-    ps = r.parameter_set
-    dz = getattr(r.report, "dead_zone", None) or {}
-    if dz and not dz.get("met", True):
-        ps = off_set(ps)
+    warm = cfg.ocm.design == "convex" and prev is not None and prev.parameter_set.id != "off"
+    # the built-in designs are deterministic: kept per process (a resumed life, a fleet's vehicles
+    # on the same drive train), keyed by all they depend on (not pareto: its target and
+    # objectives are the method's own; not a plug-in)
+    cacheable = cfg.ocm.design in BUILTIN_DESIGNS and cfg.ocm.design != "pareto"
+    key = (cfg.ocm.design, nominal, ts, N, frames, su.envelope, prev.parameter_set.id if warm else None)
+    ps = _ORACLE_DESIGNS.get(key) if cacheable else None
+    if ps is None:
+        if warm:
+            r = ds.design_convex(nominal, ts, N, start=prev.parameter_set.controller, envelope=su.envelope,
+                                 frame_period_samples=frames)  # fmt: skip
+        else:
+            r = as_design_result(su.design(nominal, ts, N, su.envelope), cfg.ocm.design)
+        ps = r.parameter_set
+        dz = getattr(r.report, "dead_zone", None) or {}
+        if dz and not dz.get("met", True):
+            ps = off_set(ps)
+        if cacheable:
+            if len(_ORACLE_DESIGNS) > 256:
+                _ORACLE_DESIGNS.clear()
+            _ORACLE_DESIGNS[key] = ps
     return OracleDesign(ps, nominal, (prev.designs if prev is not None else 0) + 1)
+
+
+_ORACLE_DESIGNS: dict = {}
 
 
 def _epoch_seed(seed: int, epoch: int) -> int:
