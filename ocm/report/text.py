@@ -39,16 +39,25 @@ def summary_table(summary: dict) -> str:
 
 
 def life_table(summary: dict) -> str:
-    """The life's summary per mode, as a table for the terminal."""
-    head = f"{'mode':<10}{'peak red. start':>17}{'end [dB]':>10}{'kept':>7}{'residual end [Nm]':>19}{'damage':>10}{'re-ident.':>11}{'switches':>10}"
+    """The life's summary per mode, as a table for the terminal: the peak reduction, the damping
+    ratio of the clean tip-in probe at the start and the end and its loss against the oracle,
+    the residual oscillation, damage, re-identifications and switches; the regret and the drive
+    train below."""
+    head = (f"{'mode':<10}{'peak red. start':>17}{'end [dB]':>10}{'damping start':>15}{'end':>7}{'loss vs oracle':>16}"
+            f"{'residual end [Nm]':>19}{'damage':>10}{'re-ident.':>11}{'switches':>10}")  # fmt: skip
     lines = [head, "-" * len(head)]
     for m, d in summary["modes"].items():
 
         def f(v, fmt):  # "-" for a KPI the mode has not (no reduction without damping), in the column's width
             return format(v, fmt) if v is not None else "-".rjust(int(fmt.split(".")[0]))
         lines.append(f"{m:<10}{f(d['peak_reduction_start_db'], '17.1f')}{f(d['peak_reduction_end_db'], '10.1f')}"
-                     f"{f(d['peak_reduction_kept'], '7.2f')}{f(d['residual_oscillation_end_Nm'], '19.2f')}"
+                     f"{f(d.get('damping_ratio_start'), '15.3f')}{f(d.get('damping_ratio_end'), '7.3f')}"
+                     f"{f(d.get('loss_end_damping_ratio'), '16.3f')}{f(d['residual_oscillation_end_Nm'], '19.2f')}"
                      f"{d['damage_total']:10.3g}{d['reidentifications']:11d}{d['switches']:10d}")  # fmt: skip
+    r = summary.get("regret")
+    if r and r.get("adaptive_of_oracle_damping_ratio") is not None:
+        lines.append(f"damping ratio at the end of life, of the oracle's: adaptive {r['adaptive_of_oracle_damping_ratio']:.0%}, "
+                     f"fixed {r['fixed_of_oracle_damping_ratio']:.0%}")  # fmt: skip
     dt = summary.get("drive_train", {})
     if dt:
         lines.append("drive train: " + ", ".join(f"{k} {v['start']:.4g} -> {v['end']:.4g}" for k, v in dt.items()))

@@ -87,6 +87,11 @@ def test_losses_are_the_differences_to_the_oracle(oracle_life):
     assert "regret" not in res.summary  # it needs the adaptive mode beside fixed and oracle
     html = (out / "report.html").read_text()
     assert "loss of damping ratio against the oracle" in html and "What self-optimisation is worth" not in html
+    from ocm.report.text import life_table
+
+    rows = life_table(res.summary).splitlines()
+    assert "loss vs oracle" in rows[0] and [r.split()[0] for r in rows[2:5]] == list(MODES)
+    assert float(rows[4].split()[5]) == 0.0  # the oracle's own loss
 
 
 def test_the_shipped_aging_takes_the_fixed_design_out_of_its_range(oracle_life):
