@@ -6,12 +6,20 @@ compiled :func:`drive_at` evaluates at any tick. The runners call it once per ti
 vehicles; :func:`drive_block` evaluates a range of ticks for plots and tests. Because every
 value is a function of the absolute tick, a run gives the same inputs in chunks of any size.
 
+The uneven pedal (a multisine of 24 components by default: 24 sines a tick, three quarters of a
+single vehicle's tick) is tabulated over the drive once, in the record, by the same compiled
+evaluation the runner would make per tick (the same values, bit for bit; tested), and a drive
+record is kept per process for its config (:func:`make_drive`): the loops of one drive (a
+life's reference and its modes) share it. Beyond :data:`UNEVEN_TABLE_MAX_TICKS` the
+multisine is evaluated per tick.
+
 Times given in seconds are rounded to the nearest tick (one clock, DESIGN.md).
 """
 
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,8 +46,10 @@ K_CONST, K_TIP, K_STEPS, K_PRBS = range(4)
 # header of the drive record
 (H_KIND, H_A, H_B, H_PERIOD, H_ON, H_RAMP, H_START, H_CLOCK, H_DRV_OFF, H_DRV_N, H_DRV_STEP,
  H_UNEVEN_OFF, H_UNEVEN_N, H_BRAKE_OFF, H_BRAKE_N, H_BRAKE_STEP, H_SIN_OFF, H_SIN_N,
- H_BUMP_OFF, H_BUMP_N, H_ROUGH_OFF, H_ROUGH_N, H_TS, H_BRAKE_ON) = range(24)  # fmt: skip
-N_HEADER = 24
+ H_BUMP_OFF, H_BUMP_N, H_ROUGH_OFF, H_ROUGH_N, H_TS, H_BRAKE_ON, H_UNEVEN_TAB_OFF, H_UNEVEN_TAB_N) = range(26)  # fmt: skip
+N_HEADER = 26
+#: the longest drive whose uneven pedal is tabulated (16 MiB of float64)
+UNEVEN_TABLE_MAX_TICKS = 1 << 21
 
 
 def n_ticks(duration_s: float, ts: float) -> int:
@@ -102,8 +112,26 @@ class Drive:
         return n_ticks(self.cfg.duration_s, self.ts)
 
 
+_DRIVES: "OrderedDict[tuple[str, float], Drive]" = OrderedDict()
+
+
 def make_drive(cfg: DriveConfig, ts: float) -> Drive:
-    """Build the drive record; random components drawn from SeedSequence(cfg.seed) streams."""
+    """The drive record of ``cfg`` at tick length ``ts`` (random components drawn from
+    SeedSequence(cfg.seed) streams), kept per process for the last few configs (a record is
+    read-only)."""
+    key = (cfg.model_dump_json(), float(ts))
+    d = _DRIVES.get(key)
+    if d is None:
+        d = _make_drive(cfg, ts)
+        _DRIVES[key] = d
+        if len(_DRIVES) > 8:  # (at most 8 x 16 MiB of tables)
+            _DRIVES.popitem(last=False)
+    else:
+        _DRIVES.move_to_end(key)
+    return d
+
+
+def _make_drive(cfg: DriveConfig, ts: float) -> Drive:
     uneven_ss, *dist_ss = np.random.SeedSequence(cfg.seed).spawn(1 + len(cfg.disturbances))
     hdr = np.zeros(N_HEADER)
     hdr[H_TS] = ts
@@ -166,6 +194,11 @@ def make_drive(cfg: DriveConfig, ts: float) -> Drive:
         (np.concatenate(rough) if rough else np.zeros((0, 3)), H_ROUGH_OFF, H_ROUGH_N),
     ):
         hdr[ho], hdr[hn] = append(arr)
+    if hdr[H_UNEVEN_N] > 0:  # the uneven pedal over the drive, evaluated as the runner would
+        n = min(n_ticks(cfg.duration_s, ts), UNEVEN_TABLE_MAX_TICKS)
+        table = np.empty(n)
+        _uneven_table(np.concatenate(parts), table)
+        hdr[H_UNEVEN_TAB_OFF], hdr[H_UNEVEN_TAB_N] = append(table)
     record = np.concatenate(parts)
     record.flags.writeable = False
     return Drive(cfg, ts, record)
@@ -201,6 +234,15 @@ def _multisine_eval(D, off, n, t):
     for j in range(n):
         s += D[off + 3 * j] * math.sin(D[off + 3 * j + 1] * t + D[off + 3 * j + 2])
     return s
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _uneven_table(D, out):
+    """The uneven pedal at ticks 0 .. out.size-1 of the record D (its table not yet in it)."""
+    ts = D[H_TS]
+    off, n = np.int64(D[H_UNEVEN_OFF]), np.int64(D[H_UNEVEN_N])
+    for k in range(out.size):
+        out[k] = _multisine_eval(D, off, n, k * ts)
 
 
 def _drive_at_py(D, k):
@@ -239,7 +281,10 @@ def _drive_at_py(D, k):
         Td = D[H_A]
     nu = np.int64(D[H_UNEVEN_N])
     if nu > 0:
-        Td += _multisine_eval(D, np.int64(D[H_UNEVEN_OFF]), nu, t)
+        if 0 <= k < np.int64(D[H_UNEVEN_TAB_N]):
+            Td += D[np.int64(D[H_UNEVEN_TAB_OFF]) + k]
+        else:
+            Td += _multisine_eval(D, np.int64(D[H_UNEVEN_OFF]), nu, t)
     Tb = 0.0
     if D[H_BRAKE_ON] != 0.0:
         Tb = _steps_eval(D, np.int64(D[H_BRAKE_OFF]), np.int64(D[H_BRAKE_N]), D[H_BRAKE_STEP] != 0.0, t)

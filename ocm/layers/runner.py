@@ -76,7 +76,7 @@ class _Drive:
     def __init__(self, plant, sensors, timing, drive, initial, supervisor, monitor, injections, period_ticks, seed,
                  enabled, plant_changes, cognitive, progress, start, quiet_chunks=True):  # fmt: skip
         self.timing, self.ts, self.period_ticks = timing, timing.sample_time_s, period_ticks
-        self.quiet_chunks, self.n_quiet = quiet_chunks, 0
+        self.quiet_chunks, self.n_quiet, self.chunk = quiet_chunks, 0, 2
         self.cognitive, self.progress = cognitive, progress
         ts = self.ts
         if start is None:
@@ -295,8 +295,10 @@ class _Drive:
             return 0  # (an FMU's state lives in its instance: its loop cannot be run again from a state)
         if sup.rollback_until >= 0:
             return 0
-        # whole periods only, and no event at the boundaries inside the chunk
-        K = min(QUIET_CHUNK_PERIODS, (n_total - k) // p)
+        # whole periods only, and no event at the boundaries inside the chunk; the chunk grows
+        # while the periods stay quiet and starts small again after one that was not (what a
+        # chunk ran past its first decision is run again)
+        K = min(self.chunk, (n_total - k) // p)
         ev = self.next_event(k)
         if ev != math.inf:
             K = min(K, (int(ev) - k - 1) // p + 1)
@@ -304,15 +306,17 @@ class _Drive:
             return 0
         cnt0 = lp.rt_counters(self.loop, self.state)
         end, rec = lp.advance(self.loop, self.state, K * p, record=OCM_RECORD)
-        n_ok = K
+        n_ok, at_ok = K, end
         if not _same_counters(cnt0, lp.rt_counters(self.loop, end)):
             # an envelope intervention in the chunk: the monitor must see the counters of the
-            # periods from it on; the periods before it (found by bisection) have the start's
-            lo, hi = 0, K
+            # periods from it on; the periods before it (found by bisection, each step run on
+            # from the last state known to have the start's counters) have the start's
+            lo, hi, at_ok = 0, K, self.state
             while hi - lo > 1:
                 mid = (lo + hi) // 2
-                if _same_counters(cnt0, lp.rt_counters(self.loop, lp.advance(self.loop, self.state, mid * p)[0])):
-                    lo = mid
+                s_mid = lp.advance(self.loop, at_ok, (mid - lo) * p)[0]
+                if _same_counters(cnt0, lp.rt_counters(self.loop, s_mid)):
+                    lo, at_ok = mid, s_mid
                 else:
                     hi = mid
             n_ok = lo
@@ -332,11 +336,12 @@ class _Drive:
             done += 1
             if self.progress is not None:
                 self.progress(p)
+        self.chunk = min(2 * self.chunk, QUIET_CHUNK_PERIODS) if done == K else 2
         if done == 0:
             return 0
         for name, v in cols.items():
             self.parts[name].append(v[: done * p].copy())
-        self.state = end if done == K else lp.advance(self.loop, self.state, done * p)[0]
+        self.state = at_ok if done == n_ok else lp.advance(self.loop, self.state, done * p)[0]
         self.n_quiet += done
         return done
 

@@ -112,3 +112,37 @@ def test_drive_blocks_are_chunk_invariant():
     whole = drive_block(d, 0, 3000)
     parts = np.concatenate([drive_block(d, k0, n) for k0, n in ((0, 1), (1, 999), (1000, 7), (1007, 1993))], axis=1)
     np.testing.assert_array_equal(whole, parts)
+
+
+def _without_table(d):
+    """The drive with its uneven pedal evaluated per tick (the table's length set to 0)."""
+    from sim.profiles import H_UNEVEN_TAB_N, Drive
+
+    rec = d.record.copy()
+    rec[H_UNEVEN_TAB_N] = 0.0
+    rec.flags.writeable = False
+    return Drive(d.cfg, d.ts, rec)
+
+
+def test_the_uneven_pedal_table_is_the_per_tick_evaluation_bit_for_bit():
+    """The tabulated uneven pedal gives the very values the per-tick multisine gives, in the
+    drive blocks, past the table's end, and in a closed-loop run's recorded signals."""
+    import dataclasses
+
+    from ocm import loop as lp
+    from sim.config import PlantConfig, SensorConfig, TimingConfig
+    from sim.profiles import H_UNEVEN_TAB_N
+
+    cfg = DriveConfig(duration_s=20.0, driver=StepsProfile(points=[(0.0, 0.0), (1.0, 60.0), (9.0, -20.0)], ramp_s=0.04),
+                      uneven=UnevenPedal(std_Nm=1.0), disturbances=[RoughnessDisturbance(std_Nm=1.0)], seed=11)  # fmt: skip
+    d = make_drive(cfg, TS)
+    assert d.record[H_UNEVEN_TAB_N] == d.n_ticks
+    assert make_drive(cfg, TS) is d  # kept per process
+    plain = _without_table(d)
+    n = d.n_ticks + 500  # past the end: evaluated
+    assert np.array_equal(drive_block(d, 0, n), drive_block(plain, 0, n))
+    loop = lp.make_closed_loop(PlantConfig(), SensorConfig(), TimingConfig(), cfg, None, seed=3)
+    rec = ("T_driver_Nm", "T_gear_Nm", "w1_rad_s", "w2_meas_rad_s")
+    a = lp.simulate(loop, record=rec).signals
+    b = lp.simulate(dataclasses.replace(loop, drive=plain), record=rec).signals
+    assert all(np.array_equal(a[k], b[k]) for k in rec)
