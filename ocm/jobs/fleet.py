@@ -24,6 +24,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -136,6 +137,10 @@ def expand(cfg: ExperimentConfig) -> list[Run]:
 def _run_one(run_id: str, config_json: str, out: str, resume: bool, search_path: tuple[str, ...]) -> dict:
     """One run in a worker: a life (resumed when its folder holds a manifest) or an experiment;
     its plug-ins are looked up in ``search_path`` (the fleet's config folder)."""
+    # a worker runs its tasks on threads, where cognitive.convex.quiet_solver cannot silence
+    # cvxpy's inaccurate-solution warning (an inaccurate solution is checked like any other):
+    # one filter for that message in the worker's process, as the main thread has around a design
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
     cfg = ExperimentConfig.model_validate_json(config_json)
     import_plugins(cfg, search_path)
     out_p = Path(out)
