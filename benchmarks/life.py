@@ -1,20 +1,21 @@
-"""Long-duration benchmarks of issue 7: a vehicle's life and a fleet.
+"""Long-duration benchmarks of issues 7 and 19: a vehicle's life and a fleet.
 
 1. One vehicle, 15 years, 300 epochs of 60 s at 1 kHz (18 M ticks), adaptive OCM only
-   (examples/aging.toml with 300 epochs): wall clock, target <= 60 s. Cold JIT caches are not
-   included (the caches are warm after the first run of the tool).
+   (examples/aging.toml with 300 epochs): wall clock (issue 7: <= 60 s; issue 19: <= 10 s).
+   Cold JIT caches are not included (the caches are warm after the first run of the tool).
 2. The same life in the four modes (off, fixed, adaptive, oracle): the damping ratio of the
    clean tip-in probe at the end of life per mode, the fixed mode's loss and the adaptive mode's
    regret against the oracle (target: adaptive within 10 % of the oracle), the peak reduction
    kept, the shaft's damage, the oracle's designs.
 3. kill -9 at a random point of a life run through the CLI, then ``--resume``: every committed
    epoch kept and the epoch tables and Zarr chunks byte-identical to a run straight through.
-4. A 100-vehicle fleet (examples/fleet.toml, 100 vehicles, 10 epochs each, no end-of-line
-   test drive) on 1 and on 2 local Dask workers: parallel efficiency (target >= 80 %) and
-   identical results.
+4. A 100-vehicle fleet (examples/fleet.toml, 100 vehicles, 10 epochs each in its four modes,
+   no end-of-line test drive) on 1 and on 2 local Dask workers: parallel efficiency (target
+   >= 80 %; issue 19: 85 %) and identical results.
 
 Prints JSON and writes benchmarks/results/life-<date>.json (``--parts`` runs some of them).
-About 35 minutes on 2 cores, most of it the fleet on one worker.
+The life part takes about 4 minutes on 2 cores; the fleet part, with the oracle in every
+vehicle's life, well over an hour (the 8-vehicle example takes 256 s on 2 workers).
 """
 
 from __future__ import annotations
