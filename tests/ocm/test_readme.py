@@ -20,4 +20,7 @@ def test_readme_python_blocks_run():
     assert ns["report"].modulus_margin[0] >= 0.49 and ns["report"].drive_train_damping[0] >= 0.5
     assert ns["front"].chosen in ns["front"].front
     assert abs(ns["sm"] - ns["report"].modulus_margin[0]) < 1e-4 and len(ns["poles"]) > 10
+    fixed = ns["life"].summary["modes"]["fixed"]
+    assert ns["ep"]["epoch"].size == 2 and fixed["loss_end_damping_ratio"] == pytest.approx(
+        ns["life"].summary["modes"]["oracle"]["damping_ratio_end"] - fixed["damping_ratio_end"])  # fmt: skip
     assert ns["Gc"] == ns["designed"].controller or max(abs(a - b) for a, b in zip(ns["Gc"].num, ns["designed"].controller.num)) < 1e-9
