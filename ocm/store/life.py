@@ -49,7 +49,8 @@ def read_manifest(out: Path) -> dict | None:
     except (OSError, json.JSONDecodeError) as e:
         raise ResumeError(f"{p}: cannot be read ({e})") from None
     if man.get("format") != FORMAT:
-        raise ResumeError(f"{p}: format {man.get('format')!r}, expected {FORMAT!r}")
+        raise ResumeError(f"{p}: format {man.get('format')!r}, expected {FORMAT!r}: the folder was written by "
+                          "another version of the tool; run the life again (ocm run CONFIG --out DIR --overwrite)")  # fmt: skip
     return man
 
 

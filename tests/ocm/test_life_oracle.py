@@ -173,3 +173,22 @@ def test_fleet_summary_gives_the_regret_over_the_vehicles():
     q = s["regret"]["adaptive_of_oracle_damping_ratio"]
     assert q["n"] == 11 and q["min"] == pytest.approx(0.9) and q["median"] == pytest.approx(0.95) and q["max"] == pytest.approx(1.0)
     assert s["life"]["fixed"]["damping_ratio_end"]["median"] == pytest.approx(0.25)
+
+
+def test_a_folder_of_another_format_is_refused_by_name(oracle_life, tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from ocm.cli import app
+    from ocm.store.life import ResumeError
+
+    out0, _, _ = oracle_life
+    old = tmp_path / "old"
+    shutil.copytree(out0, old)
+    man = old / "manifest.json"
+    man.write_text(man.read_text().replace('"ocm-life/3"', '"ocm-life/2"'))
+    with pytest.raises(ResumeError, match=r"format 'ocm-life/2', expected 'ocm-life/3': the folder was written by another"):
+        read_epochs(old)
+    r = CliRunner().invoke(app, ["run", "--resume", str(old)])
+    assert r.exit_code == 2 and "ocm-life/2" in r.output
