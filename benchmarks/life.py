@@ -54,7 +54,10 @@ def bench_life(tmp: Path) -> dict:
     t = time.perf_counter()
     r = run_life(_life_cfg(300, ["adaptive"]), tmp / "adaptive", figures=False)
     out["adaptive_only"] = {"epochs": 300, "ticks": 300 * 60000, "wall_s": time.perf_counter() - t,
-                            "target_wall_s": 60.0, "summary": r.summary["modes"]["adaptive"]}  # fmt: skip
+                            "target_wall_s": 10.0, "setup_s": r.summary["setup_s_this_session"],
+                            "epochs_s": r.summary["epochs_s_this_session"],
+                            "epoch_ticks_per_s": r.summary["epoch_ticks_per_s_this_session"], "target_epoch_ticks_per_s": 5e6,
+                            "summary": r.summary["modes"]["adaptive"]}  # fmt: skip
     t = time.perf_counter()
     r = run_life(_life_cfg(300, ["off", "fixed", "adaptive", "oracle"]), tmp / "four", figures=True)
     m = r.summary["modes"]

@@ -238,6 +238,7 @@ def run_life(config: ExperimentConfig | str | Path | None, out: str | Path, *, o
         cfg_su = cfg if any(m != "off" for m in ag.modes) else cfg.model_copy(update={"ocm": cfg.ocm.model_copy(update={"mode": "off"})})
         su = setup(cfg_su, truth=law(base, ag, vehicle, 0.0, 0.0), search_path=search_path)  # the end-of-line test drive
         write_atomic(setup_path, pickle.dumps(su, protocol=5))
+    t_setup = time.perf_counter() - t_wall  # (the test drive and the first design; 0 when resumed)
     sc = cfg.scenario[0]
     ts = cfg.timing.sample_time_s
     n_ticks = int(round(sc.duration_s / ts))
@@ -265,6 +266,7 @@ def run_life(config: ExperimentConfig | str | Path | None, out: str | Path, *, o
         bar = tqdm(total=ag.epochs, initial=first, unit="epoch", desc="life")
     ages = (np.arange(ag.epochs) + 0.5) * ag.years_per_epoch
     reps = ag.repetitions(sc.duration_s)
+    t_epochs = time.perf_counter()
     for e in range(first, ag.epochs):
         rows, transmitted = _epoch(cfg, su, law, e, float(ages[e]), transmitted, vehicle, states, reps, arrays, n_dec)
         name = f"epochs/epoch_{e:05d}.parquet"
@@ -294,9 +296,14 @@ def run_life(config: ExperimentConfig | str | Path | None, out: str | Path, *, o
             bar.update(1)
     if bar is not None:
         bar.close()
+    t_epochs = time.perf_counter() - t_epochs
     epochs = read_epochs(out)
     summary = life_summary(cfg, epochs)
     summary["wall_s_this_session"] = time.perf_counter() - t_wall
+    # the epochs' own speed: simulated ticks (the drive of each mode, its reference included) a second
+    n_run = ag.epochs - first
+    summary["setup_s_this_session"], summary["epochs_s_this_session"] = t_setup, t_epochs
+    summary["epoch_ticks_per_s_this_session"] = n_run * n_ticks / t_epochs if n_run and t_epochs > 0 else None
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if figures:
         life_report(out, cfg, summary, epochs)

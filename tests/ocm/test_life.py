@@ -69,6 +69,8 @@ def test_life_tables_follow_the_aging_laws(straight):
     man = json.loads((out / "manifest.json").read_text())
     assert man["complete"] and man["committed_epochs"] == 3 and len(man["epoch_files"]) == 3
     assert res.summary["modes"]["fixed"]["peak_reduction_start_db"] > 10.0
+    # the time split: the start of life (test drive, first design) and the epochs' simulated ticks a second
+    assert res.summary["setup_s_this_session"] > 0.0 and res.summary["epoch_ticks_per_s_this_session"] > 0.0
     for f in ("summary.json", "report.html", "figures/life_parameters.png", "figures/life_kpis.png", "figures/life_damage.png"):
         assert (out / f).is_file(), f
 
