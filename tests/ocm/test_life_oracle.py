@@ -192,3 +192,31 @@ def test_a_folder_of_another_format_is_refused_by_name(oracle_life, tmp_path):
         read_epochs(old)
     r = CliRunner().invoke(app, ["run", "--resume", str(old)])
     assert r.exit_code == 2 and "ocm-life/2" in r.output
+
+
+def test_the_oracle_keeps_its_set_while_the_truth_is_within_the_threshold():
+    from types import SimpleNamespace
+
+    from ocm.jobs.life import OracleDesign, oracle_design
+
+    cfg = tiny(epochs=2, modes=MODES)
+    truth = cfg.plant
+    model = ds.NominalPlant.from_plant(truth)
+    prev = OracleDesign(off_set(ds.template_set(model, 0.001, 10)), model, designs=3)
+    asked = []
+
+    def design(nominal, ts, N, envelope):  # a stand-in for the setup's method: what it is asked for
+        asked.append(nominal)
+        return prev.parameter_set.model_copy(update={"id": "new"}), None
+
+    su = SimpleNamespace(config=cfg, design=design, envelope="stand-in")
+    for f in (0.92, 1.09):  # stiffness within the 10 % threshold, either way: the set is kept
+        near = truth.model_copy(update={"stiffness_Nm_per_rad": truth.stiffness_Nm_per_rad * f})
+        assert moved(model, ds.NominalPlant.from_plant(near)) <= cfg.aging.oracle_threshold
+        assert oracle_design(su, near, prev) is prev
+    assert asked == []
+    far = truth.model_copy(update={"backlash_half_width_rad": truth.backlash_half_width_rad * 1.2})
+    assert moved(model, ds.NominalPlant.from_plant(far)) == pytest.approx(0.2)
+    new = oracle_design(su, far, prev)  # beyond it: a design for the truth (from scratch: prev is off)
+    assert asked == [ds.NominalPlant.from_plant(far)]
+    assert new.parameter_set.id == "new" and new.model == asked[0] and new.designs == 4
