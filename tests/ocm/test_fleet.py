@@ -128,8 +128,8 @@ def test_fleet_on_a_scheduler_address_and_resumed(tmp_path):
         b = sorted((tmp_path / "remote" / "runs" / x.id / "epochs").glob("*.parquet"))
         assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
 
-    def steady(summaries):  # the wall clock of a run is the one thing that may differ
-        return {k: {n: v for n, v in d.items() if n != "wall_s_this_session"} for k, d in summaries.items()}
+    def steady(summaries):  # the wall clock of a run (its *_this_session timings) is the one thing that may differ
+        return {k: {n: v for n, v in d.items() if not n.endswith("_this_session")} for k, d in summaries.items()}
 
     assert steady(again.summaries) == steady(r.summaries)
     with pytest.raises(Exception, match="--resume"):
