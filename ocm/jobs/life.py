@@ -300,7 +300,8 @@ def run_life(config: ExperimentConfig | str | Path | None, out: str | Path, *, o
     epochs = read_epochs(out)
     summary = life_summary(cfg, epochs)
     summary["wall_s_this_session"] = time.perf_counter() - t_wall
-    # the epochs' own speed: simulated ticks (the drive of each mode, its reference included) a second
+    # the epochs' own speed: the vehicle's simulated ticks a second (an epoch's drive counted once,
+    # whatever the modes: 300 epochs of 60 s are 18 M ticks)
     n_run = ag.epochs - first
     summary["setup_s_this_session"], summary["epochs_s_this_session"] = t_setup, t_epochs
     summary["epoch_ticks_per_s_this_session"] = n_run * n_ticks / t_epochs if n_run and t_epochs > 0 else None
