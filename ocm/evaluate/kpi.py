@@ -26,7 +26,7 @@ from scipy.signal import welch
 
 from sim.analysis import decay_time, mode_lowpass, oscillation, peak_envelope
 
-__all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "run_settling_times", "stationary_torque_change",
+__all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "run_settling_times", "stationary_torque_change", "SETTLING_LEVEL",
            "quasi_static_gear_torque"]
 
 
@@ -75,7 +75,11 @@ def quasi_static_gear_torque(T_mot: np.ndarray, T_load: np.ndarray, J1_kgm2: flo
     return (J2_kgm2 * np.asarray(T_mot, dtype=float) + J1_kgm2 * np.asarray(T_load, dtype=float)) / (J1_kgm2 + J2_kgm2)
 
 
-def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: float, level: float = 0.05,
+#: the settling times' threshold: the envelope below this share of its first peak
+SETTLING_LEVEL = 0.05
+
+
+def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: float, level: float = SETTLING_LEVEL,
                    min_step_Nm: float = 5.0, reference: np.ndarray | None = None) -> np.ndarray:
     """For each driver step: time from its start until the envelope of the first mode's
     oscillation in T_gear stays below ``level`` times its first peak, up to one period before

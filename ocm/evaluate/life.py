@@ -10,18 +10,14 @@ import math
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
-from ocm import loop as lp
 from ocm.config import ExperimentConfig
-from ocm.evaluate.kpi import band_of, run_settling_times
-from ocm.evaluate.paper import tip_in_drive
-from ocm.store.columns import DRIVE_RECORD
+from ocm.evaluate.kpi import SETTLING_LEVEL, band_of, run_settling_times
+from ocm.evaluate.paper import drive_signals, tip_in_drive
 from sim.analysis import miner_sum
 from sim.plant import effective_J2
 
 __all__ = ["fatigue_damage", "band_rms", "tip_in_probe", "equivalent_damping_ratio", "SETTLING_LEVEL", "PROBE_RAMP_S", "life_summary"]
 
-#: the settling time's threshold (of the first peak; :func:`ocm.evaluate.kpi.settling_times`)
-SETTLING_LEVEL = 0.05
 #: the ramp of the probe's tip-in
 PROBE_RAMP_S = 0.04
 
@@ -67,10 +63,8 @@ def tip_in_probe(plant, sensors, timing, sets: dict, f0_hz: float, seed: int = 0
         if ps.id in done:
             out[name] = done[ps.id]
             continue
-        c = None if ps.id == "off" else ps
-        loop = lp.make_closed_loop(plant, sensors, timing, drive, c, seed=seed, observer_delay_samples=ps.observer.delay_samples)
-        res = lp.simulate(loop, lp.initial_state(loop), record=DRIVE_RECORD)
-        st = run_settling_times({k: v[:, 0] for k, v in res.signals.items()}, ts, f0_hz, inertias)
+        sig = drive_signals(plant, sensors, timing, drive, None if ps.id == "off" else ps, ps.observer.delay_samples, seed)
+        st = run_settling_times(sig, ts, f0_hz, inertias)
         out[name] = done[ps.id] = float(st.max()) if st.size else math.nan
     return out
 

@@ -15,7 +15,7 @@ from sim.config import (DriveConfig, ExtendedConfig, MotorConfig, PlantConfig, R
                         TimingConfig, UnevenPedal)  # fmt: skip
 from sim.plant import effective_J2, first_mode_hz, vehicle_inertia_kgm2
 
-__all__ = ["paper_plant", "paper_setup", "paper_runs", "corner_plant", "extended_plant", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "with_and_without", "damping_report"]
+__all__ = ["paper_plant", "paper_setup", "paper_runs", "corner_plant", "extended_plant", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "drive_signals", "with_and_without", "damping_report"]
 
 
 def paper_plant(first_mode_hz_: float = 7.0, J1_kgm2: float = 0.1, J2_wheel_side_kgm2: float = 0.1,
@@ -75,6 +75,22 @@ def paper_drive(duration_s: float = 24.0, ramp_s: float = 0.04, seed: int = 0) -
     )
 
 
+def drive_signals(plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, drive: DriveConfig,
+                  ps: ParameterSet | None, observer_delay_samples: int, seed: int = 0, speed_rad_s: float = 0.0) -> dict:
+    """One vehicle's :data:`ocm.store.columns.DRIVE_RECORD` and ``t_s`` over ``drive`` with the
+    set ``ps`` (None: without control), from rest or at ``speed_rad_s``."""
+    loop = lp.make_closed_loop(plant, sensors, timing, drive, ps, seed=seed, observer_delay_samples=observer_delay_samples)
+    x0 = None
+    if speed_rad_s:
+        from sim.plant import initial_plant_state
+
+        x0 = initial_plant_state(plant, speed_rad_s)
+    res = lp.simulate(loop, lp.initial_state(loop, x0), record=DRIVE_RECORD)
+    sig = {k: v[:, 0] for k, v in res.signals.items()}
+    sig["t_s"] = res.t_s
+    return sig
+
+
 def with_and_without(
     plant: PlantConfig,
     sensors: SensorConfig,
@@ -87,19 +103,7 @@ def with_and_without(
 ) -> tuple[dict, dict, dict]:
     """(signals without control, signals with control, KPIs) on the same drive and noise; the
     KPIs around ``f0_hz`` (default :func:`mode_hz`)."""
-    out = []
-    for c in (None, ps):
-        loop = lp.make_closed_loop(plant, sensors, timing, drive, c, seed=seed,
-                                   observer_delay_samples=ps.observer.delay_samples)
-        x0 = None
-        if speed_rad_s:
-            from sim.plant import initial_plant_state
-
-            x0 = initial_plant_state(plant, speed_rad_s)
-        res = lp.simulate(loop, lp.initial_state(loop, x0), record=DRIVE_RECORD)
-        sig = {k: v[:, 0] for k, v in res.signals.items()}
-        sig["t_s"] = res.t_s
-        out.append(sig)
+    out = [drive_signals(plant, sensors, timing, drive, c, ps.observer.delay_samples, seed, speed_rad_s) for c in (None, ps)]
     f0 = f0_hz or mode_hz(plant, out[0]["T_gear_Nm"], timing.sample_time_s)
     kpis = damping_kpis(out[0], out[1], timing.sample_time_s, f0,
                         inertias_kgm2=(plant.J1_kgm2, effective_J2(plant)))
