@@ -56,8 +56,8 @@ import controller  # noqa: F401  (sets numba's cache folder before the first cac
 from reflective.faults import FAULT_NAMES, bit
 from reflective.supervisor import Observation
 
-__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "reset_baseline", "innovations", "monitor_restart",
-           "FAULT_NAMES"]  # fmt: skip
+__all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "monitor_periods", "observation",
+           "reset_baseline", "innovations", "monitor_restart", "FAULT_NAMES"]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -438,9 +438,51 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
                    _EMPTY if Tref is None else _f64(Tref), _EMPTY if e is None else _f64(e), e is not None,
                    Tref is not None, float(counters.get("n_bad_input", 0.0)), float(counters.get("n_bad_state", 0.0)),
                    float(counters.get("n_saturated", 0.0)), out)  # fmt: skip
-    obs = Observation(_fault_set(int(out[0])), bool(out[1]), float(out[2]), bool(out[3]), reference_gain=float(out[4]),
-                      drifted=bool(out[5]), model_error_gain=float(out[6]), recent_gain=float(out[7]))  # fmt: skip
-    return replace(st, x=X, z=Z), obs
+    return replace(st, x=X, z=Z), observation(out)
+
+
+def observation(out: np.ndarray) -> Observation:
+    """The supervisor's observation from a period's kernel output (:data:`OUT_FIELDS`)."""
+    return Observation(_fault_set(int(out[0])), bool(out[1]), float(out[2]), bool(out[3]), reference_gain=float(out[4]),
+                       drifted=bool(out[5]), model_error_gain=float(out[6]), recent_gain=float(out[7]))  # fmt: skip
+
+
+@njit(cache=True)
+def _periods_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e, has_tref, c0, c1, c2, p, outs, Xs, Zs):
+    """:func:`monitor_kernel` over the periods j = 0 .. K-1 of ``p`` ticks of the signals
+    (K = ``outs.shape[0]``), the state carried; period j's output in ``outs[j]``, the state after
+    it in ``Xs[j]``, ``Zs[j]``."""
+    for j in range(outs.shape[0]):
+        a, b = j * p, (j + 1) * p
+        monitor_kernel(cv, sos, sosw, X, Z, w1[a:b], w2[a:b], w2v[a:b], Tm[a:b], Td[a:b], Tgh[a:b],
+                       Tref[a:b] if has_tref else Tref, e[a:b] if has_e else e, has_e, has_tref, c0, c1, c2, outs[j])  # fmt: skip
+        Xs[j, :] = X
+        Zs[j] = Z
+
+
+def monitor_periods(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray], counters: dict[str, float],
+                    period_ticks: int, n_periods: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """``n_periods`` consecutive :func:`monitor_step` periods of ``period_ticks`` ticks each in one
+    compiled call, the counters the same in all of them: ``sig`` holds the signals of
+    :func:`monitor_step` for at least ``n_periods * period_ticks`` ticks. Returns (outputs,
+    states, filter states): row j is period j's kernel output (:func:`observation` makes its
+    observation) and the state after it (``replace(st, x=states[j], z=filters[j])``), the
+    same bits as the periods one by one. The given state is not modified."""
+    K, p = int(n_periods), int(period_ticks)
+    X, Z = st.x.copy(), st.z.copy()
+    outs = np.empty((K, len(OUT_FIELDS)))
+    Xs = np.empty((K, X.size))
+    Zs = np.empty((K,) + Z.shape)
+    e = sig.get("w1_innovation_rad_s")
+    Tref = sig.get("T_ref_Nm")
+    n = K * p
+    _periods_kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, _f64(sig["w1_meas_rad_s"][:n]),
+                    _f64(sig["w2_meas_rad_s"][:n]), _f64(sig["w2_valid"][:n]), _f64(sig["T_mot_est_Nm"][:n]),
+                    _f64(sig["T_driver_Nm"][:n]), _f64(sig["T_gear_hat_Nm"][:n]), _EMPTY if Tref is None else _f64(Tref[:n]),
+                    _EMPTY if e is None else _f64(e[:n]), e is not None, Tref is not None,
+                    float(counters.get("n_bad_input", 0.0)), float(counters.get("n_bad_state", 0.0)),
+                    float(counters.get("n_saturated", 0.0)), np.int64(p), outs, Xs, Zs)  # fmt: skip
+    return outs, Xs, Zs
 
 
 def innovations(layer, state, inputs: np.ndarray) -> np.ndarray:

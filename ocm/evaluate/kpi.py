@@ -134,21 +134,13 @@ def stationary_torque_change(T_ctrl: np.ndarray, T_driver: np.ndarray, ts: float
     ``min_window_s``, |demand| > 1 Nm), relative to |mean demand| there; NaN without such a window."""
     Td = np.asarray(T_driver, dtype=float)
     const = np.r_[False, ~_moving(Td, ts)]
+    edges = np.diff(np.r_[0, const.view(np.int8), 0])  # the steady runs [i, j) of ticks
     num = den = 0.0
-    i = 0
-    n = Td.size
-    while i < n:
-        if not const[i]:
-            i += 1
-            continue
-        j = i
-        while j < n and const[j]:
-            j += 1
+    for i, j in zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()):
         if (j - i) * ts >= min_window_s and abs(Td[i]) > 1.0:
             h = i + (j - i) // 2
             num += abs(np.mean(T_ctrl[h:j])) * (j - h)
             den += abs(np.mean(Td[h:j])) * (j - h)
-        i = j
     return num / den if den > 0 else math.nan
 
 

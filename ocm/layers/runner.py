@@ -38,7 +38,8 @@ from ocm.layers.cognitive import CognitiveLayer
 from ocm.layers.records import FAULTS, Job, LayersState, Proposal, Recentre, SupervisedRun
 from ocm.layers.shadow import Shadow, shadow_step, start_shadow
 from ocm.store.columns import OCM_RECORD, WINDOW_SIGNALS
-from reflective.monitor import MonitorConfig, monitor_init, monitor_restart, monitor_retune, monitor_step, reset_baseline
+from reflective.monitor import (MonitorConfig, monitor_init, monitor_periods, monitor_restart, monitor_retune, monitor_step,
+                                observation, reset_baseline)
 from reflective.supervisor import Mode, Observe, Propose, RequestReidentification, Supervisor, SupervisorState, Swap
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 
@@ -323,19 +324,22 @@ class _Drive:
         cnt = {name: float(v[0]) for name, v in cnt0.items()}
         cols = {name: rec[name][:, 0] for name in OCM_RECORD}
         done = 0
+        # the monitor over the chunk's periods in one compiled call (the same bits as monitor_step
+        # period by period); the supervisor sees them one by one
+        outs, Xs, Zs = monitor_periods(self.monitor_now, self.monitor_state, cols, cnt, p, n_ok) if n_ok else (None,) * 3
+        active = self.supervisor_state.active.id
         for j in range(n_ok):
-            sig = {name: v[j * p : (j + 1) * p] for name, v in cols.items()}
             g = self.tick0 + k + (j + 1) * p
-            mon, obs = monitor_step(self.monitor_now, self.monitor_state, sig, cnt)
-            new, actions = self.supervisor.handle(self.supervisor_state, Observe(g, obs))
+            new, actions = self.supervisor.handle(self.supervisor_state, Observe(g, observation(outs[j])))
             if actions or not _same_fields(new, self.supervisor_state):
                 break  # the supervisor decides something here: the per-period path runs this period
-            self.monitor_state = mon
-            self.active_ids.append(self.supervisor_state.active.id)
-            self.last_sig = sig
+            self.active_ids.append(active)
             done += 1
             if self.progress is not None:
                 self.progress(p)
+        if done:
+            self.monitor_state = dataclasses.replace(self.monitor_state, x=Xs[done - 1].copy(), z=Zs[done - 1].copy())
+            self.last_sig = {name: v[(done - 1) * p : done * p] for name, v in cols.items()}
         self.chunk = min(2 * self.chunk, QUIET_CHUNK_PERIODS) if done == K else 2
         if done == 0:
             return 0

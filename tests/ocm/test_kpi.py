@@ -131,6 +131,50 @@ def test_stationary_torque_change():
     assert math.isnan(stationary_torque_change(np.zeros(500), np.zeros(500), TS))
 
 
+def _stationary_per_tick(T_ctrl, Td, ts, min_window_s=1.0):
+    """The definition tick by tick: the steady runs (no ramp faster than 200 Nm/s into a tick)."""
+    moving = np.abs(np.diff(Td)) > 200.0 * ts
+    const = [False] + [not m for m in moving]
+    num = den = 0.0
+    i = 0
+    while i < len(const):
+        if not const[i]:
+            i += 1
+            continue
+        j = i
+        while j < len(const) and const[j]:
+            j += 1
+        if (j - i) * ts >= min_window_s and abs(Td[i]) > 1.0:
+            h = i + (j - i) // 2
+            num += abs(np.mean(T_ctrl[h:j])) * (j - h)
+            den += abs(np.mean(Td[h:j])) * (j - h)
+        i = j
+    return num / den if den > 0 else math.nan
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_stationary_torque_change_is_its_definition_tick_by_tick(seed):
+    """Runs of steady ticks found at once are the runs found tick by tick (same bits): tip-ins
+    and -outs at random, a steady run to the record's end or not, windows shorter than 1 s."""
+    rng = np.random.default_rng(seed)
+    n = 20000
+    Td = np.zeros(n)
+    level, k = 0.0, 0
+    while k < n:
+        hold = int(rng.integers(300, 3000))
+        Td[k : k + hold] = level
+        k += hold
+        ramp = int(rng.integers(1, 60))
+        new = float(rng.choice([0.0, 0.5, 30.0, 80.0, -40.0]))
+        Td[k : k + ramp] = np.linspace(level, new, ramp + 2)[1:-1][: max(0, min(ramp, n - k))]
+        k += ramp
+        level = new
+    if seed % 2:
+        Td[-50:] = np.linspace(Td[-51], Td[-51] + 50.0, 50)  # ends ramping
+    Tc = rng.normal(0.0, 2.0, n) + 0.01 * Td
+    assert stationary_torque_change(Tc, Td, TS) == _stationary_per_tick(Tc, Td, TS)
+
+
 @pytest.mark.parametrize("n", [4000, 4003, 6000])
 def test_settling_does_not_see_the_envelope_edge_at_the_record_end(n):
     """High-frequency content out of the band (the T_ctrl noise of a quantised w2) leaves the

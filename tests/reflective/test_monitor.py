@@ -1,13 +1,15 @@
 """The compiled monitor: its band gains equal scipy's filters, each fault shows on the signal
 that has it and not on clean signals, and the state is explicit (inputs never modified)."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 from scipy.signal import sosfilt
 
-from reflective.monitor import FAULT_NAMES, MonitorConfig, monitor_init, monitor_retune, monitor_step, reset_baseline
+from reflective.monitor import (FAULT_NAMES, MonitorConfig, monitor_init, monitor_periods, monitor_retune, monitor_step, observation,
+                               reset_baseline)
 
 TS = 0.001
 
@@ -86,6 +88,49 @@ def test_each_fault_is_seen_in_the_period_it_starts(fault):
     first = next(i for i, o in enumerate(obs) if o.faults)
     assert fault in obs[first].faults
     assert a // 10 <= first <= a // 10 + 30  # within its persistence time (w2_stuck: 60 ticks)
+
+
+def _same(a, b) -> bool:
+    return a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))
+
+
+@pytest.mark.parametrize("fault", [None, *FAULT_NAMES])
+@pytest.mark.parametrize("optional", [True, False])
+def test_periods_in_one_call_are_the_periods_one_by_one(fault, optional):
+    """monitor_periods (the quiet chunks of ocm.layers.runner) = monitor_step period by period:
+    every output and every state, bit for bit, on clean and faulty signals, with and without
+    the optional signals (T_ref, the innovation); the given state is not modified."""
+    cfg = MonitorConfig(ts=TS, f0_hz=7.0, J1_kgm2=0.1, w2_stuck_ticks=60, max_twist_rad=0.05)
+    sig = _drive(n=3000, seed=3)
+    if not optional:
+        del sig["T_ref_Nm"], sig["w1_innovation_rad_s"]
+    a = 1234
+    if fault == "nonfinite_input":
+        sig["w1_meas_rad_s"][a] = np.nan
+    elif fault == "w2_lost":
+        sig["w2_valid"][a:] = 0.0
+    elif fault in ("w2_stuck", "w1_stuck"):
+        sig["w2_meas_rad_s" if fault == "w2_stuck" else "w1_meas_rad_s"][a:] = 55.0
+    elif fault == "T_mot_stuck":
+        sig["T_mot_est_Nm"][a:] = -30.0
+    elif fault == "observer_divergence":
+        sig["T_gear_hat_Nm"][a] = 1.0e4
+    cnt = {"n_bad_input": 2.0, "n_bad_state": 0.0, "n_saturated": 5.0}
+    p, K = 25, 120
+    st0 = _run(cfg, _drive(n=500, seed=4), period=25)[0]  # a state with history
+    x0, z0 = st0.x.copy(), st0.z.copy()
+    outs, Xs, Zs = monitor_periods(cfg, st0, sig, cnt, p, K)
+    assert np.array_equal(st0.x, x0, equal_nan=True) and np.array_equal(st0.z, z0)
+    st, seen = st0, set()
+    for j in range(K):
+        st, obs = monitor_step(cfg, st, {n: v[j * p : (j + 1) * p] for n, v in sig.items()}, cnt)
+        assert np.array_equal(Xs[j], st.x, equal_nan=True) and np.array_equal(Zs[j], st.z)
+        mine = observation(outs[j])
+        assert all(_same(getattr(mine, f.name), getattr(obs, f.name)) for f in dataclasses.fields(obs))
+        seen |= obs.faults
+    if fault == "T_mot_stuck" and not optional:
+        fault = None  # (the frozen estimate is found against T_ref)
+    assert (fault in seen) if fault else not (seen - {"nonfinite_input"})  # (the counter moved: n_bad_input)
 
 
 def test_reset_and_retune_keep_what_they_should():
