@@ -102,6 +102,7 @@ class DeadZoneCheck:
         else:
             self._A = [tuple(np.array([ol.A_frames[m] for ol in row]) for m in (0, 1)) for row in self.loops]
         self._B = [np.array([ol.B for ol in row]) for row in self.loops]
+        self._seen: dict[tuple, tuple[float, float, float]] = {}
 
     def _poles(self, c: DampingController, j: int) -> np.ndarray:
         """The closed-loop poles of plant j for every kappa, (n_kappa, n): the batched
@@ -123,6 +124,14 @@ class DeadZoneCheck:
         return lin.lifted_poles(closed(self._A[j][0]), closed(self._A[j][1]), self.frames)
 
     def _one(self, c: DampingController, j: int) -> tuple[float, float, float]:
+        """(radius, band damping, worst kappa) of plant j; each kept (a design asks again for
+        the candidates it checked: its start, its end, the report)."""
+        key = (c, j)
+        if key not in self._seen:
+            self._seen[key] = self._evaluate(c, j)
+        return self._seen[key]
+
+    def _evaluate(self, c: DampingController, j: int) -> tuple[float, float, float]:
         z = self._poles(c, j)
         zz = np.where(np.abs(z - 1.0) > lin.RIGID_BODY_TOL, np.abs(z), 0.0)  # the free-rolling mode aside
         r = zz.max(axis=1)
