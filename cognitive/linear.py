@@ -10,7 +10,10 @@ with its motor torque loop, discretised exactly (zero-order hold).
 
 from __future__ import annotations
 
+import hashlib
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -323,8 +326,39 @@ def loop_response(ol: OpenLoop, w: np.ndarray) -> np.ndarray:
     return resolvent(ol.A, ol.B, ol.C, np.exp(1j * np.asarray(w) * ol.ts))
 
 
+#: resolvents kept by the digest of their inputs (:func:`resolvent`), the most recent last
+_RESOLVENTS: "OrderedDict[bytes, np.ndarray]" = OrderedDict()
+_RESOLVENTS_KEPT = 256
+_RESOLVENTS_LOCK = threading.Lock()
+
+
 def resolvent(A: np.ndarray, B: np.ndarray, C: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """C (z I - A)^-1 B for every z (one batched solve); B is (n,) or (n, m)."""
+    """C (z I - A)^-1 B for every z (one batched solve); B is (n,) or (n, m).
+
+    A design asks for the same responses many times (every reference damping's run the same
+    grids of one open loop, every report the margin grid of loops the design had): the last
+    results are kept by the digest of the inputs' bytes and handed out as copies (callers
+    write into them). The same inputs give the same bits either way."""
+    A, B, C, z = (np.ascontiguousarray(x) for x in (A, B, C, z))
+    h = hashlib.blake2b(digest_size=20)
+    for x in (A, B, C, z):
+        h.update(repr((x.dtype.str, x.shape)).encode())
+        h.update(x.data)
+    key = h.digest()
+    with _RESOLVENTS_LOCK:
+        out = _RESOLVENTS.get(key)
+        if out is not None:
+            _RESOLVENTS.move_to_end(key)
+            return out.copy()
+    out = _resolvent(A, B, C, z)
+    with _RESOLVENTS_LOCK:
+        _RESOLVENTS[key] = out
+        while len(_RESOLVENTS) > _RESOLVENTS_KEPT:
+            _RESOLVENTS.popitem(last=False)
+    return out.copy()
+
+
+def _resolvent(A: np.ndarray, B: np.ndarray, C: np.ndarray, z: np.ndarray) -> np.ndarray:
     Z = z[:, None, None] * np.eye(A.shape[0]) - A
     rhs = np.broadcast_to(B.reshape(A.shape[0], -1).astype(complex), (z.size, A.shape[0], B.reshape(A.shape[0], -1).shape[1]))
     X = np.linalg.solve(Z, rhs)

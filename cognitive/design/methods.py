@@ -227,24 +227,8 @@ def design_convex(
         pl0 = nominal.linear(ts)
         ol0 = ols[0] if report_plants[0] is plants[0] else lin.open_loop(pl0, base)
 
-        # the reference dampings' runs ask for the same frequencies (their grids, the fine grid,
-        # the margin grid): each response is computed once per observer and handed out as a copy
-        # (the iteration writes into what it gets)
-        memo: dict[bytes, np.ndarray] = {}
-
-        def response(f_hz, ols=ols, memo=memo):
-            key = b"family" + np.asarray(f_hz, dtype=float).tobytes()
-            if key not in memo:
-                memo[key] = np.array([lin.loop_response(ol, 2.0 * math.pi * f_hz) for ol in ols])
-            return memo[key].copy()
-
-        def margin_of(ps, ol0=ol0, memo=memo) -> float:
-            """min |1 - L| on the margin grid (:func:`cognitive.linear.open_loop_transfer`)."""
-            w = lin.margin_grid(ps.sample_time_s)
-            key = b"margin" + w.tobytes()
-            if key not in memo:
-                memo[key] = lin.loop_response(ol0, w)
-            return float(np.min(np.abs(1.0 - lin.controller_response(ps, w) * memo[key])))
+        def response(f_hz, ols=ols):
+            return np.array([lin.loop_response(ol, 2.0 * math.pi * f_hz) for ol in ols])
 
         def stable(c: DampingController, ols=ols) -> bool:
             return all(lin.stability_radius(lin.loop_poles(ol, c)) < 1.0 for ol in ols)
@@ -270,7 +254,7 @@ def design_convex(
             return stable(c, ols) and (not hold or dz.holds(c))
 
         def one(zr: float, designer, base=base, response=response, check=check, start_i=start_i, ol0=ol0, pl0=pl0,
-                dz=dz, margin_of=margin_of):  # fmt: skip
+                dz=dz):  # fmt: skip
             """The iteration with the reference damping ``zr`` on ``designer``: (score, set, result)."""
 
             def weight(f_hz):
@@ -283,7 +267,7 @@ def design_convex(
             ps = ps.model_copy(update={"observer": ps.observer.model_copy(update={"backlash_half_width_rad": 0.0})})
             if envelope is not None:
                 ps = ps.model_copy(update={"envelope": envelope})
-            margin = margin_of(ps)
+            margin = float(np.min(np.abs(1.0 - lin.open_loop_transfer(ol0, ps))))
             damping = float(lin.damping_ratio(lin.drive_train_mode(pl0, ps, ol=ol0), ts))
             score = (dz is None or dz.holds(res.controller), margin >= targets.min_modulus_margin - 0.005, damping)
             return score, ps, res

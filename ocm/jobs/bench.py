@@ -18,6 +18,7 @@ import sys
 import tempfile
 import time
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 
@@ -151,6 +152,28 @@ def _c_reference(n: int) -> dict | None:
     return {"c_steps_per_s": n / best, "c_w1_end": w1, "c_max_abs_T_gear": mx, "c_compiler": os.path.basename(cc)}
 
 
+#: the tuned C reference of the SPEC workload (``shared/bench/reference_c`` beside the project,
+#: or the folder ``OCM_TUNED_C_DIR`` names): the speed to beat
+TUNED_C_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "bench" / "reference_c"
+
+
+def _tuned_c_reference(n: int) -> dict | None:
+    """Build the tuned C reference (``sim_c.c``, gcc -O2 as its README says) and run it for
+    ``n`` steps, best of 3 in its process; None without it or without a C compiler."""
+    d = Path(os.environ.get("OCM_TUNED_C_DIR", TUNED_C_DIR))
+    src = d / "sim_c.c"
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None or not src.is_file():
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        exe = os.path.join(tmp, "sim_c")
+        build = subprocess.run([cc, "-O2", "-o", exe, str(src), "-lm"], capture_output=True, text=True)
+        if build.returncode != 0:
+            return None
+        out = json.loads(subprocess.run([exe, str(n), "3"], capture_output=True, text=True, check=True).stdout)
+    return {"tuned_c_steps_per_s": n / out["t_min"], "tuned_c_w1_end": out["w1_end"], "tuned_c_source": str(src)}
+
+
 def _rel(a: float, b: float) -> float:
     return abs(a - b) / abs(b)
 
@@ -212,6 +235,10 @@ def run_benchmark(quick: bool = False, cold_compile: bool = True) -> dict:
     if c is not None:
         out.update(c)
         out["speed_vs_c"] = out["steps_per_s"] / c["c_steps_per_s"]
+    t = _tuned_c_reference(n_single)
+    if t is not None:
+        out.update(t)
+        out["speed_vs_tuned_c"] = out["steps_per_s"] / t["tuned_c_steps_per_s"]
     out["c_steps_per_s_spec"] = REFERENCE["c_steps_per_s_spec"]
     return out
 
