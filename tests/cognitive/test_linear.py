@@ -132,3 +132,28 @@ def test_lifted_poles_are_the_decay_of_the_periodic_loop():
             norms.append(np.linalg.norm(x))
     rate = (norms[-1] / norms[-101]) ** (1.0 / 1000.0)
     assert rate == pytest.approx(r, abs=2e-4)
+
+
+def test_resolvent_keeps_results_without_sharing_them():
+    """The kept resolvents: the same values as the solve itself, a copy per call (a caller that
+    writes into its result changes no other's), and inputs of the same bytes but another shape
+    (B as a column or a vector) or another z never mistaken for each other."""
+    rng = np.random.default_rng(1)
+    A = 0.5 * rng.normal(size=(6, 6)) / 6
+    B = rng.normal(size=6)
+    C = rng.normal(size=6)
+    z = np.exp(1j * np.linspace(0.01, 3.0, 40))
+    lin._RESOLVENTS.clear()
+    direct = lin._resolvent(A, B, C, z)
+    first = lin.resolvent(A, B, C, z)
+    assert np.array_equal(first, direct)
+    first[:] = 0.0
+    again = lin.resolvent(A, B, C, z)
+    assert np.array_equal(again, direct) and again is not first
+    column = lin.resolvent(A, B[:, None], C, z)
+    assert column.shape == (40, 1) and np.array_equal(column[:, 0], direct)
+    other = lin.resolvent(A, B, C, z * np.exp(1e-9j))
+    assert not np.array_equal(other, direct)
+    # direct = C (zI - A)^-1 B at one z, by a plain solve
+    k = 7
+    assert direct[k] == pytest.approx(C @ np.linalg.solve(z[k] * np.eye(6) - A, B), rel=1e-12)
