@@ -19,7 +19,9 @@ With ``--grid`` (the general-damping issue's benchmark): the default design (``c
 a grid a user would recognise: first modes 2 - 50 Hz with the wheel speed in frames of 1, 10
 and 20 ms, and around 7, 20 and 40 Hz one factor at a time (J1/J2 0.25 and 1, CAN delay 5 and
 20 ms, a 100 Hz torque loop, backlash 0.005 and 0.05 rad, 10 ms frames with 2 ms jitter);
-per case the design report's dead-zone condition and the nonlinear loop's KPIs of the design.
+per case the design report's dead-zone condition and the nonlinear loop's KPIs of the design,
+with the peak's headroom (``ocm.evaluate.kpi.peak_headroom_db``: the uncontrolled peak over the
+driver-forced shaft torque in the band, the most any damping could take off).
 ``--save`` writes benchmarks/results/damping-grid-DATE.json and docs/figures/damping_grid.png.
 
 Usage: python benchmarks/damping.py [--quick] [--general | --grid [--save] | --figure GRID.json]   (quick: fewer design iterations)
@@ -38,7 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cognitive import design as ds  # noqa: E402
 from controller.params import Envelope  # noqa: E402
-from ocm.evaluate.paper import corner_plant, damping_report, extended_plant, paper_setup  # noqa: E402
+from ocm.evaluate.kpi import peak_headroom_db  # noqa: E402
+from ocm.evaluate.paper import corner_plant, damping_report, extended_plant, paper_runs, paper_setup  # noqa: E402
 
 KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db",
         "settling_time_s", "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm")  # fmt: skip
@@ -153,8 +156,11 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
            "observer": found.diagnostics["observer"]}  # fmt: skip
     # what the OCM runs: the design if it holds the dead-zone condition, else damping off
     res["damped"] = res["dead_zone_met"]
-    k = damping_report(plant, sensors, timing, found.parameter_set)
+    off, on, k = paper_runs(plant, sensors, timing, found.parameter_set)
     res["design_on_loop"] = {key: float(k[key]) for key in GRID_KEYS}
+    # the most any damping could take off the peak: the driver's demand in the band stays
+    res["design_on_loop"]["peak_headroom_db"] = peak_headroom_db(off, on, timing.sample_time_s, k["f0_hz"],
+                                                                 (plant.J1_kgm2, effective_J2(plant)))  # fmt: skip
     return res
 
 

@@ -27,7 +27,7 @@ from scipy.signal import welch
 from sim.analysis import decay_time, mode_lowpass, oscillation, peak_envelope
 
 __all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "run_settling_times", "stationary_torque_change", "SETTLING_LEVEL",
-           "quasi_static_gear_torque"]
+           "quasi_static_gear_torque", "peak_headroom_db"]
 
 
 def spectrum(x: np.ndarray, ts: float, resolution_hz: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
@@ -142,6 +142,22 @@ def stationary_torque_change(T_ctrl: np.ndarray, T_driver: np.ndarray, ts: float
             num += abs(np.mean(T_ctrl[h:j])) * (j - h)
             den += abs(np.mean(Td[h:j])) * (j - h)
     return num / den if den > 0 else math.nan
+
+
+def peak_headroom_db(off: dict, on: dict, ts: float, f0_hz: float, inertias_kgm2: tuple[float, float]) -> float:
+    """The most any damping could take off the uncontrolled peak in the band: the largest
+    spectral line of T_gear without control over that of the controlled run's quasi-static shaft
+    torque (:func:`quasi_static_gear_torque`, what T_gear is without the elastic mode), in the
+    band around ``f0_hz``, in dB. The driver's own demand at the mode's frequencies (a slow mode
+    inside the band of an uneven pedal) is in the shaft torque with any control; a peak reduction
+    close to this is all there is to take."""
+    f, P_off = spectrum(off["T_gear_Nm"], ts)
+    _, P_qs = spectrum(quasi_static_gear_torque(on["T_mot_Nm"], on["T_load_Nm"], *inertias_kgm2), ts)
+    lo, hi = band_of(f0_hz)
+    band = (f >= lo) & (f <= hi)
+    if not band.any():
+        raise ValueError(f"no spectral line in the band {lo:.2f}..{hi:.2f} Hz; record longer")
+    return _db(P_off[band].max(), P_qs[band].max())
 
 
 def run_settling_times(run: dict, ts: float, f0_hz: float, inertias_kgm2: tuple[float, float] | None = None,

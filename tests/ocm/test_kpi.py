@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from ocm.evaluate.kpi import damping_kpis, quasi_static_gear_torque, settling_times, stationary_torque_change
+from ocm.evaluate.kpi import damping_kpis, peak_headroom_db, quasi_static_gear_torque, settling_times, stationary_torque_change
 
 TS = 0.001
 
@@ -24,6 +24,27 @@ def test_peak_reduction_of_a_scaled_oscillation_is_its_scale_in_db():
     # a new resonance outside the band is reported as an excess
     on2 = dict(on, T_gear_Nm=on["T_gear_Nm"] + 3 * np.sin(2 * np.pi * 27.0 * t))
     assert damping_kpis(off, on2, TS, 7.0)["out_of_band_excess_db"] > 20.0
+
+
+def test_peak_headroom_is_the_resonance_over_the_forced_shaft_torque():
+    """A slow mode inside the band of the driver's own demand: the shaft torque without the mode
+    (the quasi-static one) is a floor no damping removes. Its headroom is the uncontrolled peak
+    over that floor (here 50 Nm at 2 Hz over a 2 Nm demand there: 28 dB), and a control that
+    took the whole mode out (T_gear = its quasi-static value) reduces the peak by exactly it."""
+    t = np.arange(60000) * TS
+    J1, J2 = 0.1, 0.9
+    demand = 2.0 * np.sin(2 * np.pi * 2.0 * t)  # the driver's uneven pedal at the mode's frequency
+    qs = quasi_static_gear_torque(demand, np.zeros_like(t), J1, J2)
+    off = {"T_gear_Nm": qs + 50.0 * np.sin(2 * np.pi * 2.0 * t + 1.0), "T_driver_Nm": demand, "T_ctrl_Nm": 0 * t,
+           "T_mot_Nm": demand, "T_load_Nm": 0 * t}
+    on = dict(off, T_gear_Nm=qs.copy())
+    h = peak_headroom_db(off, on, TS, 2.0, (J1, J2))
+    peak_qs = 2.0 * J2 / (J1 + J2)
+    assert h == pytest.approx(20 * math.log10(np.abs(50.0 * np.exp(1j) + peak_qs) / peak_qs), abs=0.3)
+    assert damping_kpis(off, on, TS, 2.0)["peak_reduction_db"] == pytest.approx(h, abs=1e-9)
+    # a control that leaves some of the mode reduces the peak by less than the headroom
+    on2 = dict(on, T_gear_Nm=qs + 5.0 * np.sin(2 * np.pi * 2.0 * t))
+    assert damping_kpis(off, on2, TS, 2.0)["peak_reduction_db"] < h - 3.0
 
 
 def test_settling_time_of_a_decaying_oscillation_after_a_tip_in():
