@@ -441,6 +441,11 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     return replace(st, x=X, z=Z), observation(out)
 
 
+#: the signals the monitor reads (the last two optional)
+MONITOR_SIGNALS = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm", "T_gear_hat_Nm", "T_ref_Nm",
+                   "w1_innovation_rad_s")  # fmt: skip
+
+
 def observation(out: np.ndarray) -> Observation:
     """The supervisor's observation from a period's kernel output (:data:`OUT_FIELDS`)."""
     return Observation(_fault_set(int(out[0])), bool(out[1]), float(out[2]), bool(out[3]), reference_gain=float(out[4]),
@@ -469,13 +474,17 @@ def monitor_periods(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndar
     observation) and the state after it (``replace(st, x=states[j], z=filters[j])``), the
     same bits as the periods one by one. The given state is not modified."""
     K, p = int(n_periods), int(period_ticks)
+    n = K * p
+    short = [name for name in MONITOR_SIGNALS if name in sig and len(sig[name]) < n]
+    if K < 0 or p < 1 or short:
+        raise ValueError(f"monitor_periods needs {K} periods of {p} ticks ({n} ticks) of every signal; "
+                         f"shorter: {short}" if short else f"need n_periods >= 0 and period_ticks >= 1, got {K}, {p}")
     X, Z = st.x.copy(), st.z.copy()
     outs = np.empty((K, len(OUT_FIELDS)))
     Xs = np.empty((K, X.size))
     Zs = np.empty((K,) + Z.shape)
     e = sig.get("w1_innovation_rad_s")
     Tref = sig.get("T_ref_Nm")
-    n = K * p
     _periods_kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, _f64(sig["w1_meas_rad_s"][:n]),
                     _f64(sig["w2_meas_rad_s"][:n]), _f64(sig["w2_valid"][:n]), _f64(sig["T_mot_est_Nm"][:n]),
                     _f64(sig["T_driver_Nm"][:n]), _f64(sig["T_gear_hat_Nm"][:n]), _EMPTY if Tref is None else _f64(Tref[:n]),

@@ -16,9 +16,11 @@ shadow run), the supervisor and its actions, the monitor's band. Each is a step 
 Quiet periods in one call (:meth:`_Drive.quiet_periods`): while the supervisor is NOMINAL with
 nothing pending (no job, no shadow, no band to re-centre, no rollback watch, no event due) and
 the real-time layer's counters do not move, a period changes nothing but the monitor's state.
-Then up to :data:`QUIET_CHUNK_PERIODS` periods run in one compiled call, and the monitor and the
-supervisor see them one by one from the recording (the same values a period-by-period run
-records: the loop's chunked run is bit for bit its per-period run); at the first period in
+Then up to :data:`QUIET_CHUNK_PERIODS` periods run in one compiled call, the monitor runs over
+their recording in another (:func:`reflective.monitor.monitor_periods`: its kernel period by
+period, the same bits as :func:`reflective.monitor.monitor_step`), and the supervisor sees the
+periods one by one (the same values a period-by-period run records: the loop's chunked run is
+bit for bit its per-period run); at the first period in
 which the supervisor would act or change its state, the loop is run again from the chunk's
 start to that period's start, and the period-by-period path takes over there. The per-period
 path is the specification: ``quiet_chunks=False`` runs it alone (the tests compare both).

@@ -128,6 +128,8 @@ def test_periods_in_one_call_are_the_periods_one_by_one(fault, optional):
         mine = observation(outs[j])
         assert all(_same(getattr(mine, f.name), getattr(obs, f.name)) for f in dataclasses.fields(obs))
         seen |= obs.faults
+    with pytest.raises(ValueError, match="shorter: \\['w1_meas_rad_s'\\]"):
+        monitor_periods(cfg, st0, dict(sig, w1_meas_rad_s=sig["w1_meas_rad_s"][: p * K - 1]), cnt, p, K)
     if fault == "T_mot_stuck" and not optional:
         fault = None  # (the frozen estimate is found against T_ref)
     assert (fault in seen) if fault else not (seen - {"nonfinite_input"})  # (the counter moved: n_bad_input)
