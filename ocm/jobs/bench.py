@@ -170,8 +170,12 @@ def _tuned_c_reference(n: int) -> dict | None:
         build = subprocess.run([cc, "-O2", "-o", exe, str(src), "-lm"], capture_output=True, text=True)
         if build.returncode != 0:
             return None
-        out = json.loads(subprocess.run([exe, str(n), "3"], capture_output=True, text=True, check=True).stdout)
-    return {"tuned_c_steps_per_s": n / out["t_min"], "tuned_c_w1_end": out["w1_end"], "tuned_c_source": str(src)}
+        run = subprocess.run([exe, str(n), "3"], capture_output=True, text=True)
+    try:
+        out = json.loads(run.stdout)
+        return {"tuned_c_steps_per_s": n / out["t_min"], "tuned_c_w1_end": out["w1_end"], "tuned_c_source": str(src)}
+    except (json.JSONDecodeError, KeyError, TypeError, ZeroDivisionError):  # another sim_c than the one expected
+        return None
 
 
 def _rel(a: float, b: float) -> float:
