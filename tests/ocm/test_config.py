@@ -129,3 +129,25 @@ def test_bench_quick_runs_and_reports_agreeing_check_values():
     assert res["checks_pass"], res["check_rel_diff"]
     for key in ("steps_per_s", "vehicle_steps_per_s", "w1_end", "max_abs_T_gear", "batch_sum_w1_end"):
         assert res[key] > 0
+
+
+def test_bench_builds_the_tuned_c_reference_it_finds(tmp_path, monkeypatch):
+    """``OCM_TUNED_C_DIR``: its sim_c.c is built and run, its best time read from the JSON it
+    prints; one that prints something else is left out, not a crash; none there: None."""
+    import shutil
+
+    from ocm.jobs.bench import _tuned_c_reference
+
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("no C compiler")
+    good, bad = tmp_path / "good", tmp_path / "bad"
+    for d, text in ((good, '{\\"t_min\\": 0.25, \\"w1_end\\": 1.5}'), (bad, "no json")):
+        d.mkdir()
+        (d / "sim_c.c").write_text(f'#include <stdio.h>\nint main(void) {{ printf("{text}\\n"); return 0; }}\n')
+    monkeypatch.setenv("OCM_TUNED_C_DIR", str(good))
+    r = _tuned_c_reference(1000)
+    assert r["tuned_c_steps_per_s"] == pytest.approx(4000.0) and r["tuned_c_w1_end"] == 1.5
+    monkeypatch.setenv("OCM_TUNED_C_DIR", str(bad))
+    assert _tuned_c_reference(1000) is None
+    monkeypatch.setenv("OCM_TUNED_C_DIR", str(tmp_path / "none"))
+    assert _tuned_c_reference(1000) is None
