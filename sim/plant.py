@@ -202,7 +202,8 @@ def _nonlinear_load(c2, cc, slope, w):
     return c2 * w * abs(w) + _clip(w * slope, -cc, cc)
 
 
-@njit(cache=True, no_cpython_wrapper=True)
+# inlined (numba IR) into the RK4 stages: see sim.profiles._steps_eval
+@njit(cache=True, no_cpython_wrapper=True, inline="always")
 def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, Tm, dTm, Tref, Tl, W, full):
     T = gear_torque(phi, w1 - w2, C, d, phiB, W)
     dw2 = T - Tl - c1 * w2
