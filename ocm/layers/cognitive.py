@@ -202,14 +202,15 @@ class Reidentify:
         """The re-designs and the active set on the identified model, each (set, report), and
         their :meth:`score`."""
         ts, N = self.timing.sample_time_s, self.sensors.w2_delay_samples
-        plants = ds.with_corners(nominal, self.spread, "identified")
         options = {}
         if active.id != "off":
             # the active set's observer gains on the new model, from its controller: a local re-design
             r = ds.design_convex(nominal, ts, N, L=ds.observer_gains(active), start=active.controller, zeta_ref=1.0,
                                  envelope=self.envelope, frame_period_samples=active.observer.w2_frame_period_samples)  # fmt: skip
             options["from_active"] = (r.parameter_set, r.report)
-            options["active"] = (active, ds.design_report(active, plants))
+            # the active set is scored on the identified model alone (score reads the nominal
+            # plant's margin and damping; its corners and dead zone would cost a report of five)
+            options["active"] = (active, ds.design_report(active, {"identified": nominal}))
         scores = {name: self.score(ps_, rep_, model, nominal.f0_hz) for name, (ps_, rep_) in options.items()}
         if "active" not in scores or not self.healthy(scores["active"]):
             # a design from scratch only when the active set is out of its margin on the identified
