@@ -21,7 +21,7 @@ and 20 ms, and around 7, 20 and 40 Hz one factor at a time (J1/J2 0.25 and 1, CA
 20 ms, a 100 Hz torque loop, backlash 0.005 and 0.05 rad, 10 ms frames with 2 ms jitter);
 per case the design report's dead-zone condition and the nonlinear loop's KPIs of the design,
 with the peak's headroom (``ocm.evaluate.kpi.peak_headroom_db``: the uncontrolled peak over the
-driver-forced shaft torque in the band, the most any damping could take off).
+driver-forced shaft torque in the band, about the most any damping could take off).
 ``--save`` writes benchmarks/results/damping-grid-DATE.json and docs/figures/damping_grid.png.
 
 Usage: python benchmarks/damping.py [--quick] [--general | --grid [--save] | --figure GRID.json]   (quick: fewer design iterations)
@@ -158,7 +158,7 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
     res["damped"] = res["dead_zone_met"]
     off, on, k = paper_runs(plant, sensors, timing, found.parameter_set)
     res["design_on_loop"] = {key: float(k[key]) for key in GRID_KEYS}
-    # the most any damping could take off the peak: the driver's demand in the band stays
+    # about the most any damping could take off the peak: the driver's demand in the band stays
     res["design_on_loop"]["peak_headroom_db"] = peak_headroom_db(off, on, timing.sample_time_s, k["f0_hz"],
                                                                  (plant.J1_kgm2, effective_J2(plant)))  # fmt: skip
     return res

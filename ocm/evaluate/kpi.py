@@ -145,12 +145,13 @@ def stationary_torque_change(T_ctrl: np.ndarray, T_driver: np.ndarray, ts: float
 
 
 def peak_headroom_db(off: dict, on: dict, ts: float, f0_hz: float, inertias_kgm2: tuple[float, float]) -> float:
-    """The most any damping could take off the uncontrolled peak in the band: the largest
+    """About the most any damping could take off the uncontrolled peak in the band: the largest
     spectral line of T_gear without control over that of the controlled run's quasi-static shaft
     torque (:func:`quasi_static_gear_torque`, what T_gear is without the elastic mode), in the
     band around ``f0_hz``, in dB. The driver's own demand at the mode's frequencies (a slow mode
     inside the band of an uneven pedal) is in the shaft torque with any control; a peak reduction
-    close to this is all there is to take."""
+    close to this is all there is to take (with another T_ctrl the quasi-static torque moves a little:
+    an estimate from the run, not a bound)."""
     f, P_off = spectrum(off["T_gear_Nm"], ts)
     _, P_qs = spectrum(quasi_static_gear_torque(on["T_mot_Nm"], on["T_load_Nm"], *inertias_kgm2), ts)
     lo, hi = band_of(f0_hz)
