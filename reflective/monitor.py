@@ -431,19 +431,24 @@ def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray
     ``n_bad_input``, ``n_bad_state``, ``n_saturated``. The given state is not modified."""
     X, Z = st.x.copy(), st.z.copy()
     out = np.empty(len(OUT_FIELDS))
-    e = sig.get("w1_innovation_rad_s")
-    Tref = sig.get("T_ref_Nm")
-    _kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, _f64(sig["w1_meas_rad_s"]), _f64(sig["w2_meas_rad_s"]),
-                   _f64(sig["w2_valid"]), _f64(sig["T_mot_est_Nm"]), _f64(sig["T_driver_Nm"]), _f64(sig["T_gear_hat_Nm"]),
-                   _EMPTY if Tref is None else _f64(Tref), _EMPTY if e is None else _f64(e), e is not None,
-                   Tref is not None, float(counters.get("n_bad_input", 0.0)), float(counters.get("n_bad_state", 0.0)),
-                   float(counters.get("n_saturated", 0.0)), out)  # fmt: skip
+    _kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, *_inputs(sig, counters), out)
     return replace(st, x=X, z=Z), observation(out)
 
 
 #: the signals the monitor reads (the last two optional)
 MONITOR_SIGNALS = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "T_mot_est_Nm", "T_driver_Nm", "T_gear_hat_Nm", "T_ref_Nm",
                    "w1_innovation_rad_s")  # fmt: skip
+
+
+def _inputs(sig: dict[str, np.ndarray], counters: dict[str, float], n: int | None = None) -> tuple:
+    """The kernel's inputs from the signals (their first ``n`` ticks; default all) and the
+    counters: w1 .. T_gear_hat, T_ref and the innovation (empty when not recorded), the flags
+    that they are, the three counter totals."""
+    e, Tref = sig.get("w1_innovation_rad_s"), sig.get("T_ref_Nm")
+    arrays = [_f64(sig[name][:n]) for name in MONITOR_SIGNALS[:6]]
+    arrays += [_EMPTY if v is None else _f64(v[:n]) for v in (Tref, e)]
+    return (*arrays, e is not None, Tref is not None, float(counters.get("n_bad_input", 0.0)),
+            float(counters.get("n_bad_state", 0.0)), float(counters.get("n_saturated", 0.0)))  # fmt: skip
 
 
 def observation(out: np.ndarray) -> Observation:
@@ -483,14 +488,7 @@ def monitor_periods(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndar
     outs = np.empty((K, len(OUT_FIELDS)))
     Xs = np.empty((K, X.size))
     Zs = np.empty((K,) + Z.shape)
-    e = sig.get("w1_innovation_rad_s")
-    Tref = sig.get("T_ref_Nm")
-    _periods_kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, _f64(sig["w1_meas_rad_s"][:n]),
-                    _f64(sig["w2_meas_rad_s"][:n]), _f64(sig["w2_valid"][:n]), _f64(sig["T_mot_est_Nm"][:n]),
-                    _f64(sig["T_driver_Nm"][:n]), _f64(sig["T_gear_hat_Nm"][:n]), _EMPTY if Tref is None else _f64(Tref[:n]),
-                    _EMPTY if e is None else _f64(e[:n]), e is not None, Tref is not None,
-                    float(counters.get("n_bad_input", 0.0)), float(counters.get("n_bad_state", 0.0)),
-                    float(counters.get("n_saturated", 0.0)), np.int64(p), outs, Xs, Zs)  # fmt: skip
+    _periods_kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, *_inputs(sig, counters, n), np.int64(p), outs, Xs, Zs)
     return outs, Xs, Zs
 
 
