@@ -42,6 +42,15 @@ def band_of(f0_hz: float) -> tuple[float, float]:
     return f0_hz / math.sqrt(2.0), f0_hz * math.sqrt(2.0)
 
 
+def _band_lines(f: np.ndarray, f0_hz: float) -> np.ndarray:
+    """The spectral lines of ``f`` in the band around ``f0_hz``; ValueError when there is none."""
+    lo, hi = band_of(f0_hz)
+    band = (f >= lo) & (f <= hi)
+    if not band.any():
+        raise ValueError(f"no spectral line in the band {lo:.2f}..{hi:.2f} Hz; record longer")
+    return band
+
+
 def _db(a, b) -> float:
     return float(10.0 * np.log10(np.maximum(a, 1e-300) / np.maximum(b, 1e-300)))
 
@@ -154,10 +163,7 @@ def peak_headroom_db(off: dict, on: dict, ts: float, f0_hz: float, inertias_kgm2
     an estimate from the run, not a bound)."""
     f, P_off = spectrum(off["T_gear_Nm"], ts)
     _, P_qs = spectrum(quasi_static_gear_torque(on["T_mot_Nm"], on["T_load_Nm"], *inertias_kgm2), ts)
-    lo, hi = band_of(f0_hz)
-    band = (f >= lo) & (f <= hi)
-    if not band.any():
-        raise ValueError(f"no spectral line in the band {lo:.2f}..{hi:.2f} Hz; record longer")
+    band = _band_lines(f, f0_hz)
     return _db(P_off[band].max(), P_qs[band].max())
 
 
@@ -189,10 +195,7 @@ def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float,
         memo["spectrum"] = spectrum(off["T_gear_Nm"], ts)
     f, P_off = memo["spectrum"]
     _, P_on = spectrum(on["T_gear_Nm"], ts)
-    lo, hi = band_of(f0_hz)
-    band = (f >= lo) & (f <= hi)
-    if not band.any():
-        raise ValueError(f"no spectral line in the band {lo:.2f}..{hi:.2f} Hz; record longer")
+    band = _band_lines(f, f0_hz)
     i_peak = np.flatnonzero(band)[np.argmax(P_off[band])]
     outside = (f >= 1.0) & (f <= 40.0) & ~band
     rise = 10.0 * np.log10(np.maximum(P_on[outside], 1e-300) / np.maximum(P_off[outside], 1e-300))
