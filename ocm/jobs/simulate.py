@@ -11,11 +11,12 @@ from cognitive import design as ds
 from cognitive import linear as lin
 from controller.params import DampingController, Envelope, ObserverParams, ParameterSet
 from ocm import loop as lp
-from ocm.config import ExperimentConfig
+from ocm.config import ExperimentConfig, OCMConfig
 from ocm.evaluate.kpi import damping_kpis
 from ocm.evaluate.paper import paper_runs, paper_setup
 from ocm.evaluate.tune import TARGETS
 from ocm.jobs.bench import spec_setup
+from ocm.layers.methods import design_method
 from ocm.report.figures import plot_root_locus, plot_spectrum, plot_time_series
 from ocm.store.columns import DRIVE_RECORD
 from sim.analysis import oscillation_rms
@@ -57,18 +58,20 @@ def run_open_loop(cfg: ExperimentConfig, out: Path | None = None, decimation: in
     return result
 
 
-def run_paper_design(out: Path, maxiter: int = 40) -> dict:
-    """The paper scenario: the default design (cognitive.design) for the paper plant, then the
-    seed's drive without and with it on the nonlinear loop. Writes summary.json (KPIs against
-    the targets, the design report), paramsets/<id>.json, CSV time series and figures (time
-    series like the seed's Fig. 6/7, spectrum like Fig. 8, root locus like Fig. 5)."""
+def run_paper_design(out: Path, method: str = OCMConfig.model_fields["design"].default) -> dict:
+    """The paper scenario: the design of ``method`` (default: the OCM's default, ``[ocm]
+    design``, see :mod:`ocm.layers.methods`) for the paper plant with its 100 Nm envelope, then
+    the seed's drive without and with it on the nonlinear loop. Writes summary.json (the
+    method, KPIs against the targets, the design report), paramsets/<id>.json, CSV time series
+    and figures (time series like the seed's Fig. 6/7, spectrum like Fig. 8, root locus like
+    Fig. 5)."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "figures").mkdir(exist_ok=True)
     (out / "paramsets").mkdir(exist_ok=True)
     plant, sensors, timing = paper_setup()
     ts, N = timing.sample_time_s, sensors.w2_delay_samples
     nominal = ds.NominalPlant.from_plant(plant)
-    design = ds.design_parameter_set(nominal, ts, N, envelope=Envelope(T_ctrl_max_Nm=100.0), maxiter=maxiter)
+    design = design_method(method)(nominal, ts, N, Envelope(T_ctrl_max_Nm=100.0))
     ps, rep = design.parameter_set, design.report
     (out / "paramsets" / f"{ps.id}.json").write_text(ps.model_dump_json(indent=2))
     off, on, k = paper_runs(plant, sensors, timing, ps)
@@ -76,6 +79,7 @@ def run_paper_design(out: Path, maxiter: int = 40) -> dict:
         write_csv(out / f"{name}.csv", sig["t_s"], {a: b[:, None] for a, b in sig.items() if a != "t_s"})
     summary = {
         "scenario": "paper: 7 Hz first mode, 40 Hz torque loop, 10-tick CAN delay, w2 quantised to 0.5 rad/s",
+        "method": design.method,
         "parameter_set": ps.id,
         "kpis": k,
         "targets": TARGETS,

@@ -36,18 +36,21 @@ def test_no_growth_of_the_oscillation_at_backlash_crossings():
 
 @pytest.mark.slow
 def test_the_default_design_for_the_paper_scenario_meets_the_damping_targets(tmp_path):
-    """`ocm.jobs.simulate.run_paper_design`: cognitive.design's default on the paper plant (7 Hz, 40 Hz torque loop, 10
-    ticks of CAN delay, w2 quantised to 0.5 rad/s), run on the nonlinear loop over the seed's
-    drive. The real-time issue's nominal targets, no growth at the zero crossings, robustness
-    on two corners with the backlash doubled. The full set of numbers is in
+    """`ocm.jobs.simulate.run_paper_design`: the OCM's default design method (``[ocm] design``,
+    convex) on the paper plant (7 Hz, 40 Hz torque loop, 10 ticks of CAN delay, w2 quantised to
+    0.5 rad/s), run on the nonlinear loop over the seed's drive. The real-time issue's nominal
+    targets, no growth at the zero crossings, robustness on two corners with the backlash
+    doubled. The full set of numbers, with the other methods beside it, is in
     benchmarks/damping.py."""
     import json
 
     from controller.params import ParameterSet
     from ocm.evaluate.paper import corner_plant, damping_report, paper_setup
+    from ocm.config import OCMConfig
     from ocm.jobs.simulate import run_paper_design
 
     s = run_paper_design(tmp_path)
+    assert s["method"] == OCMConfig().design == "convex"
     for name in ("time_series", "spectrum", "root_locus", "root_locus_seed_literal"):
         png = tmp_path / "figures" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
