@@ -465,19 +465,22 @@ def observer_error_matrix(ps: ParameterSet, w2_weight: float = 1.0) -> np.ndarra
     Ll = o.L_load
     m = 4 if has_load_estimate(ps) else 3
     n = m + N
-    A = np.zeros((n, n))
-    for j in range(n):
-        e = np.zeros(n)
-        e[j] = 1.0
-        e1 = e[0]
-        e2 = w2_weight * (e[m - 1 + N] if N > 0 else e[1])
-        eL = e[3] if m == 4 else 0.0
-        w1n = e[0] - ts / o.J1_kgm2 * C * e[2] - L[0, 0] * e1 - L[0, 1] * e2
-        w2n = e[1] + ts / o.J2_kgm2 * (C * e[2] - eL) - L[1, 0] * e1 - L[1, 1] * e2
-        dpn = e[2] + ts / 2.0 * (w1n - w2n + e[0] - e[1]) - L[2, 0] * e1 - L[2, 1] * e2
-        head = [w1n, w2n, dpn] + ([eL - Ll[0] * e1 - Ll[1] * e2] if m == 4 else [])
-        ring = np.r_[e[1], e[m : m - 1 + N]] if N > 0 else np.zeros(0)
-        A[:, j] = np.r_[head, ring]
+    # the map applied to every unit error at once: row i of E is the error's component i
+    # over the n unit vectors (the columns of A); elementwise the same operations in the same
+    # order as on one error vector, so the same bits as the map applied column by column
+    E = np.eye(n)
+    e1 = E[0]
+    e2 = w2_weight * (E[m - 1 + N] if N > 0 else E[1])
+    eL = E[3] if m == 4 else np.zeros(n)
+    A = np.empty((n, n))
+    A[0] = E[0] - ts / o.J1_kgm2 * C * E[2] - L[0, 0] * e1 - L[0, 1] * e2
+    A[1] = E[1] + ts / o.J2_kgm2 * (C * E[2] - eL) - L[1, 0] * e1 - L[1, 1] * e2
+    A[2] = E[2] + ts / 2.0 * (A[0] - A[1] + E[0] - E[1]) - L[2, 0] * e1 - L[2, 1] * e2
+    if m == 4:
+        A[3] = eL - Ll[0] * e1 - Ll[1] * e2
+    if N > 0:  # the ring: the estimate's w2 error enters, the oldest leaves
+        A[m] = E[1]
+        A[m + 1 :] = E[m : m - 1 + N]
     return A
 
 

@@ -157,3 +157,37 @@ def test_resolvent_keeps_results_without_sharing_them():
     # direct = C (zI - A)^-1 B at one z, by a plain solve
     k = 7
     assert direct[k] == pytest.approx(C @ np.linalg.solve(z[k] * np.eye(6) - A, B), rel=1e-12)
+
+
+@pytest.mark.parametrize("load, frames", [(False, 1), (True, 1), (False, 4)])
+def test_observer_error_matrix_is_the_real_time_observers_own_map(load, frames):
+    """Two runs of the real-time observer (controller.rt, backlash 0 in its model: its map is
+    affine in its state) on the same inputs from estimates apart by d0 stay apart by
+    A^k d0 of observer_error_matrix (A0 on ticks without a frame), its ring included in A."""
+    from controller import rt
+    from controller.rt import DPHIH, TLH, W1H, W2H
+
+    ps = spec_set()
+    o = ps.observer.model_copy(update={"backlash_half_width_rad": 0.0, "w2_frame_period_samples": frames,
+                                       "L_load": (0.02, -0.3) if load else (0.0, 0.0)})  # fmt: skip
+    ps = ps.model_copy(update={"observer": o})
+    A, A0 = lin.observer_error_matrix(ps), lin.observer_error_matrix(ps, 0.0)
+    r = rt.make_realtime(ps)
+    a, b = rt.initial_rt_state(r), rt.initial_rt_state(r)
+    d0 = np.array([0.3, -0.2, 0.004] + ([5.0] if load else []))
+    for j, f in enumerate((W1H, W2H, DPHIH, TLH)[: d0.size]):
+        b.S[f] = d0[j]
+    rng = np.random.default_rng(4)
+    n = 60
+    U = np.column_stack([rng.normal(100.0, 1.0, n), rng.normal(100.0, 1.0, n), np.ones(n),
+                         (np.arange(n) % frames == 0).astype(float), rng.normal(50.0, 10.0, n), np.zeros(n)])  # fmt: skip
+    d = np.r_[-d0, np.zeros(A.shape[0] - d0.size)]  # the error of b relative to a: a's estimate minus b's
+    worst = 0.0
+    for k in range(n):
+        rt.step(r, a, U[k])
+        rt.step(r, b, U[k])
+        d = (A if k % frames == 0 else A0) @ d
+        got = np.array([a.S[f] - b.S[f] for f in (W1H, W2H, DPHIH, TLH)[: d0.size]])
+        worst = max(worst, float(np.max(np.abs(got - d[: d0.size]) / np.abs(d0))))
+    assert worst < 1e-9
+    assert np.max(np.abs(d[: d0.size]) / np.abs(d0)) > 1e-3  # (the runs had not yet met: the map was tested)
