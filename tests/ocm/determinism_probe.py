@@ -7,11 +7,12 @@ batch = single for the compiled loop (a hand-made parameter set, so that no desi
 a life stopped at a commit and resumed = the life straight, and (``--fleet``) a fleet on one
 dask worker = on two. Then the digests of each.
 
-    python -m tests.ocm.determinism_probe OUT.json [--after-others] [--fleet]
+    python -m tests.ocm.determinism_probe OUT.json [--after-others] [--fleet] [--loop-only]
 
 ``--after-others``: first run other vehicles in this process (a small fleet on a dask worker,
 whose nanny sets BLAS thread counts in this process's environment, and an experiment on another
-plant), as a fleet worker or a long session would.
+plant), as a fleet worker or a long session would. ``--loop-only``: the compiled loop's digest
+alone (no life).
 """
 
 from __future__ import annotations
@@ -140,7 +141,9 @@ def other_vehicles() -> None:
 def main(argv: list[str]) -> None:
     if "--after-others" in argv:
         other_vehicles()
-    out = {"loop": loop_digest(), "life": life_digest()}
+    out = {"loop": loop_digest()}
+    if "--loop-only" not in argv:
+        out["life"] = life_digest()
     if "--fleet" in argv:
         out["fleet"] = fleet_digest()
     Path(argv[0]).write_text(json.dumps(out))

@@ -4,17 +4,21 @@ Each case runs tests/ocm/determinism_probe.py in a fresh process; the probe asse
 hold inside a process (straight = chunked = continued, batch = single, resumed = straight) and
 returns digests of the compiled loop and of a short life, which are compared here:
 
-- the host target and ``NUMBA_CPU_NAME=generic`` (a generic x86-64 build of every kernel, in the
-  dask workers too): the same bits, loop, life and a fleet on one worker and on two;
+- the host target in a process that first ran other vehicles (a fleet on a dask worker, whose
+  nanny sets BLAS thread counts in the parent's environment, and an experiment on another
+  plant) and ``NUMBA_CPU_NAME=generic`` (a generic x86-64 build of every kernel, in the dask
+  workers too) in a fresh one: the same bits, loop, life and a fleet on one worker and on two;
+  so neither the compile target nor the process's history changes a bit (a difference of
+  either fails the comparison);
 - another CPU's numerics, as far as they can be had on this one: numpy's AVX-512 code paths off
   (``NPY_DISABLE_CPU_FEATURES``, as on an AVX2 machine such as an AMD EPYC) and OpenBLAS on other
   kernels (``OPENBLAS_CORETYPE``). The loop still gives the same bits (it is compiled code with
   no library call whose result depends on the CPU). A design may come out with other bits, for
   a documented reason: numpy's float64 exp, log, power, arctan2, ... are other implementations
   on AVX-512 than on AVX2 (each within an ulp), OpenBLAS's kernels sum in another order, and the
-  iterative designs turn last bits into other parameter sets. So the life's digest is compared
-  within that numerics only: a fresh process, and one that ran a fleet on a dask worker and an
-  experiment before, give the same bytes.
+  iterative designs turn last bits into other parameter sets. So only the loop's digest is
+  compared there; the design's independence of the BLAS thread count in those numerics is the
+  second test below.
 
 On an AMD EPYC, a life run by the CLI in a process started after a fleet test gave another first
 design than the same life in the test process: dask's nanny had left ``OPENBLAS_NUM_THREADS=1``
@@ -73,13 +77,12 @@ def _results(started) -> dict:
 
 
 def test_the_same_bits_for_a_generic_target_another_cpus_numerics_and_after_other_vehicles(tmp_path):
-    other = _other_numerics()
-    r = _results([_start(tmp_path, "host", {}, "--fleet"),
+    r = _results([_start(tmp_path, "host_after_others", {}, "--fleet", "--after-others"),
                   _start(tmp_path, "generic", {"NUMBA_CPU_NAME": "generic"}, "--fleet")])  # fmt: skip
-    r |= _results([_start(tmp_path, "other", other), _start(tmp_path, "other_after", other, "--after-others")])
-    assert r["generic"] == r["host"]
-    assert r["other"]["loop"] == r["host"]["loop"]
-    assert r["other_after"] == r["other"]
+    r |= _results([_start(tmp_path, "other", _other_numerics(), "--loop-only")])
+    assert set(r["generic"]) == {"loop", "life", "fleet"}
+    assert r["generic"] == r["host_after_others"]
+    assert r["other"]["loop"] == r["generic"]["loop"]
 
 
 def test_the_design_does_not_depend_on_the_blas_thread_count(tmp_path):
