@@ -57,7 +57,7 @@ from reflective.faults import FAULT_NAMES, bit
 from reflective.supervisor import Observation
 
 __all__ = ["MonitorConfig", "MonitorState", "monitor_init", "monitor_retune", "monitor_step", "monitor_periods", "observation",
-           "reset_baseline", "innovations", "monitor_restart", "FAULT_NAMES"]  # fmt: skip
+           "observation_flags", "reset_baseline", "innovations", "monitor_restart", "FAULT_NAMES"]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -455,6 +455,14 @@ def observation(out: np.ndarray) -> Observation:
     """The supervisor's observation from a period's kernel output (:data:`OUT_FIELDS`)."""
     return Observation(_fault_set(int(out[0])), bool(out[1]), float(out[2]), bool(out[3]), reference_gain=float(out[4]),
                        drifted=bool(out[5]), model_error_gain=float(out[6]), recent_gain=float(out[7]))  # fmt: skip
+
+
+def observation_flags(outs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per period of kernel outputs (rows of :data:`OUT_FIELDS`): whether :func:`observation`
+    has faults, is degraded, has drifted (what :meth:`reflective.supervisor.Supervisor.quiet_run`
+    reads)."""
+    outs = np.asarray(outs, dtype=float).reshape(-1, len(OUT_FIELDS))
+    return outs[:, 0].astype(np.int64) != 0, outs[:, 1] != 0.0, outs[:, 5] != 0.0
 
 
 @njit(cache=True)

@@ -46,6 +46,8 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 from controller.params import DampingController, ParameterSet
 from reflective.faults import fallback_of
 from reflective.gate import Analysis, Candidate, GateLimits, GateResult, shadow_check, validate_dynamic, validate_static
@@ -248,6 +250,38 @@ class Supervisor:
         if isinstance(ev, Observe):
             return self._observe(st, ev.tick, ev.obs)
         raise TypeError(f"unknown event {ev!r}")
+
+    def quiet_run(self, st: SupervisorState, ticks: np.ndarray, faulty: np.ndarray, degraded: np.ndarray,
+                  drifted: np.ndarray) -> int:  # fmt: skip
+        """How many of a run of observations, from the first on, :meth:`handle` would take
+        without deciding anything: for each, ``Observe(ticks[j], obs)`` with ``obs.faults``
+        non-empty where ``faulty[j]``, ``obs.degraded = degraded[j]``, ``obs.drifted =
+        drifted[j]`` (whatever its gains) gives back a state of the same fields as ``st`` and no
+        actions, so the state stays ``st`` through them. It reads :meth:`_observe` for NOMINAL
+        without a rollback watch: no fault; the degraded verdict neither starting nor ending its
+        run nor lasting ``degraded_ticks``; a drift neither starting nor ending its run nor asking
+        for a re-identification. 0 in any other mode (and at the first observation that may
+        decide): there :meth:`handle` itself runs. The composing layer runs a quiet chunk's
+        periods through it (:func:`ocm.layers.runner.run_layers`); tested against
+        :meth:`handle` (tests/reflective/test_supervisor.py)."""
+        if st.mode != Mode.NOMINAL or st.rollback_until >= 0 or not len(ticks):
+            return 0
+        cfg = self.cfg
+        ticks = np.asarray(ticks, dtype=np.int64)
+        degraded, drifted = np.asarray(degraded, dtype=bool), np.asarray(drifted, dtype=bool)
+        ok = ~np.asarray(faulty, dtype=bool)
+        if st.bad_since is None and st.clear_since is not None:  # a run of fine periods goes on
+            ok &= ~degraded
+        elif st.bad_since is not None and st.clear_since is None:  # a run of degraded ones, not yet long enough
+            ok &= degraded & (ticks - st.bad_since < cfg.degraded_ticks)
+        else:
+            return 0
+        if st.drift_since is None:
+            ok &= ~drifted
+        else:  # a drift goes on without asking (too short, or asked within the interval)
+            ok &= drifted & ~((ticks - st.drift_since >= cfg.drift_ticks) &
+                              (ticks - st.last_request >= cfg.reidentify_interval_ticks))  # fmt: skip
+        return int(ok.size if ok.all() else np.argmin(ok))
 
     def _propose(self, st: SupervisorState, ev: Propose):
         c = ev.candidate

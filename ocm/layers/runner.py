@@ -18,9 +18,11 @@ nothing pending (no job, no shadow, no band to re-centre, no rollback watch, no 
 the real-time layer's counters do not move, a period changes nothing but the monitor's state.
 Then up to :data:`QUIET_CHUNK_PERIODS` periods run in one compiled call, the monitor runs over
 their recording in another (:func:`reflective.monitor.monitor_periods`: its kernel period by
-period, the same bits as :func:`reflective.monitor.monitor_step`), and the supervisor sees the
-periods one by one (the same values a period-by-period run records: the loop's chunked run is
-bit for bit its per-period run); at the first period in
+period, the same bits as :func:`reflective.monitor.monitor_step`), and the supervisor takes
+them (the same values a period-by-period run records: the loop's chunked run is bit for bit its
+per-period run): the leading periods it would take without deciding at once, from the
+monitor's flags (:meth:`reflective.supervisor.Supervisor.quiet_run`), the rest one by one
+through :meth:`~reflective.supervisor.Supervisor.handle`; at the first period in
 which the supervisor would act or change its state, the loop is run again from the chunk's
 start to that period's start, and the period-by-period path takes over there. The per-period
 path is the specification: ``quiet_chunks=False`` runs it alone (the tests compare both).
@@ -41,7 +43,7 @@ from ocm.layers.records import FAULTS, Job, LayersState, Proposal, Recentre, Sup
 from ocm.layers.shadow import Shadow, shadow_step, start_shadow
 from ocm.store.columns import OCM_RECORD, WINDOW_SIGNALS
 from reflective.monitor import (MonitorConfig, monitor_init, monitor_periods, monitor_restart, monitor_retune, monitor_step,
-                                observation, reset_baseline)
+                                observation, observation_flags, reset_baseline)
 from reflective.supervisor import Mode, Observe, Propose, RequestReidentification, Supervisor, SupervisorState, Swap
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 
@@ -327,10 +329,19 @@ class _Drive:
         cols = {name: rec[name][:, 0] for name in OCM_RECORD}
         done = 0
         # the monitor over the chunk's periods in one compiled call (the same bits as monitor_step
-        # period by period); the supervisor sees them one by one
+        # period by period)
         outs, Xs, Zs = monitor_periods(self.monitor_now, self.monitor_state, cols, cnt, p, n_ok) if n_ok else (None,) * 3
         active = self.supervisor_state.active.id
-        for j in range(n_ok):
+        # the periods the supervisor takes without deciding (its own reading of its rules), then
+        # the rest one by one until the first decision
+        if n_ok:
+            ticks = self.tick0 + k + (np.arange(n_ok, dtype=np.int64) + 1) * p
+            done = self.supervisor.quiet_run(self.supervisor_state, ticks, *observation_flags(outs[:n_ok]))
+            self.active_ids.extend([active] * done)
+            if self.progress is not None:
+                for _ in range(done):
+                    self.progress(p)
+        for j in range(done, n_ok):
             g = self.tick0 + k + (j + 1) * p
             new, actions = self.supervisor.handle(self.supervisor_state, Observe(g, observation(outs[j])))
             if actions or not _same_fields(new, self.supervisor_state):

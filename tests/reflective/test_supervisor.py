@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
@@ -208,3 +208,83 @@ def test_degraded_objectives_request_reidentification_with_hysteresis():
     assert s.mode == Mode.NOMINAL and not acts  # shorter than degraded_ticks
     s, acts = _run([Observe(10 * j, bad) for j in range(1, 10)])
     assert s.mode == Mode.DEGRADED and any(isinstance(a, RequestReidentification) for a in acts)
+
+
+def _unchanged(new, old) -> bool:
+    return all(getattr(new, f.name) is getattr(old, f.name) for f in dataclasses.fields(old))
+
+
+_TICK = st.integers(-3000, 60_000)
+
+
+@settings(max_examples=1500, deadline=None, derandomize=True)
+@given(mode=st.sampled_from([Mode.NOMINAL] * 6 + list(Mode)), bad_since=st.one_of(st.none(), _TICK),
+       clear_since=st.one_of(st.none(), _TICK), drift_since=st.one_of(st.none(), _TICK), last_request=_TICK,
+       rollback_until=st.sampled_from([-1, 20_000]), good_active=st.booleans(), start=st.integers(0, 40_000),
+       baseline=st.sampled_from([math.inf, 0.5, 2.0]),
+       obs=st.lists(st.tuples(st.integers(1, 400), st.sampled_from([False] * 5 + [True]), st.booleans(), st.booleans(),
+                              st.sampled_from([math.nan, 0.5, 1.0, 5.0])), min_size=1, max_size=12))  # fmt: skip
+def test_quiet_run_takes_only_observations_the_supervisor_decides_nothing_on(mode, bad_since, clear_since, drift_since,
+                                                                            last_request, rollback_until, good_active, start,
+                                                                            baseline, obs):  # fmt: skip
+    """``Supervisor.quiet_run`` is a reading of ``handle``: every observation it counts leaves
+    the state's fields as they are (the same objects) and asks for nothing; the runner's quiet
+    chunks take those periods without calling ``handle`` (tests/ocm/test_quiet_chunks.py: the
+    same bits and transitions as the per-period path)."""
+    cfg = dataclasses.replace(CFG, drift_ticks=300, reidentify_interval_ticks=2000)
+    sup = Supervisor(cfg, FakeAnalysis())
+    s0 = sup.initial(BASE)
+    other = BASE.model_copy(update={"id": "other"})
+    s0 = dataclasses.replace(s0, mode=mode, bad_since=bad_since, clear_since=clear_since, drift_since=drift_since,
+                             last_request=last_request, rollback_until=rollback_until, baseline_gain=baseline,
+                             active=BASE if good_active else other, validated=frozenset({"base", "other"}))  # fmt: skip
+    if mode in (Mode.CANDIDATE_VALIDATION, Mode.SHADOW, Mode.CROSSFADE):
+        c = candidate("good", 0)
+        s0 = dataclasses.replace(s0, candidate_raw=c, candidate=BASE, gate=None)
+    ticks = start + np.cumsum([o[0] for o in obs])
+    flags = [(o[1], o[2], o[3]) for o in obs]
+    n = sup.quiet_run(s0, ticks, *(np.array(col) for col in zip(*flags)))
+    assert 0 <= n <= len(obs)
+    for j in range(n):
+        faulty, degraded, drifted = flags[j]
+        ob = Observation(frozenset({"w2_lost"}) if faulty else frozenset(), degraded, obs[j][4], True,
+                         reference_gain=1.0, drifted=drifted, model_error_gain=2.0, recent_gain=obs[j][4])  # fmt: skip
+        new, actions = sup.handle(s0, Observe(int(ticks[j]), ob))
+        assert not actions and _unchanged(new, s0), (j, flags[j], int(ticks[j]))
+
+
+def test_quiet_run_counts_up_to_the_first_decision():
+    """In NOMINAL the periods before a decision are counted and the one that decides is not: a
+    drift that goes on without asking until the request interval is up; a degraded run until
+    it has lasted ``degraded_ticks``; a fault at once; any other mode: none."""
+    cfg = dataclasses.replace(CFG, drift_ticks=300, reidentify_interval_ticks=2000)
+    sup = Supervisor(cfg, FakeAnalysis())
+    s0 = dataclasses.replace(sup.initial(BASE), clear_since=0)
+    ticks = 100 * np.arange(1, 31)
+    no, yes = np.zeros(30, bool), np.ones(30, bool)
+    assert sup.quiet_run(s0, ticks, no, no, no) == 30
+    # a drift seen since tick 50, the last request at 0: it asks at the first tick >= 2000
+    drifting = dataclasses.replace(s0, drift_since=50, last_request=0)
+    n = sup.quiet_run(drifting, ticks, no, no, yes)
+    assert ticks[n] == 2000
+    _, acts = sup.handle(drifting, Observe(int(ticks[n]), Observation(drifted=True)))
+    assert any(isinstance(a, RequestReidentification) for a in acts)
+    assert sup.quiet_run(drifting, ticks, no, no, no) == 0  # the drift ends: the state changes
+    # degraded since tick 80 (degraded_ticks 50): tick 100 is within it, tick 200 goes DEGRADED
+    bad = dataclasses.replace(s0, bad_since=80, clear_since=None)
+    assert sup.quiet_run(bad, ticks, no, yes, no) == 1
+    new, acts = sup.handle(bad, Observe(200, Observation(degraded=True)))
+    assert new.mode == Mode.DEGRADED and any(isinstance(a, RequestReidentification) for a in acts)
+    assert sup.quiet_run(bad, ticks, no, no, no) == 0  # fine again: a run of fine periods starts
+    faulty = no.copy()
+    faulty[4] = True
+    assert sup.quiet_run(s0, ticks, faulty, no, no) == 4
+    # after a switch, while the rollback watch runs (and when it ends: the set proved itself), the
+    # supervisor decides
+    other = BASE.model_copy(update={"id": "other"})
+    watched = dataclasses.replace(s0, active=other, rollback_until=2500, baseline_gain=0.5)
+    assert sup.quiet_run(watched, ticks, no, no, no) == 0
+    new, _ = sup.handle(watched, Observe(2600, Observation()))
+    assert new.good.id == "other" and new.rollback_until == -1
+    for m in set(Mode) - {Mode.NOMINAL}:
+        assert sup.quiet_run(dataclasses.replace(s0, mode=m), ticks, no, no, no) == 0
