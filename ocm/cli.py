@@ -340,7 +340,15 @@ def export_c(
     typer.echo(json.dumps(rep, indent=2))
 
 
+def _warning_line(message, category, filename, lineno, line=None) -> str:
+    """A warning as the command line says it: its message, not the library line that raised it."""
+    return f"warning: {message}\n"
+
+
 def main() -> None:
+    import warnings
+
+    warnings.formatwarning = _warning_line
     try:
         app()
     except SystemExit:

@@ -299,6 +299,8 @@ def run_life(config: ExperimentConfig | str | Path | None, out: str | Path, *, o
     t_epochs = time.perf_counter() - t_epochs
     epochs = read_epochs(out)
     summary = life_summary(cfg, epochs)
+    if su.damping_off is not None:  # why the damped modes start (and the fixed one stays) off
+        summary["damping_off"] = su.damping_off
     summary["wall_s_this_session"] = time.perf_counter() - t_wall
     # the epochs' own speed: the vehicle's simulated ticks a second (an epoch's drive counted once,
     # whatever the modes: 300 epochs of 60 s are 18 M ticks)

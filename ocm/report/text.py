@@ -35,6 +35,8 @@ def summary_table(summary: dict) -> str:
     if src is not None:
         notes = ["peak reductions, max|T_ctrl| and tip-in settling: measured on the plant (simulated);",
                  f"zeta (end): from {src['closed_loop_damping_ratio']}"]  # fmt: skip
+    if summary.get("damping_off"):
+        notes.append(f"damping off: {summary['damping_off']}")
     return "\n".join([lines[0], "-" * len(lines[0])] + lines[1:] + notes)
 
 
@@ -61,4 +63,6 @@ def life_table(summary: dict) -> str:
     dt = summary.get("drive_train", {})
     if dt:
         lines.append("drive train: " + ", ".join(f"{k} {v['start']:.4g} -> {v['end']:.4g}" for k, v in dt.items()))
+    if summary.get("damping_off"):
+        lines.append(f"damping off: {summary['damping_off']}")
     return "\n".join(lines)

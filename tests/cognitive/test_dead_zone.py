@@ -127,6 +127,34 @@ def test_a_drive_no_design_can_damp_safely_is_said_so_and_left_undamped(tmp_path
     assert res.summary["design_report"]["dead_zone"]["met"] is False
     assert np.all(res.scenarios["tip"].signals["T_ctrl_Nm"] == 0.0)
     assert math.isfinite(res.summary["design_report"]["dead_zone"]["radius"][0])
+    from ocm.report.text import life_table, summary_table
+
+    assert f"damping off: {res.summary['damping_off']}" in summary_table(res.summary).splitlines()
+    # a life of the same drive train says it too (the first design kept from the run above)
+    from ocm.jobs.life import run_life
+
+    life_cfg = cfg.model_copy(update={"aging": parse_config({"plant": plant.model_dump(mode="json"), "aging": {
+        "epochs": 1, "modes": ["off", "fixed"]}, "scenario": [{"name": "tip", "duration_s": 1.0}]}).aging})  # fmt: skip
+    life = run_life(life_cfg, tmp_path / "life", figures=False)
+    assert "dead-zone condition" in life.summary["damping_off"]
+    assert life_table(life.summary).splitlines()[-1] == f"damping off: {life.summary['damping_off']}"
+
+
+def test_the_command_line_says_a_warning_by_its_message(monkeypatch):
+    """`ocm` prints a warning (a design that cannot damp safely) as one line with its message,
+    not as the library's source line that raised it."""
+    import sys
+    import warnings
+
+    from ocm import cli
+
+    monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)  # restored after the test
+    monkeypatch.setattr(sys, "argv", ["ocm", "--help"])
+    with pytest.raises(SystemExit):
+        cli.main()
+    line = warnings.formatwarning(ds.DampingInfeasibleWarning("no design holds it"), ds.DampingInfeasibleWarning,
+                                  "/x/cognitive/blas.py", 56, "return fn(*args, **kwargs)")  # fmt: skip
+    assert line == "warning: no design holds it\n"
 
 
 @pytest.mark.slow
