@@ -15,7 +15,7 @@ from sim.config import (DriveConfig, ExtendedConfig, MotorConfig, PlantConfig, R
                         TimingConfig, UnevenPedal)  # fmt: skip
 from sim.plant import effective_J2, first_mode_hz, vehicle_inertia_kgm2
 
-__all__ = ["paper_plant", "paper_setup", "paper_runs", "corner_plant", "extended_plant", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "drive_signals", "with_and_without", "damping_report"]
+__all__ = ["paper_plant", "paper_setup", "paper_runs", "corner_plant", "extended_plant", "mode_hz", "crossing_growth", "paper_drive", "tip_in_drive", "tip_in_residual", "drive_signals", "with_and_without", "damping_report"]
 
 
 def paper_plant(first_mode_hz_: float = 7.0, J1_kgm2: float = 0.1, J2_wheel_side_kgm2: float = 0.1,
@@ -147,6 +147,26 @@ def mode_hz(plant: PlantConfig, T_gear_uncontrolled=None, ts: float = 0.001) -> 
 def tip_in_drive(level_Nm: float = 60.0, ramp_s: float = 0.04, duration_s: float = 4.0) -> DriveConfig:
     """One clean tip-in at 0.5 s (no uneven pedal, no brake): the drive for the settling time."""
     return DriveConfig(duration_s=duration_s, driver=StepsProfile(points=[(0.0, 0.0), (0.5, level_Nm)], ramp_s=ramp_s))
+
+
+def tip_in_residual(run: dict, ts: float, f0_hz: float, inertias_kgm2: tuple[float, float], tail_s: float = 1.0) -> float:
+    """The oscillation a clean tip-in (:func:`tip_in_drive`) leaves at the end of its probe: the
+    largest envelope of the first mode's oscillation in T_gear (T_gear less the quasi-static
+    shaft torque, low-passed at 2 f0, through the peaks of its half-waves: what the settling
+    time reads) over the last ``tail_s`` before the record's last two periods (the filter's
+    edge), in Nm. Where the settling time is the probe's length, this says what is left: a
+    decay still running (without control) or an oscillation the loop keeps up (a forced one,
+    e.g. from the quantised wheel speed in frames)."""
+    from ocm.evaluate.kpi import quasi_static_gear_torque
+    from sim.analysis import mode_lowpass, peak_envelope
+
+    x = np.asarray(run["T_gear_Nm"], float) - quasi_static_gear_torque(run["T_mot_Nm"], run["T_load_Nm"], *inertias_kgm2)
+    env = peak_envelope(mode_lowpass(x, ts, f0_hz), ts, f0_hz)
+    end = env.size - 2 * max(1, int(round(1.0 / (f0_hz * ts))))
+    seg = env[max(0, end - int(round(tail_s / ts))) : end]
+    if seg.size == 0:
+        raise ValueError(f"a record of {env.size * ts:.3f} s has no tail of {tail_s} s before its edge")
+    return float(seg.max())
 
 
 def paper_runs(plant: PlantConfig, sensors: SensorConfig, timing: TimingConfig, ps: ParameterSet,

@@ -26,7 +26,7 @@ from cognitive.pareto import OBJECTIVES
 from controller.params import Envelope, ParameterSet
 from ocm.config import ConfigError, ExperimentConfig, load_config
 from ocm.evaluate.kpi import damping_kpis
-from ocm.evaluate.paper import mode_hz, tip_in_drive, with_and_without
+from ocm.evaluate.paper import mode_hz, tip_in_drive, tip_in_residual, with_and_without
 from ocm.jobs.setup import Setup, drifted, jsonable, setup, uncontrolled
 from ocm.layers.records import Injection, SupervisedRun
 from ocm.plugins import import_plugins, search_path_of
@@ -346,16 +346,31 @@ def _pareto_summary(summary: dict, pareto, ps0: ParameterSet, used) -> None:
 def _probe(truth, ps: ParameterSet, cfg: ExperimentConfig, f0: float) -> dict:
     """The active set at the end of a scenario on the drive train as it is then: the damping
     ratio of its mode in the linearised loop, the modulus margin and the settling time after a
-    clean tip-in (the seed's measure, without the uneven pedal)."""
+    clean tip-in (the seed's measure, without the uneven pedal), whether it settled within the
+    probe, and the oscillation left at the probe's end (:func:`tip_in_residual`), with and
+    without control."""
     if ps.id == "off":
         return {"parameter_set": "off"}
     rep = ds.design_report(ps, {"truth": ds.NominalPlant.from_plant(truth)})
-    _, _, k = with_and_without(truth, cfg.sensors, cfg.timing, tip_in_drive(), ps, seed=cfg.seed, f0_hz=f0)
+    drive = tip_in_drive()
+    off, on, k = with_and_without(truth, cfg.sensors, cfg.timing, drive, ps, seed=cfg.seed, f0_hz=f0)
+    ts, inertias = cfg.timing.sample_time_s, (truth.J1_kgm2, effective_J2(truth))
+    # the settling is at most the probe after its tip-in, less the filter's edge of two periods;
+    # within a period of that, the oscillation never stayed below its level: not settled
+    tip_s = drive.driver.points[-1][0]
+
+    def settled(t: float) -> bool | None:
+        return None if not math.isfinite(t) else t < drive.duration_s - tip_s - 3.0 / f0
+
     linear = ("the plant's own two-mass model" if truth.model == "two_mass" else
               f"the two-mass keys of [plant] (the design model; a {truth.model} plant has no linear model here)")  # fmt: skip
     return {"parameter_set": ps.id, "f0_hz": f0, "closed_loop_damping_ratio": rep.drive_train_damping[0],
             "modulus_margin": rep.modulus_margin[0], "tip_in_settling_time_s": k["settling_time_s"],
             "tip_in_settling_time_uncontrolled_s": k["settling_time_uncontrolled_s"],
+            "tip_in_settled": settled(k["settling_time_s"]),
+            "tip_in_settled_uncontrolled": settled(k["settling_time_uncontrolled_s"]),
+            "tip_in_residual_Nm": tip_in_residual(on, ts, f0, inertias),
+            "tip_in_residual_uncontrolled_Nm": tip_in_residual(off, ts, f0, inertias),
             "sources": {"closed_loop_damping_ratio": linear, "modulus_margin": linear,
                         "tip_in_settling_time_s": "measured on the plant: a clean tip-in simulated on it",
                         "kpis": "measured on the plant: the scenario's recorded shaft torque"}}  # fmt: skip

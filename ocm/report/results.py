@@ -94,13 +94,15 @@ def results_report(out: Path) -> Path:
             t = e.get(key)
             if t:
                 rows.append([label, t.get("parameter_set"), t.get("closed_loop_damping_ratio"), t.get("modulus_margin"),
-                             t.get("tip_in_settling_time_s"), t.get("tip_in_settling_time_uncontrolled_s")])  # fmt: skip
+                             t.get("tip_in_settling_time_s"), t.get("tip_in_settling_time_uncontrolled_s"),
+                             t.get("tip_in_residual_Nm"), t.get("tip_in_residual_uncontrolled_Nm")])  # fmt: skip
     if rows:
         parts += ["<h2>At the end of each scenario</h2>", "<p>The set active at the end on the drive train as it is "
                   "then (after any drift): the linearised loop's drive-train damping ratio and modulus margin, and the "
-                  "settling time after a clean tip-in.</p>",
+                  "settling time after a clean tip-in (until its oscillation stays below 5 % of its first peak; the probe's "
+                  "length where it never does) with the oscillation left at the probe's end (its last second).</p>",
                   table(rows, ["scenario", "set", "damping ratio", "modulus margin", "clean tip-in settling [s]",
-                                "uncontrolled [s]"])]  # fmt: skip
+                                "uncontrolled [s]", "left at the end [Nm]", "uncontrolled [Nm]"])]  # fmt: skip
     after = {n: e["after_last_switch"] for n, e in sc.items() if "after_last_switch" in e}
     if after:
         rows = []

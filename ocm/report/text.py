@@ -16,17 +16,24 @@ def summary_table(summary: dict) -> str:
     settling after a clean tip-in of the set active at the end, on the drive train as it is then."""
     rows = [("scenario", "peak red. [dB]", "at f0 [dB]", "max|T_ctrl| [Nm]", "zeta (end)", "tip-in settling [s]",
              "switches", "fallbacks", "final set")]  # fmt: skip
+    unsettled = []  # (row, residual with control, without): tip-ins whose oscillation never stayed below 5 %
+
+    def settling(label: str, t: dict | None) -> str:
+        if (t or {}).get("tip_in_settled") is False:
+            unsettled.append((label, t["tip_in_residual_Nm"], t["tip_in_residual_uncontrolled_Nm"]))
+            return _num(t, "tip_in_settling_time_s", "{:.3f}") + "*"
+        return _num(t, "tip_in_settling_time_s", "{:.3f}")
+
     for name, e in summary["scenarios"].items():
         sv = e["supervision"]
         rows.append((name, _num(e["kpis"], "peak_reduction_db"), _num(e["kpis"], "peak_reduction_at_f0_db"),
                      _num(e["kpis"], "max_abs_T_ctrl_Nm"), _num(e.get("final_truth"), "closed_loop_damping_ratio", "{:.3f}"),
-                     _num(e.get("final_truth"), "tip_in_settling_time_s", "{:.3f}"), str(sv["switches"]),
-                     str(sv["fallbacks"]), sv["final_set"]))  # fmt: skip
+                     settling(name, e.get("final_truth")), str(sv["switches"]), str(sv["fallbacks"]), sv["final_set"]))  # fmt: skip
         if "kpis_fixed" in e:
             k, t = e["kpis_fixed"], e.get("final_truth_fixed")
             rows.append((f"{name} (fixed)", _num(k, "peak_reduction_db"), _num(k, "peak_reduction_at_f0_db"),
                          _num(k, "max_abs_T_ctrl_Nm"), _num(t, "closed_loop_damping_ratio", "{:.3f}"),
-                         _num(t, "tip_in_settling_time_s", "{:.3f}"), "", "", (t or {}).get("parameter_set", "")))  # fmt: skip
+                         settling(f"{name} (fixed)", t), "", "", (t or {}).get("parameter_set", "")))  # fmt: skip
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows]
     src = next((e["final_truth"]["sources"] for e in summary["scenarios"].values()
@@ -35,6 +42,9 @@ def summary_table(summary: dict) -> str:
     if src is not None:
         notes = ["peak reductions, max|T_ctrl| and tip-in settling: measured on the plant (simulated);",
                  f"zeta (end): from {src['closed_loop_damping_ratio']}"]  # fmt: skip
+    if unsettled:
+        notes.append("* the tip-in's oscillation does not stay below 5 % of its first peak within the probe; left at its "
+                     "end: " + ", ".join(f"{n} {a:.2f} Nm (without control {b:.2f} Nm)" for n, a, b in unsettled))  # fmt: skip
     if summary.get("damping_off"):
         notes.append(f"damping off: {summary['damping_off']}")
     return "\n".join([lines[0], "-" * len(lines[0])] + lines[1:] + notes)

@@ -67,6 +67,12 @@ def test_run_writes_the_results_folder(results):
     # the uncontrolled reference has no T_ctrl; the run with control the same driver input
     un = read_table(out / "timeseries" / "uncontrolled" / "tips.parquet")
     assert np.all(un["T_ctrl_Nm"] == 0.0) and np.array_equal(un["T_driver_Nm"], ts["T_driver_Nm"])
+    # the clean tip-in at the end: the paper drive settles, and what is left at the probe's end
+    # is a small part of the uncontrolled ring still decaying then
+    t = s["scenarios"]["tips"]["final_truth"]
+    assert t["tip_in_settled"] is True and t["tip_in_settling_time_s"] < 0.3
+    assert t["tip_in_settled_uncontrolled"] is False  # the undamped ring (zeta about 0.006) outlasts the probe
+    assert 0.0 < t["tip_in_residual_Nm"] < 0.2 * t["tip_in_residual_uncontrolled_Nm"]
 
 
 def test_report_is_rebuilt_from_the_folder_alone(results, tmp_path):

@@ -88,3 +88,38 @@ def test_corner_plants_scale_the_first_mode_as_the_two_mass_formula_says():
         assert first_mode_hz(q) == pytest.approx(f)
     spec = bench.spec_setup()[0]  # a plant with a coefficient load scales its J2 alone
     assert corner_plant(spec, 1.3, 1.0).J2_kgm2 == pytest.approx(1.3 * spec.J2_kgm2)
+
+
+def test_the_tip_in_residual_is_the_oscillation_left_at_the_probe_end():
+    """`tip_in_residual`: the envelope of the mode's oscillation over the probe's last second
+    before the filter's edge: the amplitude of a forced oscillation that does not decay, and the
+    value at the tail's start of a decaying one (the quasi-static shaft torque taken off)."""
+    from ocm.evaluate.paper import tip_in_residual
+
+    ts, f0, n = 0.001, 12.0, 4000
+    t = np.arange(n) * ts
+    period = round(1.0 / (f0 * ts))
+    J = (0.1, 0.4)
+    T_mot = np.where(t >= 0.5, 60.0, 0.0)  # the quasi-static shaft torque: 0.4 / 0.5 of it
+    base = {"T_mot_Nm": T_mot, "T_load_Nm": np.zeros(n)}
+    forced = dict(base, T_gear_Nm=0.8 * T_mot + 1.5 * np.sin(2 * np.pi * f0 * t))
+    assert tip_in_residual(forced, ts, f0, J) == pytest.approx(1.5, rel=0.02)
+    decay = dict(base, T_gear_Nm=0.8 * T_mot + np.where(t >= 0.5, 20.0 * np.exp(-(t - 0.5)) * np.sin(2 * np.pi * f0 * (t - 0.5)), 0.0))
+    start = (n - 2 * period - 1000) * ts  # the tail's first tick
+    assert tip_in_residual(decay, ts, f0, J) == pytest.approx(20.0 * np.exp(-(start - 0.5)), rel=0.05)
+    with pytest.raises(ValueError, match="no tail"):
+        tip_in_residual({k: v[:2 * period] for k, v in forced.items()}, ts, f0, J)
+
+
+def test_the_summary_table_marks_a_tip_in_that_never_settles():
+    from ocm.report.text import summary_table
+
+    sv = {"switches": 0, "fallbacks": 0, "final_set": "ps-x"}
+    truth = {"parameter_set": "ps-x", "closed_loop_damping_ratio": 0.3, "tip_in_settling_time_s": 3.408,
+             "tip_in_settled": False, "tip_in_residual_Nm": 2.04, "tip_in_residual_uncontrolled_Nm": 2.12}
+    ok = dict(truth, tip_in_settling_time_s=0.147, tip_in_settled=True)
+    summary = {"scenarios": {"a": {"kpis": {}, "supervision": sv, "final_truth": truth},
+                             "b": {"kpis": {}, "supervision": sv, "final_truth": ok}}}
+    lines = summary_table(summary).splitlines()
+    assert "3.408*" in lines[2] and "0.147 " in lines[3] and "*" not in lines[3]
+    assert lines[-1].startswith("* the tip-in's oscillation does not stay below 5 %") and "a 2.04 Nm (without control 2.12 Nm)" in lines[-1]
