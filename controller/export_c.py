@@ -164,6 +164,7 @@ static ocm_real slot_step(const ocm_rt_params *P, ocm_rt_slot *S, uint32_t pos, 
 #endif
     e1 = bad_in ? R(0.0) : w1 - w1h;
     e2 = w2fresh ? w2m - w2h_del : R(0.0);
+    e2 = e2 - P->w2_db_depth * OCM_MIN(OCM_MAX(e2, -P->w2_db), P->w2_db); /* the quantum's deadband */
     u = P->C * (dph - OCM_MIN(OCM_MAX(dph, -P->phiB), P->phiB));
     /* G_c: difference, then DF2T */
     d = u - S->u_prev;

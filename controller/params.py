@@ -56,6 +56,18 @@ class ObserverParams(_Model):
         description="gains of a load-torque estimate T_load_hat (a random walk acting on J2), columns as L; "
         "(0, 0): the seed's observer, which has no load and leaves it to the feedback of the errors",
     )
+    w2_deadband_rad_s: float = Field(
+        0.0, ge=0.0, le=1.0e3,
+        description="half the quantum of the received wheel speed: a w2 error within it is what the quantisation "
+        "can make, and the correction takes only (1 - w2_deadband_depth) of it (the part beyond it in full); "
+        "0: the linear correction",
+    )
+    w2_deadband_depth: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="how much of a w2 error within the deadband the correction leaves out: 0 none (linear), "
+        "1 all (a dead zone); the loop must hold the dead-zone condition for every w2 gain from 1 - depth to 1 "
+        "(cognitive.design.dead_zone)",
+    )
 
 
 class DampingController(_Model):
@@ -116,6 +128,7 @@ RT_FIELDS = (
     "L11", "L12", "L21", "L22", "L31", "L32", "L41", "L42",
     "n0", "n1", "n2", "a1", "a2", "a3",
     "T_max", "dT_max", "fade_step", "w_lo", "w_band_inv", "require_w2", "w2_at_arrival",
+    "w2_db", "w2_db_depth",
 )  # fmt: skip
 
 
@@ -130,7 +143,8 @@ def rt_record(ps: ParameterSet) -> np.ndarray:
          e.T_ctrl_max_Nm, e.rate_limit_Nm_per_s * ts,
          1.0 if e.fade_time_s <= ts else ts / e.fade_time_s,
          lo, (1.0 / (hi - lo)) if hi > lo else (math.inf if hi > 0.0 else 0.0),
-         1.0 if e.require_w2_valid else 0.0, 1.0 if o.w2_frame_period_samples > 1 else 0.0],
+         1.0 if e.require_w2_valid else 0.0, 1.0 if o.w2_frame_period_samples > 1 else 0.0,
+         o.w2_deadband_rad_s, o.w2_deadband_depth],
         dtype=np.float64,
     )  # fmt: skip
     rec.flags.writeable = False

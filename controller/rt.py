@@ -13,7 +13,11 @@ Order at tick k inside :func:`slot_step` (one parameter set):
    ``w2_frame_period_samples > 1``, record field ``w2_at_arrival``) takes e2 only at the
    ticks a frame arrives (``w2_new != 0``) and 0 in between: the value held between frames is
    not news, and correcting with it every tick would compare it with estimates of later
-   ticks. A set for frames every tick corrects on every tick (the seed's observer).
+   ticks. A set for frames every tick corrects on every tick (the seed's observer). With a
+   deadband b (observer ``w2_deadband_rad_s``, half the wheel speed's quantum) and a depth
+   beta: ``e2 -= beta * clip(e2, -b, b)``: an error the quantisation can make is taken at
+   (1 - beta) of its size (the sawtooth of a quantised speed ramp, which frames alias onto the
+   mode, then barely reaches the shaft), a larger one in full beyond b.
 3. ``T_gear_hat(k) = C*b(dphi_hat(k))``; ``d = T_gear_hat(k) - T_gear_hat(k-1)`` (the zero at
    z = 1); DF2T of ``num/den`` on d: ``y = n0*d + z1; z1 = n1*d - a1*y + z2;
    z2 = n2*d - a2*y + z3; z3 = -a3*y``.
@@ -72,7 +76,7 @@ RT_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_d
 RT_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
 
 (TS_J1, TS_J2, HALF_TS, C_, PHIB, L11, L12, L21, L22, L31, L32, L41, L42, N0, N1, N2, A1, A2, A3,
- TMAX, DTMAX, FADE, WLO, WBAND, REQW2, W2ARR) = range(len(RT_FIELDS))  # fmt: skip
+ TMAX, DTMAX, FADE, WLO, WBAND, REQW2, W2ARR, W2DB, W2DBD) = range(len(RT_FIELDS))  # fmt: skip
 (W1H, W2H, DPHIH, TLH, UPREV, Z1, Z2, Z3, TOUT, G, NSAT, NRATE, NFADE, NBADIN, NBADST) = range(len(RT_SLOT_STATE))
 ACTIVE, LAM, LAM_STEP, NSWAPS, TLAST = range(len(RT_XFADE_STATE))
 NRT = len(RT_FIELDS)
@@ -114,6 +118,10 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tm
         w2h_del = w2h
     e1 = 0.0 if bad_in else w1 - w1h
     e2 = w2m - w2h_del if w2fresh else 0.0
+    # the deadband of the quantised wheel speed: of an error within it, (1 - depth) only (depth 0
+    # or a deadband of 0: e2 less an exact 0, the same bits as without)
+    db = P[lane_at(pb, W2DB, W, i)]
+    e2 = e2 - P[lane_at(pb, W2DBD, W, i)] * min(max(e2, -db), db)
     phiB = P[lane_at(pb, PHIB, W, i)]
     u = P[lane_at(pb, C_, W, i)] * (dph - min(max(dph, -phiB), phiB))
     y, z1, z2, z3 = gc_step(

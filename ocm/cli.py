@@ -292,6 +292,8 @@ def design(
     config: Path = typer.Argument(..., help="experiment config: [nominal] is the model, [ocm] the method and envelope"),
     out: Path = typer.Option(..., "--out", help="the parameter set to write (JSON)"),
     identification: Optional[Path] = typer.Option(None, "--identification", help="identification.json of `ocm identify`: its estimates replace [nominal]'s"),
+    w2_deadband: bool = typer.Option(False, "--w2-deadband", help="a deadband of half the [sensors] w2 quantum on the "
+                                     "observer's w2 correction, as deep as the dead-zone condition allows"),
 ) -> None:
     """Design a parameter set for a model (the config's, or an identified one)."""
     from cognitive.identify import IdentificationError
@@ -307,7 +309,7 @@ def design(
         cfg, search_path = _load(config)
         with warnings.catch_warnings():  # said once, in the document and on stderr below
             warnings.simplefilter("ignore", DampingInfeasibleWarning)
-            doc = design_file(cfg, out, identification, search_path)
+            doc = design_file(cfg, out, identification, search_path, w2_deadband=w2_deadband)
     except (ConfigError, IdentificationError, PluginError) as e:
         _fail_input(str(e))
     typer.echo(json.dumps(doc, indent=2))

@@ -20,6 +20,15 @@ kappa = 0.1 on the paper plant (a 1 Hz mode where the softened shaft meets the o
 error mode), with slower gains it holds the condition. :func:`screen_observers` ranks
 observers by what such a reference damper reaches, so the observer choice sees it, and the
 design starts from that damper (see :func:`cognitive.design.design_convex`).
+
+A set with a deadband on the quantised wheel speed (observer ``w2_deadband_rad_s`` and
+``w2_deadband_depth``, :mod:`controller.rt`) has a second sector nonlinearity: within the
+deadband its w2 correction runs at any fraction from 1 - depth to 1 of the linear one (the
+describing function of the deadband). The condition then holds for every plant with the w2
+gains (the second column of L and L_load) scaled by 1 - depth/2 and 1 - depth too
+(:data:`W2_SECTOR`), reported as more plants named ``<plant> w2 x<gain>``: the loop with
+little w2 correction is the one a design can lose on the softened shaft (measured: every
+default design unstable there below a w2 gain of 0.25 - 0.5, see :func:`w2_deadband_set`).
 """
 
 from __future__ import annotations
@@ -34,12 +43,25 @@ from cognitive.design.frequency import DESIGN_GRID, NoiseFigure, ShaftNoise
 from cognitive.design.records import NominalPlant, template_set, with_parts
 from controller.params import DampingController, ParameterSet
 
-__all__ = ["KAPPAS", "MIN_DAMPING", "band", "DeadZoneResult", "DeadZoneCheck", "reference_damper", "Start", "screen_observers"]
+__all__ = ["KAPPAS", "MIN_DAMPING", "W2_SECTOR", "band", "DeadZoneResult", "DeadZoneCheck", "reference_damper", "Start",
+           "screen_observers", "w2_gain_scaled", "w2_deadband_set"]
 
 #: the stiffness fractions checked (log-spaced, 0.02 .. 1)
 KAPPAS = np.geomspace(0.02, 1.0, 25)
 #: the smallest damping ratio a mode in the band may have for any kappa
 MIN_DAMPING = 0.05
+#: the w2 gains a set with a deadband of depth beta is checked at besides 1, as 1 - s * beta
+W2_SECTOR = (0.5, 1.0)
+
+
+def w2_gain_scaled(ps: ParameterSet, gain: float) -> ParameterSet:
+    """``ps`` with its observer's w2 gains (the second column of L and of L_load) times
+    ``gain``, the deadband left out: the linear loop the deadband makes at that gain."""
+    o = ps.observer
+    L = tuple((a, b * gain) for a, b in o.L)
+    obs = o.model_copy(update={"L": L, "L_load": (o.L_load[0], o.L_load[1] * gain), "w2_deadband_rad_s": 0.0,
+                               "w2_deadband_depth": 0.0})  # fmt: skip
+    return ps.model_copy(update={"observer": obs})
 
 
 def band(f0_hz: float, ts: float) -> tuple[float, float]:
@@ -94,6 +116,14 @@ class DeadZoneCheck:
         #: per plant, the open loops over kappa (kappa = 1 last: the plant itself)
         self.loops = [[lin.with_plant(base, p.scaled(C=float(k)).linear(self.ts)) for k in self.kappas]
                       for p in plants.values()]  # fmt: skip
+        depth = ps.observer.w2_deadband_depth if ps.observer.w2_deadband_rad_s > 0.0 else 0.0
+        if depth > 0.0:  # the deadband's sector: the same plants with the w2 gains scaled down
+            for s in W2_SECTOR:
+                g = 1.0 - s * depth
+                bg = lin.open_loop(nominal.linear(self.ts), w2_gain_scaled(ps, g))
+                self.names += tuple(f"{n} w2 x{g:g}" for n in plants)
+                self.loops += [[lin.with_plant(bg, p.scaled(C=float(k)).linear(self.ts)) for k in self.kappas]
+                               for p in plants.values()]  # fmt: skip
         self.frames = base.frames
         # per plant, the stacked open-loop tick maps over kappa: the one map, or (observer for
         # frames) the maps with and without an arrival
@@ -250,3 +280,33 @@ def screen_observers(nominal: NominalPlant, ts: float, delay_samples: int, Ls, p
         out.append(max(cands, key=lambda s: s.rank))
     out.sort(key=lambda s: s.rank, reverse=True)
     return out
+
+
+def w2_deadband_set(ps: ParameterSet, quantum_rad_s: float, plants: dict[str, NominalPlant],
+                    depths: tuple[float, ...] = (0.5, 0.25)) -> tuple[ParameterSet, DeadZoneResult]:
+    """``ps`` with a deadband of half the wheel speed's quantum ``quantum_rad_s`` on its w2
+    correction, of the first of ``depths`` at which its loop holds the dead-zone condition on
+    ``plants`` over the deadband's sector too (:class:`DeadZoneCheck`); ``ps`` unchanged (no
+    deadband) if none does or ``ps`` itself does not hold it. Returns the set and the
+    condition's result for it (id and provenance as ``ps``'s: the caller names the set).
+
+    Why: while the car accelerates, the quantised wheel speed steps at a steady rate, a sawtooth
+    of one quantum that frames of 10 - 20 ms alias onto the first mode; a linear correction
+    feeds it into the shaft (a forced oscillation of 1 - 2 Nm on a 20 Hz drive that never lets
+    a tip-in settle). Taking the errors within the quantum at (1 - depth) cuts that forcing; the
+    condition bounds the depth, since the loop with little w2 correction goes unstable on the
+    softened shaft (depth 1, a pure dead zone, breaks it on every default design measured)."""
+    if not quantum_rad_s > 0.0:
+        raise ValueError(f"the wheel speed's quantum must be > 0 rad/s, got {quantum_rad_s}")
+    if any(not 0.0 < d <= 1.0 for d in depths):
+        raise ValueError(f"deadband depths must lie in (0, 1], got {depths}")
+    base = DeadZoneCheck(ps, plants)(ps.controller)
+    if not base.met:
+        return ps, base
+    for d in depths:
+        obs = ps.observer.model_copy(update={"w2_deadband_rad_s": 0.5 * quantum_rad_s, "w2_deadband_depth": float(d)})
+        cand = ps.model_copy(update={"observer": obs})
+        res = DeadZoneCheck(cand, plants)(cand.controller)
+        if res.met:
+            return cand, res
+    return ps, base

@@ -198,9 +198,10 @@ def with_parts(ps: ParameterSet, L=None, controller: DampingController | None = 
 def parameter_set_id(ps: ParameterSet) -> str:
     """``ps-`` and 12 hex digits of the SHA-256 of the set's content (id and provenance left out)."""
     doc = ps.model_dump(exclude={"id", "provenance"})
-    if doc["observer"]["w2_frame_period_samples"] == 1:
-        # the default, which every set had before the field existed: such a set keeps its id
-        del doc["observer"]["w2_frame_period_samples"]
+    # the defaults, which every set had before these fields existed: such a set keeps its id
+    for key, default in (("w2_frame_period_samples", 1), ("w2_deadband_rad_s", 0.0), ("w2_deadband_depth", 0.0)):
+        if doc["observer"][key] == default:
+            del doc["observer"][key]
     body = json.dumps(doc, sort_keys=True)
     return "ps-" + hashlib.sha256(body.encode()).hexdigest()[:12]
 

@@ -89,6 +89,54 @@ def test_the_default_design_meets_it_and_the_blind_one_breaks_it():
     chk = DeadZoneCheck(good.parameter_set, ds.with_corners(p))
     assert chk(good.parameter_set.controller).as_dict() == good.report.dead_zone
     assert good.report.modulus_margin[0] >= 0.5 - 0.005 and good.report.drive_train_damping[0] >= 0.5
+    # a deadband on the quantised w2 adds its sector: the same plants with the w2 gains scaled
+    from cognitive.design.dead_zone import w2_gain_scaled
+
+    ps, plants = good.parameter_set, ds.with_corners(p)
+    obs = ps.observer.model_copy(update={"w2_deadband_rad_s": 0.25, "w2_deadband_depth": 1.0})
+    deaf = ps.model_copy(update={"observer": obs})
+    res = DeadZoneCheck(deaf, plants)(ps.controller)
+    assert res.plants == tuple(plants) + tuple(f"{n} w2 x{g:g}" for g in (0.5, 0.0) for n in plants)
+    assert list(res.radius[:5]) == good.report.dead_zone["radius"]  # the plants themselves as before
+    alone = DeadZoneCheck(w2_gain_scaled(ps, 0.0), plants)(ps.controller)
+    assert res.radius[10:] == alone.radius and res.min_damping[10:] == alone.min_damping
+    assert not res.met and max(alone.radius) > 1.0  # without w2 correction the softened shaft runs away
+    half, r = ds.w2_deadband_set(ps, 0.5, plants)  # the depth the condition allows: half
+    assert (half.observer.w2_deadband_rad_s, half.observer.w2_deadband_depth) == (0.25, 0.5) and r.met
+    assert ds.design_report(half, plants).dead_zone["plants"][-1] == "corner3 w2 x0.5"
+    with pytest.raises(ValueError, match="quantum"):
+        ds.w2_deadband_set(ps, 0.0, plants)
+
+
+@pytest.mark.slow
+def test_the_w2_deadband_lets_a_framed_stiff_drive_settle():
+    """A 20 Hz drive whose wheel speed (quantised to 0.5 rad/s) arrives in 10 ms frames: the
+    default design damps the tip-in's ring but the quantised speed's sawtooth, aliased onto the
+    mode, keeps the shaft oscillating, so the clean tip-in never settles in its probe; with the
+    deadband the condition allows (half depth) it settles within a quarter second, the band's
+    reduction kept (benchmarks/results: 3.4 s against 0.24 s)."""
+    import warnings
+
+    from controller.params import Envelope
+    from ocm.evaluate.paper import paper_setup, tip_in_drive, tip_in_residual, with_and_without
+    from sim.plant import effective_J2, first_mode_hz
+
+    plant0, sensors0, timing = paper_setup()
+    plant = plant0.model_copy(update={"stiffness_Nm_per_rad": plant0.stiffness_Nm_per_rad * (20.0 / first_mode_hz(plant0)) ** 2})
+    sensors = sensors0.model_copy(update={"w2_frame_period_samples": 10})
+    nom = ds.NominalPlant.from_plant(plant)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ds.DampingInfeasibleWarning)
+        lin_ps = ds.design_convex(nom, TS, N, envelope=Envelope(T_ctrl_max_Nm=100.0), frame_period_samples=10).parameter_set
+    db_ps, res = ds.w2_deadband_set(lin_ps, sensors.w2_quantisation_rad_s, ds.with_corners(nom))
+    assert res.met and db_ps.observer.w2_deadband_depth == 0.5
+    k, left = {}, {}
+    for name, ps in (("linear", lin_ps), ("deadband", db_ps)):
+        _, on, k[name] = with_and_without(plant, sensors, timing, tip_in_drive(), ps, f0_hz=20.0)
+        left[name] = tip_in_residual(on, TS, 20.0, (plant.J1_kgm2, effective_J2(plant)))
+    assert k["linear"]["settling_time_s"] > 3.0 and k["deadband"]["settling_time_s"] < 0.4
+    assert left["deadband"] < 0.5 * left["linear"]
+    assert k["deadband"]["peak_reduction_db"] >= k["linear"]["peak_reduction_db"] - 1.0
 
 
 @pytest.mark.slow
@@ -183,3 +231,16 @@ def test_ocm_design_with_frames_designs_for_them(tmp_path):
     assert doc["dead_zone"]["met"] is True and "warning" not in doc
     chk = DeadZoneCheck(ps, ds.with_corners(ds.NominalPlant.from_plant(plant)))
     assert chk.frames == 10 and chk(ps.controller).met
+    # with the deadband of half the quantum (0.5 rad/s by default), as deep as the condition allows
+    r = CliRunner().invoke(app, ["design", str(tmp_path / "framed.toml"), "--out", str(tmp_path / "db.json"), "--w2-deadband"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output[: r.output.rindex("}") + 1])
+    db = ParameterSet.model_validate_json((tmp_path / "db.json").read_text())
+    assert doc["w2_deadband"] == {"rad_s": 0.25, "depth": db.observer.w2_deadband_depth} and db.observer.w2_deadband_depth > 0
+    assert db.id == doc["parameter_set"] != ps.id and "w2 deadband 0.25 rad/s" in db.provenance
+    assert doc["dead_zone"]["met"] is True and DeadZoneCheck(db, ds.with_corners(ds.NominalPlant.from_plant(plant)))(
+        db.controller).met  # fmt: skip
+    (tmp_path / "exact.toml").write_text((tmp_path / "framed.toml").read_text().replace(
+        "[sensors]\n", "[sensors]\nw2_quantisation_rad_s = 0.0\n"))  # fmt: skip
+    r = CliRunner().invoke(app, ["design", str(tmp_path / "exact.toml"), "--out", str(tmp_path / "no.json"), "--w2-deadband"])
+    assert r.exit_code == 2 and "w2_quantisation_rad_s is 0" in r.output and not (tmp_path / "no.json").exists()

@@ -33,11 +33,12 @@ L_LOAD = (-0.22, -0.118)
 
 
 def pset(id="a", N=10, L=L3, L_load=L_LOAD, phiB=0.0, num=(-30.0, -20.0, 22.0), den=(1.0, -0.5, 0.3, 0.05), w2_frames=1,
-         **env):
+         deadband=(0.0, 0.0), **env):
     return ParameterSet(
         id=id, sample_time_s=0.001,
         observer=ObserverParams(J1_kgm2=0.1, J2_kgm2=1.767, stiffness_Nm_per_rad=183.0, backlash_half_width_rad=phiB,
-                                delay_samples=N, L=L, L_load=L_load, w2_frame_period_samples=w2_frames),
+                                delay_samples=N, L=L, L_load=L_load, w2_frame_period_samples=w2_frames,
+                                w2_deadband_rad_s=deadband[0], w2_deadband_depth=deadband[1]),
         controller=DampingController(num=num, den=den),
         envelope=Envelope(**({"T_ctrl_max_Nm": 100.0} | env)),
     )  # fmt: skip
@@ -166,6 +167,9 @@ def scenarios(rec):
     framed = drive_record(n, frame=10)
     at_arrival = pset("f", w2_frames=10)
     out["frames_at_arrival"] = (at_arrival, framed, {n // 2: [(pset("g"), 0.05)]})  # and to a set for every tick
+    # the deadband of the quantised wheel speed (0.5 rad/s here): half and full depth, swapped in
+    out["w2_deadband"] = (pset("h", w2_frames=10, deadband=(0.25, 0.5)), framed,
+                          {n // 2: [(pset("i", w2_frames=10, deadband=(0.25, 1.0)), 0.05)]})  # fmt: skip
     return out
 
 
@@ -291,7 +295,8 @@ def random_set(draw, N):
                fade_time_s=draw(st.sampled_from([0.0, 0.01, 0.1])), require_w2_valid=draw(st.booleans()),
                speed_fade_rad_s=draw(st.sampled_from([(0.0, 0.0), (5.0, 20.0), (10.0, 10.0)])))  # fmt: skip
     return pset(draw(st.text("abc", min_size=1, max_size=4)), N=N, L=L, L_load=Ll, phiB=draw(st.sampled_from([0.0, 0.02])),
-                num=num, den=den, w2_frames=draw(st.sampled_from([1, 10])), **env)  # fmt: skip
+                num=num, den=den, w2_frames=draw(st.sampled_from([1, 10])),
+                deadband=draw(st.sampled_from([(0.0, 0.0), (0.25, 0.5), (0.25, 1.0), (2.0, 0.25)])), **env)  # fmt: skip
 
 
 @settings(max_examples=200, deadline=None)

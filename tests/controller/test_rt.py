@@ -260,3 +260,41 @@ def test_a_set_for_frames_corrects_only_at_arrivals_a_set_for_every_tick_ignores
     assert np.max(np.abs(run(every, rt.initial_rt_state(every), other)[:, 2] - run(every, rt.initial_rt_state(every), U)[:, 2])) > 1e-3
     with pytest.raises(ValueError, match="6 inputs"):
         rt.step(every, rt.initial_rt_state(every), U[0, :5])
+
+
+def test_the_w2_deadband_takes_a_quantum_error_at_its_depth_and_is_off_at_zero():
+    """Observer ``w2_deadband_rad_s`` b and ``w2_deadband_depth`` beta: ``e2 -= beta clip(e2,
+    -b, b)``. Depth 0 or b = 0: the linear observer bit for bit (a set without them keeps the id
+    it had before they existed: benchmarks/design_ids.py --check);
+    depth 1 with a deadband wider than every error: no w2 correction at all, bit for bit the
+    set whose w2 gains are 0; an offset of w2 within the deadband moves the estimate by
+    (1 - beta) of what it moves the linear observer, its effect being linear in e2."""
+    from cognitive.design.records import parameter_set_id
+
+    U = drive_inputs(1500)
+    base = pset(**OPEN)
+
+    def with_obs(**upd):
+        return base.model_copy(update={"observer": base.observer.model_copy(update=upd)})
+
+    def out(ps, inputs=U):
+        r = rt.make_realtime(ps)
+        return run(r, rt.initial_rt_state(r), inputs)
+
+    lin = out(base)
+    for upd in ({"w2_deadband_rad_s": 0.25}, {"w2_deadband_depth": 1.0}):
+        np.testing.assert_array_equal(out(with_obs(**upd)), lin)
+    assert parameter_set_id(with_obs(w2_deadband_rad_s=0.25, w2_deadband_depth=0.5)) != parameter_set_id(base)
+    deaf = with_obs(w2_deadband_rad_s=1.0e3, w2_deadband_depth=1.0)
+    no_w2 = with_obs(L=tuple((a, 0.0) for a, _ in base.observer.L), L_load=(base.observer.L_load[0], 0.0))
+    np.testing.assert_array_equal(out(deaf), out(no_w2))
+    assert np.max(np.abs(out(deaf)[:, 2] - lin[:, 2])) > 1e-3  # and w2 does matter to the linear one
+    # a step of w2 inside a wide deadband: the estimate's response scales with (1 - beta)
+    nudged = U.copy()
+    nudged[700:, 1] += 0.01
+    for beta in (0.5, 0.75):
+        wide = with_obs(w2_deadband_rad_s=1.0e3, w2_deadband_depth=beta)
+        d_lin = out(base, nudged)[:, 2] - lin[:, 2]
+        d_db = out(wide, nudged)[:, 2] - out(wide)[:, 2]
+        k = slice(700, 712)  # until the estimate's own change comes back through the CAN delay (10 ticks)
+        np.testing.assert_allclose(d_db[k], (1.0 - beta) * d_lin[k], rtol=1e-6, atol=1e-12)
