@@ -292,8 +292,9 @@ def design(
     config: Path = typer.Argument(..., help="experiment config: [nominal] is the model, [ocm] the method and envelope"),
     out: Path = typer.Option(..., "--out", help="the parameter set to write (JSON)"),
     identification: Optional[Path] = typer.Option(None, "--identification", help="identification.json of `ocm identify`: its estimates replace [nominal]'s"),
-    w2_deadband: bool = typer.Option(False, "--w2-deadband", help="a deadband of half the [sensors] w2 quantum on the "
-                                     "observer's w2 correction, as deep as the dead-zone condition allows"),
+    w2_deadband: Optional[bool] = typer.Option(None, "--w2-deadband/--no-w2-deadband", help="a deadband of half the "
+                                               "[sensors] w2 quantum on the observer's w2 correction, as deep as the "
+                                               "dead-zone condition allows (default: [ocm] w2_deadband)"),
 ) -> None:
     """Design a parameter set for a model (the config's, or an identified one)."""
     from cognitive.identify import IdentificationError

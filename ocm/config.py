@@ -109,6 +109,9 @@ class OCMConfig(Model):
     design: str = Field("convex", min_length=1, description="convex | evolution | best | pareto | module:function")
     target: TargetConfig = TargetConfig()
     pareto_report: bool = Field(False, description="with another design method: the Pareto set beside it in the report")
+    w2_deadband: bool = Field(False, description="every set the OCM designs (first, re-designs, the oracle's) takes "
+                              "wheel-speed errors within half the [sensors] quantum at a fraction, as deep as the "
+                              "dead-zone condition allows (cognitive.design.w2_deadband_set)")
     T_ctrl_max_Nm: float = Field(100.0, gt=0.0, le=1.0e4)
     rate_limit_Nm_per_s: float = Field(2.0e4, gt=0.0, le=1.0e9)
     supervisor_period_samples: int = Field(10, ge=1, le=100000, strict=True)

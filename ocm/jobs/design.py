@@ -19,14 +19,16 @@ __all__ = ["design_file"]
 
 
 def design_file(cfg: ExperimentConfig, out: Path, identification: Path | None = None, search_path=(),
-                w2_deadband: bool = False) -> dict:
+                w2_deadband: bool | None = None) -> dict:
     """A parameter set for ``cfg``'s ``[nominal]`` model (with the estimates of an
     ``identification.json`` put in, if given) by the config's ``[ocm] design`` method and
     envelope, written to ``out`` (JSON, as ``ocm replay`` and ``ocm export-c`` read it);
     returns the set's id, the model and the design report's figures, with a ``warning`` where
     the set does not hold the dead-zone condition. ``w2_deadband``: the set's w2 correction
     gets a deadband of half the ``[sensors]`` quantum, as deep as the dead-zone condition
-    allows (:func:`cognitive.design.w2_deadband_set`; none where it allows none)."""
+    allows (:func:`cognitive.design.w2_deadband_set`; none where it allows none); default
+    ``[ocm] w2_deadband``."""
+    w2_deadband = cfg.ocm.w2_deadband if w2_deadband is None else w2_deadband
     if w2_deadband and not cfg.sensors.w2_quantisation_rad_s > 0.0:
         raise ConfigError("--w2-deadband needs the wheel speed's quantum: [sensors] w2_quantisation_rad_s is 0")
     model = cfg.nominal_plant
@@ -47,30 +49,17 @@ def design_file(cfg: ExperimentConfig, out: Path, identification: Path | None = 
     oc = cfg.ocm
     env = Envelope(T_ctrl_max_Nm=oc.T_ctrl_max_Nm, rate_limit_Nm_per_s=oc.rate_limit_Nm_per_s)
     method = design_method(oc.design, TargetVector(**oc.target.model_dump()), user_objectives(cfg, search_path), search_path,
-                           cfg.sensors.w2_frame_period_samples)  # fmt: skip
-    nominal = ds.NominalPlant.from_plant(model)
-    res = method(nominal, cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples, env)
+                           cfg.sensors.w2_frame_period_samples,
+                           cfg.sensors.w2_quantisation_rad_s if w2_deadband else None)  # fmt: skip
+    res = method(ds.NominalPlant.from_plant(model), cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples, env)
     ps, rep = res.parameter_set, res.report
-    deadband = None
-    if w2_deadband:
-        plants = ds.with_corners(nominal)
-        db, _ = ds.w2_deadband_set(ps, cfg.sensors.w2_quantisation_rad_s, plants)
-        o = db.observer
-        deadband = {"rad_s": o.w2_deadband_rad_s, "depth": o.w2_deadband_depth}
-        if o.w2_deadband_depth > 0.0:
-            prov = (f"{ps.provenance}; w2 deadband {o.w2_deadband_rad_s:g} rad/s at depth {o.w2_deadband_depth:g} "
-                    f"(cognitive.design.w2_deadband_set)")  # fmt: skip
-            ps = db.model_copy(update={"id": ds.parameter_set_id(db), "provenance": prov})
-            rep = ds.design_report(ps, plants)
-        else:
-            deadband["why_none"] = "the dead-zone condition holds at no depth tried (0.5, 0.25), or not without one"
     write_text(Path(out), ps.model_dump_json(indent=2))
     dz = getattr(rep, "dead_zone", None) or {}
     out_doc = {"parameter_set": ps.id, "out": str(out), "method": res.method, "identified": taken,
                "drive_train_damping": rep.drive_train_damping[0], "modulus_margin": rep.modulus_margin[0],
                "min_damping_1_40_hz": list(rep.min_damping_1_40_hz)}  # fmt: skip
-    if deadband is not None:
-        out_doc["w2_deadband"] = deadband
+    if w2_deadband:  # {rad_s, depth}, or why there is none
+        out_doc["w2_deadband"] = res.diagnostics["w2_deadband"]
     if dz:
         out_doc["dead_zone"] = {"met": dz["met"], "min_damping": min(dz["min_damping"]), "radius": max(dz["radius"])}
         if not dz["met"]:

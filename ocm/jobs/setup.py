@@ -16,7 +16,7 @@ from cognitive.identify import Record, design_prbs, identify
 from cognitive.pareto import OBJECTIVES, TargetVector, design_pareto, evaluate
 from controller.params import Envelope, ParameterSet
 from ocm import loop as lp
-from ocm.config import BUILTIN_DESIGNS, ExperimentConfig
+from ocm.config import BUILTIN_DESIGNS, ConfigError, ExperimentConfig
 from ocm.evaluate.paper import corner_plant
 from ocm.jobs.identification import simulated_record
 from ocm.layers.analysis import ModelAnalysis
@@ -76,7 +76,8 @@ class Setup:
         oc = self.config.ocm
         return Reidentify(self.model, self.config.sensors, self.config.timing, self.design, self.envelope,
                           window_s=oc.identification_window_s, latency_s=oc.decision_latency_s,
-                          spread=oc.uncertainty_spread, known=((self.ps0, self.report, self.model),))  # fmt: skip
+                          spread=oc.uncertainty_spread, known=((self.ps0, self.report, self.model),),
+                          w2_deadband=oc.w2_deadband)  # fmt: skip
 
 
 def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=()) -> Setup:
@@ -91,7 +92,10 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     target = TargetVector(**oc.target.model_dump())
     objectives = user_objectives(cfg, search_path)
     frames = cfg.sensors.w2_frame_period_samples
-    design = design_method(oc.design, target, objectives, search_path, frames)
+    quantum = cfg.sensors.w2_quantisation_rad_s if oc.w2_deadband else None
+    if quantum is not None and not quantum > 0.0:
+        raise ConfigError("[ocm] w2_deadband needs the wheel speed's quantum: [sensors] w2_quantisation_rad_s is 0")
+    design = design_method(oc.design, target, objectives, search_path, frames, quantum)
     believed = cfg.nominal_plant
     ident = ident_doc = None
     if cfg.identification is not None:
@@ -105,7 +109,7 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     pareto = None
     damping_off = None
     if oc.mode != "off" or any(s.candidates for s in cfg.scenario):
-        first = _first_design(oc.design, design, nominal, ts, N, env, frames)
+        first = _first_design(oc.design, design, nominal, ts, N, env, frames, quantum)
         ps0, rep, pareto = first.parameter_set, first.report, first.pareto  # pareto: the front of design = "pareto"
         dz = getattr(rep, "dead_zone", None) or {}
         if oc.mode != "off" and dz and not dz.get("met", True):
@@ -143,7 +147,7 @@ _FIRST_DESIGNS: dict = {}  # (name, nominal, ts, N, frames, envelope) -> DesignR
 
 
 def _first_design(name: str, design, nominal: ds.NominalPlant, ts: float, N: int, env: Envelope,
-                  frames: int = 1) -> ds.DesignResult:  # fmt: skip
+                  frames: int = 1, w2_quantum: float | None = None) -> ds.DesignResult:  # fmt: skip
     """A built-in method's first design, kept per process and keyed by everything it depends
     on (the method's name, the model, the clock, the delay and frame period, the envelope): the built-in designs
     are deterministic (the same inputs give the same set in a fresh process or after others,
@@ -152,7 +156,7 @@ def _first_design(name: str, design, nominal: ds.NominalPlant, ts: float, N: int
     objectives are the method's own) are always called."""
     if name not in BUILTIN_DESIGNS or name == "pareto":
         return design(nominal, ts, N, env)
-    key = (name, nominal, ts, N, frames, env)
+    key = (name, nominal, ts, N, frames, env, w2_quantum)
     if key not in _FIRST_DESIGNS:
         if len(_FIRST_DESIGNS) > 64:
             _FIRST_DESIGNS.clear()

@@ -22,7 +22,7 @@ from cognitive.identify import IdentificationError, Record, identify_window, ope
 from controller.params import Envelope, ParameterSet
 from ocm.evaluate.paper import crossing_growth, tip_in_drive, with_and_without
 from ocm.layers.analysis import ModelAnalysis
-from ocm.layers.methods import DesignMethod
+from ocm.layers.methods import DesignMethod, with_w2_deadband
 from ocm.layers.records import JobResult
 from reflective.gate import Candidate
 from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig
@@ -114,8 +114,10 @@ class Reidentify:
     def __init__(self, nominal: PlantConfig, sensors: SensorConfig, timing: TimingConfig, design: DesignMethod,
                  envelope: Envelope, *, window_s: float = 10.0, latency_s: float = 0.5, min_change: float = 0.05,
                  spread: float = 0.3, min_margin: float = 0.45, min_improvement: float = 0.1,
-                 max_stationary: float = 1e-3, known: tuple = ()):  # fmt: skip
+                 max_stationary: float = 1e-3, known: tuple = (), w2_deadband: bool = False):  # fmt: skip
         self.nominal, self.sensors, self.timing = nominal, sensors, timing
+        #: the re-design from the active set gets the w2 deadband too (``design`` has it already)
+        self.w2_deadband = w2_deadband
         self.design, self.envelope, self.min_change, self.spread = design, envelope, min_change, spread
         self.min_margin, self.min_improvement, self.max_stationary = min_margin, min_improvement, max_stationary
         self.window_ticks = max(1, int(round(window_s / timing.sample_time_s)))
@@ -207,6 +209,8 @@ class Reidentify:
             # the active set's observer gains on the new model, from its controller: a local re-design
             r = ds.design_convex(nominal, ts, N, L=ds.observer_gains(active), start=active.controller, zeta_ref=1.0,
                                  envelope=self.envelope, frame_period_samples=active.observer.w2_frame_period_samples)  # fmt: skip
+            if self.w2_deadband:
+                r = with_w2_deadband(r, nominal, self.sensors.w2_quantisation_rad_s)
             options["from_active"] = (r.parameter_set, r.report)
             # the active set is scored on the identified model alone (score reads the nominal
             # plant's margin and damping; its corners and dead zone would cost a report of five)

@@ -11,6 +11,7 @@ return a ``DesignResult`` or the pair ``(ParameterSet, DesignReport)``).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -21,7 +22,8 @@ from cognitive.pareto import TargetVector, design_multiobjective
 from controller.params import Envelope, ParameterSet
 from ocm.plugins import PluginError, load_callable
 
-__all__ = ["DesignMethod", "BUILTIN_METHODS", "ParetoDesign", "PluginDesign", "design_method", "as_design_result"]
+__all__ = ["DesignMethod", "BUILTIN_METHODS", "ParetoDesign", "PluginDesign", "W2Deadband", "design_method", "as_design_result",
+           "with_w2_deadband"]
 
 #: (nominal model, sample time, CAN delay, envelope) -> DesignResult
 DesignMethod = Callable[[ds.NominalPlant, float, int, Envelope], ds.DesignResult]
@@ -86,8 +88,38 @@ class PluginDesign:
         return as_design_result(self.function(nominal, ts, N, envelope), self.name)
 
 
+def with_w2_deadband(result: ds.DesignResult, nominal: ds.NominalPlant, quantum_rad_s: float) -> ds.DesignResult:
+    """``result``'s set with the deadband of half the wheel speed's quantum on its w2
+    correction, as deep as the dead-zone condition allows on ``nominal`` and its corners
+    (:func:`cognitive.design.w2_deadband_set`), named anew and reported with it; ``result``
+    itself where no depth holds (the reason in ``diagnostics["w2_deadband"]``)."""
+    ps = result.parameter_set
+    plants = ds.with_corners(nominal)
+    db, _ = ds.w2_deadband_set(ps, quantum_rad_s, plants)
+    depth = db.observer.w2_deadband_depth
+    diag = dict(result.diagnostics or {})
+    if depth == 0.0:
+        diag["w2_deadband"] = "none: the dead-zone condition holds at no depth tried (0.5, 0.25), or not without one"
+        return dataclasses.replace(result, diagnostics=diag)
+    prov = f"{ps.provenance}; w2 deadband {db.observer.w2_deadband_rad_s:g} rad/s at depth {depth:g} (w2_deadband_set)"
+    db = db.model_copy(update={"id": ds.parameter_set_id(db), "provenance": prov})
+    diag["w2_deadband"] = {"rad_s": db.observer.w2_deadband_rad_s, "depth": depth}
+    return dataclasses.replace(result, parameter_set=db, report=ds.design_report(db, plants), diagnostics=diag)
+
+
+@dataclass(frozen=True)
+class W2Deadband:
+    """A design method whose sets get the w2 deadband of half ``quantum_rad_s`` (:func:`with_w2_deadband`)."""
+
+    method: Callable
+    quantum_rad_s: float
+
+    def __call__(self, nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
+        return with_w2_deadband(self.method(nominal, ts, N, envelope), nominal, self.quantum_rad_s)
+
+
 def design_method(name: str, target: TargetVector | None = None, objectives: dict | None = None,
-                  search_path=(), frame_period_samples: int = 1) -> DesignMethod:  # fmt: skip
+                  search_path=(), frame_period_samples: int = 1, w2_quantum_rad_s: float | None = None) -> DesignMethod:  # fmt: skip
     """The design method ``name``.
 
     Parameters
@@ -104,12 +136,24 @@ def design_method(name: str, target: TargetVector | None = None, objectives: dic
     frame_period_samples
         The wheel speed's CAN frame period in ticks (``[sensors] w2_frame_period_samples``):
         ``convex`` designs for it (see the module's docstring).
+    w2_quantum_rad_s
+        With a quantum (``[ocm] w2_deadband``: ``[sensors] w2_quantisation_rad_s``), every set
+        the method designs gets the w2 deadband the dead-zone condition allows (:class:`W2Deadband`).
 
     Returns
     -------
     DesignMethod
         The method; ``ValueError`` for an unknown built-in name.
     """
+    method = _method(name, target, objectives, search_path, frame_period_samples)
+    if w2_quantum_rad_s is not None:
+        if not w2_quantum_rad_s > 0.0:
+            raise ValueError(f"the w2 deadband needs the wheel speed's quantum > 0 rad/s, got {w2_quantum_rad_s}")
+        return W2Deadband(method, float(w2_quantum_rad_s))
+    return method
+
+
+def _method(name: str, target, objectives, search_path, frame_period_samples: int) -> DesignMethod:
     if name == "pareto":
         return ParetoDesign(target or TargetVector(), objectives=dict(objectives or {}))
     if name == "convex" and frame_period_samples > 1:

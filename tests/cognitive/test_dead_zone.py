@@ -244,3 +244,41 @@ def test_ocm_design_with_frames_designs_for_them(tmp_path):
         "[sensors]\n", "[sensors]\nw2_quantisation_rad_s = 0.0\n"))  # fmt: skip
     r = CliRunner().invoke(app, ["design", str(tmp_path / "exact.toml"), "--out", str(tmp_path / "no.json"), "--w2-deadband"])
     assert r.exit_code == 2 and "w2_quantisation_rad_s is 0" in r.output and not (tmp_path / "no.json").exists()
+
+
+@pytest.mark.slow
+def test_the_ocm_with_w2_deadband_designs_every_set_with_it(tmp_path):
+    """``[ocm] w2_deadband = true`` on the 20 Hz drive with 10 ms frames: the first design
+    carries the deadband the condition allows (half the 0.5 rad/s quantum, half depth), the
+    clean tip-in at the end settles (the linear set's does not: the test above), and a life's
+    oracle designs with it too. Without a quantum it is a config error (exit 2 from the CLI)."""
+    import ocm
+    from ocm.config import ConfigError, parse_config
+    from ocm.evaluate.paper import paper_setup
+    from ocm.jobs.life import run_life
+    from sim.plant import first_mode_hz
+
+    plant0 = paper_setup()[0]
+    plant = plant0.model_copy(update={"stiffness_Nm_per_rad": plant0.stiffness_Nm_per_rad * (20.0 / first_mode_hz(plant0)) ** 2})
+    doc = {"plant": plant.model_dump(mode="json"), "sensors": {"w2_delay_samples": N, "w2_frame_period_samples": 10},
+           "ocm": {"mode": "fixed", "w2_deadband": True},
+           "scenario": [{"name": "tip", "duration_s": 2.0, "driver": {"kind": "steps", "points": [[0.0, 0.0], [0.5, 60.0]]}}]}  # fmt: skip
+    res = ocm.run(parse_config(doc), tmp_path / "run")
+    from controller.params import ParameterSet
+
+    ps = ParameterSet.model_validate_json((tmp_path / "run" / "paramsets" / f"{res.summary['initial_set']}.json").read_text())
+    assert (ps.observer.w2_deadband_rad_s, ps.observer.w2_deadband_depth) == (0.25, 0.5)
+    assert "w2 x0.5" in res.summary["design_report"]["dead_zone"]["plants"][-1]
+    truth = res.summary["scenarios"]["tip"]["final_truth"]
+    assert truth["tip_in_settled"] is True and truth["tip_in_settling_time_s"] < 0.4
+    life = run_life(parse_config(doc | {"aging": {"epochs": 1, "modes": ["oracle"]}}), tmp_path / "life", figures=False)
+    from ocm.store.life import read_epochs
+
+    oracle_id = str(read_epochs(tmp_path / "life")["active_set"][0])
+    assert oracle_id != "off" and life.summary["modes"]["oracle"]["oracle_designs"] == 1
+    from ocm.jobs.life import _ORACLE_DESIGNS  # the oracle's designs of this process, by what they depend on
+
+    oracle = next(p for p in _ORACLE_DESIGNS.values() if p.id == oracle_id)
+    assert oracle.observer.w2_deadband_depth == 0.5 and oracle.observer.w2_deadband_rad_s == 0.25
+    with pytest.raises(ConfigError, match="w2_quantisation_rad_s is 0"):
+        ocm.run(parse_config(doc | {"sensors": doc["sensors"] | {"w2_quantisation_rad_s": 0.0}}), tmp_path / "bad")

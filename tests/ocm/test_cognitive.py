@@ -137,3 +137,26 @@ def test_the_cognitive_layer_is_configuration_and_its_job_a_pure_step(cog):
     s1 = s0.with_design(ps.model_copy(update={"id": "ps-b"}), None, moved)
     assert set(s1.designs) == {"ps-a", "ps-b"} and s1.model == moved
     assert set(s0.designs) == {"ps-a"} and s0.model == plant  # the old value is as it was
+
+
+@pytest.mark.slow
+def test_with_w2_deadband_the_re_designs_carry_it_too():
+    """``[ocm] w2_deadband``: the re-design from the active set (a convex iteration started
+    from its controller) gets the deadband the dead-zone condition allows, as the first
+    design did (ocm.layers.methods.with_w2_deadband), on the identified model."""
+    from cognitive import design as ds
+    from ocm.layers.methods import design_method
+
+    plant, sensors, timing = paper_setup()
+    method = design_method("convex", w2_quantum_rad_s=sensors.w2_quantisation_rad_s)
+    nominal = NominalPlant.from_plant(plant)
+    first = method(nominal, timing.sample_time_s, sensors.w2_delay_samples, Envelope(T_ctrl_max_Nm=100.0))
+    active = first.parameter_set
+    assert active.observer.w2_deadband_depth == 0.5 and first.diagnostics["w2_deadband"]["depth"] == 0.5
+    assert active.id == ds.parameter_set_id(active) and "w2 deadband 0.25 rad/s" in active.provenance
+    cog = Reidentify(plant, sensors, timing, design=method, envelope=Envelope(T_ctrl_max_Nm=100.0), w2_deadband=True)
+    model = plant.model_copy(update={"stiffness_Nm_per_rad": 0.8 * plant.stiffness_Nm_per_rad})
+    options, scores = cog._options(NominalPlant.from_plant(model), model, active)
+    redesign = options["from_active"][0]
+    assert redesign.id != active.id and redesign.observer.w2_deadband_depth > 0.0
+    assert options["from_active"][1].dead_zone["met"] and "from_active" in scores
