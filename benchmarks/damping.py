@@ -24,7 +24,11 @@ with the peak's headroom (``ocm.evaluate.kpi.peak_headroom_db``: the uncontrolle
 driver-forced shaft torque in the band, about the most any damping could take off).
 ``--save`` writes benchmarks/results/damping-grid-DATE.json and docs/figures/damping_grid.png.
 
-Usage: python benchmarks/damping.py [--quick] [--general | --grid [--save] | --figure GRID.json]   (quick: fewer design iterations)
+With ``--grid --w2-deadband``: the same grid with the w2 deadband the dead-zone condition allows
+(``[ocm] w2_deadband``); ``--compare BEFORE.json AFTER.json`` prints the two as one markdown table.
+
+Usage: python benchmarks/damping.py [--quick] [--general | --grid [--w2-deadband] [--save] | --figure GRID.json |
+       --compare BEFORE.json AFTER.json]   (quick: fewer design iterations)
 """
 
 from __future__ import annotations
@@ -123,12 +127,14 @@ GRID_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess
 
 
 def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int = 10, motor_hz: float = 40.0,
-              backlash: float = 0.02, jitter: int = 0) -> dict:
+              backlash: float = 0.02, jitter: int = 0, w2_deadband: bool = False) -> dict:
     """One drive train of the grid: the paper's with its first mode at ``f0`` (stiffness
     scaled), J1 = ``ratio`` times the effective J2 if given, the CAN delay, frame period and
     jitter of the wheel speed, the torque loop's bandwidth and the backlash; the default design
     (``convex``, on the true model and the frame period, no identification: with frames of
-    more than a tick its observer corrects at their arrivals) and the nonlinear loop's KPIs."""
+    more than a tick its observer corrects at their arrivals) and the nonlinear loop's KPIs.
+    ``w2_deadband``: the design's set with the w2 deadband the dead-zone condition allows
+    (``[ocm] w2_deadband``, :func:`ocm.layers.methods.with_w2_deadband`)."""
     import warnings
 
     from sim.plant import effective_J2, first_mode_hz
@@ -146,6 +152,10 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
         warnings.simplefilter("ignore", ds.DampingInfeasibleWarning)
         found = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, delay,
                                  envelope=Envelope(T_ctrl_max_Nm=100.0), frame_period_samples=frame)  # fmt: skip
+        if w2_deadband:
+            from ocm.layers.methods import with_w2_deadband
+
+            found = with_w2_deadband(found, ds.NominalPlant.from_plant(plant), sensors.w2_quantisation_rad_s)
     design_s = time.perf_counter() - t0
     rep = found.report
     res = {"f0_hz": f0, "frame_ms": frame, "jitter_ms": jitter, "J1_over_J2": plant.J1_kgm2 / effective_J2(plant),
@@ -153,7 +163,8 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
            "dead_zone_met": bool(rep.dead_zone["met"]), "dead_zone_min_damping": min(rep.dead_zone["min_damping"]),
            "dead_zone_radius": max(rep.dead_zone["radius"]), "damping": rep.drive_train_damping[0],
            "modulus_margin": rep.modulus_margin[0], "T_ctrl_noise_Nm": rep.T_ctrl_noise_Nm[0],
-           "observer": found.diagnostics["observer"]}  # fmt: skip
+           "observer": found.diagnostics["observer"],
+           "w2_deadband_depth": found.parameter_set.observer.w2_deadband_depth}  # fmt: skip
     # what the OCM runs: the design if it holds the dead-zone condition, else damping off
     res["damped"] = res["dead_zone_met"]
     off, on, k = paper_runs(plant, sensors, timing, found.parameter_set)
@@ -164,18 +175,50 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
     return res
 
 
-def measure_grid() -> dict:
+def measure_grid(w2_deadband: bool = False) -> dict:
     cases = [dict(f0=f0, frame=fr) for fr in GRID_FRAMES for f0 in GRID_F0]
     cases += [dict(f0=f0, **v) for v in GRID_VARIANTS.values() for f0 in GRID_VARIANT_F0]
-    out = {"date": datetime.date.today().isoformat(), "method": "convex (the default)", "cases": []}
+    out = {"date": datetime.date.today().isoformat(), "method": "convex (the default)" + (", w2 deadband" if w2_deadband else ""),
+           "w2_deadband": w2_deadband, "cases": []}  # fmt: skip
     t0 = time.perf_counter()
     for c in cases:
-        r = grid_case(**c)
+        r = grid_case(**c, w2_deadband=w2_deadband)
         out["cases"].append(r)
         print(json.dumps({k: r[k] for k in ("f0_hz", "frame_ms", "J1_over_J2", "delay_ms", "torque_loop_hz", "backlash_rad",
                                              "design_s", "dead_zone_met")} | r["design_on_loop"]), file=sys.stderr, flush=True)  # fmt: skip
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     return out
+
+
+def compare_table(before: dict, after: dict) -> str:
+    """Per case of two grids of the same cases (e.g. without and with the w2 deadband): the
+    deadband's depth, band reduction, out-of-band rise, settling and zero crossings, before ->
+    after, as a markdown table."""
+    def label(c):
+        parts = [f"{c['f0_hz']:g} Hz", f"{c['frame_ms']} ms frames"]
+        if c["jitter_ms"]:
+            parts.append(f"jitter {c['jitter_ms']} ms")
+        if abs(c["J1_over_J2"] - 0.0583) > 0.01:
+            parts.append(f"J1/J2 {c['J1_over_J2']:.2g}")
+        if c["delay_ms"] != 10:
+            parts.append(f"delay {c['delay_ms']} ms")
+        if c["torque_loop_hz"] != 40.0:
+            parts.append(f"torque loop {c['torque_loop_hz']:g} Hz")
+        if c["backlash_rad"] != 0.02:
+            parts.append(f"backlash {c['backlash_rad']:g} rad")
+        return ", ".join(parts)
+
+    rows = ["| drive | condition | depth | band | out of band | settling | zero crossings |", "|---|---|---|---|---|---|---|"]
+    for b, a in zip(before["cases"], after["cases"]):
+        if label(a) != label(b):
+            raise ValueError(f"the grids differ: {label(b)} against {label(a)}")
+        kb, ka = b["design_on_loop"], a["design_on_loop"]
+        rows.append(f"| {label(a)} | {'met' if a['dead_zone_met'] else 'not met: off'} | {a.get('w2_deadband_depth', 0.0):g} | "
+                    f"{kb['peak_reduction_db']:.1f} -> {ka['peak_reduction_db']:.1f} dB | "
+                    f"{kb['out_of_band_excess_db']:.1f} -> {ka['out_of_band_excess_db']:.1f} dB | "
+                    f"{kb['settling_time_s']:.3f} -> {ka['settling_time_s']:.3f} s | "
+                    f"{kb['crossing_growth_max']:.2f} -> {ka['crossing_growth_max']:.2f} |")  # fmt: skip
+    return "\n".join(rows)
 
 
 def grid_figure(res: dict, path: Path) -> None:
@@ -217,13 +260,18 @@ if __name__ == "__main__":
     if "--figure" in sys.argv:  # the figure again from a saved grid: --figure RESULTS.json
         grid_figure(json.loads(Path(sys.argv[sys.argv.index("--figure") + 1]).read_text()),
                     Path(__file__).resolve().parent.parent / "docs" / "figures" / "damping_grid.png")  # fmt: skip
+    elif "--compare" in sys.argv:  # a markdown table of two saved grids: --compare BEFORE.json AFTER.json
+        i = sys.argv.index("--compare")
+        print(compare_table(*(json.loads(Path(a).read_text()) for a in sys.argv[i + 1 : i + 3])))
     elif "--grid" in sys.argv:
-        res = measure_grid()
+        db = "--w2-deadband" in sys.argv
+        res = measure_grid(w2_deadband=db)
         text = json.dumps(res, indent=1)
         print(text)
         if "--save" in sys.argv:
             root = Path(__file__).resolve().parent
-            (root / "results" / f"damping-grid-{res['date']}.json").write_text(text + "\n")
-            grid_figure(res, root.parent / "docs" / "figures" / "damping_grid.png")
+            (root / "results" / f"damping-grid{'-w2-deadband' if db else ''}-{res['date']}.json").write_text(text + "\n")
+            if not db:  # the README's figure is the default's
+                grid_figure(res, root.parent / "docs" / "figures" / "damping_grid.png")
     else:
         print(json.dumps(measure_general(quick) if "--general" in sys.argv else measure(quick), indent=1))

@@ -143,13 +143,14 @@ def user_objectives(cfg: ExperimentConfig, search_path=()) -> dict:
     return {n: (load_callable(o.function, f"objective {n!r}", search_path), o.weight)
             for n, o in cfg.ocm.objectives.items()}  # fmt: skip
 
-_FIRST_DESIGNS: dict = {}  # (name, nominal, ts, N, frames, envelope) -> DesignResult
+_FIRST_DESIGNS: dict = {}  # (name, nominal, ts, N, frames, envelope, w2 quantum) -> DesignResult
 
 
 def _first_design(name: str, design, nominal: ds.NominalPlant, ts: float, N: int, env: Envelope,
                   frames: int = 1, w2_quantum: float | None = None) -> ds.DesignResult:  # fmt: skip
     """A built-in method's first design, kept per process and keyed by everything it depends
-    on (the method's name, the model, the clock, the delay and frame period, the envelope): the built-in designs
+    on (the method's name, the model, the clock, the delay and frame period, the envelope, the w2
+    deadband's quantum): the built-in designs
     are deterministic (the same inputs give the same set in a fresh process or after others,
     on one BLAS thread: tests/ocm/test_determinism.py), so the runs of a fleet on the same
     design model share it. User methods (``module:function``) and ``pareto`` (its target and
