@@ -9,9 +9,10 @@
 - Designs for first modes 2..20 Hz and three inertia pairs, convex and by differential
   evolution (``design_best`` keeps the better): drive-train damping and modulus margin on the
   nominal plant, time; the convex re-design of a drifted plant with the problem already built,
-  started from the active controller: time.
+  as the OCM's cognitive layer does it (started from the active set: its observer gains and its
+  controller), and the same with the observer screened again: time.
 
-Usage: python benchmarks/cognitive.py   (prints one JSON object)
+Usage: python benchmarks/cognitive.py [--save]   (prints one JSON object; --save: benchmarks/results/cognitive-DATE.json)
 """
 
 from __future__ import annotations
@@ -103,9 +104,15 @@ def design() -> dict:
             ps, rep, res = found.parameter_set, found.report, found.diagnostics["convex"]
             t1 = time.perf_counter()
             p2 = p.scaled(C=0.85, backlash=1.5)
-            found = ds.design_convex(p2, ts, N, designer=des, start=ps.controller, zeta_ref=res.zeta_ref)
+            # the OCM's re-design from the active set (ocm.layers.cognitive.Reidentify): its
+            # observer gains and its controller as the start, on the drifted model
+            found = ds.design_convex(p2, ts, N, designer=des, L=ds.observer_gains(ps), start=ps.controller,
+                                     zeta_ref=res.zeta_ref)  # fmt: skip
             ps2, rep2, res2 = found.parameter_set, found.report, found.diagnostics["convex"]
             t2 = time.perf_counter()
+            # the same with the observer chosen again (the screening of the Kalman candidates)
+            ds.design_convex(p2, ts, N, designer=des, start=ps.controller, zeta_ref=res.zeta_ref)
+            screened_s = time.perf_counter() - t2
             t3 = time.perf_counter()
             found = ds.design_parameter_set(p, ts, N, maxiter=40)
             ps_de, rep_de = found.parameter_set, found.report
@@ -116,15 +123,25 @@ def design() -> dict:
                          "modulus_margin": round(rep.modulus_margin[0], 3), "corner_zeta_min": round(min(rep.drive_train_damping[1:]), 3),
                          "corner_margin_min": round(min(rep.modulus_margin[1:]), 3), "design_s": round(t1 - t0, 2),
                          "redesign_s": round(t2 - t1, 2), "redesign_zeta": round(rep2.drive_train_damping[0], 3),
-                         "redesign_margin": round(rep2.modulus_margin[0], 3)})  # fmt: skip
+                         "redesign_margin": round(rep2.modulus_margin[0], 3),
+                         "redesign_dead_zone_met": bool(rep2.dead_zone["met"]),
+                         "redesign_screened_s": round(screened_s, 2)})  # fmt: skip
     met = [r for r in rows if r["zeta"] >= 0.5 and r["modulus_margin"] >= 0.495]
     met_de = [r for r in rows if r["de_zeta"] >= 0.5 and r["de_margin"] >= 0.495]
     met_best = [r for r in rows if max(r["zeta"] if r["modulus_margin"] >= 0.495 else 0, r["de_zeta"] if r["de_margin"] >= 0.495 else 0) >= 0.5]
     return {"designs": rows, "met_zeta_0.5_margin_0.5": {"convex": f"{len(met)} of {len(rows)}",
                                                          "differential_evolution": f"{len(met_de)} of {len(rows)}",
                                                          "design_best": f"{len(met_best)} of {len(rows)}"},
-            "max_redesign_s": max(r["redesign_s"] for r in rows)}  # fmt: skip
+            "max_redesign_s": max(r["redesign_s"] for r in rows),
+            "max_redesign_screened_s": max(r["redesign_screened_s"] for r in rows)}  # fmt: skip
 
 
 if __name__ == "__main__":
-    print(json.dumps({"identification": identification(), "design": design()}, indent=1))
+    out = {"identification": identification(), "design": design()}
+    text = json.dumps(out, indent=1)
+    print(text)
+    if "--save" in sys.argv:
+        import datetime
+
+        path = Path(__file__).resolve().parent / "results" / f"cognitive-{datetime.date.today().isoformat()}.json"
+        path.write_text(text + "\n")

@@ -275,6 +275,12 @@ class ExperimentConfig(Model):
         return self
 
     @model_validator(mode="after")
+    def _w2_deadband(self) -> "ExperimentConfig":
+        if self.ocm.w2_deadband and not self.sensors.w2_quantisation_rad_s > 0.0:
+            raise ValueError("ocm.w2_deadband needs the wheel speed's quantum: sensors.w2_quantisation_rad_s is 0")
+        return self
+
+    @model_validator(mode="after")
     def _life(self) -> "ExperimentConfig":
         if self.aging is None:
             return self

@@ -103,6 +103,7 @@ def test_nothing_is_written_into_an_existing_folder_without_overwrite(results):
     ("[[scenario]]\nname = 'a'\n[[scenario]]\nname = 'a'\n", "used twice"),
     ("[[scenario]]\nname = 'a'\nduration_s = 2.0\nfaults = [{kind = 'w2_lost', time_s = 5.0}]\n", "faults[0].time_s"),
     ("[[scenario]]\nname = 'a'\nfaults = [{kind = 'w3_gone', time_s = 1.0}]\n", "scenario[0].faults[0].kind"),
+    ("[sensors]\nw2_quantisation_rad_s = 0.0\n[ocm]\nw2_deadband = true\n", "sensors.w2_quantisation_rad_s is 0"),
 ])  # fmt: skip
 def test_bad_configs_exit_2_naming_the_key(tmp_path, text, needle):
     p = tmp_path / "bad.toml"
