@@ -19,6 +19,7 @@ def test_readme_python_blocks_run():
     assert ident.identifiable and abs(ident.params["stiffness_Nm_per_rad"] / 150.45663598105114 - 1) < 0.01
     assert ns["report"].modulus_margin[0] >= 0.49 and ns["report"].drive_train_damping[0] >= 0.5
     assert ns["front"].chosen in ns["front"].front
+    assert ns["banded_dz"].met and ns["banded"].observer.w2_deadband_rad_s == 0.25
     assert abs(ns["sm"] - ns["report"].modulus_margin[0]) < 1e-4 and len(ns["poles"]) > 10
     fixed = ns["life"].summary["modes"]["fixed"]
     assert ns["ep"]["epoch"].size == 2 and fixed["loss_end_damping_ratio"] == pytest.approx(
