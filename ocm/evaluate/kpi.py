@@ -26,7 +26,7 @@ from scipy.signal import welch
 
 from sim.analysis import decay_time, mode_lowpass, oscillation, peak_envelope
 
-__all__ = ["spectrum", "band_of", "damping_kpis", "settling_times", "run_settling_times", "stationary_torque_change", "SETTLING_LEVEL",
+__all__ = ["spectrum", "band_of", "damping_kpis", "mode_period_ticks", "mode_envelope", "settling_times", "run_settling_times", "stationary_torque_change", "SETTLING_LEVEL",
            "quasi_static_gear_torque", "peak_headroom_db"]
 
 
@@ -88,6 +88,18 @@ def quasi_static_gear_torque(T_mot: np.ndarray, T_load: np.ndarray, J1_kgm2: flo
 SETTLING_LEVEL = 0.05
 
 
+def mode_period_ticks(f0_hz: float, ts: float) -> int:
+    """The first mode's period in ticks (at least 1)."""
+    return max(1, int(round(1.0 / (f0_hz * ts))))
+
+
+def mode_envelope(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
+    """The envelope the settling time reads: ``x`` (the mode's oscillation) low-passed at 2 f0
+    (:func:`sim.analysis.mode_lowpass`) and drawn through the peaks of its half-waves
+    (:func:`sim.analysis.peak_envelope`)."""
+    return peak_envelope(mode_lowpass(x, ts, f0_hz), ts, f0_hz)
+
+
 def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: float, level: float = SETTLING_LEVEL,
                    min_step_Nm: float = 5.0, reference: np.ndarray | None = None) -> np.ndarray:
     """For each driver step: time from its start until the envelope of the first mode's
@@ -109,7 +121,7 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
     two periods after the ramp. Without it, the oscillation is :func:`sim.analysis.oscillation`'s
     (T_gear less its one-period moving mean, which smears the step over a period), and the
     first peak is taken from one period after the ramp on."""
-    period = max(1, int(round(1.0 / (f0_hz * ts))))
+    period = mode_period_ticks(f0_hz, ts)
     T_gear = np.asarray(T_gear, dtype=float)
     if reference is None:
         x = oscillation(T_gear, ts, f0_hz)
@@ -117,7 +129,7 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
     else:
         x = T_gear - np.asarray(reference, dtype=float)
         skip = 0
-    env = peak_envelope(mode_lowpass(x, ts, f0_hz), ts, f0_hz)
+    env = mode_envelope(x, ts, f0_hz)
     Td = np.asarray(T_driver, dtype=float)
     steps = _steps(Td, ts, min_step_Nm)
     moving = _moving(Td, ts)

@@ -157,12 +157,11 @@ def tip_in_residual(run: dict, ts: float, f0_hz: float, inertias_kgm2: tuple[flo
     edge), in Nm. Where the settling time is the probe's length, this says what is left: a
     decay still running (without control) or an oscillation the loop keeps up (a forced one,
     e.g. from the quantised wheel speed in frames)."""
-    from ocm.evaluate.kpi import quasi_static_gear_torque
-    from sim.analysis import mode_lowpass, peak_envelope
+    from ocm.evaluate.kpi import mode_envelope, mode_period_ticks, quasi_static_gear_torque
 
     x = np.asarray(run["T_gear_Nm"], float) - quasi_static_gear_torque(run["T_mot_Nm"], run["T_load_Nm"], *inertias_kgm2)
-    env = peak_envelope(mode_lowpass(x, ts, f0_hz), ts, f0_hz)
-    end = env.size - 2 * max(1, int(round(1.0 / (f0_hz * ts))))
+    env = mode_envelope(x, ts, f0_hz)
+    end = env.size - 2 * mode_period_ticks(f0_hz, ts)
     seg = env[max(0, end - int(round(tail_s / ts))) : end]
     if seg.size == 0:
         raise ValueError(f"a record of {env.size * ts:.3f} s has no tail of {tail_s} s before its edge")

@@ -16,7 +16,7 @@ from cognitive.identify import Record, design_prbs, identify
 from cognitive.pareto import OBJECTIVES, TargetVector, design_pareto, evaluate
 from controller.params import Envelope, ParameterSet
 from ocm import loop as lp
-from ocm.config import BUILTIN_DESIGNS, ConfigError, ExperimentConfig
+from ocm.config import BUILTIN_DESIGNS, ExperimentConfig
 from ocm.evaluate.paper import corner_plant
 from ocm.jobs.identification import simulated_record
 from ocm.layers.analysis import ModelAnalysis
@@ -92,9 +92,7 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     target = TargetVector(**oc.target.model_dump())
     objectives = user_objectives(cfg, search_path)
     frames = cfg.sensors.w2_frame_period_samples
-    quantum = cfg.sensors.w2_quantisation_rad_s if oc.w2_deadband else None
-    if quantum is not None and not quantum > 0.0:
-        raise ConfigError("[ocm] w2_deadband needs the wheel speed's quantum: [sensors] w2_quantisation_rad_s is 0")
+    quantum = cfg.sensors.w2_quantisation_rad_s if oc.w2_deadband else None  # > 0: the config's validator
     design = design_method(oc.design, target, objectives, search_path, frames, quantum)
     believed = cfg.nominal_plant
     ident = ident_doc = None
