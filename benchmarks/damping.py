@@ -2,9 +2,11 @@
 the paper scenario's plant, run on the nonlinear loop (backlash, CAN delay, w2 quantisation,
 the envelope) over the seed's drive, without and with control.
 
-Reports, as one JSON object per design: the default method (``convex``), and beside it the
-differential-evolution design (``evolution``) without and with the seed's backlash model in
-the observer: the linear design report (with the dead-zone condition), the KPIs on the nominal
+Reports, as one JSON object per design: the default method (``convex``) with the w2 deadband
+on the wheel speed's quantum as the OCM's sets get it (``[ocm] w2_deadband``, on by default
+where there is a quantum), the same design with the linear w2 correction, and beside them the
+differential-evolution design (``evolution``, deadband too) without and with the seed's
+backlash model in the observer: the linear design report (with the dead-zone condition), the KPIs on the nominal
 plant, on the four corners J2 x (0.7 | 1.3), C x (0.7 | 1.3) with the backlash doubled (the
 design unchanged), on the extended validation model (tyre with relaxation, progressive
 stiffness, contact damping, friction, ripple), and the growth of the oscillation at the
@@ -24,11 +26,14 @@ with the peak's headroom (``ocm.evaluate.kpi.peak_headroom_db``: the uncontrolle
 driver-forced shaft torque in the band, about the most any damping could take off).
 ``--save`` writes benchmarks/results/damping-grid-DATE.json and docs/figures/damping_grid.png.
 
-With ``--grid --w2-deadband``: the same grid with the w2 deadband the dead-zone condition allows
-(``[ocm] w2_deadband``); ``--compare BEFORE.json AFTER.json`` prints the two as one markdown table.
+The grid's designs are the OCM's: ``convex`` with the w2 deadband the dead-zone condition
+allows (``[ocm] w2_deadband``, the default where the wheel speed has a quantum); with
+``--grid --linear`` the same grid with the linear w2 correction (``--save``:
+damping-grid-linear-DATE.json); ``--compare BEFORE.json AFTER.json`` prints two grids as one
+markdown table.
 
-Usage: python benchmarks/damping.py [--quick] [--general | --grid [--w2-deadband] [--save] | --figure GRID.json |
-       --compare BEFORE.json AFTER.json]   (quick: fewer design iterations)
+Usage: python benchmarks/damping.py [--quick] [--general | --grid [--linear] [--save] | --figure GRID.json |
+       --table GRID.json | --compare BEFORE.json AFTER.json]   (quick: fewer design iterations)
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ from cognitive import design as ds  # noqa: E402
 from controller.params import Envelope  # noqa: E402
 from ocm.evaluate.kpi import peak_headroom_db  # noqa: E402
 from ocm.evaluate.paper import corner_plant, damping_report, extended_plant, paper_runs, paper_setup  # noqa: E402
+from ocm.layers.methods import with_w2_deadband  # noqa: E402
 
 KEYS = ("f0_hz", "uncontrolled_peak_hz", "peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db",
         "settling_time_s", "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm")  # fmt: skip
@@ -59,16 +65,19 @@ def measure(quick: bool) -> list[dict]:
     p = ds.NominalPlant.from_plant(plant)
     out = []
     env = Envelope(T_ctrl_max_Nm=100.0)
-    variants = {
-        "convex": lambda: ds.design_convex(p, timing.sample_time_s, N, envelope=env),  # the default method
-        "evolution": lambda: ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40, envelope=env),
-        "evolution, observer backlash": lambda: ds.design_parameter_set(
+    q = sensors.w2_quantisation_rad_s
+    variants = {  # (design, with the OCM's w2 deadband)
+        "convex": (lambda: ds.design_convex(p, timing.sample_time_s, N, envelope=env), True),  # the default method
+        "convex, linear w2 correction": (lambda: ds.design_convex(p, timing.sample_time_s, N, envelope=env), False),
+        "evolution": (lambda: ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40,
+                                                      envelope=env), True),
+        "evolution, observer backlash": (lambda: ds.design_parameter_set(
             p, timing.sample_time_s, N, maxiter=20 if quick else 40, targets=ds.DesignTargets(observer_backlash="model"),
-            envelope=env),
+            envelope=env), True),
     }  # fmt: skip
-    for variant, make in variants.items():
+    for variant, (make, banded) in variants.items():
         t0 = time.perf_counter()
-        found = make()
+        found = with_w2_deadband(make(), p, q) if banded else make()
         ps, rep = found.parameter_set, found.report
         design_s = time.perf_counter() - t0
         res = {"variant": variant, "design_s": round(design_s, 2), "provenance": ps.provenance,
@@ -127,14 +136,15 @@ GRID_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess
 
 
 def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int = 10, motor_hz: float = 40.0,
-              backlash: float = 0.02, jitter: int = 0, w2_deadband: bool = False) -> dict:
+              backlash: float = 0.02, jitter: int = 0, w2_deadband: bool = True) -> dict:
     """One drive train of the grid: the paper's with its first mode at ``f0`` (stiffness
     scaled), J1 = ``ratio`` times the effective J2 if given, the CAN delay, frame period and
     jitter of the wheel speed, the torque loop's bandwidth and the backlash; the default design
     (``convex``, on the true model and the frame period, no identification: with frames of
     more than a tick its observer corrects at their arrivals) and the nonlinear loop's KPIs.
-    ``w2_deadband``: the design's set with the w2 deadband the dead-zone condition allows
-    (``[ocm] w2_deadband``, :func:`ocm.layers.methods.with_w2_deadband`)."""
+    ``w2_deadband``: the design's set with the w2 deadband the dead-zone condition allows, as the
+    OCM designs it (``[ocm] w2_deadband``, :func:`ocm.layers.methods.with_w2_deadband`); false:
+    the linear w2 correction."""
     import warnings
 
     from sim.plant import effective_J2, first_mode_hz
@@ -153,8 +163,6 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
         found = ds.design_convex(ds.NominalPlant.from_plant(plant), timing.sample_time_s, delay,
                                  envelope=Envelope(T_ctrl_max_Nm=100.0), frame_period_samples=frame)  # fmt: skip
         if w2_deadband:
-            from ocm.layers.methods import with_w2_deadband
-
             found = with_w2_deadband(found, ds.NominalPlant.from_plant(plant), sensors.w2_quantisation_rad_s)
     design_s = time.perf_counter() - t0
     rep = found.report
@@ -175,10 +183,10 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
     return res
 
 
-def measure_grid(w2_deadband: bool = False) -> dict:
+def measure_grid(w2_deadband: bool = True) -> dict:
     cases = [dict(f0=f0, frame=fr) for fr in GRID_FRAMES for f0 in GRID_F0]
     cases += [dict(f0=f0, **v) for v in GRID_VARIANTS.values() for f0 in GRID_VARIANT_F0]
-    out = {"date": datetime.date.today().isoformat(), "method": "convex (the default)" + (", w2 deadband" if w2_deadband else ""),
+    out = {"date": datetime.date.today().isoformat(), "method": "convex (the default), " + ("w2 deadband" if w2_deadband else "linear w2 correction"),
            "w2_deadband": w2_deadband, "cases": []}  # fmt: skip
     t0 = time.perf_counter()
     for c in cases:
@@ -221,6 +229,39 @@ def compare_table(before: dict, after: dict) -> str:
     return "\n".join(rows)
 
 
+def grid_tables(res: dict) -> str:
+    """The README's two tables of a saved grid: first modes over frame periods, then the
+    variants one factor at a time (every figure from the grid's JSON)."""
+    variant_of = {tuple(sorted(v.items())): name for name, v in GRID_VARIANTS.items()}
+    head = ("| {} | {} | dead-zone condition (OCM) | w2 deadband | band / at f0 | headroom | out of band | settling | "
+            "zero crossings | max T_ctrl | design |")  # fmt: skip
+    sep = "|---" * 11 + "|"
+    main, var = [head.format("first mode", "wheel speed every"), sep], [head.format("variant", "first mode"), sep]
+
+    def figures(c):
+        k = c["design_on_loop"]
+        cond = "met" if c["dead_zone_met"] else "**not met: off**"
+        return (f"{cond} | {c.get('w2_deadband_depth', 0.0):g} | {k['peak_reduction_db']:.1f} / {k['peak_reduction_at_f0_db']:.1f} dB | "
+                f"{k['peak_headroom_db']:.1f} dB | {k['out_of_band_excess_db']:.1f} dB | {k['settling_time_s']:.3f} s | "
+                f"{k['crossing_growth_max']:.2f} | {k['max_abs_T_ctrl_Nm']:.0f} Nm | {c['design_s']:.1f} s |")  # fmt: skip
+
+    for c in res["cases"]:
+        given = {"ratio": c["J1_over_J2"], "delay": c["delay_ms"], "motor_hz": c["torque_loop_hz"],
+                 "backlash": c["backlash_rad"], "frame": c["frame_ms"], "jitter": c["jitter_ms"]}  # fmt: skip
+        base = {"ratio": None, "delay": 10, "motor_hz": 40.0, "backlash": 0.02, "frame": c["frame_ms"], "jitter": 0}
+        changed = {k: v for k, v in given.items() if k != "ratio" and v != base[k]}
+        if abs(c["J1_over_J2"] - 0.0583) > 0.01:
+            changed["ratio"] = round(c["J1_over_J2"], 2)
+        if c["jitter_ms"]:
+            changed["frame"] = c["frame_ms"]
+        if not changed:
+            main.append(f"| {c['f0_hz']:g} Hz | {c['frame_ms']} ms | " + figures(c))
+        else:
+            name = variant_of.get(tuple(sorted(changed.items())), ", ".join(f"{k} {v:g}" for k, v in changed.items()))
+            var.append(f"| {name} | {c['f0_hz']:g} Hz | " + figures(c))
+    return "\n".join(main) + "\n\n" + "\n".join(var)
+
+
 def grid_figure(res: dict, path: Path) -> None:
     """Band damping (dB) over the first mode, one line per frame period; open markers where the
     design does not hold the dead-zone condition (the OCM keeps damping off there)."""
@@ -260,18 +301,20 @@ if __name__ == "__main__":
     if "--figure" in sys.argv:  # the figure again from a saved grid: --figure RESULTS.json
         grid_figure(json.loads(Path(sys.argv[sys.argv.index("--figure") + 1]).read_text()),
                     Path(__file__).resolve().parent.parent / "docs" / "figures" / "damping_grid.png")  # fmt: skip
+    elif "--table" in sys.argv:  # the README's tables of a saved grid: --table RESULTS.json
+        print(grid_tables(json.loads(Path(sys.argv[sys.argv.index("--table") + 1]).read_text())))
     elif "--compare" in sys.argv:  # a markdown table of two saved grids: --compare BEFORE.json AFTER.json
         i = sys.argv.index("--compare")
         print(compare_table(*(json.loads(Path(a).read_text()) for a in sys.argv[i + 1 : i + 3])))
     elif "--grid" in sys.argv:
-        db = "--w2-deadband" in sys.argv
+        db = "--linear" not in sys.argv
         res = measure_grid(w2_deadband=db)
         text = json.dumps(res, indent=1)
         print(text)
         if "--save" in sys.argv:
             root = Path(__file__).resolve().parent
-            (root / "results" / f"damping-grid{'-w2-deadband' if db else ''}-{res['date']}.json").write_text(text + "\n")
-            if not db:  # the README's figure is the default's
+            (root / "results" / f"damping-grid{'' if db else '-linear'}-{res['date']}.json").write_text(text + "\n")
+            if db:  # the README's figure is the default's
                 grid_figure(res, root.parent / "docs" / "figures" / "damping_grid.png")
     else:
         print(json.dumps(measure_general(quick) if "--general" in sys.argv else measure(quick), indent=1))

@@ -109,9 +109,10 @@ class OCMConfig(Model):
     design: str = Field("convex", min_length=1, description="convex | evolution | best | pareto | module:function")
     target: TargetConfig = TargetConfig()
     pareto_report: bool = Field(False, description="with another design method: the Pareto set beside it in the report")
-    w2_deadband: bool = Field(False, description="every set the OCM designs (first, re-designs, the oracle's) takes "
-                              "wheel-speed errors within half the [sensors] quantum at a fraction, as deep as the "
-                              "dead-zone condition allows (cognitive.design.w2_deadband_set)")
+    w2_deadband: bool | None = Field(None, description="every set the OCM designs (first, re-designs, the oracle's) takes "
+                                        "wheel-speed errors within half the [sensors] quantum at a fraction, as deep as the "
+                                        "dead-zone condition allows (cognitive.design.w2_deadband_set); default: where "
+                                        "[sensors] has a quantum")
     T_ctrl_max_Nm: float = Field(100.0, gt=0.0, le=1.0e4)
     rate_limit_Nm_per_s: float = Field(2.0e4, gt=0.0, le=1.0e9)
     supervisor_period_samples: int = Field(10, ge=1, le=100000, strict=True)
@@ -304,6 +305,14 @@ class ExperimentConfig(Model):
     def is_fleet(self) -> bool:
         """A sweep or a Monte Carlo fleet: several runs."""
         return bool(self.sweep) or self.monte_carlo is not None
+
+    @property
+    def w2_deadband_quantum(self) -> float | None:
+        """The wheel speed's quantum the OCM's sets put their w2 deadband on (half of it), or
+        ``None``: ``[ocm] w2_deadband`` as given, by default on where ``[sensors]`` has a quantum."""
+        q = self.sensors.w2_quantisation_rad_s
+        on = self.ocm.w2_deadband if self.ocm.w2_deadband is not None else q > 0.0
+        return q if on else None
 
     @property
     def nominal_plant(self) -> PlantConfig:

@@ -27,9 +27,10 @@ def design_file(cfg: ExperimentConfig, out: Path, identification: Path | None = 
     the set does not hold the dead-zone condition. ``w2_deadband``: the set's w2 correction
     gets a deadband of half the ``[sensors]`` quantum, as deep as the dead-zone condition
     allows (:func:`cognitive.design.w2_deadband_set`; none where it allows none); default
-    ``[ocm] w2_deadband``."""
-    w2_deadband = cfg.ocm.w2_deadband if w2_deadband is None else w2_deadband
-    if w2_deadband and not cfg.sensors.w2_quantisation_rad_s > 0.0:
+    ``[ocm] w2_deadband`` (on where ``[sensors]`` has a quantum)."""
+    if w2_deadband is None:
+        w2_deadband = cfg.w2_deadband_quantum is not None
+    elif w2_deadband and not cfg.sensors.w2_quantisation_rad_s > 0.0:
         raise ConfigError("--w2-deadband needs the wheel speed's quantum: [sensors] w2_quantisation_rad_s is 0")
     model = cfg.nominal_plant
     taken = {}

@@ -59,7 +59,7 @@ from ocm.evaluate.paper import mode_hz
 from cognitive import design as ds
 from controller.params import ParameterSet
 from ocm.jobs.setup import setup, uncontrolled
-from ocm.layers.methods import as_design_result, with_w2_deadband
+from ocm.layers.methods import as_design_result, finish_design
 from ocm.layers.records import LayersState
 from ocm.plugins import PluginError, import_plugins, load_callable, search_path_of
 from ocm.report.life import life_report
@@ -127,14 +127,13 @@ def oracle_design(su, truth: PlantConfig, prev: OracleDesign | None) -> OracleDe
     # on the same drive train), keyed by all they depend on (not pareto: its target and
     # objectives are the method's own; not a plug-in)
     cacheable = cfg.ocm.design in BUILTIN_DESIGNS and cfg.ocm.design != "pareto"
-    key = (cfg.ocm.design, nominal, ts, N, frames, su.envelope, prev.parameter_set.id if warm else None, cfg.ocm.w2_deadband)
+    key = (cfg.ocm.design, nominal, ts, N, frames, su.envelope, prev.parameter_set.id if warm else None, cfg.w2_deadband_quantum)
     ps = _ORACLE_DESIGNS.get(key) if cacheable else None
     if ps is None:
         if warm:
             r = ds.design_convex(nominal, ts, N, start=prev.parameter_set.controller, envelope=su.envelope,
                                  frame_period_samples=frames)  # fmt: skip
-            if cfg.ocm.w2_deadband:  # as the setup's method (su.design) gives it
-                r = with_w2_deadband(r, nominal, cfg.sensors.w2_quantisation_rad_s)
+            r = finish_design(su.design, r, nominal)  # as the setup's method gives its sets
         else:
             r = as_design_result(su.design(nominal, ts, N, su.envelope), cfg.ocm.design)
         ps = r.parameter_set

@@ -76,8 +76,7 @@ class Setup:
         oc = self.config.ocm
         return Reidentify(self.model, self.config.sensors, self.config.timing, self.design, self.envelope,
                           window_s=oc.identification_window_s, latency_s=oc.decision_latency_s,
-                          spread=oc.uncertainty_spread, known=((self.ps0, self.report, self.model),),
-                          w2_deadband=oc.w2_deadband)  # fmt: skip
+                          spread=oc.uncertainty_spread, known=((self.ps0, self.report, self.model),))  # fmt: skip
 
 
 def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=()) -> Setup:
@@ -92,8 +91,7 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     target = TargetVector(**oc.target.model_dump())
     objectives = user_objectives(cfg, search_path)
     frames = cfg.sensors.w2_frame_period_samples
-    quantum = cfg.sensors.w2_quantisation_rad_s if oc.w2_deadband else None  # > 0: the config's validator
-    design = design_method(oc.design, target, objectives, search_path, frames, quantum)
+    design = design_method(oc.design, target, objectives, search_path, frames, cfg.w2_deadband_quantum)
     believed = cfg.nominal_plant
     ident = ident_doc = None
     if cfg.identification is not None:

@@ -60,7 +60,8 @@ def run_open_loop(cfg: ExperimentConfig, out: Path | None = None, decimation: in
 
 def run_paper_design(out: Path, method: str = OCMConfig.model_fields["design"].default) -> dict:
     """The paper scenario: the design of ``method`` (default: the OCM's default, ``[ocm]
-    design``, see :mod:`ocm.layers.methods`) for the paper plant with its 100 Nm envelope, then
+    design``, see :mod:`ocm.layers.methods`, with the w2 deadband on the wheel speed's quantum
+    as the OCM's sets get it by default, ``[ocm] w2_deadband``) for the paper plant with its 100 Nm envelope, then
     the seed's drive without and with it on the nonlinear loop. Writes summary.json (the
     method, KPIs against the targets, the design report), paramsets/<id>.json, CSV time series
     and figures (time series like the seed's Fig. 6/7, spectrum like Fig. 8, root locus like
@@ -71,7 +72,7 @@ def run_paper_design(out: Path, method: str = OCMConfig.model_fields["design"].d
     plant, sensors, timing = paper_setup()
     ts, N = timing.sample_time_s, sensors.w2_delay_samples
     nominal = ds.NominalPlant.from_plant(plant)
-    design = design_method(method)(nominal, ts, N, Envelope(T_ctrl_max_Nm=100.0))
+    design = design_method(method, w2_quantum_rad_s=sensors.w2_quantisation_rad_s)(nominal, ts, N, Envelope(T_ctrl_max_Nm=100.0))
     ps, rep = design.parameter_set, design.report
     (out / "paramsets" / f"{ps.id}.json").write_text(ps.model_dump_json(indent=2))
     off, on, k = paper_runs(plant, sensors, timing, ps)

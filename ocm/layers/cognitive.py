@@ -22,7 +22,7 @@ from cognitive.identify import IdentificationError, Record, identify_window, ope
 from controller.params import Envelope, ParameterSet
 from ocm.evaluate.paper import crossing_growth, tip_in_drive, with_and_without
 from ocm.layers.analysis import ModelAnalysis
-from ocm.layers.methods import DesignMethod, with_w2_deadband
+from ocm.layers.methods import DesignMethod, finish_design
 from ocm.layers.records import JobResult
 from reflective.gate import Candidate
 from sim.config import DriveConfig, PlantConfig, SensorConfig, StepsProfile, TimingConfig
@@ -106,7 +106,8 @@ class Reidentify:
     model is accepted and the monitor learns its baselines again. The re-designs: the active
     controller improved by the convex iteration started from it (a local method keeps what it
     has), and, when the active set does not hold its modulus margin on the identified model,
-    also ``design`` from scratch. ``known``: sets designed before (set, report, model), e.g. the
+    also ``design`` from scratch; the local re-design gets what ``design`` adds to its sets (a w2
+    deadband, :func:`ocm.layers.methods.finish_design`). ``known``: sets designed before (set, report, model), e.g. the
     first design, so that a job compares with the model a set was designed for.
 
     Configuration only: the state is a :class:`ReidentifyState`."""
@@ -114,10 +115,8 @@ class Reidentify:
     def __init__(self, nominal: PlantConfig, sensors: SensorConfig, timing: TimingConfig, design: DesignMethod,
                  envelope: Envelope, *, window_s: float = 10.0, latency_s: float = 0.5, min_change: float = 0.05,
                  spread: float = 0.3, min_margin: float = 0.45, min_improvement: float = 0.1,
-                 max_stationary: float = 1e-3, known: tuple = (), w2_deadband: bool = False):  # fmt: skip
+                 max_stationary: float = 1e-3, known: tuple = ()):  # fmt: skip
         self.nominal, self.sensors, self.timing = nominal, sensors, timing
-        #: the re-design from the active set gets the w2 deadband too (``design`` has it already)
-        self.w2_deadband = w2_deadband
         self.design, self.envelope, self.min_change, self.spread = design, envelope, min_change, spread
         self.min_margin, self.min_improvement, self.max_stationary = min_margin, min_improvement, max_stationary
         self.window_ticks = max(1, int(round(window_s / timing.sample_time_s)))
@@ -209,8 +208,7 @@ class Reidentify:
             # the active set's observer gains on the new model, from its controller: a local re-design
             r = ds.design_convex(nominal, ts, N, L=ds.observer_gains(active), start=active.controller, zeta_ref=1.0,
                                  envelope=self.envelope, frame_period_samples=active.observer.w2_frame_period_samples)  # fmt: skip
-            if self.w2_deadband:
-                r = with_w2_deadband(r, nominal, self.sensors.w2_quantisation_rad_s)
+            r = finish_design(self.design, r, nominal)  # as the design method gives its sets (a w2 deadband)
             options["from_active"] = (r.parameter_set, r.report)
             # the active set is scored on the identified model alone (score reads the nominal
             # plant's margin and damping; its corners and dead zone would cost a report of five)

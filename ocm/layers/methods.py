@@ -23,7 +23,7 @@ from controller.params import Envelope, ParameterSet
 from ocm.plugins import PluginError, load_callable
 
 __all__ = ["DesignMethod", "BUILTIN_METHODS", "ParetoDesign", "PluginDesign", "W2Deadband", "design_method", "as_design_result",
-           "with_w2_deadband"]
+           "finish_design", "with_w2_deadband"]
 
 #: (nominal model, sample time, CAN delay, envelope) -> DesignResult
 DesignMethod = Callable[[ds.NominalPlant, float, int, Envelope], ds.DesignResult]
@@ -115,7 +115,18 @@ class W2Deadband:
     quantum_rad_s: float
 
     def __call__(self, nominal: ds.NominalPlant, ts: float, N: int, envelope: Envelope) -> ds.DesignResult:
-        return with_w2_deadband(self.method(nominal, ts, N, envelope), nominal, self.quantum_rad_s)
+        return self.finish(self.method(nominal, ts, N, envelope), nominal)
+
+    def finish(self, result: ds.DesignResult, nominal: ds.NominalPlant) -> ds.DesignResult:
+        return with_w2_deadband(result, nominal, self.quantum_rad_s)
+
+
+def finish_design(method: DesignMethod, result: ds.DesignResult, nominal: ds.NominalPlant) -> ds.DesignResult:
+    """What ``method`` adds to the sets it designs, added to ``result``, a set designed for
+    ``nominal`` outside it (the OCM's local re-design from the active set, the oracle's warm
+    re-design): the w2 deadband of a :class:`W2Deadband` method; ``result`` itself otherwise."""
+    finish = getattr(method, "finish", None)
+    return finish(result, nominal) if finish is not None else result
 
 
 def design_method(name: str, target: TargetVector | None = None, objectives: dict | None = None,

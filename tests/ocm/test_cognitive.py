@@ -154,7 +154,7 @@ def test_with_w2_deadband_the_re_designs_carry_it_too():
     active = first.parameter_set
     assert active.observer.w2_deadband_depth == 0.5 and first.diagnostics["w2_deadband"]["depth"] == 0.5
     assert active.id == ds.parameter_set_id(active) and "w2 deadband 0.25 rad/s" in active.provenance
-    cog = Reidentify(plant, sensors, timing, design=method, envelope=Envelope(T_ctrl_max_Nm=100.0), w2_deadband=True)
+    cog = Reidentify(plant, sensors, timing, design=method, envelope=Envelope(T_ctrl_max_Nm=100.0))
     model = plant.model_copy(update={"stiffness_Nm_per_rad": 0.8 * plant.stiffness_Nm_per_rad})
     options, scores = cog._options(NominalPlant.from_plant(model), model, active)
     redesign = options["from_active"][0]
