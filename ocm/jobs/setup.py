@@ -91,7 +91,8 @@ def setup(cfg: ExperimentConfig, truth: PlantConfig | None = None, search_path=(
     target = TargetVector(**oc.target.model_dump())
     objectives = user_objectives(cfg, search_path)
     frames = cfg.sensors.w2_frame_period_samples
-    design = design_method(oc.design, target, objectives, search_path, frames, cfg.w2_deadband_quantum)
+    quantum = cfg.w2_deadband_quantum  # the w2 deadband's, or None
+    design = design_method(oc.design, target, objectives, search_path, frames, quantum)
     believed = cfg.nominal_plant
     ident = ident_doc = None
     if cfg.identification is not None:

@@ -115,6 +115,20 @@ def test_bad_configs_exit_2_naming_the_key(tmp_path, text, needle):
     assert not (tmp_path / "out").exists()
 
 
+def test_the_w2_deadband_is_on_by_default_where_the_wheel_speed_has_a_quantum():
+    """``[ocm] w2_deadband`` unset: on where ``[sensors]`` has a quantum (the quantum is the
+    deadband's), off without one; given, as given. A sweep of the quantum resolves it per run
+    (the stored config keeps it unset)."""
+    assert parse_config({"sensors": {"w2_quantisation_rad_s": 0.5}}).w2_deadband_quantum == 0.5
+    assert parse_config({"sensors": {"w2_quantisation_rad_s": 0.0}}).w2_deadband_quantum is None
+    assert parse_config({"sensors": {"w2_quantisation_rad_s": 0.5}, "ocm": {"w2_deadband": False}}).w2_deadband_quantum is None
+    assert parse_config({"sensors": {"w2_quantisation_rad_s": 0.25}, "ocm": {"w2_deadband": True}}).w2_deadband_quantum == 0.25
+    cfg = parse_config({"sensors": {"w2_quantisation_rad_s": 0.5}})
+    assert cfg.model_dump(mode="json")["ocm"]["w2_deadband"] is None
+    swept = cfg.model_dump(mode="json") | {"sensors": cfg.sensors.model_dump(mode="json") | {"w2_quantisation_rad_s": 0.0}}
+    assert parse_config(swept).w2_deadband_quantum is None
+
+
 def test_plant_drift_innovation_and_warm_shadow():
     """set_plant changes the truth from the next tick (the run before is unchanged, the plant
     state carries over); the recorded innovation is w1_meas - w1_hat of the active observer,
