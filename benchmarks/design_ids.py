@@ -8,13 +8,21 @@ float64 exp, log, power, arctan2 have other implementations on AVX-512 than on A
 OpenBLAS picks its kernels by CPU. This prints the ids with what decides them, for the README's
 table; ``--check`` compares with that table and exits 1 where an id differs.
 
-    python benchmarks/design_ids.py [--check]
+``--cpu avx2`` runs it under an AVX2 machine's numerics on an AVX-512 one: numpy's AVX-512
+dispatch off (``NPY_DISABLE_CPU_FEATURES``) and OpenBLAS on its Zen kernels
+(``OPENBLAS_CORETYPE``). Checked against a real AVX2 AMD EPYC: the ids it gave on 2026-12-22
+(the README's "Haswell Zen" column then) came out the same for every example, so both columns
+can be measured on one machine.
+
+    python benchmarks/design_ids.py [--check] [--cpu avx2]
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,12 +43,29 @@ def numerics() -> dict:
         from numpy.core._multiarray_umath import __cpu_features__
     from threadpoolctl import threadpool_info
 
-    simd = sorted(f for f, on in __cpu_features__.items() if on and (f.startswith("AVX512") or f in ("AVX2", "FMA3")))
+    # (X86_V3 / X86_V4: numpy 2's dispatch levels, AVX2 and AVX-512; off where disabled)
+    simd = sorted(f for f, on in __cpu_features__.items() if on and (f.startswith(("AVX512", "X86_V")) or f in ("AVX2", "FMA3")))
     blas = sorted({str(i.get("architecture")) for i in threadpool_info() if i.get("user_api") == "blas"})
     return {"numpy_simd": " ".join(simd), "openblas_kernels": " ".join(blas)}
 
 
+def avx2_env() -> dict:
+    """The environment that gives an AVX2 machine's numerics here (see the module docstring)."""
+    try:  # numpy 2
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # numpy 1.26
+        from numpy.core._multiarray_umath import __cpu_features__
+    off = [f for f, on in __cpu_features__.items() if on and (f.startswith("AVX512") or f == "X86_V4")]
+    return {"NPY_DISABLE_CPU_FEATURES": " ".join(off), "OPENBLAS_CORETYPE": "Zen", "OCM_DESIGN_IDS_CPU": "avx2"}
+
+
 def main(argv: list[str]) -> int:
+    if "--cpu" in argv and os.environ.get("OCM_DESIGN_IDS_CPU") is None:
+        cpu = argv[argv.index("--cpu") + 1]
+        if cpu != "avx2":
+            print(f"--cpu: only avx2 can be had here, not {cpu!r}", file=sys.stderr)
+            return 2
+        return subprocess.call([sys.executable, __file__, *argv], env=dict(os.environ, **avx2_env()))
     out = {"numerics": numerics(), "designs": {}}
     for name in EXAMPLES:
         cfg = load_config(ROOT / "examples" / f"{name}.toml")

@@ -223,11 +223,11 @@ def test_ocm_design_with_frames_designs_for_them(tmp_path):
                                                                          "damping_Nms_per_rad", "backlash_half_width_rad"))
         + f"[sensors]\nw2_delay_samples = {N}\nw2_frame_period_samples = 10\n"
         + "[[scenario]]\nname = \"tip\"\nduration_s = 1.0\n")  # fmt: skip
-    r = CliRunner().invoke(app, ["design", str(tmp_path / "framed.toml"), "--out", str(tmp_path / "set.json")])
+    r = CliRunner().invoke(app, ["design", str(tmp_path / "framed.toml"), "--out", str(tmp_path / "set.json"), "--no-w2-deadband"])
     assert r.exit_code == 0, r.output
     doc = json.loads(r.output[: r.output.rindex("}") + 1])
     ps = ParameterSet.model_validate_json((tmp_path / "set.json").read_text())
-    assert ps.observer.w2_frame_period_samples == 10 and ps.id == doc["parameter_set"]
+    assert ps.observer.w2_frame_period_samples == 10 and ps.id == doc["parameter_set"] and ps.observer.w2_deadband_depth == 0.0
     assert doc["dead_zone"]["met"] is True and "warning" not in doc
     chk = DeadZoneCheck(ps, ds.with_corners(ds.NominalPlant.from_plant(plant)))
     assert chk.frames == 10 and chk(ps.controller).met
@@ -238,6 +238,9 @@ def test_ocm_design_with_frames_designs_for_them(tmp_path):
     db = ParameterSet.model_validate_json((tmp_path / "db.json").read_text())
     assert doc["w2_deadband"] == {"rad_s": 0.25, "depth": db.observer.w2_deadband_depth} and db.observer.w2_deadband_depth > 0
     assert db.id == doc["parameter_set"] != ps.id and "w2 deadband 0.25 rad/s" in db.provenance
+    # the default ([ocm] w2_deadband unset, a quantum in [sensors]): the same set
+    r = CliRunner().invoke(app, ["design", str(tmp_path / "framed.toml"), "--out", str(tmp_path / "default.json")])
+    assert r.exit_code == 0 and json.loads(r.output[: r.output.rindex("}") + 1])["parameter_set"] == db.id, r.output
     assert doc["dead_zone"]["met"] is True and DeadZoneCheck(db, ds.with_corners(ds.NominalPlant.from_plant(plant)))(
         db.controller).met  # fmt: skip
     (tmp_path / "exact.toml").write_text((tmp_path / "framed.toml").read_text().replace(

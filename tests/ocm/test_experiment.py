@@ -161,6 +161,8 @@ def test_plant_drift_innovation_and_warm_shadow():
 @pytest.mark.slow
 def test_pareto_design_picks_from_the_front_with_the_target_vector(tmp_path):
     import ocm
+    from cognitive.design import parameter_set_id
+    from controller.params import ParameterSet
     from ocm.layers.module import OCM
 
     assert ocm.OCM is OCM
@@ -170,7 +172,12 @@ def test_pareto_design_picks_from_the_front_with_the_target_vector(tmp_path):
                                                                      "ramp_s": 0.04}}]  # fmt: skip
     res = run(parse_config(cfg), tmp_path / "res")
     pa = res.summary["pareto"]
-    assert pa["chosen"] in pa["front"] and res.summary["initial_set"] == pa["sets"][pa["chosen"]]
+    # the OCM's first set is the chosen one with the w2 deadband (on by default: SMALL's wheel
+    # speed has a quantum); without the deadband's two fields it is the chosen set itself
+    first = ParameterSet.model_validate_json((tmp_path / "res" / "paramsets" / f"{res.summary['initial_set']}.json").read_text())
+    assert first.observer.w2_deadband_depth > 0.0
+    linear = first.model_copy(update={"observer": first.observer.model_copy(update={"w2_deadband_rad_s": 0.0, "w2_deadband_depth": 0.0})})
+    assert pa["chosen"] in pa["front"] and parameter_set_id(linear) == pa["sets"][pa["chosen"]]
     # comfort only: the chosen design has the best comfort on the front
     comfort = [pa["F"][i][pa["objectives"].index("comfort")] for i in pa["front"]]
     assert pa["F"][pa["chosen"]][pa["objectives"].index("comfort")] == min(comfort)

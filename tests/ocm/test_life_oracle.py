@@ -15,6 +15,7 @@ from cognitive import design as ds
 from controller.params import Envelope
 from ocm.evaluate.life import SETTLING_LEVEL, equivalent_damping_ratio, life_summary, tip_in_probe
 from ocm.jobs.life import moved, run_life
+from ocm.layers.methods import with_w2_deadband
 from ocm.store.life import read_epochs
 from reflective.supervisor import off_set
 from sim.aging import plant_at, vehicle_spread
@@ -53,6 +54,8 @@ def test_oracle_designs_for_the_truth_when_it_moved(oracle_life):
     env = Envelope(T_ctrl_max_Nm=cfg.ocm.T_ctrl_max_Nm, rate_limit_Nm_per_s=cfg.ocm.rate_limit_Nm_per_s)
     r = ds.design_convex(ds.NominalPlant.from_plant(truths[0]), cfg.timing.sample_time_s, cfg.sensors.w2_delay_samples,
                          envelope=env)  # fmt: skip
+    if cfg.w2_deadband_quantum is not None:  # as the OCM's sets get it (on by default with a quantum)
+        r = with_w2_deadband(r, ds.NominalPlant.from_plant(truths[0]), cfg.w2_deadband_quantum)
     ps = r.parameter_set if r.report.dead_zone.get("met", True) else off_set(r.parameter_set)
     assert ep["active_set"][orc][0] == ps.id
 
