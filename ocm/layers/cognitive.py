@@ -150,7 +150,7 @@ class Reidentify:
         """A set's :meth:`score` on the identified model holds the modulus margin ``min_margin``."""
         return self._complete(score) and score["modulus_margin"] >= self.min_margin
 
-    def choose(self, scores: dict[str, dict]) -> str | None:
+    def choose(self, scores: dict[str, dict], moved: bool = False) -> str | None:
         """The option with the shortest tip-in settling among those with the modulus margin
         ``min_margin`` and a stationary torque change (the mean T_ctrl over the steady drive
         after the tip-in, relative to the demand: a slow tail holds the driver back) within
@@ -158,7 +158,13 @@ class Reidentify:
         (it is healthy), also no more oscillation at zero crossings than it (10 % slack) and a
         rise time of the shaft torque after the tip-in at most 1.25 times its own (damping must
         not cost the response to the driver), and it stays unless the best beats its settling
-        by ``min_improvement`` (relative). None: no option qualifies."""
+        by ``min_improvement`` (relative). ``moved``: the identified model is not the one the
+        active set is for (a change of ``min_change`` or more); then the re-design from the
+        active set (its controller improved, its observer on the identified model) replaces it
+        where it qualifies and settles no slower, improvement or not: the set's model follows
+        the drive train (an observer left on a model 30 % off makes the monitor learn that
+        error as its baseline, and it would see the drift that follows only when the
+        innovation doubles again). None: no option qualifies."""
         ok = self._complete
         act = scores.get("active")
         healthy = act is not None and self.healthy(act)
@@ -178,8 +184,10 @@ class Reidentify:
             return None
         best = min(feas, key=lambda n: (feas[n]["tip_in_settling_time_s"], n != "active"))
         if "active" in feas and best != "active":
-            if feas[best]["tip_in_settling_time_s"] > (1.0 - self.min_improvement) * feas["active"]["tip_in_settling_time_s"]:
-                return "active"
+            t_act = feas["active"]["tip_in_settling_time_s"]
+            if feas[best]["tip_in_settling_time_s"] > (1.0 - self.min_improvement) * t_act:
+                rebased = feas.get("from_active")
+                return "from_active" if moved and rebased is not None and rebased["tip_in_settling_time_s"] <= t_act else "active"
         return best
 
 
@@ -261,7 +269,7 @@ class Reidentify:
         nominal = ds.NominalPlant.from_plant(model)
         options, scores = self._options(nominal, model, active)
         info["options"] = scores
-        name = self.choose(scores)
+        name = self.choose(scores, moved=bool(change))
         if name == "active" or name is None:
             return state, JobResult(None, info=info | {"outcome": "the active set stays: no re-design does better on the "
                                                        "identified model"}, accept_model=True)  # fmt: skip

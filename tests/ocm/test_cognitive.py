@@ -35,6 +35,19 @@ def test_a_healthy_active_set_stays_unless_an_option_is_clearly_better(cog):
     assert cog.choose({"design": _opt(0.10, margin=0.4), "active": _opt(0.31)}) == "active"
 
 
+def test_on_a_moved_model_the_active_set_re_based_on_it_replaces_it_where_it_is_no_worse(cog):
+    """The identified model moved (the job's change >= min_change): the re-design from the
+    active set, on that model, replaces the active set without the 10 % improvement a fresh
+    design needs, where it qualifies and settles no slower; not otherwise."""
+    opts = {"from_active": _opt(0.30), "active": _opt(0.31)}
+    assert cog.choose(opts) == "active" and cog.choose(opts, moved=True) == "from_active"
+    assert cog.choose({"design": _opt(0.30), "active": _opt(0.31)}, moved=True) == "active"  # a fresh design: 10 %
+    assert cog.choose({"from_active": _opt(0.32), "active": _opt(0.31)}, moved=True) == "active"  # slower
+    assert cog.choose({"from_active": _opt(0.30, cross=0.3), "active": _opt(0.31)}, moved=True) == "active"
+    # the best by 10 % still wins over the re-based set
+    assert cog.choose({"design": _opt(0.20), "from_active": _opt(0.30), "active": _opt(0.31)}, moved=True) == "design"
+
+
 def test_an_active_set_out_of_its_margin_is_replaced_even_by_a_slower_one(cog):
     sick = _opt(1.3, margin=0.43, rise=0.25, stat=5e-3)
     assert cog.choose({"design": _opt(0.4, rise=0.8, stat=2e-3), "from_active": _opt(0.34, rise=0.9, stat=4e-3),
