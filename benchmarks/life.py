@@ -47,10 +47,19 @@ def _files(out: Path) -> dict[str, bytes]:
     return {str(p.relative_to(out)): p.read_bytes() for p in fs}
 
 
+def _machine_speed() -> float | None:
+    """The tuned C reference's steps a second now (ocm.jobs.bench): this machine's speed varies
+    by a factor of 2 within an hour, so every wall time here is stated beside it."""
+    from ocm.jobs.bench import _tuned_c_reference
+
+    ref = _tuned_c_reference(10**7)
+    return ref["tuned_c_steps_per_s"] if ref else None
+
+
 def bench_life(tmp: Path) -> dict:
     from ocm.jobs.life import run_life
 
-    out: dict = {}
+    out: dict = {"tuned_c_steps_per_s_before": _machine_speed()}
     t = time.perf_counter()
     r = run_life(_life_cfg(300, ["adaptive"]), tmp / "adaptive", figures=False)
     out["adaptive_only"] = {"epochs": 300, "ticks": 300 * 60000, "wall_s": time.perf_counter() - t,
@@ -65,6 +74,7 @@ def bench_life(tmp: Path) -> dict:
                          "regret": r.summary.get("regret"), "target_adaptive_of_oracle_damping_ratio": 0.9,
                          "damping_ratio_end": {k: v["damping_ratio_end"] for k, v in m.items()},
                          "oracle_designs": m["oracle"]["oracle_designs"], "modes": m}  # fmt: skip
+    out["tuned_c_steps_per_s_after"] = _machine_speed()
     return out
 
 
