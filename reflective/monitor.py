@@ -187,6 +187,12 @@ def monitor_restart(st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> Mo
     return replace(st, x=x, z=z)
 
 
+def drift_baseline_learnt(st: MonitorState) -> bool:
+    """The drift check has its baseline: learnt since the last reset (a switch, an accepted
+    model), long enough after it."""
+    return math.isfinite(st.x[DB])
+
+
 def reset_baseline(st: MonitorState) -> MonitorState:
     """After a switch: learn the new set's gain again."""
     x = st.x.copy()

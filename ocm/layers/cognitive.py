@@ -155,7 +155,8 @@ class Reidentify:
         ``min_margin`` and a stationary torque change (the mean T_ctrl over the steady drive
         after the tip-in, relative to the demand: a slow tail holds the driver back) within
         ``max_stationary`` or 1.5 times the active set's. While the active set holds the margin
-        (it is healthy), also no more oscillation at zero crossings than it (10 % slack) and a
+        (it is healthy), also no more oscillation at zero crossings than it (10 % slack, times
+        how many times faster the option settles) and a
         rise time of the shaft torque after the tip-in at most 1.25 times its own (damping must
         not cost the response to the driver), and it stays unless the best beats its settling
         by ``min_improvement`` (relative). ``moved``: the identified model is not the one the
@@ -172,13 +173,17 @@ class Reidentify:
         # (10 % slack) or in its response to the driver (the rise time of the shaft torque after
         # the tip-in, 25 %): damping must not cost drivability. An active set out of its margin
         # is replaced by the best option that holds the margin, slower or not.
+        # (an option that settles k times faster may oscillate up to k times more at them: both
+        # are the oscillation's size after an event, relative to no control)
         cross_cap = 1.1 * act["crossing_growth"] + 0.02 if healthy else math.inf
         rise_cap = 1.25 * act["rise_time_s"] + 0.02 if healthy else math.inf
         # a slow tail of G_c holds the driver's torque back for seconds
         stat_cap = max(self.max_stationary, 1.5 * abs(act["stationary_torque_change"])) if act is not None and ok(act) \
             else self.max_stationary  # fmt: skip
         feas = {n: v for n, v in scores.items() if ok(v) and v["modulus_margin"] >= self.min_margin
-                and v["crossing_growth"] <= cross_cap and abs(v["stationary_torque_change"]) <= stat_cap
+                and v["crossing_growth"] <= cross_cap * max(1.0, act["tip_in_settling_time_s"] / max(v["tip_in_settling_time_s"], 1e-9)
+                                                             if healthy else 1.0)
+                and abs(v["stationary_torque_change"]) <= stat_cap
                 and v["rise_time_s"] <= rise_cap}  # fmt: skip
         if not feas:
             return None
@@ -223,12 +228,37 @@ class Reidentify:
             options["active"] = (active, ds.design_report(active, {"identified": nominal}))
         scores = {name: self.score(ps_, rep_, model, nominal.f0_hz) for name, (ps_, rep_) in options.items()}
         if "active" not in scores or not self.healthy(scores["active"]):
-            # a design from scratch only when the active set is out of its margin on the identified
-            # model: while it holds it, improving it locally is enough (and a fresh design costs seconds)
-            r = self.design(nominal, ts, N, self.envelope)
-            options["design"] = (r.parameter_set, r.report)
-            scores["design"] = self.score(*options["design"], model, nominal.f0_hz)
-        return options, {n: scores[n] for n in ("design", "from_active", "active") if n in scores}
+            # a design from scratch when the active set is out of its margin on the identified
+            # model; while it holds it, improving it locally comes first (a fresh design costs
+            # seconds), and the job asks for one only when that does not do (_with_design)
+            self._add_design(options, scores, nominal, model)
+        return options, self._ordered(scores)
+
+    def choose_or_design(self, options: dict, scores: dict, nominal: ds.NominalPlant, model: PlantConfig,
+                         moved: bool) -> tuple[str | None, dict]:  # fmt: skip
+        """:meth:`choose` among the options; where it keeps the active set (or finds none) on a
+        moved model without a fresh design among them, the design method's set for the
+        identified model is added (``options`` and ``scores`` in place) and the choice made
+        again: the active set's observer gains, chosen for the old model, may be what holds
+        its local re-design back (a damper that tore halves the stiffness), and a fresh design
+        is what the oracle has (it must still settle 10 % faster than the active set).
+        Returns the choice and the scores."""
+        name = self.choose(scores, moved=moved)
+        if moved and name in ("active", None) and "design" not in options:
+            self._add_design(options, scores, nominal, model)
+            scores = self._ordered(scores)
+            name = self.choose(scores, moved=moved)
+        return name, scores
+
+    @staticmethod
+    def _ordered(scores: dict) -> dict:
+        return {n: scores[n] for n in ("design", "from_active", "active") if n in scores}
+
+    def _add_design(self, options: dict, scores: dict, nominal: ds.NominalPlant, model: PlantConfig) -> None:
+        """The design method's set for the identified model from scratch, and its score."""
+        r = self.design(nominal, self.timing.sample_time_s, self.sensors.w2_delay_samples, self.envelope)
+        options["design"] = (r.parameter_set, r.report)
+        scores["design"] = self.score(*options["design"], model, nominal.f0_hz)
 
     @single_threaded
     def job(self, state: ReidentifyState, tick: int, window: dict[str, np.ndarray],
@@ -268,8 +298,8 @@ class Reidentify:
                                     accept_model=True)  # fmt: skip
         nominal = ds.NominalPlant.from_plant(model)
         options, scores = self._options(nominal, model, active)
+        name, scores = self.choose_or_design(options, scores, nominal, model, moved=bool(change))
         info["options"] = scores
-        name = self.choose(scores, moved=bool(change))
         if name == "active" or name is None:
             return state, JobResult(None, info=info | {"outcome": "the active set stays: no re-design does better on the "
                                                        "identified model"}, accept_model=True)  # fmt: skip

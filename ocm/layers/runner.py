@@ -42,8 +42,8 @@ from ocm.layers.cognitive import CognitiveLayer
 from ocm.layers.records import FAULTS, Job, LayersState, Proposal, Recentre, SupervisedRun
 from ocm.layers.shadow import Shadow, shadow_step, start_shadow
 from ocm.store.columns import OCM_RECORD, WINDOW_SIGNALS
-from reflective.monitor import (MonitorConfig, monitor_init, monitor_periods, monitor_restart, monitor_retune, monitor_step,
-                                observation, observation_flags, reset_baseline)
+from reflective.monitor import (MonitorConfig, drift_baseline_learnt, monitor_init, monitor_periods, monitor_restart,
+                                monitor_retune, monitor_step, observation, observation_flags, reset_baseline)
 from reflective.supervisor import Mode, Observe, Propose, RequestReidentification, Supervisor, SupervisorState, Swap
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 
@@ -101,6 +101,15 @@ class _Drive:
             self.cognitive_state = start.cognitive
             if self.cognitive_state is None and cognitive is not None:
                 self.cognitive_state = cognitive.initial_state()
+            sup = self.supervisor_state
+            if cognitive is not None and self.job is None and not pending and sup.mode in (Mode.NOMINAL, Mode.DEGRADED) \
+                    and sup.active.id != "off" and not drift_baseline_learnt(self.monitor_state):  # fmt: skip
+                # the last drive ended before the drift check had learnt the active set's
+                # baseline (a set switched in near its end): learnt now, it would take whatever
+                # drive train the vehicle comes back with (a life ages it between drives; a
+                # damper that tore meanwhile would be learnt as the set's own and never seen),
+                # so the model is checked first, with a job from the drive's start
+                self.job = Job("the drift check's baseline was not learnt before the last drive ended", self.tick0, self.tick0)
         self.n_log = len(self.supervisor_state.log)  # this drive's transitions are the log's from here
         first = initial
         if start is not None:  # the set in the loop: the active one, or the one a cross-fade was fading in

@@ -29,6 +29,10 @@ def test_a_healthy_active_set_stays_unless_an_option_is_clearly_better(cog):
     # better settling bought with a slower response or more oscillation at zero crossings: no
     assert cog.choose({"design": _opt(0.20, rise=0.5), "active": _opt(0.31)}) == "active"
     assert cog.choose({"design": _opt(0.20, cross=0.3), "active": _opt(0.31)}) == "active"
+    # more oscillation at zero crossings in proportion to a faster settling: yes (twice as fast,
+    # 0.341 against 0.29: a re-design after a damper tore), beyond it no
+    assert cog.choose({"design": _opt(0.288, cross=0.341), "active": _opt(0.564, cross=0.29)}) == "design"
+    assert cog.choose({"design": _opt(0.288, cross=0.75), "active": _opt(0.564, cross=0.29)}) == "active"
     # nor with a slow tail (stationary torque change beyond 0.1 % and 1.5 x the active's)
     assert cog.choose({"design": _opt(0.20, stat=5e-3), "active": _opt(0.31)}) == "active"
     # below the margin: never
@@ -46,6 +50,34 @@ def test_on_a_moved_model_the_active_set_re_based_on_it_replaces_it_where_it_is_
     assert cog.choose({"from_active": _opt(0.30, cross=0.3), "active": _opt(0.31)}, moved=True) == "active"
     # the best by 10 % still wins over the re-based set
     assert cog.choose({"design": _opt(0.20), "from_active": _opt(0.30), "active": _opt(0.31)}, moved=True) == "design"
+
+
+def test_on_a_moved_model_a_fresh_design_is_asked_for_only_when_the_active_set_would_stay():
+    """choose_or_design: the fresh design (seconds) only where the choice among the local
+    re-design and the active set keeps the active set on a moved model; taken where it beats
+    the active set by 10 %."""
+    plant, sensors, timing = paper_setup()
+
+    class Counted(Reidentify):
+        calls = 0
+
+        def _add_design(self, options, scores, nominal, model):
+            Counted.calls += 1
+            options["design"], scores["design"] = ("ps-fresh", None), _opt(self.fresh)
+
+    cog = Counted(plant, sensors, timing, design=None, envelope=Envelope())
+    nominal = NominalPlant.from_plant(plant)
+    cog.fresh = 0.2
+    opts = lambda: {"from_active": None, "active": None}  # noqa: E731
+    assert cog.choose_or_design(opts(), {"from_active": _opt(0.30), "active": _opt(0.31)}, nominal, plant, moved=True)[0] \
+        == "from_active" and Counted.calls == 0  # the re-based set does: no fresh design  # fmt: skip
+    name, scores = cog.choose_or_design(opts(), {"from_active": _opt(0.40), "active": _opt(0.31)}, nominal, plant, moved=True)
+    assert (name, Counted.calls, list(scores)) == ("design", 1, ["design", "from_active", "active"])
+    cog.fresh = 0.30  # 3 % faster only: the active set stays
+    assert cog.choose_or_design(opts(), {"from_active": _opt(0.40), "active": _opt(0.31)}, nominal, plant, moved=True)[0] \
+        == "active" and Counted.calls == 2  # fmt: skip
+    assert cog.choose_or_design(opts(), {"from_active": _opt(0.40), "active": _opt(0.31)}, nominal, plant, moved=False)[0] \
+        == "active" and Counted.calls == 2  # not moved: nothing asked  # fmt: skip
 
 
 def test_an_active_set_out_of_its_margin_is_replaced_even_by_a_slower_one(cog):
