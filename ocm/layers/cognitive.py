@@ -105,8 +105,8 @@ class Reidentify:
     nonlinear model with backlash, at a modulus margin and no worse at zero crossings): then the
     model is accepted and the monitor learns its baselines again. The re-designs: the active
     controller improved by the convex iteration started from it (a local method keeps what it
-    has), and, when the active set does not hold its modulus margin on the identified model,
-    also ``design`` from scratch; the local re-design gets what ``design`` adds to its sets (a w2
+    has), and, when the active set does not hold its modulus margin on the identified model or
+    the choice would keep it on a moved model (:meth:`choose_or_design`), also ``design`` from scratch; the local re-design gets what ``design`` adds to its sets (a w2
     deadband, :func:`ocm.layers.methods.finish_design`). ``known``: sets designed before (set, report, model), e.g. the
     first design, so that a job compares with the model a set was designed for.
 
@@ -230,7 +230,7 @@ class Reidentify:
         if "active" not in scores or not self.healthy(scores["active"]):
             # a design from scratch when the active set is out of its margin on the identified
             # model; while it holds it, improving it locally comes first (a fresh design costs
-            # seconds), and the job asks for one only when that does not do (_with_design)
+            # seconds), and the job asks for one only when that does not do (choose_or_design)
             self._add_design(options, scores, nominal, model)
         return options, self._ordered(scores)
 

@@ -205,3 +205,32 @@ def test_with_w2_deadband_the_re_designs_carry_it_too():
     redesign = options["from_active"][0]
     assert redesign.id != active.id and redesign.observer.w2_deadband_depth > 0.0
     assert options["from_active"][1].dead_zone["met"] and "from_active" in scores
+
+
+@pytest.mark.slow
+def test_a_drive_that_starts_without_the_sets_drift_baseline_checks_the_model_first():
+    """A drive ended before the drift check learnt the active set's baseline (here: a drive
+    shorter than its learning time): the next drive starts with a re-identification job from
+    its first tick; a drive that starts with the baseline learnt does not."""
+    import dataclasses
+
+    from ocm.config import parse_config
+    from ocm.jobs.setup import setup
+
+    drive = lambda d: {"name": "d", "duration_s": d, "driver": {"kind": "steps", "ramp_s": 0.04,  # noqa: E731
+                       "points": [[0.0, 0.0], [1.0, 60.0], [4.0, 20.0], [7.0, 80.0], [10.0, 20.0]]}}  # fmt: skip
+    cfg = parse_config({"plant": {"stiffness_Nm_per_rad": 183.08, "load": {"kind": "road"}}, "ocm": {"mode": "fixed"},
+                        "scenario": [drive(4.0), ]})  # fmt: skip
+    su = setup(cfg)
+    ocm_ = dataclasses.replace(su.fixed_ocm(), cognitive=su.cognitive())
+    short = ocm_.run(cfg.plant, cfg.sensors, cfg.timing, cfg.scenario[0])
+    assert not math.isfinite(short.end.monitor_state["drift_baseline"])  # 4 s: not learnt
+    long_sc = parse_config({"scenario": [drive(12.0)]}).scenario[0]
+    nxt = ocm_.run(cfg.plant, cfg.sensors, cfg.timing, long_sc, start=short.end)
+    assert nxt.jobs and nxt.jobs[0].reason.startswith("the drift check's baseline was not learnt")
+    assert nxt.jobs[0].requested == short.end.tick and nxt.jobs[0].done >= 0  # identified within the drive
+    assert nxt.jobs[0].info["outcome"] in ("not identifiable", "no drift (all changes < 5%)")  # nothing to re-design
+    learnt = ocm_.run(cfg.plant, cfg.sensors, cfg.timing, long_sc)
+    assert math.isfinite(learnt.end.monitor_state["drift_baseline"])
+    again = ocm_.run(cfg.plant, cfg.sensors, cfg.timing, long_sc, start=learnt.end)
+    assert not [j for j in again.jobs if j.reason.startswith("the drift check's baseline")]
