@@ -9,9 +9,11 @@
    kept, the shaft's damage, the oracle's designs.
 3. kill -9 at a random point of a life run through the CLI, then ``--resume``: every committed
    epoch kept and the epoch tables and Zarr chunks byte-identical to a run straight through.
-4. A 100-vehicle fleet (examples/fleet.toml, 100 vehicles, 10 epochs each in its four modes,
-   no end-of-line test drive) on 1 and on 2 local Dask workers: parallel efficiency (target
-   >= 80 %; issue 19: 85 %) and identical results.
+4. A 100-vehicle fleet (examples/fleet.toml, 100 vehicles or ``--vehicles``, 10 epochs each in
+   its four modes, no end-of-line test drive) on 1 and on 2 local Dask workers: parallel
+   efficiency (target >= 80 %; issue 19: 85 %) and identical results. A worker's designs use
+   the CPUs it may (``OCM_DESIGN_THREADS`` caps them, reported): set it to 1 to measure the
+   workers' parallel efficiency alone.
 
 Prints JSON and writes benchmarks/results/life-<date>.json (``--parts`` runs some of them).
 The life part takes about 4 minutes on 2 cores; the fleet part, with the oracle in every
@@ -122,6 +124,7 @@ def bench_fleet(tmp: Path, vehicles: int = 100) -> dict:
                _files(tmp / "fleet1" / "runs" / r.id) == _files(tmp / "fleet2" / "runs" / r.id) for r in res[1][1].runs)  # fmt: skip
     life = res[2][1].summary.get("life", {})
     return {"vehicles": vehicles, "epochs_per_vehicle": cfg.aging.epochs, "wall_1_worker_s": t1, "wall_2_workers_s": t2,
+            "design_threads": os.environ.get("OCM_DESIGN_THREADS", "default (the CPUs, at most 4)"),
             "parallel_efficiency": t1 / (2.0 * t2), "target_efficiency": 0.8, "identical_on_1_and_2_workers": same,
             "life": {m: {k: v for k, v in d.items() if k in ("peak_reduction_kept", "damage_total")} for m, d in life.items()}}  # fmt: skip
 
@@ -132,13 +135,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parts", default="life,kill_resume,fleet", help="comma-separated: life, kill_resume, fleet; "
                     "the parts run replace theirs in today's results file")  # fmt: skip
-    parts = ap.parse_args().parts.split(",")
+    ap.add_argument("--vehicles", type=int, default=100, help="the fleet part's vehicles")
+    args = ap.parse_args()
+    parts = args.parts.split(",")
     res_dir = ROOT / "benchmarks" / "results"
     res_dir.mkdir(parents=True, exist_ok=True)
     path = res_dir / f"life-{datetime.date.today().isoformat()}.json"
     out = json.loads(path.read_text()) if path.exists() else {}
     out |= {"date": datetime.date.today().isoformat(), "machine_cores": os.cpu_count()}
-    benches = {"life": bench_life, "kill_resume": bench_kill, "fleet": bench_fleet}
+    benches = {"life": bench_life, "kill_resume": bench_kill, "fleet": lambda tmp: bench_fleet(tmp, args.vehicles)}
     with tempfile.TemporaryDirectory() as d:
         for part in parts:
             out[part] = benches[part](Path(d))
