@@ -114,18 +114,26 @@ def bench_fleet(tmp: Path, vehicles: int = 100) -> dict:
     cfg = load_config(ROOT / "examples" / "fleet.toml")
     cfg = cfg.model_copy(update={"identification": None,
                                  "monte_carlo": cfg.monte_carlo.model_copy(update={"vehicles": vehicles})})  # fmt: skip
-    res = {}
+    res, speed = {}, {}
     for w in (1, 2):
+        before = _machine_speed()
         t = time.perf_counter()
         r = run_fleet(cfg, tmp / f"fleet{w}", workers=w, figures=(w == 2))
         res[w] = (time.perf_counter() - t, r)
+        speed[w] = (before, _machine_speed())
     t1, t2 = res[1][0], res[2][0]
+    # the machine's speed drifts by up to 2x within an hour: each run's wall time in the tuned
+    # C's steps (its speed the mean of before and after the run) as well
+    mean = {w: (a + b) / 2.0 if a and b else None for w, (a, b) in speed.items()}
+    work = {w: res[w][0] * mean[w] if mean[w] else None for w in (1, 2)}
     same = all((tmp / "fleet1" / "runs" / r.id / "epochs").is_dir() and
                _files(tmp / "fleet1" / "runs" / r.id) == _files(tmp / "fleet2" / "runs" / r.id) for r in res[1][1].runs)  # fmt: skip
     life = res[2][1].summary.get("life", {})
     return {"vehicles": vehicles, "epochs_per_vehicle": cfg.aging.epochs, "wall_1_worker_s": t1, "wall_2_workers_s": t2,
             "design_threads": os.environ.get("OCM_DESIGN_THREADS", "default (the CPUs, at most 4)"),
-            "parallel_efficiency": t1 / (2.0 * t2), "target_efficiency": 0.8, "identical_on_1_and_2_workers": same,
+            "parallel_efficiency": t1 / (2.0 * t2), "tuned_c_steps_per_s_before_after": speed,
+            "parallel_efficiency_speed_normalised": work[1] / (2.0 * work[2]) if work[1] and work[2] else None,
+            "target_efficiency": 0.8, "identical_on_1_and_2_workers": same,
             "life": {m: {k: v for k, v in d.items() if k in ("peak_reduction_kept", "damage_total")} for m, d in life.items()}}  # fmt: skip
 
 
