@@ -26,7 +26,7 @@ from scipy.signal import welch
 
 from sim.analysis import decay_time, mode_lowpass, oscillation, peak_envelope
 
-__all__ = ["spectrum", "band_of", "damping_kpis", "mode_period_ticks", "mode_envelope", "settling_times", "run_settling_times", "stationary_torque_change", "SETTLING_LEVEL",
+__all__ = ["spectrum", "band_of", "damping_kpis", "mode_period_ticks", "mode_envelope", "settling_times", "settled_within", "run_settling_times", "stationary_torque_change", "SETTLING_LEVEL",
            "quasi_static_gear_torque", "peak_headroom_db"]
 
 
@@ -148,6 +148,17 @@ def settling_times(T_gear: np.ndarray, T_driver: np.ndarray, ts: float, f0_hz: f
         first = slice(0, a + 2 * period) if reference is not None else slice(a, a + 3 * period)
         out.append(decay_time(seg, ts, first, level))
     return np.asarray(out)
+
+
+def settled_within(t_s: float, n_ticks: int, step_tick: int, ts: float, f0_hz: float) -> bool | None:
+    """Whether a settling time ``t_s`` that :func:`settling_times` read after the last step (at
+    ``step_tick`` of a record of ``n_ticks``) is a settling: it reads up to two periods before
+    the record's end, and a time within a period of that says the oscillation never stayed
+    below its level. None for a time that is not finite (no step read)."""
+    if not math.isfinite(t_s):
+        return None
+    period = mode_period_ticks(f0_hz, ts)
+    return bool(t_s < (n_ticks - step_tick - 3 * period) * ts)
 
 
 def stationary_torque_change(T_ctrl: np.ndarray, T_driver: np.ndarray, ts: float, min_window_s: float = 1.0) -> float:

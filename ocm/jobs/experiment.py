@@ -25,7 +25,7 @@ from cognitive.blas import single_threaded
 from cognitive.pareto import OBJECTIVES
 from controller.params import Envelope, ParameterSet
 from ocm.config import ConfigError, ExperimentConfig, load_config
-from ocm.evaluate.kpi import damping_kpis
+from ocm.evaluate.kpi import damping_kpis, settled_within
 from ocm.evaluate.paper import mode_hz, tip_in_drive, tip_in_residual, with_and_without
 from ocm.jobs.setup import Setup, drifted, jsonable, setup, uncontrolled
 from ocm.layers.records import Injection, SupervisedRun
@@ -355,12 +355,10 @@ def _probe(truth, ps: ParameterSet, cfg: ExperimentConfig, f0: float) -> dict:
     drive = tip_in_drive()
     off, on, k = with_and_without(truth, cfg.sensors, cfg.timing, drive, ps, seed=cfg.seed, f0_hz=f0)
     ts, inertias = cfg.timing.sample_time_s, (truth.J1_kgm2, effective_J2(truth))
-    # the settling is at most the probe after its tip-in, less the filter's edge of two periods;
-    # within a period of that, the oscillation never stayed below its level: not settled
-    tip_s = drive.driver.points[-1][0]
+    n, tip = on["T_gear_Nm"].size, int(round(drive.driver.points[-1][0] / ts))
 
     def settled(t: float) -> bool | None:
-        return None if not math.isfinite(t) else t < drive.duration_s - tip_s - 3.0 / f0
+        return settled_within(t, n, tip, ts, f0)
 
     linear = ("the plant's own two-mass model" if truth.model == "two_mass" else
               f"the two-mass keys of [plant] (the design model; a {truth.model} plant has no linear model here)")  # fmt: skip

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ocm.evaluate.kpi import damping_kpis, peak_headroom_db, quasi_static_gear_torque, settling_times, stationary_torque_change
+from ocm.evaluate.kpi import (damping_kpis, peak_headroom_db, quasi_static_gear_torque, settled_within, settling_times,
+                              stationary_torque_change)
 
 TS = 0.001
 
@@ -74,6 +75,24 @@ def test_settling_time_of_a_decaying_oscillation_after_a_tip_in():
     assert st[0] == pytest.approx(t1 + math.log(1 / 0.05) / (zeta * wn), rel=0.03)
     slow = ref + np.where(t >= 1.0, 30 * np.exp(-0.05 * wn * tau) * np.sin(wn * tau), 0.0)
     assert settling_times(slow, Td, TS, f0, reference=ref)[0] / st[0] == pytest.approx(2.0, rel=0.05)
+
+
+@pytest.mark.parametrize("f0", [3.0, 7.0, 20.0])
+def test_settled_within_tells_a_decay_from_a_ring_the_record_cannot_see_end(f0):
+    """A decay that settles inside the record: settled; a forced ring that never decays reads
+    the longest settling the record allows: not settled; no step read: None."""
+    n, step = 4000, 1000
+    t = np.arange(n) * TS
+    tau = np.clip(t - step * TS, 0.0, None)
+    wn = 2 * np.pi * f0
+    ref = np.where(t >= step * TS, 100.0, 0.0)
+    decay = ref + np.where(t >= step * TS, 30 * np.exp(-0.3 * wn * tau) * np.sin(wn * tau), 0.0)
+    ring = ref + np.where(t >= step * TS, 30 * np.sin(wn * tau), 0.0)
+    s_decay = settling_times(decay, ref, TS, f0, reference=ref)[0]
+    s_ring = settling_times(ring, ref, TS, f0, reference=ref)[0]
+    assert settled_within(s_decay, n, step, TS, f0) is True
+    assert settled_within(s_ring, n, step, TS, f0) is False
+    assert settled_within(math.nan, n, step, TS, f0) is None
 
 
 def _first_peak_s(f0, zeta):
