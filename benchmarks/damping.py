@@ -66,20 +66,26 @@ def measure(quick: bool) -> list[dict]:
     out = []
     env = Envelope(T_ctrl_max_Nm=100.0)
     q = sensors.w2_quantisation_rad_s
-    variants = {  # (design, with the OCM's w2 deadband)
-        "convex": (lambda: ds.design_convex(p, timing.sample_time_s, N, envelope=env), True),  # the default method
-        "convex, linear w2 correction": (lambda: ds.design_convex(p, timing.sample_time_s, N, envelope=env), False),
-        "evolution": (lambda: ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40,
-                                                      envelope=env), True),
-        "evolution, observer backlash": (lambda: ds.design_parameter_set(
-            p, timing.sample_time_s, N, maxiter=20 if quick else 40, targets=ds.DesignTargets(observer_backlash="model"),
-            envelope=env), True),
-    }  # fmt: skip
-    for variant, (make, banded) in variants.items():
+
+    def timed(make):  # (the design, its time)
         t0 = time.perf_counter()
-        found = with_w2_deadband(make(), p, q) if banded else make()
+        return make(), time.perf_counter() - t0
+
+    convex = timed(lambda: ds.design_convex(p, timing.sample_time_s, N, envelope=env))  # the default method, once for two rows
+    variants = {  # ((design, its time), with the OCM's w2 deadband)
+        "convex": (convex, True),
+        "convex, linear w2 correction": (convex, False),
+        "evolution": (timed(lambda: ds.design_parameter_set(p, timing.sample_time_s, N, maxiter=20 if quick else 40,
+                                                            envelope=env)), True),
+        "evolution, observer backlash": (timed(lambda: ds.design_parameter_set(
+            p, timing.sample_time_s, N, maxiter=20 if quick else 40, targets=ds.DesignTargets(observer_backlash="model"),
+            envelope=env)), True),
+    }  # fmt: skip
+    for variant, ((made, t_made), banded) in variants.items():
+        t0 = time.perf_counter()
+        found = with_w2_deadband(made, p, q) if banded else made
         ps, rep = found.parameter_set, found.report
-        design_s = time.perf_counter() - t0
+        design_s = t_made + time.perf_counter() - t0
         res = {"variant": variant, "design_s": round(design_s, 2), "provenance": ps.provenance,
                "linear": {k: v for k, v in rep.as_dict().items() if k != "notes"}}
         k = damping_report(plant, sensors, timing, ps)
@@ -131,6 +137,13 @@ GRID_VARIANTS = {"J1/J2 0.25": {"ratio": 0.25}, "J1/J2 1": {"ratio": 1.0}, "dela
                  "backlash 0.005": {"backlash": 0.005}, "backlash 0.05": {"backlash": 0.05},
                  "frames 10 ms, jitter 2 ms": {"frame": 10, "jitter": 2}}  # fmt: skip
 GRID_VARIANT_F0 = (7.0, 20.0, 40.0)
+#: J1/J2 of the paper drive (the base case of the grid)
+BASE_J1_OVER_J2 = 0.0583
+
+
+def _base_ratio(case: dict) -> bool:
+    """The case has the paper drive's J1/J2 (not a J1/J2 variant)."""
+    return abs(case["J1_over_J2"] - BASE_J1_OVER_J2) <= 0.01
 GRID_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "settling_time_s",
              "settling_time_uncontrolled_s", "max_abs_T_ctrl_Nm", "crossing_growth_max", "stationary_torque_change")  # fmt: skip
 
@@ -206,7 +219,7 @@ def compare_table(before: dict, after: dict) -> str:
         parts = [f"{c['f0_hz']:g} Hz", f"{c['frame_ms']} ms frames"]
         if c["jitter_ms"]:
             parts.append(f"jitter {c['jitter_ms']} ms")
-        if abs(c["J1_over_J2"] - 0.0583) > 0.01:
+        if not _base_ratio(c):
             parts.append(f"J1/J2 {c['J1_over_J2']:.2g}")
         if c["delay_ms"] != 10:
             parts.append(f"delay {c['delay_ms']} ms")
@@ -250,7 +263,7 @@ def grid_tables(res: dict) -> str:
                  "backlash": c["backlash_rad"], "frame": c["frame_ms"], "jitter": c["jitter_ms"]}  # fmt: skip
         base = {"ratio": None, "delay": 10, "motor_hz": 40.0, "backlash": 0.02, "frame": c["frame_ms"], "jitter": 0}
         changed = {k: v for k, v in given.items() if k != "ratio" and v != base[k]}
-        if abs(c["J1_over_J2"] - 0.0583) > 0.01:
+        if not _base_ratio(c):
             changed["ratio"] = round(c["J1_over_J2"], 2)
         if c["jitter_ms"]:
             changed["frame"] = c["frame_ms"]
@@ -273,7 +286,7 @@ def grid_figure(res: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     for fr in GRID_FRAMES:
-        rows = [c for c in res["cases"] if c["frame_ms"] == fr and c["jitter_ms"] == 0 and abs(c["J1_over_J2"] - 0.0583) < 0.01
+        rows = [c for c in res["cases"] if c["frame_ms"] == fr and c["jitter_ms"] == 0 and _base_ratio(c)
                 and c["delay_ms"] == 10 and c["torque_loop_hz"] == 40.0 and c["backlash_rad"] == 0.02]  # fmt: skip
         f = [c["f0_hz"] for c in rows]
         db = [c["design_on_loop"]["peak_reduction_db"] for c in rows]

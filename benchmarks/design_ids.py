@@ -51,12 +51,9 @@ def numerics() -> dict:
 
 def avx2_env() -> dict:
     """The environment that gives an AVX2 machine's numerics here (see the module docstring)."""
-    try:  # numpy 2
-        from numpy._core._multiarray_umath import __cpu_features__
-    except ImportError:  # numpy 1.26
-        from numpy.core._multiarray_umath import __cpu_features__
-    off = [f for f, on in __cpu_features__.items() if on and (f.startswith("AVX512") or f == "X86_V4")]
-    return {"NPY_DISABLE_CPU_FEATURES": " ".join(off), "OPENBLAS_CORETYPE": "Zen", "OCM_DESIGN_IDS_CPU": "avx2"}
+    from cognitive.blas import numpy_avx512_off
+
+    return numpy_avx512_off() | {"OPENBLAS_CORETYPE": "Zen", "OCM_DESIGN_IDS_CPU": "avx2"}
 
 
 def main(argv: list[str]) -> int:

@@ -23,7 +23,7 @@ import threading
 import scipy.linalg  # noqa: F401  (scipy's OpenBLAS loaded beside numpy's before threadpoolctl lists them)
 from threadpoolctl import threadpool_limits
 
-__all__ = ["one_thread", "single_threaded"]
+__all__ = ["one_thread", "single_threaded", "numpy_avx512_off"]
 
 _local = threading.local()  # per thread: the nesting depth and the outermost limits
 
@@ -56,3 +56,15 @@ def single_threaded(fn):
             return fn(*args, **kwargs)
 
     return wrapper
+
+
+def numpy_avx512_off() -> dict[str, str]:
+    """The environment that turns numpy's AVX-512 code paths off in a process started with it,
+    where this CPU has them (``NPY_DISABLE_CPU_FEATURES``; numpy 2's AVX-512 dispatch level is
+    ``X86_V4``): an AVX2 machine's float64 exp, log, power, ... on this one. Empty without them."""
+    try:  # numpy 2
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # numpy 1.26
+        from numpy.core._multiarray_umath import __cpu_features__
+    off = [f for f, on in __cpu_features__.items() if on and (f.startswith("AVX512") or f == "X86_V4")]
+    return {"NPY_DISABLE_CPU_FEATURES": " ".join(off)} if off else {}

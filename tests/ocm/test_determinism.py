@@ -45,15 +45,9 @@ pytestmark = pytest.mark.slow
 def _other_numerics() -> dict:
     """Environment for numerics of another CPU: numpy's AVX-512 dispatch off where this CPU has
     it, OpenBLAS on its Prescott (SSE3) kernels, which every x86-64 runs."""
-    try:  # numpy 2
-        from numpy._core._multiarray_umath import __cpu_features__
-    except ImportError:  # numpy 1.26
-        from numpy.core._multiarray_umath import __cpu_features__
+    from cognitive.blas import numpy_avx512_off
 
-    env = {}
-    off = [f for f, on in __cpu_features__.items() if on and (f.startswith("AVX512") or f == "X86_V4")]
-    if off:
-        env["NPY_DISABLE_CPU_FEATURES"] = " ".join(off)
+    env = numpy_avx512_off()
     if platform.machine() in ("x86_64", "AMD64"):
         env["OPENBLAS_CORETYPE"] = "Prescott"
     return env
