@@ -14,6 +14,9 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
     no_args_is_help=True,
+    # plain help text: rich markup would take the config tables named in it ([aging], [sensors],
+    # ...) for style tags and drop them
+    rich_markup_mode=None,
     help="Self-optimising active damping of EV drive-train oscillations (operator-controller module).",
 )
 

@@ -100,6 +100,11 @@ def test_console_script_help_and_bad_input_exit_code(tmp_path):
     exe = [sys.executable, "-m", "ocm.cli"]
     out = subprocess.run([*exe, "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "bench" in out.stdout
+    # the config tables the help names keep their brackets (rich markup took them for style tags)
+    out = subprocess.run([*exe, "run", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "With [aging]:" in out.stdout and "[monte_carlo]" in out.stdout
+    out = subprocess.run([*exe, "design", "--help"], capture_output=True, text=True)
+    assert "[nominal] is the model" in " ".join(out.stdout.split())
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensors]\nw2_delay_samples = 2.5\n")
     out = subprocess.run([*exe, "validate", str(bad)], capture_output=True, text=True)
