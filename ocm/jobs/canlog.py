@@ -421,7 +421,11 @@ def import_log(log: Path, dbc: Path, smap: SignalMap) -> ImportResult:
     wheel = [_find_signal(db, s, "wheel_speed.signals") for s in smap.wheel_speed.signals]
     msgs = {m.name for m, _ in wheel}
     if len(msgs) > 1:
-        raise LogImportError(f"wheel_speed.signals: the wheel speeds must be in one message, they are in {sorted(msgs)}")
+        # the record's w2 is one message's frames (their arrivals are the observer's corrections):
+        # a mean over messages sent at other times has no frame timing of its own
+        raise LogImportError(f"wheel_speed.signals: the wheel speeds must be in one message, they are in {sorted(msgs)}; "
+                             f"name the signals of one message (one driven wheel will do: "
+                             f"signals = [{wheel[0][1].name!r}])")
     f, unit = _unit_factor("wheel_speed", smap.wheel_speed.unit, wheel[0][1].unit, "wheel", smap.referral)
     plan["w2_rad_s"] = (wheel[0][0], [s.name for _, s in wheel], f * smap.wheel_speed.factor, unit,
                         abs(wheel[0][1].scale * f * smap.wheel_speed.factor))  # fmt: skip

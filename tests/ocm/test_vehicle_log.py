@@ -263,6 +263,8 @@ def test_bad_signal_map_and_dbc(small_log):
         "unknown speed unit 'furlong/s'": text.replace('signal = "INV_MotorSpeed"', 'signal = "INV_MotorSpeed"\nunit = "furlong/s"'),
         "referral.gear_ratio": text.replace("gear_ratio = 9.0", "gear_ratio = -9.0"),
         "not valid TOML": text + "\n[[[",
+        # wheel speeds from two messages: the error says what to name instead
+        "signals = ['ESP_WheelSpeed_RL']": text.replace('"ESP_WheelSpeed_RR"', '"INV_DcCurrent"'),
     }  # fmt: skip
     for match, body in cases.items():
         (d / "map.toml").write_text(body)
