@@ -213,3 +213,31 @@ def test_the_shaft_noise_bound_is_held_where_asked():
     assert bounded.report.shaft_noise[0] <= 0.5 and bounded.report.dead_zone["met"]
     with pytest.raises(ValueError, match="max_shaft_noise must be > 0"):
         ConvexTargets(max_shaft_noise=0.0)
+
+
+def test_a_long_can_delay_warns_before_the_design_works(monkeypatch):
+    """A CAN delay of more than LONG_DELAY_TICKS ticks: both design methods warn first (the
+    closed loops carry the delay line, the design's time grows about with its cube: a delay
+    given in the wrong unit would otherwise look like a hang); up to it, no warning. The work
+    after the warning is stopped here (its cost is the point)."""
+    import warnings
+
+    import cognitive.design.methods as m
+
+    class Started(Exception):
+        pass
+
+    def started(*a, **k):
+        raise Started
+
+    monkeypatch.setattr(m, "with_min_damping", started)  # design_convex's first step after the check
+    monkeypatch.setattr(m, "kalman_observer_candidates", started)  # design_parameter_set's
+    n = m.LONG_DELAY_TICKS + 1
+    for design in (ds.design_convex, ds.design_parameter_set):
+        with pytest.warns(ds.LongDelayWarning, match=rf"CAN delay of {n} ticks \({n} ms at 0.001 s a tick"):
+            with pytest.raises(Started):
+                design(plant(7.0), TS, n)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", ds.LongDelayWarning)
+            with pytest.raises(Started):
+                design(plant(7.0), TS, m.LONG_DELAY_TICKS)
