@@ -144,7 +144,8 @@ BASE_J1_OVER_J2 = 0.0583
 def _base_ratio(case: dict) -> bool:
     """The case has the paper drive's J1/J2 (not a J1/J2 variant)."""
     return abs(case["J1_over_J2"] - BASE_J1_OVER_J2) <= 0.01
-GRID_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "settling_time_s",
+GRID_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "out_of_band_excess_hz",
+             "out_of_band_excess_level_db", "settling_time_s",
              "settling_time_uncontrolled_s", "max_abs_T_ctrl_Nm", "crossing_growth_max", "stationary_torque_change")  # fmt: skip
 
 
@@ -242,11 +243,17 @@ def compare_table(before: dict, after: dict) -> str:
     return "\n".join(rows)
 
 
+def _level(k: dict) -> str:
+    """The out-of-band rise's level against the uncontrolled peak in the band, where the grid has it."""
+    lvl = k.get("out_of_band_excess_level_db")
+    return f" ({lvl:.0f} dB)" if lvl is not None else ""
+
+
 def grid_tables(res: dict) -> str:
     """The README's two tables of a saved grid: first modes over frame periods, then the
     variants one factor at a time (every figure from the grid's JSON)."""
     variant_of = {tuple(sorted(v.items())): name for name, v in GRID_VARIANTS.items()}
-    head = ("| {} | {} | dead-zone condition (OCM) | w2 deadband | band / at f0 | headroom | out of band | settling | "
+    head = ("| {} | {} | dead-zone condition (OCM) | w2 deadband | band / at f0 | headroom | out of band (its level) | settling | "
             "zero crossings | max T_ctrl | design |")  # fmt: skip
     sep = "|---" * 11 + "|"
     main, var = [head.format("first mode", "wheel speed every"), sep], [head.format("variant", "first mode"), sep]
@@ -255,7 +262,7 @@ def grid_tables(res: dict) -> str:
         k = c["design_on_loop"]
         cond = "met" if c["dead_zone_met"] else "**not met: off**"
         return (f"{cond} | {c.get('w2_deadband_depth', 0.0):g} | {k['peak_reduction_db']:.1f} / {k['peak_reduction_at_f0_db']:.1f} dB | "
-                f"{k['peak_headroom_db']:.1f} dB | {k['out_of_band_excess_db']:.1f} dB | {k['settling_time_s']:.3f} s | "
+                f"{k['peak_headroom_db']:.1f} dB | {k['out_of_band_excess_db']:.1f} dB{_level(k)} | {k['settling_time_s']:.3f} s | "
                 f"{k['crossing_growth_max']:.2f} | {k['max_abs_T_ctrl_Nm']:.0f} Nm | {c['design_s']:.1f} s |")  # fmt: skip
 
     for c in res["cases"]:

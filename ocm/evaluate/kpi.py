@@ -6,7 +6,10 @@
   mode (f0/sqrt(2) .. f0*sqrt(2)), without over with control (Welch PSD, 10 log10 of power);
 - ``peak_reduction_at_f0_db``: the same at the frequency of the uncontrolled peak;
 - ``out_of_band_excess_db``: the largest rise of the controlled spectrum over the uncontrolled
-  one from 1 to 40 Hz outside the band (negative: no rise anywhere);
+  one from 1 to 40 Hz outside the band (negative: no rise anywhere), at the line
+  ``out_of_band_excess_hz``, where the controlled spectrum lies ``out_of_band_excess_level_db``
+  below the uncontrolled peak in the band (the rise is a ratio of two spectra at one line; its
+  level says whether it is an oscillation anyone feels: -40 dB is 1 % of the peak's amplitude);
 - ``settling_time_s``: after each tip-in/out (a ramp of the demand faster than
   RAMP_RATE_NM_PER_S), until the envelope of T_gear's oscillation around the first mode
   (T_gear less the quasi-static shaft torque of the rigid drive train when the inertias are
@@ -230,6 +233,8 @@ def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float,
         "peak_reduction_db": _db(P_off[band].max(), P_on[band].max()),
         "peak_reduction_at_f0_db": _db(P_off[i_peak], P_on[i_peak]),
         "out_of_band_excess_db": float(rise.max()) if rise.size else -math.inf,
+        "out_of_band_excess_hz": float(f[outside][np.argmax(rise)]) if rise.size else math.nan,
+        "out_of_band_excess_level_db": _db(P_on[outside][np.argmax(rise)], P_off[band].max()) if rise.size else math.nan,
         "settling_time_s": float(st_on.max()) if st_on.size else math.nan,
         "settling_time_uncontrolled_s": float(st_off.max()) if st_off.size else math.nan,
         "stationary_torque_change": stationary_torque_change(on["T_ctrl_Nm"], on["T_driver_Nm"], ts),

@@ -16,8 +16,9 @@ from ocm.store.files import write_text
 
 __all__ = ["KPI_ROWS", "results_figures", "results_report"]
 
-KPI_ROWS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "settling_time_s",
-            "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm", "f0_hz")  # fmt: skip
+KPI_ROWS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "out_of_band_excess_level_db",
+            "settling_time_s", "settling_time_uncontrolled_s", "stationary_torque_change", "max_abs_T_ctrl_Nm",
+            "f0_hz")  # fmt: skip
 #: what the report calls them (the summary's keys beside): the scenario's settling time is the
 #: longest after any of its tip-ins and tip-outs, with whatever else the drive does then (uneven
 #: pedal, zero crossings, braking), not the clean tip-in's of "At the end of each scenario"
@@ -25,6 +26,7 @@ KPI_LABELS = {
     "peak_reduction_db": "peak reduction in the band [dB]",
     "peak_reduction_at_f0_db": "reduction at the uncontrolled peak [dB]",
     "out_of_band_excess_db": "rise outside the band, 1 - 40 Hz [dB]",
+    "out_of_band_excess_level_db": "its level re the uncontrolled peak [dB]",
     "settling_time_s": "scenario settling: longest after its tip-ins/outs [s]",
     "settling_time_uncontrolled_s": "the same without control [s]",
     "stationary_torque_change": "stationary torque change (relative)",

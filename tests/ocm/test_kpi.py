@@ -24,7 +24,10 @@ def test_peak_reduction_of_a_scaled_oscillation_is_its_scale_in_db():
     assert k["out_of_band_excess_db"] < 1.0
     # a new resonance outside the band is reported as an excess
     on2 = dict(on, T_gear_Nm=on["T_gear_Nm"] + 3 * np.sin(2 * np.pi * 27.0 * t))
-    assert damping_kpis(off, on2, TS, 7.0)["out_of_band_excess_db"] > 20.0
+    k2 = damping_kpis(off, on2, TS, 7.0)
+    assert k2["out_of_band_excess_db"] > 20.0 and k2["out_of_band_excess_hz"] == pytest.approx(27.0, abs=0.25)
+    # its level against the uncontrolled peak in the band: (3 / 50)^2 in power, -24.4 dB
+    assert k2["out_of_band_excess_level_db"] == pytest.approx(20 * math.log10(3 / 50), abs=0.3)
 
 
 def test_peak_headroom_is_the_resonance_over_the_forced_shaft_torque():
