@@ -3,7 +3,8 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-# the test suite on 2 workers (pytest-xdist); they share numba's cache of compiled kernels
+# the test suite on 2 workers (pytest-xdist); they share numba's cache of compiled kernels; tests
+# of one xdist_group run on one worker (they share a module fixture: the fleet tests)
 WORKERS ?= 2
 LOCK   := requirements.lock
 UV_COMPILE = --quiet pyproject.toml --extra test --generate-hashes --no-annotate --no-header \
@@ -26,11 +27,11 @@ install: $(STAMP)
 
 # the whole suite (CI runs this)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(WORKERS)
+	$(BIN)/python -m pytest -q -n $(WORKERS) --dist loadgroup
 
 # a fast subset for the development loop: everything not marked slow
 check: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(WORKERS) -m "not slow"
+	$(BIN)/python -m pytest -q -n $(WORKERS) --dist loadgroup -m "not slow"
 
 demo: $(STAMP)
 	$(BIN)/ocm run examples/paper.toml --out results/paper --overwrite

@@ -4,8 +4,8 @@ history, for tests/ocm/test_determinism.py, which runs this in fresh processes (
 
 The promises that hold inside one process are asserted here: straight = chunked = continued and
 batch = single for the compiled loop (a hand-made parameter set, so that no design is involved),
-a life stopped at a commit and resumed = the life straight, and (``--fleet``) a fleet on one
-dask worker = on two. Then the digests of each.
+a life stopped at a commit and resumed = the life straight; (``--fleet``) a fleet on two dask
+workers. Then the digests of each.
 
     python -m tests.ocm.determinism_probe OUT.json [--after-others] [--fleet] [--loop-only]
 
@@ -114,17 +114,16 @@ def _two_vehicle_fleet():
 
 
 def fleet_digest() -> str:
-    """A fleet of two vehicles on one dask worker and on two: the same bytes."""
+    """A fleet of two vehicles on two dask workers, a vehicle each (the kernels built in the
+    workers for the probe's target): the digest the test compares between targets. (One worker
+    against two, the same bytes: tests/ocm/test_fleet.py.)"""
     from ocm.jobs.fleet import run_fleet
 
     base = Path(tempfile.mkdtemp())
-    files = {}
-    for n in (1, 2):
-        res = run_fleet(_two_vehicle_fleet(), base / f"w{n}", workers=n, figures=False)
-        files[n] = {r.id: [p.read_bytes() for p in sorted((base / f"w{n}" / "runs" / r.id / "epochs").glob("*.parquet"))]
-                    for r in res.runs}  # fmt: skip
-    assert files[1] == files[2], "a fleet on 2 workers != on 1"
-    return _digest(b for k in sorted(files[1]) for b in files[1][k])
+    res = run_fleet(_two_vehicle_fleet(), base / "w2", workers=2, figures=False)
+    files = {r.id: [p.read_bytes() for p in sorted((base / "w2" / "runs" / r.id / "epochs").glob("*.parquet"))]
+             for r in res.runs}  # fmt: skip
+    return _digest(b for k in sorted(files) for b in files[k])
 
 
 def other_vehicles() -> None:

@@ -7,7 +7,7 @@ returns digests of the compiled loop and of a short life, which are compared her
 - the host target in a process that first ran other vehicles (a fleet on a dask worker, whose
   nanny sets BLAS thread counts in the parent's environment, and an experiment on another
   plant) and ``NUMBA_CPU_NAME=generic`` (a generic x86-64 build of every kernel, in the dask
-  workers too) in a fresh one: the same bits, loop, life and a fleet on one worker and on two;
+  workers too) in a fresh one: the same bits, loop, life and a fleet on two workers;
   so neither the compile target nor the process's history changes a bit (a difference of
   either fails the comparison);
 - another CPU's numerics, as far as they can be had on this one: numpy's AVX-512 code paths off

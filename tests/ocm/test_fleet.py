@@ -78,16 +78,30 @@ def _tiny_fleet():
                                   "monte_carlo": cfg.monte_carlo.model_copy(update={"vehicles": 2})})  # fmt: skip
 
 
-@pytest.mark.slow
-def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
+@pytest.fixture(scope="module")
+def one_worker(tmp_path_factory):
+    """The tiny fleet on one local worker (with its figures and report), the reference of both
+    tests below (they share an xdist group, so that one worker runs it once), and whether the
+    environment was the same after it."""
     import os
 
+    tmp = tmp_path_factory.mktemp("fleet")
+    environ = dict(os.environ)
+    res = run_fleet(_tiny_fleet(), tmp / "w1", workers=1)
+    return tmp, res, dict(os.environ) == environ
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("fleet")
+def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(one_worker):
+    import os
+
+    tmp_path, r1, env_kept = one_worker
     cfg = _tiny_fleet()
     environ = dict(os.environ)
-    r1 = run_fleet(cfg, tmp_path / "w1", workers=1)
     r2 = run_fleet(cfg, tmp_path / "w2", workers=2)
     # dask's nanny sets OPENBLAS_NUM_THREADS=1 and more here for its workers: not left behind
-    assert dict(os.environ) == environ
+    assert env_kept and dict(os.environ) == environ
     assert [r.id for r in r1.runs] == [r.id for r in r2.runs]
     for r in r1.runs:
         a = sorted((tmp_path / "w1" / "runs" / r.id / "epochs").glob("*.parquet"))
@@ -108,15 +122,17 @@ def test_fleet_gives_the_same_bytes_on_one_worker_and_on_two(tmp_path):
 
 
 @pytest.mark.slow
-def test_fleet_on_a_scheduler_address_and_resumed(tmp_path):
+@pytest.mark.xdist_group("fleet")
+def test_fleet_on_a_scheduler_address_and_resumed(tmp_path, one_worker):
     """The same code on a scheduler given by address (a cluster started here, as a real one
-    would be), and --resume: complete runs are kept, a lost run is done again, the same bytes."""
+    would be), and --resume: complete runs are kept, a lost run is done again, the same bytes
+    (as the fleet on one local worker)."""
     import shutil
 
     from distributed import LocalCluster
 
     cfg = _tiny_fleet()
-    ref = run_fleet(cfg, tmp_path / "local", workers=1, figures=False)
+    local, ref, _ = one_worker
     with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None) as cluster:
         r = run_fleet(cfg, tmp_path / "remote", scheduler=cluster.scheduler_address, figures=False)
         assert [x.id for x in r.runs] == [x.id for x in ref.runs]
@@ -124,7 +140,7 @@ def test_fleet_on_a_scheduler_address_and_resumed(tmp_path):
         shutil.rmtree(tmp_path / "remote" / "runs" / lost)
         again = run_fleet(cfg, tmp_path / "remote", scheduler=cluster.scheduler_address, resume=True, figures=False)
     for x in ref.runs:
-        a = sorted((tmp_path / "local" / "runs" / x.id / "epochs").glob("*.parquet"))
+        a = sorted((local / "w1" / "runs" / x.id / "epochs").glob("*.parquet"))
         b = sorted((tmp_path / "remote" / "runs" / x.id / "epochs").glob("*.parquet"))
         assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
 
