@@ -99,6 +99,9 @@ def validate(config: Path = typer.Argument(..., help="experiment config (TOML)")
     if cfg.aging is not None:
         a = cfg.aging
         what += f"; a life of {a.years:g} years, {a.km:,.0f} km in {a.epochs} epochs, modes {', '.join(a.modes)}"
+    from cognitive.delay import warn_long_delay
+
+    warn_long_delay(cfg.sensors.w2_delay_samples, cfg.timing.sample_time_s)  # what a design will cost, before any
     typer.echo(
         f"{config}: valid; plant {cfg.plant.model}, first mode {first_mode_hz(cfg.plant):.3f} Hz, "
         f"{len(cfg.scenario)} scenario(s): {', '.join(s.name for s in cfg.scenario)}{what}"

@@ -105,6 +105,12 @@ def test_console_script_help_and_bad_input_exit_code(tmp_path):
     assert out.returncode == 0 and "With [aging]:" in out.stdout and "[monte_carlo]" in out.stdout
     out = subprocess.run([*exe, "design", "--help"], capture_output=True, text=True)
     assert "[nominal] is the model" in " ".join(out.stdout.split())
+    # a long CAN delay is valid, and said with what a design will cost (a delay given in ms at 0.1 ms a tick)
+    slow = tmp_path / "slow.toml"
+    slow.write_text("[sensors]\nw2_delay_samples = 100\n[timing]\nsample_time_s = 0.0001\n")
+    out = subprocess.run([*exe, "validate", str(slow)], capture_output=True, text=True)
+    assert out.returncode == 0 and "valid" in out.stdout
+    assert "warning: a CAN delay of 100 ticks (10 ms at 0.0001 s a tick" in out.stderr and "about 7 min" in out.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensors]\nw2_delay_samples = 2.5\n")
     out = subprocess.run([*exe, "validate", str(bad)], capture_output=True, text=True)
