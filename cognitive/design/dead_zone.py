@@ -98,6 +98,50 @@ class DeadZoneResult:
                 "kappas": [float(KAPPAS[0]), float(KAPPAS[-1]), int(KAPPAS.size)], "min_required": MIN_DAMPING}  # fmt: skip
 
 
+def ring_reduction(A: list, B: list, C: np.ndarray, N: int, load: bool):
+    """The open loops of :class:`DeadZoneCheck` (per plant, stacks over kappa: ``A`` tuples of
+    tick maps, ``B`` inputs; ``C`` the output row T_gear_hat, as :class:`lin.OpenLoop`'s) in
+    coordinates where the observer's ring of past w2 estimates drops out: (A, B, C) reduced,
+    or None where it does not (no delay).
+
+    The loop's state (:func:`cognitive.linear._sizes`) holds two rings of N: the plant-side
+    delay line of the measured w2 (m) and the observer's ring of its past w2 estimates (r);
+    the observer's innovation reads only their last entries' difference. With d = m - r in
+    place of m (x' = T x, T = I - S, S[m_i, r_i] = 1, T^-1 = I + S) nothing else depends on r
+    (the entries that cancel are equal and opposite, so the block is exactly 0, checked here:
+    without it, None) and r is a shift register of its own, all poles exactly 0. So the loop's
+    other poles are those of the loop without r, an order of 12 + N instead of 12 + 2N (2.5x
+    less eigenvalue work at N = 10; the nonzero poles agree with the full loop's to 1e-13,
+    whose defective zero block spreads its own poles to eps^(1/N) instead)."""
+    if N == 0:
+        return None
+    nx, nd, no, nr, _ = lin._sizes(N, load)
+    m, r = np.arange(nx, nx + nd), np.arange(nx + nd + no, nx + nd + no + nr)
+    n = nx + nd + no + nr
+    keep = np.setdiff1d(np.arange(n), r)
+
+    def tf(M):
+        M = M.copy()
+        M[..., :, r] += M[..., :, m]  # M (I + S): column r_i gets column m_i
+        M[..., m, :] -= M[..., r, :]  # (I - S) M: row m_i less row r_i
+        return M
+
+    c = C.copy()
+    c[r] += c[m]  # C (I + S)
+    if c.shape[0] != n or np.any(c[r] != 0.0):  # T_gear_hat reads r other than against m
+        return None
+    out_A, out_B = [], []
+    for maps, b in zip(A, B):
+        new = tuple(tf(M) for M in maps)
+        if any(M.shape[-1] != n or np.any(M[..., keep[:, None], r[None, :]] != 0.0) for M in new):
+            return None
+        out_A.append(tuple(M[..., keep[:, None], keep[None, :]] for M in new))
+        bb = b.copy()
+        bb[..., m] -= bb[..., r]
+        out_B.append(bb[..., keep])
+    return out_A, out_B, c[keep]
+
+
 class DeadZoneCheck:
     """The condition for one observer (that of ``ps``) on ``plants``: their open loops with the
     stiffness scaled by every kappa, built once and stacked; :meth:`__call__` evaluates a
@@ -132,6 +176,11 @@ class DeadZoneCheck:
         else:
             self._A = [tuple(np.array([ol.A_frames[m] for ol in row]) for m in (0, 1)) for row in self.loops]
         self._B = [np.array([ol.B for ol in row]) for row in self.loops]
+        # the eigenvalue problems without the observer's ring of past w2 estimates: it enters
+        # the loop only against the plant-side delay line (see ring_reduction)
+        red = ring_reduction(self._A, self._B, self.C, ps.observer.delay_samples, lin.has_load_estimate(ps))
+        if red is not None:
+            self._A, self._B, self.C = red
         self._seen: dict[tuple, tuple[float, float, float]] = {}
 
     def _poles(self, c: DampingController, j: int) -> np.ndarray:

@@ -65,6 +65,40 @@ def test_batched_poles_are_the_closed_loops_eigenvalues_and_the_figures_follow(f
     assert res.met == (max(radius) < 1.0 and min(zmin) >= MIN_DAMPING) == chk.holds(c)
 
 
+@pytest.mark.parametrize("frames, load", [(1, False), (10, False), (1, True)])
+def test_the_check_without_the_estimate_ring_gives_the_full_loops_figures(frames, load, monkeypatch):
+    """DeadZoneCheck drops the observer's ring of past w2 estimates (ring_reduction: it enters
+    only against the plant-side delay line, so in d = m - r it drives nothing): the order is
+    8 + N (+1 with a load estimate) instead of 8 + 2N, and radius, damping and worst kappa are
+    the full loops' (to rounding; the full loop's own defective zero poles aside). Where the
+    rings do not cancel exactly (a perturbed map) or there is no delay, no reduction."""
+    import cognitive.design.dead_zone as dz
+
+    p = _paper()
+    if load:
+        L = next(x for x in ds.kalman_observer_candidates(p, TS, N, 0.05, 0.5 / math.sqrt(12.0)) if x.shape[0] == 4)
+    else:
+        L = ds.default_kalman_gains(p, TS, N, frame_period_samples=frames)
+    ps = ds.with_parts(ds.template_set(p, TS, N, frames=frames), L=L)
+    assert lin.has_load_estimate(ps) == load
+    c = reference_damper(p, TS, 0.3)
+    reduced = DeadZoneCheck(ps, ds.with_corners(p))
+    assert reduced._B[0].shape[-1] == 8 + N + load
+    with monkeypatch.context() as mp:
+        mp.setattr(dz, "ring_reduction", lambda *a, **k: None)
+        full = DeadZoneCheck(ps, ds.with_corners(p))
+    assert full._B[0].shape[-1] == 8 + 2 * N + load
+    a, b = reduced(c), full(c)
+    assert np.allclose(a.radius, b.radius, rtol=0, atol=1e-12) and np.allclose(a.min_damping, b.min_damping, rtol=0, atol=1e-10)
+    assert a.worst_kappa == b.worst_kappa and a.met == b.met
+    # the guard: rings that do not cancel (an observer row reading the estimate ring on its own)
+    bad = [tuple(M.copy() for M in maps) for maps in full._A]
+    nx, nd, no, _, _ = lin._sizes(N, load)
+    bad[0][0][..., nx + nd, nx + nd + no] += 1e-3
+    assert dz.ring_reduction(bad, full._B, full.C, N, load) is None
+    assert dz.ring_reduction(full._A, full._B, full.C, 0, load) is None
+
+
 def test_band_and_kappa_grid():
     assert band(7.0, TS) == (1.0, 40.0) and band(30.0, TS) == (1.0, 60.0) and band(300.0, TS) == (1.0, 400.0)
     assert KAPPAS[0] == pytest.approx(0.02) and KAPPAS[-1] == 1.0
