@@ -110,7 +110,7 @@ def test_console_script_help_and_bad_input_exit_code(tmp_path):
     slow.write_text("[sensors]\nw2_delay_samples = 100\n[timing]\nsample_time_s = 0.0001\n")
     out = subprocess.run([*exe, "validate", str(slow)], capture_output=True, text=True)
     assert out.returncode == 0 and "valid" in out.stdout
-    assert "warning: a CAN delay of 100 ticks (10 ms at 0.0001 s a tick" in out.stderr and "about 7 min" in out.stderr
+    assert "warning: a CAN delay of 100 ticks (10 ms at 0.0001 s a tick" in out.stderr and "about 3 min" in out.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensors]\nw2_delay_samples = 2.5\n")
     out = subprocess.run([*exe, "validate", str(bad)], capture_output=True, text=True)
