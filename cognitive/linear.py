@@ -37,6 +37,7 @@ __all__ = [
     "modulus_margin",
     "open_loop_response",
     "observer_error_matrix",
+    "delay_rings",
     "observer_load_bias",
     "OpenLoop",
     "open_loop",
@@ -124,6 +125,14 @@ def _sizes(N: int, load: bool = False):
     no, nr = (4 if load else 3), N  # observer (w1, w2, dphi[, T_load]), its ring of past w2_hat
     nc = 4  # controller: u_prev, z1, z2, z3
     return nx, nd, no, nr, nc
+
+
+def delay_rings(N: int, load: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The indices, in an :class:`OpenLoop`'s state, of the plant-side delay line of the measured
+    w2 (entry i: w2 of i + 1 ticks before) and of the observer's ring of its past w2 estimates
+    (aligned with it), each N long; the open loop's order is 8 + 2 N (+1 with a load estimate)."""
+    nx, nd, no, nr, _ = _sizes(N, load)
+    return np.arange(nx, nx + nd), np.arange(nx + nd + no, nx + nd + no + nr)
 
 
 def _gc_tick(c, u: float, s: np.ndarray, gain: float = 1.0):

@@ -104,7 +104,7 @@ def ring_reduction(A: list, B: list, C: np.ndarray, N: int, load: bool):
     coordinates where the observer's ring of past w2 estimates drops out: (A, B, C) reduced,
     or None where it does not (no delay).
 
-    The loop's state (:func:`cognitive.linear._sizes`) holds two rings of N: the plant-side
+    The loop's state (:func:`cognitive.linear.delay_rings`) holds two rings of N: the plant-side
     delay line of the measured w2 (m) and the observer's ring of its past w2 estimates (r);
     the observer's innovation reads only their last entries' difference. With d = m - r in
     place of m (x' = T x, T = I - S, S[m_i, r_i] = 1, T^-1 = I + S) nothing else depends on r
@@ -115,9 +115,8 @@ def ring_reduction(A: list, B: list, C: np.ndarray, N: int, load: bool):
     whose defective zero block spreads its own poles to eps^(1/N) instead)."""
     if N == 0:
         return None
-    nx, nd, no, nr, _ = lin._sizes(N, load)
-    m, r = np.arange(nx, nx + nd), np.arange(nx + nd + no, nx + nd + no + nr)
-    n = nx + nd + no + nr
+    m, r = lin.delay_rings(N, load)
+    n = int(r[-1]) + 1
     keep = np.setdiff1d(np.arange(n), r)
 
     def tf(M):

@@ -93,8 +93,8 @@ def test_the_check_without_the_estimate_ring_gives_the_full_loops_figures(frames
     assert a.worst_kappa == b.worst_kappa and a.met == b.met
     # the guard: rings that do not cancel (an observer row reading the estimate ring on its own)
     bad = [tuple(M.copy() for M in maps) for maps in full._A]
-    nx, nd, no, _, _ = lin._sizes(N, load)
-    bad[0][0][..., nx + nd, nx + nd + no] += 1e-3
+    m, r = lin.delay_rings(N, load)
+    bad[0][0][..., m[-1] + 1, r[0]] += 1e-3  # the first observer state reads the ring's first entry
     assert dz.ring_reduction(bad, full._B, full.C, N, load) is None
     assert dz.ring_reduction(full._A, full._B, full.C, 0, load) is None
 
