@@ -144,6 +144,8 @@ BASE_J1_OVER_J2 = 0.0583
 def _base_ratio(case: dict) -> bool:
     """The case has the paper drive's J1/J2 (not a J1/J2 variant)."""
     return abs(case["J1_over_J2"] - BASE_J1_OVER_J2) <= 0.01
+
+
 GRID_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "out_of_band_excess_hz",
              "out_of_band_excess_level_db", "settling_time_s",
              "settling_time_uncontrolled_s", "max_abs_T_ctrl_Nm", "crossing_growth_max", "stationary_torque_change")  # fmt: skip
