@@ -276,6 +276,17 @@ class ExperimentConfig(Model):
         return self
 
     @model_validator(mode="after")
+    def _integration(self) -> "ExperimentConfig":
+        """The sample time integrates the drive train stably (else an error naming the keys) and
+        accurately (else sim.plant.IntegrationAccuracyWarning); a user plant's or an FMU's own
+        dynamics are not known here."""
+        if self.plant.model in ("two_mass", "extended"):
+            from sim.plant import check_integration
+
+            check_integration(self.plant, self.timing)
+        return self
+
+    @model_validator(mode="after")
     def _w2_deadband(self) -> "ExperimentConfig":
         if self.ocm.w2_deadband and not self.sensors.w2_quantisation_rad_s > 0.0:
             raise ValueError("ocm.w2_deadband needs the wheel speed's quantum: sensors.w2_quantisation_rad_s is 0")

@@ -20,6 +20,8 @@ step, linear below, with a slope that keeps RK4 stable (slope*h/J = 1).
 from __future__ import annotations
 
 import math
+import warnings
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -44,6 +46,12 @@ __all__ = [
     "extended_step",
     "extended_outputs",
     "spring_energy",
+    "drive_train_modes",
+    "IntegrationCheck",
+    "integration_check",
+    "check_integration",
+    "IntegrationAccuracyWarning",
+    "RK4_MODE_ERROR",
 ]
 
 G_M_PER_S2 = 9.80665
@@ -77,6 +85,92 @@ def effective_J2(cfg: PlantConfig) -> float:
 def first_mode_hz(cfg: PlantConfig) -> float:
     """In-contact eigenfrequency of the two-mass model, sqrt(C (1/J1 + 1/J2)) / 2 pi."""
     return math.sqrt(cfg.stiffness_Nm_per_rad * (1.0 / cfg.J1_kgm2 + 1.0 / effective_J2(cfg))) / (2.0 * math.pi)
+
+
+#: the largest relative error of a mode's eigenvalue that one RK4 tick may make before a
+#: config is warned about (the error grows as (|s| h)^4 / 120: 1 % at |s| h = 1.05)
+RK4_MODE_ERROR = 0.01
+
+
+class IntegrationAccuracyWarning(UserWarning):
+    """The sample time and ``rk4_substeps`` integrate a mode of the drive train or of the torque
+    loop with a larger error than :data:`RK4_MODE_ERROR` (stable, but another plant than the
+    config's)."""
+
+
+def drive_train_modes(cfg: PlantConfig) -> np.ndarray:
+    """The eigenvalues (1/s) of the two-mass model linearised in contact, with the motor's torque
+    loop and the viscous load: the rigid-body mode, the shaft's first mode, the torque loop's
+    pair. States (w1, w2, phi, T_mot, dT_mot). (For ``model = "extended"`` the same drive train
+    and torque loop; its tyre's modes are not among them.)"""
+    J1, J2, C, d = cfg.J1_kgm2, effective_J2(cfg), cfg.stiffness_Nm_per_rad, cfg.damping_Nms_per_rad
+    c1 = cfg.load.linear_Nms_per_rad if cfg.load.kind == "coefficients" else cfg.load.driveline_loss_Nms_per_rad
+    wm, zm = 2.0 * math.pi * cfg.motor.bandwidth_hz, cfg.motor.damping_ratio
+    A = np.array([[-d / J1, d / J1, -C / J1, 1.0 / J1, 0.0],
+                  [d / J2, -(d + c1) / J2, C / J2, 0.0, 0.0],
+                  [1.0, -1.0, 0.0, 0.0, 0.0],
+                  [0.0, 0.0, 0.0, 0.0, 1.0],
+                  [0.0, 0.0, 0.0, -wm * wm, -2.0 * zm * wm]])  # fmt: skip
+    return np.linalg.eigvals(A)
+
+
+@dataclass(frozen=True)
+class IntegrationCheck:
+    """How one tick of ``rk4_substeps`` RK4 steps integrates the modes of :func:`drive_train_modes`
+    (each mode's one-tick factor against its exact exp(s ts)): ``stable`` (no mode grows that
+    decays), ``mode_error`` the largest relative error of a mode's eigenvalue as RK4 makes it,
+    ``worst_hz`` that mode's |s| / 2 pi, ``substeps_needed`` the fewest RK4 steps per tick, from
+    the config's own, that keep every error within :data:`RK4_MODE_ERROR`."""
+
+    stable: bool
+    mode_error: float
+    worst_hz: float
+    substeps_needed: int
+
+
+def _rk4_modes(modes: np.ndarray, h: float) -> tuple[bool, np.ndarray]:
+    z = modes * h
+    r = 1.0 + z * (1.0 + z * (0.5 + z * (1.0 / 6.0 + z / 24.0)))  # RK4's factor of one step
+    stable = bool(np.all((np.abs(r) <= 1.0 + 1e-12) | (modes.real > 0.0)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rigid = np.abs(modes) <= 1e-9 * np.abs(modes).max()  # the free rigid-body mode (0 but for rounding)
+        err = np.where(rigid, 0.0, np.abs(np.log(r.astype(complex)) / h - modes) / np.abs(modes))
+    return stable, err
+
+
+def integration_check(cfg: PlantConfig, timing: TimingConfig) -> IntegrationCheck:
+    """:class:`IntegrationCheck` of ``cfg``'s modes at ``timing``."""
+    modes = drive_train_modes(cfg)
+    stable, err = _rk4_modes(modes, timing.sample_time_s / timing.rk4_substeps)
+    k = int(np.argmax(err))
+    need, ok = timing.rk4_substeps, stable and err[k] <= RK4_MODE_ERROR
+    while not ok and need < 1000:
+        need += 1
+        st, e = _rk4_modes(modes, timing.sample_time_s / need)
+        ok = st and e.max() <= RK4_MODE_ERROR
+    return IntegrationCheck(stable, float(err[k]), float(abs(modes[k]) / (2.0 * math.pi)), need)
+
+
+def check_integration(cfg: PlantConfig, timing: TimingConfig, what: str = "[plant]", warn: bool = True) -> IntegrationCheck:
+    """Raise ValueError where ``timing`` integrates ``cfg`` (a two-mass or extended plant)
+    unstably, warn (:class:`IntegrationAccuracyWarning`) where a mode's error exceeds
+    :data:`RK4_MODE_ERROR` (``warn``); both name the keys to change and by how much."""
+    chk = integration_check(cfg, timing)
+    ts, n = timing.sample_time_s, timing.rk4_substeps
+    loop = abs(chk.worst_hz / cfg.motor.bandwidth_hz - 1.0) < 0.02
+    mode = f"{'the torque loop' if loop else 'the drive train'}'s {chk.worst_hz:.1f} Hz mode"
+    fix = (f"set [timing] rk4_substeps = {chk.substeps_needed} (or a sample_time_s of "
+           f"{ts * n / chk.substeps_needed:.3g} s or less)")  # fmt: skip
+    if not chk.stable:
+        raise ValueError(f"{what}: sample_time_s = {ts:g} s with rk4_substeps = {n} integrates the plant unstably "
+                         f"(RK4 makes {mode} grow: |s| h = {2 * math.pi * chk.worst_hz * ts / n:.2f}, "
+                         f"RK4 is stable to about 2.8); {fix}")  # fmt: skip
+    if warn and chk.mode_error > RK4_MODE_ERROR:
+        warnings.warn(f"{what}: sample_time_s = {ts:g} s with rk4_substeps = {n} integrates {mode} "
+                      f"with a {100 * chk.mode_error:.1f} % error of its eigenvalue (more than "
+                      f"{100 * RK4_MODE_ERROR:g} %: the simulated drive train is not the config's); {fix}",
+                      IntegrationAccuracyWarning, stacklevel=2)  # fmt: skip
+    return chk
 
 
 def plant_record(cfg: PlantConfig, timing: TimingConfig) -> np.ndarray:

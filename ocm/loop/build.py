@@ -15,7 +15,7 @@ from ocm.loop.layout import (BATCH_TILE, CONTROLLERS, F_FULL_LOAD, F_JITTER, F_N
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.fields import MODELS, PLANT_FIELDS, STATE_FIELDS
 from sim.layout import n_tiles, pack_lanes
-from sim.plant import plant_record
+from sim.plant import check_integration, plant_record
 from sim.profiles import Drive, drive_has_brake, make_drive
 from sim.sensors import SENSOR_FIELDS, SENSOR_STATE_FIELDS, initial_sensor_state, sensor_keys, sensor_record, sensor_timing
 from sim.fmu import load_fmu
@@ -127,6 +127,9 @@ def make_closed_loop(
         if len(specs) != 1:
             raise ValueError(f"all vehicles of a batch must use the same user plant model, got {sorted(specs)}")
         plant_model = resolve(plants[0])
+    else:  # a sampled or aged vehicle the config's check has not seen: never integrated unstably
+        for j, p in enumerate(plants):
+            check_integration(p, timing, f"vehicle {j}" if B > 1 else "[plant]", warn=False)
     W = 1 if B == 1 else BATCH_TILE
     ctrl_recs = as_list(controller, B, "controller") if controller is not None else [None] * B
     kinds = {type(c) for c in ctrl_recs}

@@ -201,3 +201,65 @@ def test_extended_effects_change_the_response():
 def test_extended_requires_road_load():
     with pytest.raises(ValueError, match="extended"):
         PlantConfig(model="extended", load=CoefficientLoadConfig())
+
+
+def test_the_rk4_check_reads_the_simulated_tick_map():
+    """sim.plant.integration_check's one-tick factors are the eigenvalues of the map the compiled
+    loop makes of a tick (measured from unit states, backlash 0 so the plant is linear), at a
+    sample time where RK4's error is visible (4 ms: 1.5 % on the 40 Hz torque loop); its
+    modes are the shaft's first mode, the torque loop's pair and the rigid body's."""
+    from sim.plant import RK4_MODE_ERROR, drive_train_modes, integration_check
+
+    plant = two_mass(7.0, damping_Nms_per_rad=0.3, backlash_half_width_rad=0.0,
+                     load=CoefficientLoadConfig(linear_Nms_per_rad=0.5))  # fmt: skip
+    s = drive_train_modes(plant)
+    osc = s[s.imag > 0]
+    assert sorted(abs(osc) / (2 * math.pi)) == pytest.approx([first_mode_hz(plant), 40.0], rel=2e-3)
+    assert min(abs(s)) == pytest.approx(0.5 / (0.1 + 0.35), rel=1e-2)  # the rigid body, braked by the viscous load
+    for ts, n in ((0.004, 1), (0.004, 2), (0.001, 1)):
+        timing = TimingConfig(sample_time_s=ts, rk4_substeps=n)
+        loop = lp.make_closed_loop(plant, SENS, timing, NO_DRIVE)
+        # from a wound-up shaft (gear_torque is 0 at dphi = 0 exactly: the contact's edge), the plant affine
+        tick = lambda x: lp.plant_state(loop, lp.advance(loop, lp.initial_state(loop, x), 1)[0])[0]  # noqa: E731
+        base = np.array([0.0, 0.0, 10.0, 0.0, 0.0])
+        M = np.column_stack([tick(base + e) - tick(base) for e in np.eye(5)])
+        z = np.linalg.eigvals(M)
+        h = ts / n
+        r = 1 + s * h + (s * h) ** 2 / 2 + (s * h) ** 3 / 6 + (s * h) ** 4 / 24
+        assert np.sort_complex(z) == pytest.approx(np.sort_complex(r**n), abs=1e-12)
+        chk = integration_check(plant, timing)
+        err = np.abs(np.log(r.astype(complex)) / h - s) / np.abs(s)
+        assert chk.stable and chk.mode_error == pytest.approx(err.max(), rel=1e-9) and chk.worst_hz == pytest.approx(40.0)
+        assert (chk.mode_error > RK4_MODE_ERROR) == (ts / n == 0.004)
+        assert chk.substeps_needed == (2 if ts == 0.004 else 1)  # the fewest that keep it within 1 %
+
+
+def test_a_sample_time_that_integrates_the_plant_unstably_is_refused_and_an_inaccurate_one_warned(tmp_path):
+    """20 ms ticks make RK4 run away on the 40 Hz torque loop: a config error naming the keys and
+    the substeps that fix it (exit 2 from the CLI, nothing written), and an error for a sampled
+    vehicle of a batch; 10 ms ticks are stable but integrate the torque loop 64 % off: a warning
+    with the substeps that bring it within 1 %; with them, neither."""
+    import warnings
+
+    from typer.testing import CliRunner
+
+    from ocm.cli import app
+    from ocm.config import ConfigError, parse_config
+    from sim.plant import IntegrationAccuracyWarning
+
+    doc = {"plant": {"J1_kgm2": 0.1, "J2_kgm2": 0.35, "stiffness_Nm_per_rad": 500.0}}
+    with pytest.raises(ConfigError, match=r"sample_time_s = 0.02 s with rk4_substeps = 1 integrates the plant unstably.*"
+                                          r"set \[timing\] rk4_substeps = 6"):  # fmt: skip
+        parse_config(doc | {"timing": {"sample_time_s": 0.02}})
+    with pytest.warns(IntegrationAccuracyWarning, match=r"the torque loop.s 40.0 Hz mode with a 63.7 % error.*rk4_substeps = 3"):
+        parse_config(doc | {"timing": {"sample_time_s": 0.01}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", IntegrationAccuracyWarning)
+        parse_config(doc | {"timing": {"sample_time_s": 0.01, "rk4_substeps": 3}})
+        parse_config(doc | {"timing": {"sample_time_s": 0.02, "rk4_substeps": 6}})
+    (tmp_path / "coarse.toml").write_text("[plant]\nstiffness_Nm_per_rad = 500.0\n[timing]\nsample_time_s = 0.02\n")
+    r = CliRunner().invoke(app, ["run", str(tmp_path / "coarse.toml"), "--out", str(tmp_path / "out")])
+    assert r.exit_code == 2 and "rk4_substeps = 6" in r.output and not (tmp_path / "out").exists()
+    stiff = two_mass(7.0), two_mass(150.0)  # a sampled vehicle no config check saw (its shaft mode runs away)
+    with pytest.raises(ValueError, match=r"vehicle 1: sample_time_s = 0.004 s .* unstably \(RK4 makes the drive train.s 150.0 Hz mode grow"):
+        lp.make_closed_loop(list(stiff), SENS, TimingConfig(sample_time_s=0.004), NO_DRIVE)
