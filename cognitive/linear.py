@@ -621,8 +621,10 @@ def controller_from_tf(tf, ts: float, tol: float = 1e-9):
     if den.size > 4 or num.size > den.size:
         raise ValueError(f"G_c must be proper with a denominator of degree 3 at most, got num {num}, den {den}")
     num, den = num / den[0], den / den[0]
-    num = np.r_[np.zeros(4 - num.size), num]  # in powers z^3 .. z^0
-    den = np.r_[den, np.zeros(4 - den.size)]  # in powers of z^-1: 1, a1, a2, a3
+    # over z^3 + a1 z^2 + a2 z + a3: a denominator of degree d < 3 and the numerator both times z^(3 - d)
+    extra = np.zeros(4 - den.size)
+    num = np.r_[np.zeros(den.size - num.size), num, extra]  # in powers z^3 .. z^0
+    den = np.r_[den, extra]  # in powers of z^-1: 1, a1, a2, a3
     if abs(num.sum()) > tol * max(np.abs(num).sum(), 1e-300):
         raise ValueError(f"G_c(1) = {num.sum() / den.sum():.3g}: the damping controller needs its zero at z = 1 "
                          "(no effect on the stationary torque)")  # fmt: skip

@@ -91,3 +91,17 @@ def test_controller_from_a_transfer_function(designed):
         lin.controller_from_tf(control.tf([1.0, -1.0], [1.0, 0.1, 0.1, 0.1, 0.1], 0.001), 0.001)
     with pytest.raises(ValueError, match="TransferFunction"):
         lin.controller_from_tf(sy.H, 0.001)
+
+
+@pytest.mark.parametrize("num, den", [([1.0, -1.0], [1.0, -0.5]),  # (z - 1)/(z - 0.5)
+                                      ([2.0, -1.8, -0.2], [1.0, -0.5, 0.1]),  # degree 2
+                                      ([-4.0, 4.0], [1.0, -1.2, 0.4]),  # a numerator of lower degree: a tick of delay
+                                      ([0.5, 0.0, -0.5], [2.0, -0.2, 0.0, 0.0])])  # fmt: skip
+def test_a_lower_order_transfer_function_keeps_its_frequency_response(num, den):
+    """G_c of degree 1 or 2 (or with zeros at z = 0 given): the set's third-order G_c in q = 1/z
+    has G_c's frequency response (before, a denominator of degree d < 3 was padded in z^-1 and
+    the numerator in z, which delayed G_c by 3 - d ticks)."""
+    tf = control.tf(num, den, 0.001)
+    c = lin.controller_from_tf(tf, 0.001)
+    z = np.exp(1j * lin.margin_grid(0.001, 200) * 0.001)
+    np.testing.assert_allclose(lin.gc_at(c, 1.0 / z), tf(z), rtol=1e-12, atol=1e-14)
