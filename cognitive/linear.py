@@ -552,6 +552,13 @@ class ControlSystems:
       ``control.stability_margins(loop)`` reads the project's margins, its stability margin
       the modulus margin min |1 - G_c H|);
     - ``closed``: ``T_driver`` -> ``T_gear``, ``T_gear_hat``, ``T_ctrl`` with the loop closed.
+
+    For a set whose observer corrects with w2 at frames every ``frames`` = P > 1 ticks the loop
+    is periodic, not time-invariant: these systems are then its average over a frame period
+    (the w2 error weighted 1/P every tick, the model the convex design shapes), and ``period``
+    is the closed loop exactly over one period (``dt = P ts``: T_driver held over it, sampled at
+    the tick of a frame's arrival), whose poles are the P-th powers of the per-tick poles that
+    decide stability and damping (:func:`lifted_poles`, the gate's). For P = 1, ``period`` is None.
     """
 
     plant: object
@@ -560,6 +567,8 @@ class ControlSystems:
     H: object
     loop: object
     closed: object
+    frames: int = 1
+    period: object = None
 
 
 def control_systems(ps: ParameterSet, plant: PlantLinear, gear_row: np.ndarray) -> ControlSystems:
@@ -597,9 +606,18 @@ def control_systems(ps: ParameterSet, plant: PlantLinear, gear_row: np.ndarray) 
     C_cl[1, :n] = ol.C
     C_cl[2, :n] = Dc * ol.C
     C_cl[2, n:] = Cc
-    closed = control.ss(lm.A, lm.B.reshape(-1, 1), C_cl, np.zeros((3, 1)), ts, inputs=["T_driver"],
-                        outputs=["T_gear", "T_gear_hat", "T_ctrl"], name="closed")  # fmt: skip
-    return ControlSystems(plant_sys, obs, Gc, H, loop, closed)
+    outputs = ["T_gear", "T_gear_hat", "T_ctrl"]
+    closed = control.ss(lm.A, lm.B.reshape(-1, 1), C_cl, np.zeros((3, 1)), ts, inputs=["T_driver"], outputs=outputs,
+                        name="closed")  # fmt: skip
+    period = None
+    if lm.frames > 1:  # the ticks between arrivals, then the arrival (lifted_poles' product)
+        M_arrival, M_between = lm.A_frames
+        Phi, Bp = np.eye(lm.A.shape[0]), np.zeros(lm.A.shape[0])
+        for M in [M_between] * (lm.frames - 1) + [M_arrival]:
+            Phi, Bp = M @ Phi, M @ Bp + lm.B
+        period = control.ss(Phi, Bp.reshape(-1, 1), C_cl, np.zeros((3, 1)), lm.frames * ts, inputs=["T_driver"],
+                            outputs=outputs, name="period")  # fmt: skip
+    return ControlSystems(plant_sys, obs, Gc, H, loop, closed, lm.frames, period)
 
 
 def controller_from_tf(tf, ts: float, tol: float = 1e-9):

@@ -105,3 +105,39 @@ def test_a_lower_order_transfer_function_keeps_its_frequency_response(num, den):
     c = lin.controller_from_tf(tf, 0.001)
     z = np.exp(1j * lin.margin_grid(0.001, 200) * 0.001)
     np.testing.assert_allclose(lin.gc_at(c, 1.0 / z), tf(z), rtol=1e-12, atol=1e-14)
+
+
+def test_a_framed_set_gives_its_loop_over_a_frame_period_with_the_gates_poles():
+    """Frames every 10 ticks: the LTI systems are the loop averaged over a period, and
+    ``period`` (dt = 10 ts) is the loop over one period exactly: its poles are the 10th powers
+    of the per-tick poles lifted_poles gives (the gate's and the dead-zone check's), which the
+    averaged loop's are not."""
+    p = ds.NominalPlant.from_plant(paper_setup()[0])
+    ts, N, P = 0.001, 10, 10
+    L, _ = ds.kalman_observer_gains(p, ts, N, torque_noise_Nm=3.0, frame_period_samples=P)
+    ps = ds.with_parts(ds.template_set(p, ts, N, L=L, frames=P), controller=ds.controller_from_vector([-20.0, 1.3, -0.65, 0.2, -0.25, 0.2]))
+    sy = lin.control_systems(ps, p.linear(ts), gear_torque_row(p))
+    assert sy.frames == P and sy.period.dt == pytest.approx(P * ts)
+    assert lin.control_systems(ds.with_parts(ps, L=ds.kalman_observer_gains(p, ts, N)[0]).model_copy(
+        update={"observer": ps.observer.model_copy(update={"w2_frame_period_samples": 1})}), p.linear(ts), gear_torque_row(p)).period is None  # fmt: skip
+    lm = lin.loop_model(p.linear(ts), ps)
+    lifted = lin.lifted_poles(*lm.A_frames, P) ** P
+
+    def main(z):  # without the delay lines' poles at 0 (defective blocks: their eigenvalues scatter)
+        return np.sort_complex(z[np.abs(z) > 1e-3])
+
+    got = main(control.poles(sy.period))
+    np.testing.assert_allclose(got, main(lifted), atol=1e-9)
+    # the slowest decaying mode after the free-rolling pole at z = 1: the averaged loop's is near
+    # the exact one (what the design shapes is what runs) but not it (0.95305 against 0.95299)
+    exact = np.sort(np.abs(got))[-2]
+    averaged = np.sort(np.abs(control.poles(sy.closed)))[-2] ** P
+    assert 1e-6 < abs(averaged - exact) < 1e-3
+    # the period's response to a held T_driver is the tick-by-tick loop's, sampled at the arrivals
+    x, ys = np.zeros(lm.A.shape[0]), []
+    for k in range(5 * P):
+        x = (lm.A_frames[0] if k % P == P - 1 else lm.A_frames[1]) @ x + lm.B
+        if k % P == P - 1:
+            ys.append(sy.period.C @ x)
+    resp = control.forced_response(sy.period, U=np.ones(6)).outputs[:, 1:]
+    np.testing.assert_allclose(resp.T, np.array(ys), rtol=1e-9, atol=1e-12)
