@@ -19,7 +19,7 @@ import numpy as np
 
 from cognitive import linear as lin
 from cognitive.blas import single_threaded
-from cognitive.delay import LONG_DELAY_TICKS, LongDelayWarning, warn_long_delay
+from cognitive.delay import LONG_DELAY_TICKS, LongDelayWarning, long_delay_said, warn_long_delay
 from cognitive.convex import ConvexTargets, designer_for, quiet_solver
 from cognitive.design.dead_zone import MIN_DAMPING, DeadZoneCheck, screen_observers
 from cognitive.design.frequency import NoiseFigure, ShaftNoise, reference_weight
@@ -350,7 +350,9 @@ def design_best(nominal: NominalPlant, ts: float, delay_samples: int, *, envelop
         Method ``best``; ``diagnostics["chosen"]``: the design taken (``evolution`` or
         ``convex``), ``diagnostics["designs"]``: both designs' results.
     """
-    out = [design_parameter_set(nominal, ts, delay_samples, envelope=envelope, maxiter=maxiter, seed=seed),
-           design_convex(nominal, ts, delay_samples, designer=designer, envelope=envelope)]
+    warn_long_delay(delay_samples, ts)  # once for both designs
+    with long_delay_said():
+        out = [design_parameter_set(nominal, ts, delay_samples, envelope=envelope, maxiter=maxiter, seed=seed),
+               design_convex(nominal, ts, delay_samples, designer=designer, envelope=envelope)]
     best = max(out, key=lambda r: (r.report.modulus_margin[0] >= min_modulus_margin - 0.005, r.report.drive_train_damping[0]))
     return DesignResult(best.parameter_set, best.report, "best", {"chosen": best.method, "designs": tuple(out)})

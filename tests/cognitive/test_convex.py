@@ -241,3 +241,18 @@ def test_a_long_can_delay_warns_before_the_design_works(monkeypatch):
             warnings.simplefilter("error", ds.LongDelayWarning)
             with pytest.raises(Started):
                 design(plant(7.0), TS, m.LONG_DELAY_TICKS)
+    # design_best runs both methods and says it once (before, once per method)
+    from types import SimpleNamespace
+
+    rep = SimpleNamespace(modulus_margin=(0.6,), drive_train_damping=(0.5,))
+
+    def quick(*a, **k):  # each method as far as its warning
+        m.warn_long_delay(a[2], a[1])
+        return SimpleNamespace(parameter_set=None, report=rep, method="stub")
+
+    monkeypatch.setattr(m, "design_parameter_set", quick)
+    monkeypatch.setattr(m, "design_convex", quick)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        m.design_best(plant(7.0), TS, n)
+    assert [type(w.message) for w in said] == [ds.LongDelayWarning]
