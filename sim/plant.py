@@ -119,7 +119,8 @@ class IntegrationCheck:
     """How one tick of ``rk4_substeps`` RK4 steps integrates the modes of :func:`drive_train_modes`
     (each mode's one-tick factor against its exact exp(s ts)): ``stable`` (no mode grows that
     decays), ``mode_error`` the largest relative error of a mode's eigenvalue as RK4 makes it,
-    ``worst_hz`` that mode's |s| / 2 pi, ``substeps_needed`` the fewest RK4 steps per tick, from
+    ``worst_hz`` that mode's |s| / 2 pi (where a mode grows: the largest growing one's, and
+    ``mode_error`` its error), ``substeps_needed`` the fewest RK4 steps per tick, from
     the config's own, that keep every error within :data:`RK4_MODE_ERROR`."""
 
     stable: bool
@@ -128,26 +129,29 @@ class IntegrationCheck:
     substeps_needed: int
 
 
-def _rk4_modes(modes: np.ndarray, h: float) -> tuple[bool, np.ndarray]:
+def _rk4_modes(modes: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per mode: whether RK4 makes it grow where it decays, and the relative error of its
+    eigenvalue as RK4's factor of one step of ``h`` gives it."""
     z = modes * h
     r = 1.0 + z * (1.0 + z * (0.5 + z * (1.0 / 6.0 + z / 24.0)))  # RK4's factor of one step
-    stable = bool(np.all((np.abs(r) <= 1.0 + 1e-12) | (modes.real > 0.0)))
+    grows = (np.abs(r) > 1.0 + 1e-12) & (modes.real <= 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         rigid = np.abs(modes) <= 1e-9 * np.abs(modes).max()  # the free rigid-body mode (0 but for rounding)
         err = np.where(rigid, 0.0, np.abs(np.log(r.astype(complex)) / h - modes) / np.abs(modes))
-    return stable, err
+    return grows, err
 
 
 def integration_check(cfg: PlantConfig, timing: TimingConfig) -> IntegrationCheck:
     """:class:`IntegrationCheck` of ``cfg``'s modes at ``timing``."""
     modes = drive_train_modes(cfg)
-    stable, err = _rk4_modes(modes, timing.sample_time_s / timing.rk4_substeps)
-    k = int(np.argmax(err))
-    need, ok = timing.rk4_substeps, stable and err[k] <= RK4_MODE_ERROR
+    grows, err = _rk4_modes(modes, timing.sample_time_s / timing.rk4_substeps)
+    stable = not grows.any()
+    k = int(np.argmax(err) if stable else np.argmax(np.where(grows, np.abs(modes), -1.0)))  # the worst, a growing one first
+    need, ok = timing.rk4_substeps, stable and err.max() <= RK4_MODE_ERROR
     while not ok and need < 1000:
         need += 1
-        st, e = _rk4_modes(modes, timing.sample_time_s / need)
-        ok = st and e.max() <= RK4_MODE_ERROR
+        g, e = _rk4_modes(modes, timing.sample_time_s / need)
+        ok = not g.any() and e.max() <= RK4_MODE_ERROR
     return IntegrationCheck(stable, float(err[k]), float(abs(modes[k]) / (2.0 * math.pi)), need)
 
 
