@@ -296,3 +296,30 @@ def test_shaft_noise_is_the_closed_loops_response_from_w2_noise_to_the_shaft_tor
     assert sn(c) == pytest.approx(float(via_loop.max()))
     rep = ds.design_report(ps, {"nominal": p})
     assert rep.shaft_noise[0] == pytest.approx(sn(c)) and sn(c) > 0.0
+
+
+@pytest.mark.parametrize("designed", [False, True])
+def test_the_sensitivity_integral_is_zero_the_band_paid_for_outside_it(designed):
+    """Bode's sensitivity integral for a discrete loop: with L = G_c H strictly proper (the CAN
+    and the tick delay) and no open-loop pole outside the unit circle (the plant's free-rolling
+    pole sits on it), the integral of ln|S| over (0, pi) is zero for a stable closed loop: the
+    band's attenuation is paid for by an amplification elsewhere of the same area. On the
+    hand-made paper loop and on the default design of the 20 Hz drive (where it goes: mostly
+    above 40 Hz, what the out-of-band bound over 1 - 40 Hz leaves)."""
+    if designed:
+        p = plant(7.0).scaled(C=(20.0 / 7.0) ** 2)
+        ps = ds.design_convex(p, 0.001, 10).parameter_set
+    else:
+        *_, p, ps = _linear_paper_loop()
+    lm = lin.loop_model(p.linear(0.001), ps)
+    assert max(abs(np.linalg.eigvals(lm.A))) < 1.0 and max(abs(np.linalg.eigvals(lm.Ao))) <= 1.0 + 1e-9
+    n = 20000  # the midpoint rule on a smooth periodic integrand: exact to rounding long before
+    theta = (np.arange(n) + 0.5) * math.pi / n
+    lnS = -np.log(np.abs(1.0 - lin.loop_transfer(lm, theta / 0.001)))
+    f = theta / (2 * math.pi * 0.001)
+    band = (f >= p.f0_hz / math.sqrt(2)) & (f <= p.f0_hz * math.sqrt(2))
+    dth = math.pi / n
+    assert lnS[band].sum() * dth < -0.01  # damped: attenuated in the band
+    assert abs(lnS.sum() * dth) < 1e-6 * np.abs(lnS).sum() * dth
+    if designed:
+        assert lnS[f > 40.0].sum() > 0.5 * -lnS[band].sum()
