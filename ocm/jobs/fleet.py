@@ -40,6 +40,7 @@ from ocm.report.fleet import fleet_report
 from ocm.store.files import ResultsFolderError, check_results_folder, config_bytes, write_atomic
 from ocm.store.fleet import Run, fleet_manifest_bytes
 from ocm.store.life import read_manifest
+from sim.plant import IntegrationAccuracyWarning
 
 __all__ = ["Run", "expand", "run_fleet", "FleetResults", "set_path", "get_path", "fleet_summary"]
 
@@ -101,6 +102,7 @@ def expand(cfg: ExperimentConfig) -> list[Run]:
     sweep = cfg.sweep or {}
     paths = list(sweep)
     runs = []
+    inaccurate: list[tuple[int | None, str]] = []  # (vehicle, what IntegrationAccuracyWarning said)
     mc = cfg.monte_carlo
     for combo in itertools.product(*(sweep[p] for p in paths)) if paths else [()]:
         point = copy.deepcopy(base)
@@ -119,13 +121,27 @@ def expand(cfg: ExperimentConfig) -> list[Run]:
                         raise ConfigError(f"monte_carlo.parameters.{e}") from None
                 labels["vehicle"] = i
             try:
-                rc = ExperimentConfig.model_validate(d)
+                with warnings.catch_warnings(record=True) as said:  # said once for the fleet, below
+                    warnings.simplefilter("always", IntegrationAccuracyWarning)
+                    rc = ExperimentConfig.model_validate(d)
+                for w in said:
+                    if issubclass(w.category, IntegrationAccuracyWarning):
+                        inaccurate.append((i, str(w.message)))
+                    else:
+                        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
             except ValidationError as err:
                 where = ", ".join(f"{p} = {v!r}" for p, v in labels["sweep"].items()) or "the base config"
                 veh = f", vehicle {i}" if i is not None else ""
                 raise ConfigError(f"the run for {where}{veh} is not a valid configuration:\n"
                                   f"{format_validation_error(err)}") from None  # fmt: skip
             runs.append(Run(_run_id(rc.model_dump(mode="json")), rc, labels))
+    if inaccurate and len(runs) > 1:
+        i, first = inaccurate[0]
+        warnings.warn(f"{len(inaccurate)} of the {len(runs)} runs' drive trains are integrated inaccurately, the first "
+                      f"({'vehicle ' + str(i) if i is not None else 'a sweep point'}): {first}",
+                      IntegrationAccuracyWarning, stacklevel=2)  # fmt: skip
+    elif inaccurate:
+        warnings.warn(inaccurate[0][1], IntegrationAccuracyWarning, stacklevel=2)
     ids = [r.id for r in runs]
     if len(set(ids)) != len(ids):
         dup = sorted({x for x in ids if ids.count(x) > 1})

@@ -62,6 +62,34 @@ def test_bad_sweeps_are_named():
     assert get_path({"a": [{"b": 3}]}, "a.0.b") == 3
 
 
+def test_a_fleets_clock_is_checked_on_every_vehicle_and_said_once():
+    """A fleet on 4 ms ticks: every vehicle's torque loop integrated 1.5 % off is one warning for
+    the fleet (not one per vehicle); a vehicle whose drawn torque loop RK4 makes grow is a config
+    error naming the vehicle and the substeps that fix it."""
+    import warnings
+
+    from sim.plant import IntegrationAccuracyWarning
+
+    doc = _base(timing={"sample_time_s": 0.004},
+                monte_carlo={"vehicles": 6, "parameters": {"plant.J2_kgm2": {"kind": "lognormal", "rel_std": 0.1}}})  # fmt: skip
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        cfg = parse_config(doc)  # the base config's own warning
+        runs = expand(cfg)
+    msgs = [str(w.message) for w in said if issubclass(w.category, IntegrationAccuracyWarning)]
+    assert len(runs) == 6 and len(msgs) == 2
+    assert msgs[1].startswith("6 of the 6 runs' drive trains are integrated inaccurately, the first (vehicle 0): [plant]: "
+                              "sample_time_s = 0.004 s with rk4_substeps = 1 integrates the torque loop's 40.0 Hz mode")  # fmt: skip
+    wild = _base(timing={"sample_time_s": 0.004}, plant={"motor": {"bandwidth_hz": 60.0}},
+                 monte_carlo={"vehicles": 8, "parameters": {"plant.motor.bandwidth_hz": {"kind": "uniform", "low": 40.0,
+                                                                                          "high": 200.0, "relative": False}}})  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IntegrationAccuracyWarning)
+        with pytest.raises(ConfigError, match=r"vehicle \d+ is not a valid configuration:\n.*integrates the plant unstably "
+                                              r"\(RK4 makes the torque loop's 1\d\d\.\d Hz mode grow.*rk4_substeps = \d"):  # fmt: skip
+            expand(parse_config(wild))
+
+
 def test_cli_rejects_a_bad_sweep_with_exit_2(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text('[sweep]\n"plant.nonsense" = [1.0, 2.0]\n')
