@@ -304,10 +304,12 @@ def test_the_sensitivity_integral_is_zero_the_band_paid_for_outside_it(designed)
     and the tick delay) and no open-loop pole outside the unit circle (the plant's free-rolling
     pole sits on it), the integral of ln|S| over (0, pi) is zero for a stable closed loop: the
     band's attenuation is paid for by an amplification elsewhere of the same area. On the
-    hand-made paper loop and on the default design of the 20 Hz drive (where it goes: mostly
+    hand-made paper loop and on the default design of the paper plant (where it goes: mostly
     above 40 Hz, what the out-of-band bound over 1 - 40 Hz leaves)."""
     if designed:
-        p = plant(7.0).scaled(C=(20.0 / 7.0) ** 2)
+        from ocm.evaluate.paper import paper_setup
+
+        p = ds.NominalPlant.from_plant(paper_setup()[0])
         ps = ds.design_convex(p, 0.001, 10).parameter_set
     else:
         *_, p, ps = _linear_paper_loop()
