@@ -248,10 +248,19 @@ def default_kalman_gains(p: NominalPlant, ts: float, delay_samples: int, w1_nois
     """Steady-state Kalman gains with the delay line for a plant family: process-noise torque
     J1 w0 sigma_w1 sqrt(10) on each inertia (the middle of the grid of
     :func:`kalman_observer_candidates`, the point of the grid that served the convex design
-    best over the first modes of benchmarks/cognitive.py)."""
-    tn = p.J1_kgm2 * 2.0 * math.pi * p.f0_hz * max(w1_noise_rad_s, 1e-6) * math.sqrt(10.0)
-    L, rho = kalman_observer_gains(p, ts, delay_samples, tn, w1_noise_rad_s, max(w2_noise_rad_s, 1e-6), tn,
-                                   frame_period_samples=frame_period_samples)
-    if rho >= 1.0:
-        raise ValueError(f"the Kalman observer for {p} with a delay of {delay_samples} ticks is unstable as run")
-    return L
+    best over the first modes of benchmarks/cognitive.py). Where those gains are unstable as
+    run (the kernel drops the delay line's rows: a heavy motor with a light wheel side leaves
+    the mode to the delayed w2), the stable point of that grid nearest its middle (by the
+    decades of process noise, then less w2 distrust, then less load noise); a ValueError where
+    none of the grid is stable."""
+    scale = p.J1_kgm2 * 2.0 * math.pi * p.f0_hz * max(w1_noise_rad_s, 1e-6)
+    grid = sorted(((d, m, r) for d in (-0.5, 0.0, 0.5, 1.0, 1.5, 2.0) for m in (1.0, 4.0, 16.0) for r in (1.0, 10.0, 100.0)),
+                  key=lambda g: (abs(g[0] - 0.5), g[0], g[1], g[2]))  # the middle (0.5, 1, 1) first
+    for d, m, r in grid:
+        tn = scale * 10.0**d
+        L, rho = kalman_observer_gains(p, ts, delay_samples, tn, w1_noise_rad_s, max(w2_noise_rad_s, 1e-6) * m, tn * r,
+                                       frame_period_samples=frame_period_samples)  # fmt: skip
+        if rho < 1.0:
+            return L
+    raise ValueError(f"no Kalman observer of the default grid for {p} with a delay of {delay_samples} ticks is stable "
+                     "as run (the kernel's observer drops the delay line's gains)")

@@ -7,6 +7,8 @@ import pytest
 
 from cognitive import design as ds
 from cognitive import linear as lin
+from sim.config import MotorConfig
+from tests.conftest import two_mass
 
 
 def plant(f0, J1=0.1, J2=0.35):
@@ -325,3 +327,24 @@ def test_the_sensitivity_integral_is_zero_the_band_paid_for_outside_it(designed)
     assert abs(lnS.sum() * dth) < 1e-6 * np.abs(lnS).sum() * dth
     if designed:
         assert lnS[f > 40.0].sum() > 0.5 * -lnS[band].sum()
+
+
+def test_the_default_observer_is_stable_as_run_where_the_grids_middle_is_not():
+    """A heavy motor on a light wheel side (J1/J2 = 5, 30 Hz, a 100 Hz torque loop, 5 ticks of
+    delay): the Kalman gains of the grid's middle are unstable once the kernel drops the delay
+    line's rows (before, every design of this drive stopped with that ValueError); the default
+    gains are then the nearest stable point of the grid, and the default design damps the drive.
+    On the paper's plant they stay the middle's."""
+    p = ds.NominalPlant.from_plant(two_mass(30.0, 0.5, 0.1, backlash_half_width_rad=0.01,
+                                            motor=MotorConfig(bandwidth_hz=100.0)))  # fmt: skip
+    scale = p.J1_kgm2 * 2 * math.pi * p.f0_hz * 0.05
+    w2 = 0.5 / math.sqrt(12.0)
+    _, rho_mid = ds.kalman_observer_gains(p, 0.001, 5, scale * math.sqrt(10.0), 0.05, w2, scale * math.sqrt(10.0))
+    assert rho_mid >= 1.0
+    L = ds.default_kalman_gains(p, 0.001, 5)
+    assert lin.observer_spectral_radius(ds.with_parts(ds.template_set(p, 0.001, 5), L=L)) < 1.0
+    found = ds.design_convex(p, 0.001, 5)
+    assert found.report.dead_zone["met"] and found.report.drive_train_damping[0] >= 0.1
+    paper = plant(7.0)
+    tn = paper.J1_kgm2 * 2 * math.pi * paper.f0_hz * 0.05 * math.sqrt(10.0)
+    assert np.array_equal(ds.default_kalman_gains(paper, 0.001, 10), ds.kalman_observer_gains(paper, 0.001, 10, tn, 0.05, w2, tn)[0])
