@@ -343,13 +343,27 @@ def _find_signal(db, ref: str, role: str):
     return hits[0]
 
 
+#: other spellings of the units above, as DBC files write them (keys lower case, no spaces)
+UNIT_SPELLINGS = {"u/min": "rpm", "rev/min": "rpm", "r/min": "rpm", "rpm": "rpm", "1/min": "1/min", "min^-1": "rpm",
+                  "min-1": "rpm", "rad/s": "rad/s", "rad/sec": "rad/s", "deg/s": "deg/s", "deg/sec": "deg/s",
+                  "\u00b0/s": "deg/s", "km/h": "km/h", "kmh": "km/h", "kph": "km/h", "m/s": "m/s", "mph": "mph",
+                  "nm": "Nm", "n.m": "Nm", "n*m": "Nm", "n\u00b7m": "Nm", "knm": "kNm"}  # fmt: skip
+
+
+def _canonical_unit(u: str) -> str:
+    """``u`` as the unit tables spell it where it is one of UNIT_SPELLINGS (case and spaces
+    aside: "U/min", "RPM", "Km/h ", "N m"), else as given."""
+    return UNIT_SPELLINGS.get("".join(u.split()).lower(), u)
+
+
 def _unit_factor(role: str, unit: str | None, dbc_unit: str | None, kind: str, referral: Referral) -> tuple[float, str]:
-    u = unit if unit is not None else (dbc_unit or None)
-    if u is None:
+    given = unit if unit is not None else (dbc_unit or None)
+    if given is None:
         raise LogImportError(f"{role}: the DBC gives no unit for the signal; set {role}.unit")
+    u = _canonical_unit(given)
     if kind == "torque":
         if u not in TORQUE_UNITS:
-            raise LogImportError(f"{role}: unknown torque unit {u!r}; use one of {sorted(TORQUE_UNITS)}")
+            raise LogImportError(f"{role}: unknown torque unit {given!r}; use one of {sorted(TORQUE_UNITS)}")
         return TORQUE_UNITS[u], u
     if u in SPEED_UNITS:
         f = SPEED_UNITS[u]
@@ -359,7 +373,7 @@ def _unit_factor(role: str, unit: str | None, dbc_unit: str | None, kind: str, r
         f = LINEAR_UNITS[u] / referral.wheel_radius_m
     else:
         allowed = sorted(SPEED_UNITS) + (sorted(LINEAR_UNITS) if kind == "wheel" else [])
-        raise LogImportError(f"{role}: unknown speed unit {u!r}; use one of {allowed}")
+        raise LogImportError(f"{role}: unknown speed unit {given!r}; use one of {allowed}")
     return f * (referral.gear_ratio if kind == "wheel" else 1.0), u
 
 

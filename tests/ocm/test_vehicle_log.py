@@ -84,6 +84,23 @@ def test_every_format_imports_the_same_record(logs):
     assert sum(1 for f in frames if f.arbitration_id == 0x1A0) == ref.metadata["signals"]["w2_rad_s"]["frames"]
 
 
+def test_a_dbc_that_spells_its_units_otherwise_imports_the_same_record(logs, tmp_path):
+    """German and other spellings DBC files use ("U/min", "Km/h ", "N m") read as rpm, km/h and
+    Nm: the same record as the example DBC's; a unit that is none of them is still named."""
+    _, paths = logs
+    text = Path(logsim.EV_DBC).read_text()
+    other = text.replace('"rpm"', '"U/min"').replace('"km/h"', '"Km/h "').replace('"Nm"', '"N m"')
+    assert other != text
+    (tmp_path / "de.dbc").write_text(other)
+    a = canlog.import_log(paths[".blf"], logsim.EV_DBC, SMAP)
+    b = canlog.import_log(paths[".blf"], tmp_path / "de.dbc", SMAP)
+    for col in ("w1_rad_s", "T_mot_Nm", "w2_rad_s", "w2_valid"):
+        assert np.array_equal(a.columns[col], b.columns[col], equal_nan=True), col
+    (tmp_path / "odd.dbc").write_text(text.replace('"rpm"', '"Umdrehungen"'))
+    with pytest.raises(canlog.LogImportError, match="unknown speed unit 'Umdrehungen'"):
+        canlog.import_log(paths[".blf"], tmp_path / "odd.dbc", SMAP)
+
+
 def test_import_measures_timing_and_holds_values_from_arrival(logs, truth):
     frames, paths = logs
     r = canlog.import_log(paths[".blf"], logsim.EV_DBC, SMAP)
