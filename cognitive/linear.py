@@ -559,6 +559,10 @@ class ControlSystems:
     is the closed loop exactly over one period (``dt = P ts``: T_driver held over it, sampled at
     the tick of a frame's arrival), whose poles are the P-th powers of the per-tick poles that
     decide stability and damping (:func:`lifted_poles`, the gate's). For P = 1, ``period`` is None.
+
+    A set's w2 deadband (``ObserverParams.w2_deadband_depth`` beta > 0) is a nonlinearity: these
+    systems take the w2 error whole (the deadband's gain 1, as for errors beyond it); the
+    dead-zone check also judges the loop at the gains 1 - beta/2 and 1 - beta.
     """
 
     plant: object
