@@ -204,11 +204,33 @@ class SensorConfig(Model):
     w2_jitter_samples: int = _int(0, ge=0, le=1000, description="extra random latency 0..jitter ticks")
     w2_frame_loss_probability: float = Field(0.0, ge=0.0, lt=1.0)
     w2_timeout_samples: int = _int(
-        100, ge=1, le=10**7, description="w2 invalid when no fresh frame arrived for this many ticks"
+        100, ge=1, le=10**7, description="w2 invalid when no fresh frame arrived for this many ticks (default: 100, "
+        "or three frame periods plus the jitter where that is longer)"
     )
     T_mot_gain: float = Field(1.0, gt=0.0, le=10.0, description="T_mot estimate = gain * lagged true T_mot")
     T_mot_lag_s: float = Field(0.0, ge=0.0, le=10.0)
     T_load_noise_Nm: float = Field(0.0, ge=0.0, le=1.0e4, description="std of the measuring-wheel torque")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_timeout(cls, data):
+        """An unset timeout outlasts the frames' own gaps: 100 ticks, or three frame periods plus
+        the jitter where that is longer (a 150 ms frame period with the fixed 100 made w2
+        invalid between every two frames, and the monitor fell back to damping off)."""
+        if isinstance(data, dict) and "w2_timeout_samples" not in data:
+            P, J = data.get("w2_frame_period_samples", 1), data.get("w2_jitter_samples", 0)
+            if isinstance(P, int) and isinstance(J, int) and not isinstance(P, bool) and not isinstance(J, bool):
+                data = {**data, "w2_timeout_samples": max(100, 3 * (P + J))}
+        return data
+
+    @model_validator(mode="after")
+    def _timeout_outlasts_the_frames(self) -> "SensorConfig":
+        gap = self.w2_frame_period_samples + self.w2_jitter_samples
+        if self.w2_timeout_samples <= gap:
+            raise ValueError(f"w2_timeout_samples ({self.w2_timeout_samples}) must exceed the longest gap between two "
+                             f"frames, w2_frame_period_samples + w2_jitter_samples = {gap}: w2 would be invalid between "
+                             f"frames (say {3 * gap}, or leave it unset)")  # fmt: skip
+        return self
 
 
 class TimingConfig(Model):

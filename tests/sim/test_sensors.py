@@ -125,3 +125,22 @@ def test_T_mot_estimate_gain_and_first_order_lag():
     # and without error the estimate is the true torque, bit for bit
     s0 = run(SensorConfig(w2_delay_samples=0))
     np.testing.assert_array_equal(s0["T_mot_est_Nm"], s0["T_mot_Nm"])
+
+
+def test_the_w2_timeout_outlasts_the_frames():
+    """Unset, the timeout is 100 ticks or three frame periods plus the jitter where that is
+    longer: with 150 ms frames w2 stays valid between frames (the fixed 100 made it invalid for
+    the last third of every gap, and the monitor fell back to damping off); a timeout set at or
+    below the longest gap is a config error naming both keys."""
+    from pydantic import ValidationError
+
+    assert SensorConfig().w2_timeout_samples == 100 and SensorConfig(w2_frame_period_samples=20).w2_timeout_samples == 100
+    assert SensorConfig(w2_frame_period_samples=150, w2_jitter_samples=5).w2_timeout_samples == 465
+    assert SensorConfig(w2_frame_period_samples=150, w2_timeout_samples=151).w2_timeout_samples == 151
+    with pytest.raises(ValidationError, match=r"w2_timeout_samples \(120\) must exceed .* w2_frame_period_samples \+ "
+                                              r"w2_jitter_samples = 150"):  # fmt: skip
+        SensorConfig(w2_frame_period_samples=150, w2_timeout_samples=120)
+    s = run(SensorConfig(w2_delay_samples=10, w2_frame_period_samples=150), drive=ACCEL.model_copy(update={"duration_s": 1.5}))
+    valid = s["w2_valid"][:, 0]
+    first = int(np.argmax(valid))
+    assert first == 10 and np.all(valid[first:] == 1.0)
