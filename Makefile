@@ -12,11 +12,16 @@ UV_COMPILE = --quiet pyproject.toml --extra test --generate-hashes --no-annotate
 
 .PHONY: install test check demo bench lock clean fmus
 
-# the locked versions with their hashes, then the project itself without dependencies
+# the locked versions with their hashes (by uv, about 7 s here; where uv cannot be had or
+# fails, by pip, about 50 s: the same wheels by their hashes), then the project itself without
+# dependencies
+UV_VERSION := 0.13.15
 $(STAMP): pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --require-hashes -r $(LOCK)
+	( $(BIN)/python -m pip install --quiet uv==$(UV_VERSION) && \
+	  $(BIN)/uv pip install --quiet --python $(BIN)/python --require-hashes -r $(LOCK) ) || \
+	  $(BIN)/python -m pip install --quiet --require-hashes -r $(LOCK)
 	$(BIN)/python -m pip install --quiet --no-deps -e .
 	@# the C export's back-to-back tests need a C compiler; without a system one, use zig's
 	command -v cc >/dev/null 2>&1 || command -v gcc >/dev/null 2>&1 || command -v clang >/dev/null 2>&1 || \
