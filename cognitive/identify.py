@@ -54,6 +54,7 @@ from sim.plant import DPHI, W1, W2, first_mode_hz
 __all__ = [
     "ESTIMABLE",
     "open_loop_model",
+    "record_mode_hz",
     "IdentificationError",
     "Record",
     "IdentificationResult",
@@ -509,6 +510,19 @@ def _cluster_se(Att, Ats, Ass, gt_s, gs, S: int) -> np.ndarray:
     return np.sqrt(np.maximum(np.diag(cov), 0.0))
 
 
+def record_mode_hz(rec: Record, f_lo: float = 1.0) -> float | None:
+    """The record's own oscillation: the largest peak of the spectrum of w1's change per tick
+    (the rigid body's motion left out) between ``f_lo`` and 0.4 / ts, with gaps bridged
+    linearly; None for less than 2 s of w1."""
+    k = np.flatnonzero(np.isfinite(rec.w1))
+    if k.size * rec.ts < 2.0:
+        return None
+    w1 = np.interp(np.arange(k[0], k[-1] + 1), k, rec.w1[k])
+    from sim.analysis import dominant_frequency_hz
+
+    return dominant_frequency_hz(np.diff(w1), rec.ts, f_lo, 0.4 / rec.ts)
+
+
 @single_threaded
 def identify(
     rec: Record,
@@ -528,9 +542,35 @@ def identify(
     delay, frame period and the w2 quantisation and noise. ``load = "unknown"``: the record's
     T_load is not used (on board), a constant per segment is estimated instead.
 
+    The fit is local. Where the one from the guess is not identifiable and ended on the search
+    bound with the stiffness estimated, it runs once more from the guess with the stiffness
+    that puts its first mode at the record's own oscillation (:func:`record_mode_hz`), and that
+    fit is kept where it is identifiable or fits better over the horizon (the reason says so).
+
     Raises :class:`IdentificationError` for a record that cannot be used (too short, no
     excitation, wrong sampling); a fit that does not pin the parameters down is returned with
     ``identifiable = False`` and the reason."""
+    kw = dict(estimate=estimate, horizon_s=horizon_s, load=load, max_rel_std_error=max_rel_std_error,
+              min_fit_percent=min_fit_percent, max_iter=max_iter)  # fmt: skip
+    res = _identify(rec, nominal, sensors, timing, **kw)
+    if res.identifiable or not res.at_bound or "stiffness_Nm_per_rad" not in estimate:
+        return res
+    f_rec, f_guess = record_mode_hz(rec), first_mode_hz(open_loop_model(nominal))
+    if f_rec is None or not f_rec > 0.0:
+        return res
+    C = nominal.stiffness_Nm_per_rad * (f_rec / f_guess) ** 2
+    again = _identify(rec, nominal.model_copy(update={"stiffness_Nm_per_rad": C}), sensors, timing, **kw)
+    if not (again.identifiable or min(again.fit_percent.values()) > min(res.fit_percent.values())):
+        return replace(res, nfev=res.nfev + again.nfev, elapsed_s=res.elapsed_s + again.elapsed_s)
+    return replace(again, nfev=res.nfev + again.nfev, elapsed_s=res.elapsed_s + again.elapsed_s,
+                   reason=f"{again.reason} (from the guess {res.reason}; restarted from the stiffness {C:.4g} "
+                          f"Nm/rad of the record's {f_rec:.2f} Hz oscillation)")  # fmt: skip
+
+
+def _identify(rec: Record, nominal: PlantConfig, sensors: SensorConfig, timing: TimingConfig, *,
+              estimate: tuple[str, ...], horizon_s: float, load: str, max_rel_std_error: float,
+              min_fit_percent: float, max_iter: int) -> IdentificationResult:  # fmt: skip
+    """One local fit from ``nominal``'s guess (:func:`identify`)."""
     t0 = time.perf_counter()
     unknown = [e for e in estimate if e not in ESTIMABLE]
     if unknown or not estimate:

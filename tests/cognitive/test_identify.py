@@ -55,6 +55,27 @@ def test_prbs_noise_free_recovers_the_truth_from_guesses_a_factor_2_off(paper, f
     assert min(res.fit_percent.values()) > 99.0
 
 
+def test_a_stiffness_guess_far_off_restarts_from_the_records_own_oscillation(paper):
+    """From a stiffness 8 times low (the guessed first mode 2.5 Hz against 7) the local fit ends
+    on the search bound; the identification then starts again where the guess's first mode is
+    the record's own oscillation (w1's spectrum: the paper drive's 7 Hz) and recovers the truth,
+    saying it restarted. From a guess a factor 2 off no restart is needed (above)."""
+    from cognitive.identify import _identify, record_mode_hz
+    from sim.plant import first_mode_hz
+
+    plant, sensors = paper
+    sensors = sensors.model_copy(update=dict(w2_quantisation_rad_s=0.0))
+    rec = Record.from_columns(columns(plant, sensors, design_prbs(plant, 0.001, 20.0)), 0.001)
+    assert record_mode_hz(rec) == pytest.approx(first_mode_hz(plant), rel=0.05)
+    far = guess(plant, 1.0, 1.0 / 8.0, 1.0)
+    kw = dict(estimate=NAMES, horizon_s=0.2, load="measured", max_rel_std_error=0.05, min_fit_percent=80.0, max_iter=100)
+    once = _identify(rec, far, sensors, TIMING, **kw)
+    assert not once.identifiable and "stiffness_Nm_per_rad" in once.at_bound
+    res = identify(rec, far, sensors, TIMING)
+    assert max(rel_errors(res, truth_of(plant)).values()) < 0.002 and res.identifiable, res.reason
+    assert "restarted from the stiffness" in res.reason and res.nfev > once.nfev
+
+
 @pytest.mark.slow
 def test_prbs_with_realistic_sensors_within_1_percent_and_fit_above_95(paper):
     plant, sensors = paper
