@@ -201,11 +201,19 @@ def design_observer_gains(
     return L, rho(res.x)
 
 
+#: the grid of the Kalman candidates (:func:`kalman_observer_candidates`) and of the default
+#: gains' fallback (:func:`default_kalman_gains`): decades of process noise on J1 (scaled to the
+#: plant), the J2 torque noise's ratio to it, the w2 noise's factor
+KALMAN_DECADES = (-0.5, 0.0, 0.5, 1.0, 1.5, 2.0)
+KALMAN_LOAD_RATIOS = (1.0, 10.0, 100.0)
+KALMAN_W2_DISTRUST = (1.0, 4.0, 16.0)
+
+
 def kalman_observer_candidates(p: NominalPlant, ts: float, delay_samples: int,
                                w1_noise_rad_s: float = 0.05, w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
-                               decades: tuple[float, ...] = (-0.5, 0.0, 0.5, 1.0, 1.5, 2.0),
-                               load_ratio: tuple[float, ...] = (1.0, 10.0, 100.0),
-                               w2_distrust: tuple[float, ...] = (1.0, 4.0, 16.0),
+                               decades: tuple[float, ...] = KALMAN_DECADES,
+                               load_ratio: tuple[float, ...] = KALMAN_LOAD_RATIOS,
+                               w2_distrust: tuple[float, ...] = KALMAN_W2_DISTRUST,
                                load_walk: tuple[float, ...] = (0.01, 0.1, 1.0),
                                max_load_bias: float | None = None, frame_period_samples: int = 1) -> list[np.ndarray]:
     """Steady-state Kalman gains over a grid: the process-noise torque on J1 (scaled to the
@@ -254,7 +262,7 @@ def default_kalman_gains(p: NominalPlant, ts: float, delay_samples: int, w1_nois
     decades of process noise, then less w2 distrust, then less load noise); a ValueError where
     none of the grid is stable."""
     scale = p.J1_kgm2 * 2.0 * math.pi * p.f0_hz * max(w1_noise_rad_s, 1e-6)
-    grid = sorted(((d, m, r) for d in (-0.5, 0.0, 0.5, 1.0, 1.5, 2.0) for m in (1.0, 4.0, 16.0) for r in (1.0, 10.0, 100.0)),
+    grid = sorted(((d, m, r) for d in KALMAN_DECADES for m in KALMAN_W2_DISTRUST for r in KALMAN_LOAD_RATIOS),
                   key=lambda g: (abs(g[0] - 0.5), g[0], g[1], g[2]))  # the middle (0.5, 1, 1) first
     for d, m, r in grid:
         tn = scale * 10.0**d

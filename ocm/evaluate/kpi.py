@@ -225,8 +225,9 @@ def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float,
     i_peak = np.flatnonzero(band)[np.argmax(P_off[band])]
     outside = (f >= 1.0) & (f <= 40.0) & ~band
     rise = 10.0 * np.log10(np.maximum(P_on[outside], 1e-300) / np.maximum(P_off[outside], 1e-300))
-    j = int(np.argmax(rise)) if rise.size else None  # the line of the largest rise
-    peak_off = P_off[band].max()
+    j = int(np.argmax(rise)) if rise.size else None  # the largest rise, of the lines outside
+    k_rise = int(np.flatnonzero(outside)[j]) if j is not None else None  # its line
+    peak_off = P_off[i_peak]
     st_off = run_settling_times(off, ts, f0_hz, inertias_kgm2, memo)
     st_on = run_settling_times(on, ts, f0_hz, inertias_kgm2)
     return {
@@ -235,8 +236,8 @@ def damping_kpis(off: dict, on: dict, ts: float, f0_hz: float,
         "peak_reduction_db": _db(peak_off, P_on[band].max()),
         "peak_reduction_at_f0_db": _db(P_off[i_peak], P_on[i_peak]),
         "out_of_band_excess_db": float(rise[j]) if j is not None else -math.inf,
-        "out_of_band_excess_hz": float(f[outside][j]) if j is not None else math.nan,
-        "out_of_band_excess_level_db": _db(P_on[outside][j], peak_off) if j is not None else math.nan,
+        "out_of_band_excess_hz": float(f[k_rise]) if j is not None else math.nan,
+        "out_of_band_excess_level_db": _db(P_on[k_rise], peak_off) if j is not None else math.nan,
         "settling_time_s": float(st_on.max()) if st_on.size else math.nan,
         "settling_time_uncontrolled_s": float(st_off.max()) if st_off.size else math.nan,
         "stationary_torque_change": stationary_torque_change(on["T_ctrl_Nm"], on["T_driver_Nm"], ts),
