@@ -8,7 +8,12 @@ Two tables, one for each side of the loop:
   ``"off"`` when an input of the observer is wrong (no parameter set can damp on a wrong
   observer input, so damping goes off), ``"last_good"`` when the inputs are fine and the set in
   the loop is what failed (then the last set that proved itself, if
-  :attr:`reflective.supervisor.SupervisorConfig.fallback_to_last_good`; else off too).
+  :attr:`reflective.supervisor.SupervisorConfig.fallback_to_last_good` and it is another set
+  than the failing one; else off: falling back to the set that failed changes nothing, and
+  with a diverged observer state it kept the envelope saturated for 1.2 s and raised the shaft
+  torque 2.5-fold on the fault matrix's w1 glitch). ``blames_set``: the fault says the set
+  itself cannot run on this drive train (not a passing glitch), so the supervisor rejects it
+  and does not return to it.
 - :data:`INJECTABLE`: the sensor faults a scenario can inject, each with the sensor and the kind
   of :data:`sim.sensors.FAULT_CODES` that makes it, and the detected fault it must raise.
 
@@ -20,8 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-__all__ = ["DetectedFault", "InjectableFault", "DETECTED", "INJECTABLE", "FAULT_NAMES", "INJECTABLE_NAMES",
-           "detected", "fallback_of", "bit"]  # fmt: skip
+__all__ = ["DetectedFault", "InjectableFault", "DETECTED", "INJECTABLE", "FAULT_NAMES", "INJECTABLE_NAMES", "SET_FAULTS",
+           "detected", "fallback_of", "blames_set", "bit"]  # fmt: skip
 
 Fallback = Literal["off", "last_good"]
 
@@ -35,6 +40,7 @@ class DetectedFault:
     concerns: str
     fallback: Fallback
     check: str
+    blames_set: bool = False
 
 
 @dataclass(frozen=True)
@@ -59,7 +65,15 @@ DETECTED: tuple[DetectedFault, ...] = (
     DetectedFault("T_mot_stuck", "T_mot", "off", "the T_mot estimate held while the torque reference is far from it"),
     DetectedFault("observer_divergence", "the parameter set (observer and controller)", "last_good",
                   "the estimated gear torque non-finite or beyond max_gear_torque_Nm, or an observer restart"),
+    DetectedFault("set_unstable", "the parameter set (the loop it closes on this drive train)", "last_good",
+                  "the envelope saturated in more than unstable_share of the ticks, smoothed over the longer of "
+                  "unstable_tau_s and unstable_mode_periods of the first mode: the loop oscillates by itself, "
+                  "which a set that damps does not (it saturates for a transient)", blames_set=True),
 )  # fmt: skip
+
+#: the faults that blame the set in the loop (no sensor fault can make them: a scenario makes
+#: them with a set that does not suit its drive train)
+SET_FAULTS: tuple[str, ...] = tuple(f.name for f in DETECTED if f.blames_set)
 
 #: the sensor faults a scenario can inject
 INJECTABLE: tuple[InjectableFault, ...] = (
@@ -79,8 +93,8 @@ _BY_NAME = {f.name: f for f in DETECTED}
 
 if len(set(FAULT_NAMES)) != len(FAULT_NAMES) or len(set(INJECTABLE_NAMES)) != len(INJECTABLE_NAMES):
     raise RuntimeError("fault names must be unique")  # pragma: no cover - a programming error
-if not all(f.detected_as in _BY_NAME for f in INJECTABLE):
-    raise RuntimeError("every injectable fault must name a detected one")  # pragma: no cover
+if not all(f.detected_as in _BY_NAME and not _BY_NAME[f.detected_as].blames_set for f in INJECTABLE):
+    raise RuntimeError("every injectable fault must name a detected one that is no set's fault")  # pragma: no cover
 
 
 def detected(name: str) -> DetectedFault:
@@ -100,3 +114,8 @@ def fallback_of(faults) -> Fallback:
     """The fallback that a set of detected faults asks for: ``"off"`` if any of them asks for
     it, else ``"last_good"``."""
     return "off" if any(detected(n).fallback == "off" for n in faults) else "last_good"
+
+
+def blames_set(faults) -> bool:
+    """Whether any of a set of detected faults blames the set in the loop (:data:`SET_FAULTS`)."""
+    return any(detected(n).blames_set for n in faults)

@@ -36,6 +36,14 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   ``observer_divergence`` (the real-time
   layer restarted its state, or |T_gear_hat| beyond ``max_gear_torque_Nm``, a bound of the drive
   train; the brakes can load the shaft with little motor torque, so T_mot is no bound).
+  ``set_unstable`` (the share of ticks the envelope saturates, smoothed over the longer of
+  ``unstable_tau_s`` and ``unstable_mode_periods`` periods of the first mode, above
+  ``unstable_share``): the loop closed by the set oscillates by itself, at the envelope's limit.
+  A set that damps saturates for a transient (a tip-in's first tens of ms: a smoothed share of
+  at most 0.13 on the demo's drives and its drift); one that destabilises the drive train it
+  runs on (designed for a model far from it: a motor inertia ten times too high) keeps
+  saturating in about 70 % of the ticks while the shaft torque swings 150 Nm. Without this
+  fault such a set stayed in the loop for good (DEGRADED only asks for a re-identification).
 - ``switch_ok``: the driver torque below ``switch_torque_Nm`` and |T_gear_hat| above
   ``gap_torque_Nm`` (the shaft in contact, not traversing the backlash).
 """
@@ -87,25 +95,34 @@ class MonitorConfig:
     recent_tau_s: float = 5.0  # smoothing of the recent oscillation gain (the rollback's reference)
     drift_tau_s: float = 8.0  # smoothing of the innovation and excitation energies (a drive's tip-ins average out)
     drift_baseline_s: float = 8.0  # the baseline is the mean gain over this long after a reset
+    unstable_share: float = 0.5  # set_unstable: the smoothed share of saturated ticks above this
+    unstable_tau_s: float = 1.0  # smoothed over this long at least
+    unstable_mode_periods: float = 4.0  # and over this many periods of the first mode (slow drives)
+
+    def unstable_time_constant_s(self) -> float:
+        """The smoothing of the saturated share that ``set_unstable`` reads."""
+        return max(self.unstable_tau_s, self.unstable_mode_periods / self.f0_hz)
 
 
 # the fault bits of the kernel's output, from the table of fault kinds (reflective.faults)
-F_NONFINITE, F_W2_LOST, F_W2_STUCK, F_W1_STUCK, F_TMOT_STUCK, F_DIVERGENCE = (
-    bit(n) for n in ("nonfinite_input", "w2_lost", "w2_stuck", "w1_stuck", "T_mot_stuck", "observer_divergence"))  # fmt: skip
+F_NONFINITE, F_W2_LOST, F_W2_STUCK, F_W1_STUCK, F_TMOT_STUCK, F_DIVERGENCE, F_UNSTABLE = (
+    bit(n) for n in ("nonfinite_input", "w2_lost", "w2_stuck", "w1_stuck", "T_mot_stuck", "observer_divergence",
+                     "set_unstable"))  # fmt: skip
 
 # the configuration as the kernel reads it (MonitorConfig's fields but f0 and band_ratio, which
-# make the filters; J1 NaN for None)
-_CV = tuple(f.name for f in fields(MonitorConfig) if f.name not in ("f0_hz", "band_ratio"))
+# make the filters, and the unstable_ pair that makes the smoothing's time constant; J1 NaN for None)
+_CV = tuple(f.name for f in fields(MonitorConfig) if f.name not in ("f0_hz", "band_ratio", "unstable_tau_s",
+                                                                     "unstable_mode_periods")) + ("unstable_time_constant_s",)  # fmt: skip
 (TS, TAU_E, MIN_EXC, DEG_F, BASE_AFTER, MAX_SAT, W2_LOST, W2_MIN_SPEED, W1_STUCK, W2_STUCK, SLIP, MAX_TWIST, J1, W1_Q,
- TM_STUCK, TM_STUCK_NM, MAX_GEAR, SWITCH_T, GAP_T, DRIFT_F, TAU_R, TAU_D, DRIFT_BASE) = range(len(_CV))  # fmt: skip
+ TM_STUCK, TM_STUCK_NM, MAX_GEAR, SWITCH_T, GAP_T, DRIFT_F, TAU_R, TAU_D, DRIFT_BASE, UNST_SHARE, TAU_U) = range(len(_CV))  # fmt: skip
 
 #: the monitor's scalar state (the filter states are an array of their own)
 STATE_FIELDS = ("energy", "excitation", "gain_sum", "gain_weight", "baseline", "since_reset", "invalid_run", "w1_last",
                 "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "n_bad_input", "n_bad_state", "n_saturated",
                 "innovation_energy", "excitation_wide", "drift_sum", "drift_weight", "drift_baseline", "recent_gain",
-                "w1_run_sum", "w1_run_n", "since_start")  # fmt: skip
+                "w1_run_sum", "w1_run_n", "since_start", "saturated_share")  # fmt: skip
 (E, EXC, GS, GW, BASE, SINCE, INV_RUN, W1_LAST, W1_RUN, W2_LAST, W2_RUN, TM_LAST, TM_RUN, C0, C1, C2, IE, EXW, DS, DW, DB,
- RECENT, W1R_SUM, W1R_N, SINCE_START) = range(len(STATE_FIELDS))  # fmt: skip
+ RECENT, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE) = range(len(STATE_FIELDS))  # fmt: skip
 _NAN_AT_REST = (BASE, W1_LAST, W2_LAST, TM_LAST, DB, RECENT)
 # the filter states: oscillation band (w1, driver), drift band (innovation, driver)
 ZX, ZD, ZE, ZDW = range(4)
@@ -134,7 +151,8 @@ class MonitorState:
 @functools.lru_cache(maxsize=64)
 def _config_vector(cfg: MonitorConfig) -> np.ndarray:
     """The configuration as the kernel reads it (read-only; one per configuration)."""
-    v = np.array([getattr(cfg, n) if getattr(cfg, n) is not None else math.nan for n in _CV], dtype=np.float64)
+    at = [getattr(cfg, n) for n in _CV[:-1]] + [cfg.unstable_time_constant_s()]
+    v = np.array([a if a is not None else math.nan for a in at], dtype=np.float64)
     v.setflags(write=False)
     return v
 
@@ -165,7 +183,8 @@ def _filters_at(sos: np.ndarray, wide: np.ndarray, w1_rad_s: float, T_driver_Nm:
 
 #: what a retuned monitor keeps: the fault detectors' memory (runs, counters)
 _KEEP = [STATE_FIELDS.index(n) for n in ("invalid_run", "w1_last", "w1_run", "w2_last", "w2_run", "tm_last", "tm_run",
-                                         "n_bad_input", "n_bad_state", "n_saturated", "w1_run_sum", "w1_run_n")]  # fmt: skip
+                                         "n_bad_input", "n_bad_state", "n_saturated", "w1_run_sum", "w1_run_n",
+                                         "saturated_share")]  # fmt: skip
 
 
 def monitor_retune(cfg: MonitorConfig, st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> MonitorState:
@@ -182,7 +201,7 @@ def monitor_restart(st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> Mo
     sums and the counters' totals kept (the counters restart with the real-time layer)."""
     z = _filters_at(st.sos, st.sos_wide, w1_rad_s, T_driver_Nm)
     x = st.x.copy()
-    x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N, SINCE_START]] = 0.0
+    x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE]] = 0.0
     x[[W1_LAST, W2_LAST, TM_LAST]] = math.nan
     return replace(st, x=x, z=z)
 
@@ -387,6 +406,11 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
         faults |= F_DIVERGENCE
     sat_share = (c2 - X[C2]) / max(n, 1)
     X[C0], X[C1], X[C2] = c0, c1, c2
+    # the loop oscillating by itself: the envelope at its limit in most ticks for seconds
+    u = math.exp(-n * ts / cv[TAU_U])
+    X[SAT_SHARE] = u * X[SAT_SHARE] + (1.0 - u) * min(max(sat_share, 0.0), 1.0)
+    if X[SAT_SHARE] > cv[UNST_SHARE]:
+        faults |= F_UNSTABLE
     base = X[BASE]
     degraded = (math.isfinite(base) and math.isfinite(gain) and gain > cv[DEG_F] * base) or sat_share > cv[MAX_SAT]
     switch_ok = n > 0 and abs(Td[n - 1]) < cv[SWITCH_T] and abs(_finite0(Tgh[n - 1])) > cv[GAP_T]
@@ -429,12 +453,21 @@ def _kernel(*args) -> None:
         _ENTRY = next(iter(monitor_kernel.overloads.values())).entry_point
 
 
+def _check_state(st: MonitorState) -> None:
+    """The compiled kernel indexes the state without bounds checks: a state of another version
+    of the monitor (a pickled checkpoint) is refused by name."""
+    if st.x.shape != (len(STATE_FIELDS),):
+        raise ValueError(f"monitor state has {st.x.size} fields, this version's has {len(STATE_FIELDS)} "
+                         f"({', '.join(STATE_FIELDS)}): a state saved by another version of the tool")
+
+
 def monitor_step(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray], counters: dict[str, float]
                  ) -> tuple[MonitorState, Observation]:  # fmt: skip
     """One period: ``sig`` holds this period's ``w1_meas_rad_s``, ``w2_meas_rad_s``,
     ``w2_valid``, ``T_mot_est_Nm``, ``T_driver_Nm``, ``T_gear_hat_Nm`` (and, when recorded,
     ``T_ref_Nm`` and ``w1_innovation_rad_s``); ``counters`` the real-time layer's totals
     ``n_bad_input``, ``n_bad_state``, ``n_saturated``. The given state is not modified."""
+    _check_state(st)
     X, Z = st.x.copy(), st.z.copy()
     out = np.empty(len(OUT_FIELDS))
     _kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, *_inputs(sig, counters), out)
@@ -498,6 +531,7 @@ def monitor_periods(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndar
     if K < 0 or p < 1 or short:
         raise ValueError(f"monitor_periods needs {K} periods of {p} ticks ({n} ticks) of every signal; "
                          f"shorter: {short}" if short else f"need n_periods >= 0 and period_ticks >= 1, got {K}, {p}")
+    _check_state(st)
     X, Z = st.x.copy(), st.z.copy()
     outs = np.empty((K, len(OUT_FIELDS)))
     Xs = np.empty((K, X.size))

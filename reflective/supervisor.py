@@ -32,11 +32,19 @@ Modes and what moves between them:
   the switch on (before, the smoothed gain still holds the previous set's oscillation): rollback to the
   previous set (bumpless), the candidate marked rejected; logged as a transition of the mode
   to itself (the mode does not change).
-- FALLBACK: on a fault (w2 lost or stale, a stuck or non-finite sensor, observer divergence)
-  from any mode but OFF: the off set (damping faded out over ``fallback_fade_ticks``), or the
-  last known good set for faults that do not concern the sensors (``fallback_to_last_good``);
-  back to NOMINAL with the last known good set once no fault was seen for ``recover_ticks``.
-  A switch in progress is abandoned.
+- FALLBACK: on a fault (w2 lost or stale, a stuck or non-finite sensor, observer divergence,
+  the set unstable on the drive train) from any mode but OFF: the off set (damping faded out
+  over ``fallback_fade_ticks``), or the last known good set for faults that do not concern the
+  sensors (``fallback_to_last_good``) if that is not the set that failed (else off: the same
+  set again would change nothing); back to NOMINAL with the last known good set once no fault
+  was seen for ``recover_ticks``. A switch in progress is abandoned. A fault that blames the
+  set (``set_unstable``, :data:`reflective.faults.SET_FAULTS`) also rejects the failing set,
+  makes the fallback's set the one to return to (off, when the failing set was the only one:
+  NOMINAL with damping off, open for a new candidate) and asks for a re-identification. So
+  does a set's own failure (a ``last_good`` fault: its observer diverging) within
+  ``rollback_window_ticks`` of its return from the fallback the same failure caused: once may
+  be a sensor glitch, twice running is the set (a sign-flipped G_c diverged, fell back to off
+  and came back eight times in 9 s before).
 
 Hysteresis and dwell: after a switch, no new candidate is taken for ``min_dwell_ticks``.
 """
@@ -49,7 +57,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from controller.params import DampingController, ParameterSet
-from reflective.faults import fallback_of
+from reflective.faults import SET_FAULTS, blames_set, fallback_of
 from reflective.gate import Analysis, Candidate, GateLimits, GateResult, shadow_check, validate_dynamic, validate_static
 
 __all__ = [
@@ -204,6 +212,8 @@ class SupervisorState:
     ignored: tuple[tuple[int, str, str], ...] = field(default_factory=tuple)
     drift_since: int | None = None  # first tick of the current run of drifted periods
     last_request: int = -(10**12)  # tick of the last re-identification request
+    fallen_from: str = ""  # the set whose own failure (a last_good fault) caused the fallback in progress
+    probation: tuple[str, int] = ("", -1)  # a set back from its own failure, and the tick its watch ends
 
 
 class Supervisor:
@@ -308,18 +318,45 @@ class Supervisor:
         if obs.faults and st.mode != Mode.OFF:
             st = replace(st, clear_since=None)
             if st.mode != Mode.FALLBACK:
-                # a wrong observer input: no set can damp, off; else the last good set (the table
-                # of fault kinds, reflective.faults, says which is which)
-                target = st.off if fallback_of(obs.faults) == "off" or not cfg.fallback_to_last_good else st.good
+                # a wrong observer input: no set can damp, off; else the last good set if it is
+                # not the one that failed (the table of fault kinds, reflective.faults, says which
+                # is which); a fault that blames the set rejects it for good: the set to return
+                # to is then the fallback's, and the cognitive layer is asked for a new one
+                set_failed = fallback_of(obs.faults) == "last_good"
+                # the set itself failing again soon after it came back from its own failure
+                again = set_failed and st.probation[0] == st.active.id and tick <= st.probation[1]
+                blamed = blames_set(obs.faults) or again
+                if blamed and st.mode == Mode.CROSSFADE:
+                    # the incoming set is fading in: it is the newcomer to blame, the active set
+                    # ran before it (a rollback)
+                    failing, back = st.candidate, st.active
+                else:
+                    failing = st.active
+                    back = st.good if st.good.id != failing.id else st.off
+                to_off = fallback_of(obs.faults) == "off" or not cfg.fallback_to_last_good
+                target = st.off if to_off else back
                 st = self._drop_candidate(st, reject=False)
-                st = self._go(st, tick, Mode.FALLBACK, f"fault: {sorted(obs.faults)}", active=target)
+                blamed = blamed and failing.id != st.off.id
+                if blamed:
+                    st = replace(st, rejected=st.rejected | {failing.id}, good=back, rollback_until=-1)
+                why = f"fault: {sorted(obs.faults)}" + (f" again within {cfg.rollback_window_ticks} ticks of its return"
+                                                        if again else "")  # fmt: skip
+                fallen = failing.id if set_failed and not blamed and failing.id != st.off.id else ""
+                st = self._go(st, tick, Mode.FALLBACK, why, active=target, fallen_from=fallen, probation=("", -1))
                 actions.append(Swap(target, cfg.fallback_fade_ticks, f"fallback: {sorted(obs.faults)}"))
+                if blamed:
+                    st = replace(st, last_request=tick)
+                    seen = sorted(set(obs.faults) & set(SET_FAULTS)) or sorted(obs.faults)
+                    actions.append(RequestReidentification(f"the set {failing.id} does not suit the drive train: {seen}"
+                                                           + (" (failed again)" if again else "")))  # fmt: skip
             return st, actions
         if st.mode == Mode.FALLBACK:
             clear = tick if st.clear_since is None else st.clear_since
             st = replace(st, clear_since=clear)
             if tick - clear >= cfg.recover_ticks:
-                st = self._go(st, tick, Mode.NOMINAL, "faults cleared", active=st.good, clear_since=None, bad_since=None)
+                watch = (st.good.id, tick + cfg.rollback_window_ticks) if st.fallen_from == st.good.id else ("", -1)
+                st = self._go(st, tick, Mode.NOMINAL, "faults cleared", active=st.good, clear_since=None, bad_since=None,
+                              fallen_from="", probation=watch)  # fmt: skip
                 actions.append(Swap(st.good, cfg.crossfade_ticks, "recovered"))
             return st, actions
         if st.mode == Mode.OFF:

@@ -18,7 +18,7 @@ __all__ = ["MANIFEST", "FORMAT", "ResumeError", "read_manifest", "read_epochs", 
 MANIFEST = "manifest.json"
 #: the folder's format (2: the checkpoint holds the layers' state values, the cognitive layer's
 #: too; 3: the probe, the oracle and the losses in the epoch tables)
-FORMAT = "ocm-life/3"
+FORMAT = "ocm-life/4"
 
 #: the integer and text columns of an epoch table; the others are float64
 _TYPES = {"epoch": pa.int64(), "mode": pa.string(), "active_set": pa.string(), "switches": pa.int64(),

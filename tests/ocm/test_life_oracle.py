@@ -190,8 +190,8 @@ def test_a_folder_of_another_format_is_refused_by_name(oracle_life, tmp_path):
     old = tmp_path / "old"
     shutil.copytree(out0, old)
     man = old / "manifest.json"
-    man.write_text(man.read_text().replace('"ocm-life/3"', '"ocm-life/2"'))
-    with pytest.raises(ResumeError, match=r"format 'ocm-life/2', expected 'ocm-life/3': the folder was written by another"):
+    man.write_text(man.read_text().replace('"ocm-life/4"', '"ocm-life/3"'))
+    with pytest.raises(ResumeError, match=r"format 'ocm-life/3', expected 'ocm-life/4': the folder was written by another"):
         read_epochs(old)
     r = CliRunner().invoke(app, ["run", "--resume", str(old)])
     assert r.exit_code == 2 and "ocm-life/2" in r.output

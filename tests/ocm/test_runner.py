@@ -87,16 +87,53 @@ def test_every_injectable_fault_reaches_the_fallback_its_table_row_names(setup, 
     """Injected from 6 s for 1 s (a stuck T_mot is seen once the torque reference moves away
     from it: the drive's step at 6.5 s; a stuck w2 once w1 has slipped away from it): the monitor
     raises the row's detected fault, and the supervisor goes to off for a wrong observer input,
-    to the last good set (here the first) for a failing set."""
+    to the last good set for a failing set if that is another one (here the first set is the
+    only one: off too, then back to it)."""
     plant, sensors, timing, ps, alt, sup, mon = setup
     r = run_layers(plant, sensors, timing, paper_drive(duration_s=9.0), ps, sup, mon,
                        (Injection(6.0, fault=fault.name, duration_s=1.0),))  # fmt: skip
     fb = [t for t in r.transitions if t.dst == "FALLBACK"]
     assert fb and 6000 <= fb[0].tick <= 7000, r.transitions
     assert fb[0].reason == f"fault: {[fault.detected_as]}"
-    row = faults.detected(fault.detected_as)
-    assert fb[0].active_id == ("off" if row.fallback == "off" else ps.id)
-    assert r.final_mode == Mode.NOMINAL
+    assert fb[0].active_id == "off"
+    assert r.final_mode == Mode.NOMINAL and r.active_ids[-1] == ps.id
+
+
+def _scaled(ps, k, name):
+    c = ps.controller
+    return ps.model_copy(update={"id": name, "controller": c.model_copy(update={"num": tuple(k * x for x in c.num)})})
+
+
+def test_a_set_that_destabilises_the_drive_train_is_switched_off_and_not_back(setup):
+    """The first set of a fixed OCM designed on a model far from the vehicle (here the design's
+    G_c ten times too strong: the gate refuses it as a candidate, but a first set is the
+    engineer's) makes the loop chatter at the envelope's limit (31 Hz, T_ctrl +-100 Nm):
+    set_unstable falls back to off within a second and a half of the first saturation, rejects
+    the set, asks for a re-identification and stays off. The good set on the same drive raises
+    no fault (test_faults_fall_back_within_20_ms_and_recover: no fallback before the fault)."""
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=9.0), _scaled(ps, 10.0, "wild"), sup, mon)
+    fb = [t for t in r.transitions if t.dst == "FALLBACK"]
+    assert len(fb) == 1 and "set_unstable" in fb[0].reason and fb[0].active_id == "off", r.transitions
+    Tc = r.signals["T_ctrl_Nm"]
+    sat = np.abs(Tc) >= 100.0 - 1e-9
+    assert np.flatnonzero(sat)[0] >= fb[0].tick - 1500 and np.mean(sat[fb[0].tick - 500 : fb[0].tick]) > 0.3
+    assert "wild" in r.rejected and r.final_mode == Mode.NOMINAL and r.active_ids[-1] == "off"
+    assert fb[0].tick in r.reidentification_requests  # (and one when the objectives degraded before)
+    assert np.all(Tc[fb[0].tick + 100 :] == 0.0)  # faded out over 20 ticks, off ever after
+
+
+def test_a_set_whose_observer_diverges_again_after_its_return_is_switched_off(setup):
+    """A sign-flipped G_c pumps the mode until the observer's gear torque leaves its bound
+    (observer_divergence, a set's failure: off, since no other set proved itself); back after
+    the fault cleared, it diverges again within the watch (rollback_window_ticks): then it is
+    rejected and damping stays off (before: off and back eight times in 9 s)."""
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=9.0), _scaled(ps, -1.0, "flipped"), sup, mon)
+    fb = [t for t in r.transitions if t.dst == "FALLBACK"]
+    assert len(fb) == 2 and all("observer_divergence" in t.reason for t in fb), r.transitions
+    assert "again within" in fb[1].reason and fb[1].tick in r.reidentification_requests
+    assert "flipped" in r.rejected and r.active_ids[-1] == "off" and np.all(r.signals["T_ctrl_Nm"][fb[1].tick + 100 :] == 0.0)
 
 
 def test_fault_kinds_are_named_and_bad_injections_refused():

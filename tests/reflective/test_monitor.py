@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from scipy.signal import sosfilt
 
-from reflective.monitor import (FAULT_NAMES, MonitorConfig, monitor_init, monitor_periods, monitor_retune, monitor_step, observation,
-                               reset_baseline)
+from reflective.faults import SET_FAULTS
+from reflective.monitor import (FAULT_NAMES, STATE_FIELDS, MonitorConfig, monitor_init, monitor_periods, monitor_restart,
+                               monitor_retune, monitor_step, observation, reset_baseline)
 
 TS = 0.001
 
@@ -25,11 +26,14 @@ def _drive(n=4000, f=7.0, seed=0):
             "T_driver_Nm": Td, "T_gear_hat_Nm": Td * 0.9, "T_ref_Nm": Td, "w1_innovation_rad_s": rng.normal(0, 0.01, n)}
 
 
-def _run(cfg, sig, period=10, st=None):
+def _run(cfg, sig, period=10, st=None, saturated=None):
+    """The monitor period by period; ``saturated``: per tick whether the envelope saturated (the
+    real-time layer's counter total given at each period's end)."""
     st = st or monitor_init(cfg, 20.0, 40.0)
-    cnt = {"n_bad_input": 0.0, "n_bad_state": 0.0, "n_saturated": 0.0}
+    sat = np.zeros(sig["w1_meas_rad_s"].size) if saturated is None else np.asarray(saturated, dtype=float)
     obs = []
     for k in range(0, sig["w1_meas_rad_s"].size, period):
+        cnt = {"n_bad_input": 0.0, "n_bad_state": 0.0, "n_saturated": float(sat[: k + period].sum())}
         st, o = monitor_step(cfg, st, {n: v[k : k + period] for n, v in sig.items()}, cnt)
         obs.append(o)
     return st, obs
@@ -65,7 +69,7 @@ def test_clean_drive_has_no_fault_and_inputs_are_not_modified():
     assert np.array_equal(st0.x, x0, equal_nan=True) and np.array_equal(st0.z, z0)
 
 
-@pytest.mark.parametrize("fault", FAULT_NAMES)
+@pytest.mark.parametrize("fault", [f for f in FAULT_NAMES if f not in SET_FAULTS])
 def test_each_fault_is_seen_in_the_period_it_starts(fault):
     cfg = MonitorConfig(ts=TS, f0_hz=7.0, J1_kgm2=0.1, w2_stuck_ticks=60, max_twist_rad=0.05)
     sig = _drive()
@@ -88,6 +92,35 @@ def test_each_fault_is_seen_in_the_period_it_starts(fault):
     first = next(i for i, o in enumerate(obs) if o.faults)
     assert fault in obs[first].faults
     assert a // 10 <= first <= a // 10 + 30  # within its persistence time (w2_stuck: 60 ticks)
+
+
+@pytest.mark.parametrize("f0", [7.0, 2.0])
+def test_a_loop_at_the_envelope_limit_is_unstable_a_tip_in_transient_is_not(f0):
+    """set_unstable: the envelope saturated in 70 % of the ticks from 2 s on (a limit cycle) is
+    seen when the share smoothed over max(1 s, 4 periods of the mode) passes 0.5, to the period;
+    saturated in every tick for 0.3 s (a tip-in's transient, longer than any measured) it is not.
+    A retuned monitor keeps the smoothed share, a new drive starts it from 0."""
+    cfg = MonitorConfig(ts=TS, f0_hz=f0, J1_kgm2=0.1)
+    tau = max(1.0, 4.0 / f0)
+    assert cfg.unstable_time_constant_s() == tau
+    n, a, p = 8000, 2000, 10
+    sig = _drive(n=n)
+    cycle = np.zeros(n)
+    cycle[a:] = (np.arange(n - a) % 10) < 7
+    st, obs = _run(cfg, sig, saturated=cycle)
+    first = next(i for i, o in enumerate(obs) if o.faults)
+    assert obs[first].faults == {"set_unstable"} and all("set_unstable" in o.faults for o in obs[first:])
+    u = math.exp(-p * TS / tau)
+    expected = a // p + math.ceil(math.log(1.0 - 0.5 / 0.7) / math.log(u)) - 1
+    assert first == expected
+    transient = np.zeros(n)
+    transient[a : a + 300] = 1.0
+    st_t, obs = _run(cfg, sig, saturated=transient)
+    assert not any(o.faults for o in obs) and max(o.degraded for o in obs)  # degraded while saturated, no fault
+    assert monitor_retune(MonitorConfig(ts=TS, f0_hz=10.0), st, 20.0, 40.0)["saturated_share"] == st["saturated_share"] > 0.5
+    assert monitor_restart(st, 20.0, 40.0)["saturated_share"] == 0.0
+    with pytest.raises(ValueError, match="a state saved by another version"):
+        monitor_step(cfg, dataclasses.replace(st, x=st.x[:-1]), {k: v[:10] for k, v in sig.items()}, {})
 
 
 def _same(a, b) -> bool:
@@ -118,6 +151,8 @@ def test_periods_in_one_call_are_the_periods_one_by_one(fault, optional):
     cnt = {"n_bad_input": 2.0, "n_bad_state": 0.0, "n_saturated": 5.0}
     p, K = 25, 120
     st0 = _run(cfg, _drive(n=500, seed=4), period=25)[0]  # a state with history
+    if fault == "set_unstable":  # a history of a loop at the envelope's limit (the counters stay in one call)
+        st0.x[STATE_FIELDS.index("saturated_share")] = 0.9
     x0, z0 = st0.x.copy(), st0.z.copy()
     outs, Xs, Zs = monitor_periods(cfg, st0, sig, cnt, p, K)
     assert np.array_equal(st0.x, x0, equal_nan=True) and np.array_equal(st0.z, z0)

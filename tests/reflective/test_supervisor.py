@@ -94,7 +94,7 @@ class SupervisorMachine(RuleBasedStateMachine):
         self.proposed_bad.add(f"{kind}-{i}")
         self._apply(Propose(self.tick, candidate(kind, i)))
 
-    @rule(dt=st.integers(1, 400), faults=st.sets(st.sampled_from(["w2_lost", "w1_stuck", "observer_divergence"]), max_size=2),
+    @rule(dt=st.integers(1, 400), faults=st.sets(st.sampled_from(["w2_lost", "w1_stuck", "observer_divergence", "set_unstable"]), max_size=2),
           degraded=st.booleans(), switch_ok=st.booleans(), gain=st.one_of(st.just(math.nan), st.floats(0.0, 10.0)),
           shadow_ratio=st.sampled_from([0.5, 1.0, 3.0, math.nan]))  # fmt: skip
     def observe(self, dt, faults, degraded, switch_ok, gain, shadow_ratio):
@@ -120,6 +120,7 @@ class SupervisorMachine(RuleBasedStateMachine):
         assert isinstance(self.st.mode, Mode)
         assert self.st.active.id in self.st.validated | {"off"}
         assert not self.st.active.id.startswith("bad-")
+        assert self.st.active.id not in self.st.rejected and self.st.good.id not in self.st.rejected
         assert (self.st.candidate_raw is not None) == (self.st.mode in (Mode.CANDIDATE_VALIDATION, Mode.SHADOW, Mode.CROSSFADE))
         if self.st.mode in (Mode.SHADOW, Mode.CROSSFADE):
             assert self.st.candidate is not None and self.st.gate is not None and self.st.gate.passed
@@ -183,21 +184,55 @@ def test_fault_falls_back_to_off_and_recovers():
     assert swaps[1].ps.id == "base" and s.log[1].tick - s.log[0].tick >= CFG.recover_ticks
 
 
+def _switched(extra=()):
+    """``good-1`` switched in after ``base`` (within its rollback window), then ``extra``."""
+    ok = Observation(oscillation_gain=1.0, reference_gain=1.0, innovation_active=0.1, innovation_candidate=0.11)
+    evs = [Propose(1000, candidate("good", 1))] + [Observe(1000 + 10 * j, ok) for j in range(1, 18)]
+    return _run(evs + list(extra))
+
+
 @pytest.mark.parametrize("fault", faults.DETECTED, ids=lambda f: f.name)
 def test_every_detected_fault_falls_back_to_the_set_its_table_row_names(fault):
-    """A wrong observer input (w1, w2, T_mot) goes to off; a failing set to the last good one."""
-    s, acts = _run([Observe(100, Observation(faults=frozenset({fault.name})))])
+    """A wrong observer input (w1, w2, T_mot) goes to off; a failing set to the last good one
+    when there is another (a switch before), to off when the failing set is the only one (the
+    same set again would change nothing)."""
+    s, acts = _switched([Observe(1300, Observation(faults=frozenset({fault.name})))])
+    assert s.log[-2].dst == "NOMINAL" and s.log[-2].active_id == "good-1"  # switched, then the fault
     assert s.mode == Mode.FALLBACK and fault.name in s.log[-1].reason
-    assert [a.ps.id for a in acts if isinstance(a, Swap)] == ["off" if fault.fallback == "off" else "base"]
+    assert [a.ps.id for a in acts if isinstance(a, Swap)][-1] == ("off" if fault.fallback == "off" else "base")
+    s, acts = _run([Observe(100, Observation(faults=frozenset({fault.name})))])  # the first set failing
+    assert s.mode == Mode.FALLBACK and [a.ps.id for a in acts if isinstance(a, Swap)] == ["off"]
     # several at once: the strictest wins
-    s, acts = _run([Observe(100, Observation(faults=frozenset({fault.name, "observer_divergence", "T_mot_stuck"})))])
-    assert [a.ps.id for a in acts if isinstance(a, Swap)] == ["off"]
+    s, acts = _switched([Observe(1300, Observation(faults=frozenset({fault.name, "observer_divergence", "T_mot_stuck"})))])
+    assert [a.ps.id for a in acts if isinstance(a, Swap)][-1] == "off"
+
+
+def test_a_set_that_does_not_suit_the_drive_train_is_rejected_and_not_returned_to():
+    """set_unstable blames the set: the only set goes off and stays off (NOMINAL with damping
+    off, open for a new candidate) with a re-identification asked for; a glitch's observer
+    divergence falls back to off too but returns to the set once cleared."""
+    clear = [Observe(200 + 10 * j, Observation()) for j in range(60)]
+    s, acts = _run([Observe(100, Observation(faults=frozenset({"set_unstable"})))] + clear)
+    assert [(t.src, t.dst) for t in s.log] == [("NOMINAL", "FALLBACK"), ("FALLBACK", "NOMINAL")]
+    assert s.active.id == "off" and s.good.id == "off" and "base" in s.rejected
+    assert [a.ps.id for a in acts if isinstance(a, Swap)] == ["off", "off"]
+    req = [a for a in acts if isinstance(a, RequestReidentification)]
+    assert len(req) == 1 and "base" in req[0].reason and "set_unstable" in req[0].reason
+    s2, _ = Supervisor(CFG, FakeAnalysis()).handle(s, Propose(5000, candidate("good", 2)))
+    assert s2.mode == Mode.CANDIDATE_VALIDATION  # a new set may come
+    s, acts = _run([Observe(100, Observation(faults=frozenset({"observer_divergence"})))] + clear)
+    assert s.active.id == "base" and "base" not in s.rejected and [a.ps.id for a in acts if isinstance(a, Swap)] == ["off", "base"]
+    # after a switch: back to the previous set, the new one rejected
+    s, acts = _switched([Observe(1300, Observation(faults=frozenset({"set_unstable"})))] + [Observe(1400 + 10 * j, Observation()) for j in range(60)])
+    assert s.active.id == "base" and s.good.id == "base" and "good-1" in s.rejected and s.mode == Mode.NOMINAL
 
 
 def test_the_fault_table_names_each_fault_once_and_a_stuck_T_mot_goes_to_off():
     assert faults.detected("T_mot_stuck").fallback == "off"  # no set damps on a wrong T_mot estimate
     assert faults.fallback_of(set()) == "last_good" and faults.fallback_of({"observer_divergence"}) == "last_good"
-    assert {f.detected_as for f in faults.INJECTABLE} == set(faults.FAULT_NAMES)  # each one can be injected
+    # each sensor-side one can be injected; a set's fault is made by a set (tests/ocm/test_runner.py)
+    assert {f.detected_as for f in faults.INJECTABLE} == set(faults.FAULT_NAMES) - set(faults.SET_FAULTS)
+    assert faults.SET_FAULTS == ("set_unstable",) and faults.blames_set({"w2_lost", "set_unstable"})
     with pytest.raises(ValueError, match="unknown fault 'w2_stale'"):
         faults.fallback_of({"w2_stale"})
 
@@ -288,3 +323,18 @@ def test_quiet_run_counts_up_to_the_first_decision():
     assert new.good.id == "other" and new.rollback_until == -1
     for m in set(Mode) - {Mode.NOMINAL}:
         assert sup.quiet_run(dataclasses.replace(s0, mode=m), ticks, no, no, no) == 0
+
+
+@pytest.mark.parametrize("gap", [100, 300])
+def test_a_set_failing_again_within_its_watch_is_rejected(gap):
+    """observer_divergence twice: the second within rollback_window_ticks (200) of the set's
+    return blames it (off for good, a re-identification asked for); later it is a new glitch."""
+    div = Observation(faults=frozenset({"observer_divergence"}))
+    clear = [Observe(200 + 10 * j, Observation()) for j in range(6)]  # recovered at tick 250
+    s, acts = _run([Observe(100, div)] + clear + [Observe(250 + gap, div)] + [Observe(260 + gap + 10 * j, Observation()) for j in range(6)])
+    assert s.log[1].dst == "NOMINAL" and s.log[1].tick == 250 and s.log[2].dst == "FALLBACK"
+    if gap <= CFG.rollback_window_ticks:
+        assert "again within" in s.log[2].reason and "base" in s.rejected and s.active.id == "off"
+        assert any(isinstance(a, RequestReidentification) for a in acts)
+    else:
+        assert "again" not in s.log[2].reason and not s.rejected and s.active.id == "base"
