@@ -44,6 +44,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 # the project first: this folder's cognitive.py and reflective.py would shadow the packages
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -196,7 +198,30 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
     # about the most any damping could take off the peak: the driver's demand in the band stays
     res["design_on_loop"]["peak_headroom_db"] = peak_headroom_db(off, on, timing.sample_time_s, k["f0_hz"],
                                                                  (plant.J1_kgm2, effective_J2(plant)))  # fmt: skip
+    res["monitor"] = set_faults_seen(on, timing.sample_time_s, k["f0_hz"], 100.0)
     return res
+
+
+def set_faults_seen(on: dict, ts: float, f0_hz: float, T_max: float, period: int = 10) -> dict:
+    """The monitor (its default configuration for the first mode ``f0_hz``) over a run of a set
+    without supervision, period by period, the envelope's saturated ticks counted from T_ctrl
+    (the encoder's w1 and the T_mot estimate taken as the true ones): the faults that blame the
+    set it raises (none for a set that damps), the largest smoothed saturated share
+    (``set_unstable`` at 0.5) and the longest run of growing windows (``oscillation_growth`` at 2)."""
+    from reflective.faults import SET_FAULTS
+    from reflective.monitor import MonitorConfig, monitor_init, monitor_step
+
+    cfg = MonitorConfig(ts=ts, f0_hz=f0_hz)
+    sig = {"w1_meas_rad_s": on["w1_rad_s"], "w2_meas_rad_s": on["w2_meas_rad_s"], "w2_valid": on["w2_valid"],
+           "T_mot_est_Nm": on["T_mot_Nm"], "T_driver_Nm": on["T_driver_Nm"], "T_gear_hat_Nm": on["T_gear_hat_Nm"]}
+    sat = np.cumsum(np.abs(on["T_ctrl_Nm"]) >= T_max - 1e-9)
+    st = monitor_init(cfg, float(sig["w1_meas_rad_s"][0]), float(sig["T_driver_Nm"][0]))
+    seen, share, run = set(), 0.0, 0
+    for k in range(0, sig["w1_meas_rad_s"].size - period + 1, period):
+        st, obs = monitor_step(cfg, st, {n: v[k : k + period] for n, v in sig.items()}, {"n_saturated": float(sat[k + period - 1])})
+        seen |= obs.faults & set(SET_FAULTS)
+        share, run = max(share, st["saturated_share"]), max(run, int(st["growth_run"]))
+    return {"set_faults": sorted(seen), "saturated_share_max": round(share, 3), "growth_run_max": run}
 
 
 def measure_grid(w2_deadband: bool = True) -> dict:

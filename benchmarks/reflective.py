@@ -58,7 +58,7 @@ def _unsuitable_run(plant, sensors, timing, drive, first, sup, mon) -> dict:
     Tc = r.signals["T_ctrl_Nm"]
     sat = np.flatnonzero(np.abs(Tc) >= first.envelope.T_ctrl_max_Nm - 1e-9)
     k = fb[0].tick if fb else None
-    return {"fallback_tick": k, "reason": fb[-1].reason if fb else None, "fallbacks": len(fb),
+    return {"first_fallback_tick": k, "last_fallback_reason": fb[-1].reason if fb else None, "fallbacks": len(fb),
             "from_first_saturation_ms": (k - int(sat[0])) * timing.sample_time_s * 1e3 if fb and sat.size else None,
             "rejected": first.id in r.rejected, "final_set": r.active_ids[-1],
             "T_ctrl_zero_after": bool(fb) and bool(np.all(Tc[fb[-1].tick + 100 :] == 0.0)),

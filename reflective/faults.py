@@ -69,6 +69,11 @@ DETECTED: tuple[DetectedFault, ...] = (
                   "the envelope saturated in more than unstable_share of the ticks, smoothed over the longer of "
                   "unstable_tau_s and unstable_mode_periods of the first mode: the loop oscillates by itself, "
                   "which a set that damps does not (it saturates for a transient)", blames_set=True),
+    DetectedFault("oscillation_growth", "the parameter set (the loop it closes on this drive train)", "last_good",
+                  "w1's oscillation energy in the mode's band up by growth_db or more in each of growth_windows "
+                  "successive windows (a mode period or a supervisor period, the longer) while the driver's "
+                  "excitation there did not grow: the loop pumps the mode (a damping ratio below about -0.18; a "
+                  "bump's response or a resonant build-up grows less in the second window)", blames_set=True),
 )  # fmt: skip
 
 #: the faults that blame the set in the loop (no sensor fault can make them: a scenario makes

@@ -40,10 +40,22 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   ``unstable_tau_s`` and ``unstable_mode_periods`` periods of the first mode, above
   ``unstable_share``): the loop closed by the set oscillates by itself, at the envelope's limit.
   A set that damps saturates for a transient (a tip-in's first tens of ms: a smoothed share of
-  at most 0.13 on the demo's drives and its drift); one that destabilises the drive train it
+  at most 0.12 on the demo's drives and its drift, 0.28 for a stable set of damping 0.26); one that destabilises the drive train it
   runs on (designed for a model far from it: a motor inertia ten times too high) keeps
   saturating in about 70 % of the ticks while the shaft torque swings 150 Nm. Without this
   fault such a set stayed in the loop for good (DEGRADED only asks for a re-identification).
+  ``oscillation_growth`` (w1's band energy, smoothed as for the oscillation gain, up by
+  ``growth_db`` or more in each of ``growth_windows`` successive windows of a mode period or a
+  supervisor period, the longer, from at least ``growth_floor_rad_s`` RMS, while the driver's
+  band excitation grew less than 3 dB or stayed below ``min_excitation_Nm``): the loop pumps
+  the mode. 10 dB of energy a mode period is a damping ratio of -0.18 at any first mode; the
+  energy smoothed over ``energy_tau_s`` grows less from one window to the next after a bump
+  (at most 3 dB: it rises like t) or during a resonant build-up (like t^3: at most 9 dB in the
+  second window whatever the phase of the windows), and slower pumping ends at the envelope's
+  limit (``set_unstable``). A sign-flipped G_c on the paper drive grows 21 - 26 dB a 0.1 s from
+  the drive's own uneven pedal, where the oscillation gain is undefined (the excitation far
+  below ``min_excitation_Nm``): it was caught only when the estimated gear torque passed
+  ``max_gear_torque_Nm``, with the shaft ringing at 500 Nm RMS.
 - ``switch_ok``: the driver torque below ``switch_torque_Nm`` and |T_gear_hat| above
   ``gap_torque_Nm`` (the shaft in contact, not traversing the backlash).
 """
@@ -96,33 +108,46 @@ class MonitorConfig:
     drift_tau_s: float = 8.0  # smoothing of the innovation and excitation energies (a drive's tip-ins average out)
     drift_baseline_s: float = 8.0  # the baseline is the mean gain over this long after a reset
     unstable_share: float = 0.5  # set_unstable: the smoothed share of saturated ticks above this
-    unstable_tau_s: float = 1.0  # smoothed over this long at least
+    unstable_tau_s: float = 0.5  # smoothed over this long at least
     unstable_mode_periods: float = 4.0  # and over this many periods of the first mode (slow drives)
+    growth_db: float = 10.0  # oscillation_growth: w1's band energy up this much in each window
+    growth_windows: int = 2  # of this many windows in a row
+    growth_floor_rad_s: float = 0.02  # from an oscillation of at least this RMS
 
     def unstable_time_constant_s(self) -> float:
         """The smoothing of the saturated share that ``set_unstable`` reads."""
         return max(self.unstable_tau_s, self.unstable_mode_periods / self.f0_hz)
 
+    def growth_window_ticks(self) -> int:
+        """The window of ``oscillation_growth``: a mode period (a supervisor period is longer
+        where it is: the kernel checks at the end of a period)."""
+        return max(1, int(round(1.0 / (self.f0_hz * self.ts))))
+
 
 # the fault bits of the kernel's output, from the table of fault kinds (reflective.faults)
-F_NONFINITE, F_W2_LOST, F_W2_STUCK, F_W1_STUCK, F_TMOT_STUCK, F_DIVERGENCE, F_UNSTABLE = (
+F_NONFINITE, F_W2_LOST, F_W2_STUCK, F_W1_STUCK, F_TMOT_STUCK, F_DIVERGENCE, F_UNSTABLE, F_GROWTH = (
     bit(n) for n in ("nonfinite_input", "w2_lost", "w2_stuck", "w1_stuck", "T_mot_stuck", "observer_divergence",
-                     "set_unstable"))  # fmt: skip
+                     "set_unstable", "oscillation_growth"))  # fmt: skip
 
 # the configuration as the kernel reads it (MonitorConfig's fields but f0 and band_ratio, which
 # make the filters, and the unstable_ pair that makes the smoothing's time constant; J1 NaN for None)
+_DERIVED = ("unstable_time_constant_s", "growth_window_ticks")
 _CV = tuple(f.name for f in fields(MonitorConfig) if f.name not in ("f0_hz", "band_ratio", "unstable_tau_s",
-                                                                     "unstable_mode_periods")) + ("unstable_time_constant_s",)  # fmt: skip
+                                                                     "unstable_mode_periods")) + _DERIVED  # fmt: skip
 (TS, TAU_E, MIN_EXC, DEG_F, BASE_AFTER, MAX_SAT, W2_LOST, W2_MIN_SPEED, W1_STUCK, W2_STUCK, SLIP, MAX_TWIST, J1, W1_Q,
- TM_STUCK, TM_STUCK_NM, MAX_GEAR, SWITCH_T, GAP_T, DRIFT_F, TAU_R, TAU_D, DRIFT_BASE, UNST_SHARE, TAU_U) = range(len(_CV))  # fmt: skip
+ TM_STUCK, TM_STUCK_NM, MAX_GEAR, SWITCH_T, GAP_T, DRIFT_F, TAU_R, TAU_D, DRIFT_BASE, UNST_SHARE, GROWTH_DB, GROWTH_N,
+ GROWTH_FLOOR, TAU_U, GROWTH_WIN) = range(len(_CV))  # fmt: skip
+if (_CV[UNST_SHARE], _CV[GROWTH_FLOOR], _CV[GROWTH_WIN]) != ("unstable_share", "growth_floor_rad_s", "growth_window_ticks"):
+    raise RuntimeError("the monitor kernel's configuration indices do not match MonitorConfig")  # pragma: no cover
 
 #: the monitor's scalar state (the filter states are an array of their own)
 STATE_FIELDS = ("energy", "excitation", "gain_sum", "gain_weight", "baseline", "since_reset", "invalid_run", "w1_last",
                 "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "n_bad_input", "n_bad_state", "n_saturated",
                 "innovation_energy", "excitation_wide", "drift_sum", "drift_weight", "drift_baseline", "recent_gain",
-                "w1_run_sum", "w1_run_n", "since_start", "saturated_share")  # fmt: skip
+                "w1_run_sum", "w1_run_n", "since_start", "saturated_share", "growth_energy0", "growth_excitation0",
+                "growth_ticks", "growth_run")  # fmt: skip
 (E, EXC, GS, GW, BASE, SINCE, INV_RUN, W1_LAST, W1_RUN, W2_LAST, W2_RUN, TM_LAST, TM_RUN, C0, C1, C2, IE, EXW, DS, DW, DB,
- RECENT, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE) = range(len(STATE_FIELDS))  # fmt: skip
+ RECENT, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE, G_E0, G_X0, G_T, G_RUN) = range(len(STATE_FIELDS))  # fmt: skip
 _NAN_AT_REST = (BASE, W1_LAST, W2_LAST, TM_LAST, DB, RECENT)
 # the filter states: oscillation band (w1, driver), drift band (innovation, driver)
 ZX, ZD, ZE, ZDW = range(4)
@@ -151,7 +176,7 @@ class MonitorState:
 @functools.lru_cache(maxsize=64)
 def _config_vector(cfg: MonitorConfig) -> np.ndarray:
     """The configuration as the kernel reads it (read-only; one per configuration)."""
-    at = [getattr(cfg, n) for n in _CV[:-1]] + [cfg.unstable_time_constant_s()]
+    at = [getattr(cfg, n) for n in _CV[: -len(_DERIVED)]] + [getattr(cfg, n)() for n in _DERIVED]
     v = np.array([a if a is not None else math.nan for a in at], dtype=np.float64)
     v.setflags(write=False)
     return v
@@ -201,7 +226,8 @@ def monitor_restart(st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> Mo
     sums and the counters' totals kept (the counters restart with the real-time layer)."""
     z = _filters_at(st.sos, st.sos_wide, w1_rad_s, T_driver_Nm)
     x = st.x.copy()
-    x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE]] = 0.0
+    x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE, G_E0, G_X0, G_T,
+       G_RUN]] = 0.0
     x[[W1_LAST, W2_LAST, TM_LAST]] = math.nan
     return replace(st, x=x, z=z)
 
@@ -319,6 +345,17 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
     # oscillation energy of w1 around the first mode, per driver excitation there
     a = math.exp(-n * ts / cv[TAU_E])
     gain, X[E], X[EXC] = _band_gain(sos, Z[ZX], Z[ZD], x, d, X[E], X[EXC], a, cv[MIN_EXC], True)
+    # the loop pumping the mode: the band energy up by growth_db in each of growth_windows windows
+    # in a row, the excitation not (an impulse's response or a build-up slows from window to window)
+    X[G_T] += n
+    if X[G_T] >= cv[GROWTH_WIN]:
+        e0, x0 = X[G_E0], X[G_X0]
+        grew = e0 > cv[GROWTH_FLOOR] * cv[GROWTH_FLOOR] and X[E] >= e0 * 10.0 ** (0.1 * cv[GROWTH_DB]) and \
+            (X[EXC] < 2.0 * x0 or X[EXC] < cv[MIN_EXC] * cv[MIN_EXC])  # fmt: skip
+        X[G_RUN] = X[G_RUN] + 1.0 if grew else 0.0
+        X[G_E0], X[G_X0], X[G_T] = X[E], X[EXC], 0.0
+    if X[G_RUN] >= cv[GROWTH_N]:
+        faults |= F_GROWTH
     X[SINCE] += n
     X[SINCE_START] += n
     _learn(X, GS, GW, BASE, gain, n, X[SINCE] * ts >= cv[BASE_AFTER])

@@ -123,17 +123,32 @@ def test_a_set_that_destabilises_the_drive_train_is_switched_off_and_not_back(se
     assert np.all(Tc[fb[0].tick + 100 :] == 0.0)  # faded out over 20 ticks, off ever after
 
 
-def test_a_set_whose_observer_diverges_again_after_its_return_is_switched_off(setup):
-    """A sign-flipped G_c pumps the mode until the observer's gear torque leaves its bound
-    (observer_divergence, a set's failure: off, since no other set proved itself); back after
-    the fault cleared, it diverges again within the watch (rollback_window_ticks): then it is
-    rejected and damping stays off (before: off and back eight times in 9 s)."""
+def test_a_set_that_pumps_the_mode_is_switched_off_before_its_observer_diverges(setup):
+    """A sign-flipped G_c pumps the mode from the drive's own uneven pedal (no excitation the
+    oscillation gain could be read against): oscillation_growth falls back to off at 0.45 s and
+    rejects the set; before, only the observer's divergence (|T_gear_hat| > 1000 Nm) caught it,
+    at 0.62 s and again after each return, eight times in 9 s."""
     plant, sensors, timing, ps, alt, sup, mon = setup
-    r = run_layers(plant, sensors, timing, paper_drive(duration_s=9.0), _scaled(ps, -1.0, "flipped"), sup, mon)
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=4.0), _scaled(ps, -1.0, "flipped"), sup, mon)
     fb = [t for t in r.transitions if t.dst == "FALLBACK"]
+    assert len(fb) == 1 and "oscillation_growth" in fb[0].reason and fb[0].tick <= 500, r.transitions
+    assert "flipped" in r.rejected and r.active_ids[-1] == "off" and np.all(r.signals["T_ctrl_Nm"][fb[0].tick + 100 :] == 0.0)
+    assert np.max(np.abs(r.signals["T_gear_hat_Nm"])) < 1000.0  # caught before the divergence bound
+
+
+def test_a_set_whose_observer_diverges_again_after_its_return_is_switched_off(setup):
+    """Two w1 glitches 1.8 s apart: the first makes the observer diverge (a set's failure: off,
+    since no other set proved itself, then back once it cleared); the second, within the
+    set's watch (rollback_window_ticks) after its return, rejects it: damping stays off."""
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    inj = (Injection(3.0, fault="w1_glitch", duration_s=0.2), Injection(4.8, fault="w1_glitch", duration_s=0.2))
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=9.0), ps, sup, mon, inj)
+    fb = [t for t in r.transitions if t.dst == "FALLBACK"]
+    back = [t for t in r.transitions if t.reason == "faults cleared"]
     assert len(fb) == 2 and all("observer_divergence" in t.reason for t in fb), r.transitions
-    assert "again within" in fb[1].reason and fb[1].tick in r.reidentification_requests
-    assert "flipped" in r.rejected and r.active_ids[-1] == "off" and np.all(r.signals["T_ctrl_Nm"][fb[1].tick + 100 :] == 0.0)
+    assert fb[0].tick < back[0].tick < fb[1].tick <= back[0].tick + sup.cfg.rollback_window_ticks
+    assert "again within" in fb[1].reason and fb[1].tick in r.reidentification_requests and "again" not in fb[0].reason
+    assert ps.id in r.rejected and r.active_ids[-1] == "off" and np.all(r.signals["T_ctrl_Nm"][fb[1].tick + 100 :] == 0.0)
 
 
 def test_fault_kinds_are_named_and_bad_injections_refused():

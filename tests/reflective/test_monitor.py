@@ -123,6 +123,46 @@ def test_a_loop_at_the_envelope_limit_is_unstable_a_tip_in_transient_is_not(f0):
         monitor_step(cfg, dataclasses.replace(st, x=st.x[:-1]), {k: v[:10] for k, v in sig.items()}, {})
 
 
+def _oscillating(amplitude, n=4000, f=7.0, drive_follows=False):
+    """A steady drive (no excitation in the band) with w1 oscillating at ``f`` by the envelope
+    ``amplitude(t)``; with ``drive_follows`` the driver's torque oscillates the same way."""
+    sig = _drive(n=n, f=f)
+    t = np.arange(n) * TS
+    osc = amplitude(t) * np.sin(2 * np.pi * f * t)
+    sig["w1_meas_rad_s"] = 20.0 + osc
+    sig["T_driver_Nm"] = 40.0 + (20.0 if drive_follows else 0.0) * osc
+    sig["T_mot_est_Nm"] = sig["T_ref_Nm"] = sig["T_driver_Nm"].copy()
+    sig["T_gear_hat_Nm"] = 0.9 * sig["T_driver_Nm"]
+    return sig
+
+
+@pytest.mark.parametrize("f0", [7.0, 30.0])
+def test_a_loop_that_pumps_the_mode_is_seen_growing_an_impulse_or_a_build_up_is_not(f0):
+    """oscillation_growth: w1 oscillating at the mode with a growth of 13 dB (energy) a mode
+    period from 0.5 s on, the driver steady: seen in the second window of growth above the
+    floor. Not seen: the same growth with the driver's torque growing alike (the excitation),
+    a bump's decaying response from 0.5 s, a resonant build-up (amplitude linear in time), the
+    clean drive."""
+    cfg = MonitorConfig(ts=TS, f0_hz=f0, J1_kgm2=0.1, max_gear_torque_Nm=1e9)
+    T = 1.0 / f0
+    sigma = math.log(10.0 ** (13.0 / 20.0)) / T  # amplitude growth: 13 dB of energy a period
+    grow = lambda t: np.where(t >= 0.5, 1e-3 * np.exp(np.minimum(sigma * (t - 0.5), 40.0)), 0.0)  # noqa: E731
+    _, obs = _run(cfg, _oscillating(grow, f=f0), period=10)
+    seen = [i for i, o in enumerate(obs) if "oscillation_growth" in o.faults]
+    assert seen and obs[seen[0]].faults == {"oscillation_growth"}
+    # the floor (0.02 rad/s RMS) passed by the raw oscillation at amplitude 0.028, by the smoothed
+    # energy later (it trails a fast growth by 1 + 2 sigma tau: 1.5 periods at 30 Hz), then two
+    # windows of growth (at 30 Hz a window ends with a 10-tick period: 40 ticks)
+    t_floor = 0.5 + math.log(0.02 * math.sqrt(2) / 1e-3) / sigma
+    lag = math.log(1.0 + 2.0 * sigma * cfg.energy_tau_s) / (2.0 * sigma)
+    win = math.ceil(cfg.growth_window_ticks() / 10) * 10 * TS
+    assert t_floor + win <= seen[0] * 10 * TS <= t_floor + lag + 3 * win
+    for amp, follows in ((grow, True), (lambda t: np.where(t >= 0.5, 3.0 * np.exp(-0.05 * 2 * np.pi * f0 * (t - 0.5)), 0.0), False),
+                         (lambda t: np.where(t >= 0.5, 0.5 * (t - 0.5), 0.0), False), (lambda t: 0.0 * t, False)):
+        _, obs = _run(cfg, _oscillating(amp, f=f0, drive_follows=follows), period=10)
+        assert not any("oscillation_growth" in o.faults for o in obs)
+
+
 def _same(a, b) -> bool:
     return a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))
 
@@ -153,6 +193,8 @@ def test_periods_in_one_call_are_the_periods_one_by_one(fault, optional):
     st0 = _run(cfg, _drive(n=500, seed=4), period=25)[0]  # a state with history
     if fault == "set_unstable":  # a history of a loop at the envelope's limit (the counters stay in one call)
         st0.x[STATE_FIELDS.index("saturated_share")] = 0.9
+    if fault == "oscillation_growth":  # a history of windows of growth
+        st0.x[STATE_FIELDS.index("growth_run")] = 3.0
     x0, z0 = st0.x.copy(), st0.z.copy()
     outs, Xs, Zs = monitor_periods(cfg, st0, sig, cnt, p, K)
     assert np.array_equal(st0.x, x0, equal_nan=True) and np.array_equal(st0.z, z0)

@@ -232,7 +232,7 @@ def test_the_fault_table_names_each_fault_once_and_a_stuck_T_mot_goes_to_off():
     assert faults.fallback_of(set()) == "last_good" and faults.fallback_of({"observer_divergence"}) == "last_good"
     # each sensor-side one can be injected; a set's fault is made by a set (tests/ocm/test_runner.py)
     assert {f.detected_as for f in faults.INJECTABLE} == set(faults.FAULT_NAMES) - set(faults.SET_FAULTS)
-    assert faults.SET_FAULTS == ("set_unstable",) and faults.blames_set({"w2_lost", "set_unstable"})
+    assert faults.SET_FAULTS == ("set_unstable", "oscillation_growth") and faults.blames_set({"w2_lost", "set_unstable"})
     with pytest.raises(ValueError, match="unknown fault 'w2_stale'"):
         faults.fallback_of({"w2_stale"})
 
