@@ -16,7 +16,8 @@
   torque's RMS about its 0.2 s mean against the same drive without damping.
 
 Usage: python benchmarks/reflective.py [--parts matrix,nominal,switches,unsuitable]
-(prints one JSON object and writes benchmarks/results/reflective-<date>.json)
+(prints one JSON object and writes benchmarks/results/reflective-<date>.json, with --parts
+reflective-<date>-<parts>.json)
 """
 
 from __future__ import annotations
@@ -182,5 +183,6 @@ if __name__ == "__main__":
     res = {"date": datetime.date.today().isoformat(), **main(tuple(a.parts.split(",")))}
     text = json.dumps(res, indent=1)
     print(text)
-    out = Path(__file__).resolve().parent / "results" / f"reflective-{res['date']}.json"
+    every = a.parts == ap.get_default("parts")
+    out = Path(__file__).resolve().parent / "results" / f"reflective-{res['date']}{'' if every else '-' + a.parts.replace(',', '-')}.json"
     out.write_text(text + "\n")
