@@ -97,11 +97,11 @@ def test_each_fault_is_seen_in_the_period_it_starts(fault):
 @pytest.mark.parametrize("f0", [7.0, 2.0])
 def test_a_loop_at_the_envelope_limit_is_unstable_a_tip_in_transient_is_not(f0):
     """set_unstable: the envelope saturated in 70 % of the ticks from 2 s on (a limit cycle) is
-    seen when the share smoothed over max(1 s, 4 periods of the mode) passes 0.5, to the period;
+    seen when the share smoothed over max(0.5 s, 4 periods of the mode) passes 0.5, to the period;
     saturated in every tick for 0.3 s (a tip-in's transient, longer than any measured) it is not.
     A retuned monitor keeps the smoothed share, a new drive starts it from 0."""
     cfg = MonitorConfig(ts=TS, f0_hz=f0, J1_kgm2=0.1)
-    tau = max(1.0, 4.0 / f0)
+    tau = max(0.5, 4.0 / f0)
     assert cfg.unstable_time_constant_s() == tau
     n, a, p = 8000, 2000, 10
     sig = _drive(n=n)
