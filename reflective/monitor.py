@@ -43,7 +43,11 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   at most 0.12 on the demo's drives and its drift, 0.28 for a stable set of damping 0.26); one that destabilises the drive train it
   runs on (designed for a model far from it: a motor inertia ten times too high) keeps
   saturating in about 70 % of the ticks while the shaft torque swings 150 Nm. Without this
-  fault such a set stayed in the loop for good (DEGRADED only asks for a re-identification).
+  fault such a set stayed in the loop for good (DEGRADED only asks for a re-identification). The
+  observer diverging while the smoothed share is above half ``unstable_share`` is
+  ``set_unstable`` too: a sensor glitch makes the observer diverge first and the envelope
+  saturate after (the fault matrix's w1 glitch: a share of 0.03 when it is seen), a set that
+  pumps the mode at the envelope's limit saturates for a while first (0.3 - 0.4).
   ``oscillation_growth`` (w1's band energy, smoothed as for the oscillation gain, up by
   ``growth_db`` or more in each of ``growth_windows`` successive windows of a mode period or a
   supervisor period, the longer, from at least ``growth_floor_rad_s`` RMS, while the driver's
@@ -446,8 +450,8 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
     # the loop oscillating by itself: the envelope at its limit in most ticks for seconds
     u = math.exp(-n * ts / cv[TAU_U])
     X[SAT_SHARE] = u * X[SAT_SHARE] + (1.0 - u) * min(max(sat_share, 0.0), 1.0)
-    if X[SAT_SHARE] > cv[UNST_SHARE]:
-        faults |= F_UNSTABLE
+    if X[SAT_SHARE] > cv[UNST_SHARE] or (faults & F_DIVERGENCE and X[SAT_SHARE] > 0.5 * cv[UNST_SHARE]):
+        faults |= F_UNSTABLE  # (a set that diverges after saturating for a while is the cause, not a glitch)
     base = X[BASE]
     degraded = (math.isfinite(base) and math.isfinite(gain) and gain > cv[DEG_F] * base) or sat_share > cv[MAX_SAT]
     switch_ok = n > 0 and abs(Td[n - 1]) < cv[SWITCH_T] and abs(_finite0(Tgh[n - 1])) > cv[GAP_T]

@@ -118,6 +118,15 @@ def test_a_loop_at_the_envelope_limit_is_unstable_a_tip_in_transient_is_not(f0):
     st_t, obs = _run(cfg, sig, saturated=transient)
     assert not any(o.faults for o in obs) and max(o.degraded for o in obs)  # degraded while saturated, no fault
     assert monitor_retune(MonitorConfig(ts=TS, f0_hz=10.0), st, 20.0, 40.0)["saturated_share"] == st["saturated_share"] > 0.5
+    # the observer diverging after the envelope saturated for a while: the set's fault; right
+    # after a glitch (a low share) it is not
+    for share, blamed in ((0.3, True), (0.03, False)):
+        st0 = monitor_init(cfg, 20.0, 40.0)
+        st0.x[STATE_FIELDS.index("saturated_share")] = share
+        one = {k: v[:10].copy() for k, v in sig.items()}
+        one["T_gear_hat_Nm"][5] = 1e4
+        _, o = monitor_step(cfg, st0, one, {})
+        assert o.faults == ({"observer_divergence", "set_unstable"} if blamed else {"observer_divergence"})
     assert monitor_restart(st, 20.0, 40.0)["saturated_share"] == 0.0
     with pytest.raises(ValueError, match="a state saved by another version"):
         monitor_step(cfg, dataclasses.replace(st, x=st.x[:-1]), {k: v[:10] for k, v in sig.items()}, {})
