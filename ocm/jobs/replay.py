@@ -7,7 +7,11 @@ board; when the data resumes after a gap the monitor starts again, as at the sta
 the driver's demand is the record's T_ref (or T_mot without one). What the set would
 have commanded, T_ctrl, is computed but acts on nothing: the recorded drive train never felt
 it. The monitor runs on the same signals every ``period_s``: its faults, the oscillation gain
-and the drift verdict of the set's model against the data.
+and the drift verdict of the set's model against the data. The faults that blame the set in the
+loop (:data:`reflective.faults.SET_FAULTS`: the envelope at its limit, the mode pumped) are not
+judged: open loop, the set closes no loop on the recorded drive train (an undamped car's record
+makes the replayed set saturate wherever it oscillates; the record's own oscillation is its own
+controller's).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from controller import rt
 from controller.params import ParameterSet
 from ocm.store.files import ParameterSetFileError, read_parameter_set
 from ocm.store.tables import read_table, read_table_metadata, write_table
+from reflective.faults import SET_FAULTS
 from reflective.monitor import MonitorConfig, monitor_init, monitor_restart, monitor_step
 
 __all__ = ["ReplayError", "replay", "replay_file"]
@@ -98,14 +103,15 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
             st = monitor_restart(st, float(sig["w1_meas_rad_s"][0]), float(sig["T_driver_Nm"][0]))
             gap, base = False, counters[p - 1]  # the monitor's counter totals restart too
         st, obs = monitor_step(mcfg, st, sig, {c: v - base[c] for c, v in counters[p].items()})
-        gap = gap or "nonfinite_input" in obs.faults
+        judged = obs.faults - set(SET_FAULTS)  # (open loop: no loop of the set's to judge)
+        gap = gap or "nonfinite_input" in judged
         rows["t_s"].append(t[min(k + m, n) - 1])
-        rows["faults"].append(";".join(sorted(obs.faults)))
+        rows["faults"].append(";".join(sorted(judged)))
         rows["oscillation_gain"].append(obs.oscillation_gain)
         rows["drifted"].append(float(obs.drifted))
         rows["model_error_gain"].append(obs.model_error_gain)
         rows["degraded"].append(float(obs.degraded))
-        for f in obs.faults:
+        for f in judged:
             fault_ticks[f] = fault_ticks.get(f, 0) + min(m, n - k)
     t_mon = time.perf_counter() - t1
     periods = {k: np.asarray(v) if k != "faults" else np.asarray(v, dtype=object) for k, v in rows.items()}
@@ -120,6 +126,7 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
         "envelope": {k: int(v) for k, v in total.items()},
         "saturated_share": float(total["n_saturated"] / n),
         "faults_s": {f: c * ts for f, c in sorted(fault_ticks.items())},
+        "faults_not_judged_open_loop": list(SET_FAULTS),
         "drifted_share": float(np.mean(drifted)) if drifted.size else 0.0,
         "first_drift_s": float(periods["t_s"][np.argmax(drifted)]) if drifted.any() else None,
         "w1_innovation_rms_rad_s": float(np.sqrt(np.nanmean(E[np.isfinite(E)] ** 2))) if np.isfinite(E).any() else None,

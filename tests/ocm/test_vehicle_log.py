@@ -228,6 +228,9 @@ def test_cli_round_trip(tmp_path, truth):
     summary = json.loads((tmp_path / "replay" / "replay.json").read_text())
     # the bus-off gap (0.3 s from 8 s) is the only fault, and the data after it is no drift
     assert set(summary["faults_s"]) == {"nonfinite_input"} and 0.2 <= summary["faults_s"]["nonfinite_input"] <= 0.5
+    # open loop the set closes no loop: the faults that blame it are not judged (the undamped
+    # car's record keeps the replayed set at its limit, which closed loop would be set_unstable)
+    assert summary["faults_not_judged_open_loop"] == ["set_unstable", "oscillation_growth"]
     assert summary["ticks"] == 19998 and summary["first_drift_s"] is None
     assert (tmp_path / "replay" / "figures" / "replay.png").is_file()
 
