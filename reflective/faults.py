@@ -66,9 +66,11 @@ DETECTED: tuple[DetectedFault, ...] = (
     DetectedFault("observer_divergence", "the parameter set (observer and controller)", "last_good",
                   "the estimated gear torque non-finite or beyond max_gear_torque_Nm, or an observer restart"),
     DetectedFault("set_unstable", "the parameter set (the loop it closes on this drive train)", "last_good",
-                  "the envelope saturated in more than unstable_share of the ticks, smoothed over the longer of "
-                  "unstable_tau_s and unstable_mode_periods of the first mode: the loop oscillates by itself, "
-                  "which a set that damps does not (it saturates for a transient)", blames_set=True),
+                  "the envelope saturated in more than unstable_share of the ticks (smoothed over the longer of "
+                  "unstable_tau_s and unstable_mode_periods of the first mode) with the driver's excitation gone "
+                  "and the oscillation kept at its peak: the loop oscillates by itself, which a set that damps "
+                  "does not (at its limit it takes the oscillation down); or the observer diverging after the "
+                  "envelope saturated for a while", blames_set=True),
     DetectedFault("oscillation_growth", "the parameter set (the loop it closes on this drive train)", "last_good",
                   "w1's oscillation energy in the mode's band up by growth_db or more in each of growth_windows "
                   "successive windows (a mode period or a supervisor period, the longer) while the driver's "

@@ -38,11 +38,17 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
   train; the brakes can load the shaft with little motor torque, so T_mot is no bound).
   ``set_unstable`` (the share of ticks the envelope saturates, smoothed over the longer of
   ``unstable_tau_s`` and ``unstable_mode_periods`` periods of the first mode, above
-  ``unstable_share``): the loop closed by the set oscillates by itself, at the envelope's limit.
-  A set that damps saturates for a transient (a tip-in's first tens of ms: a smoothed share of
-  at most 0.12 on the demo's drives and its drift, 0.28 for a stable set of damping 0.26); one that destabilises the drive train it
-  runs on (designed for a model far from it: a motor inertia ten times too high) keeps
-  saturating in about 70 % of the ticks while the shaft torque swings 150 Nm. Without this
+  ``unstable_share``, and in this period too, while the driver's band excitation has gone,
+  below half its mean over 4 ``energy_tau_s`` or below ``min_excitation_Nm``, and w1's band
+  energy stays within 1 dB of its peak since the excitation last rose): the loop closed by the
+  set oscillates by itself, at the envelope's limit. A set that damps saturates for a
+  transient (a smoothed share of at most 0.12 on the demo's drives, 0.28 for a stable set of
+  damping 0.26), or, with a small authority (2 - 5 Nm for 110 Nm tip-outs through the
+  backlash), for a second or more while it takes the oscillation down from its peak: the
+  saturation alone said unstable there, and switched such dampers off. One that destabilises
+  the drive train it runs on (designed for a model far from it: a motor inertia ten times too
+  high) keeps saturating in about 70 % of the ticks at a constant oscillation while the shaft
+  torque swings 150 Nm; a G_c ten times too strong chatters at 31 Hz at +-100 Nm. Without this
   fault such a set stayed in the loop for good (DEGRADED only asks for a re-identification). The
   observer diverging while the smoothed share is above half ``unstable_share`` is
   ``set_unstable`` too: a sensor glitch makes the observer diverge first and the envelope
@@ -149,9 +155,9 @@ STATE_FIELDS = ("energy", "excitation", "gain_sum", "gain_weight", "baseline", "
                 "w1_run", "w2_last", "w2_run", "tm_last", "tm_run", "n_bad_input", "n_bad_state", "n_saturated",
                 "innovation_energy", "excitation_wide", "drift_sum", "drift_weight", "drift_baseline", "recent_gain",
                 "w1_run_sum", "w1_run_n", "since_start", "saturated_share", "growth_energy0", "growth_excitation0",
-                "growth_ticks", "growth_run")  # fmt: skip
+                "growth_ticks", "growth_run", "energy_peak", "excitation_slow")  # fmt: skip
 (E, EXC, GS, GW, BASE, SINCE, INV_RUN, W1_LAST, W1_RUN, W2_LAST, W2_RUN, TM_LAST, TM_RUN, C0, C1, C2, IE, EXW, DS, DW, DB,
- RECENT, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE, G_E0, G_X0, G_T, G_RUN) = range(len(STATE_FIELDS))  # fmt: skip
+ RECENT, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE, G_E0, G_X0, G_T, G_RUN, E_PEAK, X_SLOW) = range(len(STATE_FIELDS))  # fmt: skip
 _NAN_AT_REST = (BASE, W1_LAST, W2_LAST, TM_LAST, DB, RECENT)
 # the filter states: oscillation band (w1, driver), drift band (innovation, driver)
 ZX, ZD, ZE, ZDW = range(4)
@@ -231,7 +237,7 @@ def monitor_restart(st: MonitorState, w1_rad_s: float, T_driver_Nm: float) -> Mo
     z = _filters_at(st.sos, st.sos_wide, w1_rad_s, T_driver_Nm)
     x = st.x.copy()
     x[[E, EXC, IE, EXW, INV_RUN, W1_RUN, W2_RUN, TM_RUN, C0, C1, C2, W1R_SUM, W1R_N, SINCE_START, SAT_SHARE, G_E0, G_X0, G_T,
-       G_RUN]] = 0.0
+       G_RUN, E_PEAK, X_SLOW]] = 0.0
     x[[W1_LAST, W2_LAST, TM_LAST]] = math.nan
     return replace(st, x=x, z=z)
 
@@ -450,7 +456,16 @@ def monitor_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e
     # the loop oscillating by itself: the envelope at its limit in most ticks for seconds
     u = math.exp(-n * ts / cv[TAU_U])
     X[SAT_SHARE] = u * X[SAT_SHARE] + (1.0 - u) * min(max(sat_share, 0.0), 1.0)
-    if X[SAT_SHARE] > cv[UNST_SHARE] or (faults & F_DIVERGENCE and X[SAT_SHARE] > 0.5 * cv[UNST_SHARE]):
+    # a damper at its limit takes the oscillation down from where the last excitation left it
+    # (the band energy's peak since the driver's excitation last rose above its slow mean),
+    # however slowly its authority allows; a loop oscillating by itself keeps it up, with the
+    # excitation gone (below half its slow mean, or none at all)
+    w = math.exp(-n * ts / (4.0 * cv[TAU_E]))
+    X[X_SLOW] = w * X[X_SLOW] + (1.0 - w) * X[EXC]
+    X[E_PEAK] = X[E] if X[EXC] > X[X_SLOW] else max(X[E_PEAK], X[E])
+    quiet = X[EXC] <= 0.5 * X[X_SLOW] or X[EXC] < cv[MIN_EXC] * cv[MIN_EXC]
+    by_itself = sat_share > cv[UNST_SHARE] and X[E] >= 0.8 * X[E_PEAK] and quiet
+    if (X[SAT_SHARE] > cv[UNST_SHARE] and by_itself) or (faults & F_DIVERGENCE and X[SAT_SHARE] > 0.5 * cv[UNST_SHARE]):
         faults |= F_UNSTABLE  # (a set that diverges after saturating for a while is the cause, not a glitch)
     base = X[BASE]
     degraded = (math.isfinite(base) and math.isfinite(gain) and gain > cv[DEG_F] * base) or sat_share > cv[MAX_SAT]

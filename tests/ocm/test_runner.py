@@ -123,6 +123,24 @@ def test_a_set_that_destabilises_the_drive_train_is_switched_off_and_not_back(se
     assert np.all(Tc[fb[0].tick + 100 :] == 0.0)  # faded out over 20 ticks, off ever after
 
 
+@pytest.mark.parametrize("limit", [2.0, 5.0])
+def test_a_damper_at_its_limit_for_seconds_is_not_a_set_that_does_not_suit(setup, limit):
+    """The default set with an envelope of 2 or 5 Nm (a small authority for 110 Nm tip-ins and
+    tip-outs through the backlash): it saturates in most ticks for a second after a tip-out
+    and takes the oscillation down slowly; that is no set_unstable (it was, before the
+    fault read the oscillation's decay from its peak since the last excitation) and the set
+    stays in, damping."""
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    small = ps.model_copy(update={"id": "small", "envelope": ps.envelope.model_copy(update={"T_ctrl_max_Nm": limit})})
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=12.0), small, sup, mon)
+    assert not [t for t in r.transitions if t.dst == "FALLBACK"], r.transitions
+    Tc = r.signals["T_ctrl_Nm"]
+    sat = np.abs(Tc) >= limit - 1e-9
+    # at the limit in most of a second (more than set_unstable's share: 0.66 at 5 Nm, more at 2 Nm)
+    assert np.convolve(sat, np.ones(1000) / 1000, mode="valid").max() >= 0.6
+    assert r.active_ids[-1] == "small"
+
+
 def test_a_set_that_pumps_the_mode_is_switched_off_before_its_observer_diverges(setup):
     """A sign-flipped G_c pumps the mode from the drive's own uneven pedal (no excitation the
     oscillation gain could be read against): oscillation_growth falls back to off at 0.45 s and

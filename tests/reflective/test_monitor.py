@@ -96,15 +96,16 @@ def test_each_fault_is_seen_in_the_period_it_starts(fault):
 
 @pytest.mark.parametrize("f0", [7.0, 2.0])
 def test_a_loop_at_the_envelope_limit_is_unstable_a_tip_in_transient_is_not(f0):
-    """set_unstable: the envelope saturated in 70 % of the ticks from 2 s on (a limit cycle) is
-    seen when the share smoothed over max(0.5 s, 4 periods of the mode) passes 0.5, to the period;
+    """set_unstable: the envelope saturated in 70 % of the ticks from 2 s on (a limit cycle) on a
+    steady drive is seen when the share smoothed over max(0.5 s, 4 periods of the mode) passes
+    0.5, to the period (with the mode excited by the driver it is not: a damper at its limit);
     saturated in every tick for 0.3 s (a tip-in's transient, longer than any measured) it is not.
     A retuned monitor keeps the smoothed share, a new drive starts it from 0."""
     cfg = MonitorConfig(ts=TS, f0_hz=f0, J1_kgm2=0.1)
     tau = max(0.5, 4.0 / f0)
     assert cfg.unstable_time_constant_s() == tau
     n, a, p = 8000, 2000, 10
-    sig = _drive(n=n)
+    sig = _oscillating(lambda t: 1e-3 + 0.0 * t, n=n, f=f0)  # a steady drive: no excitation the saturation would follow
     cycle = np.zeros(n)
     cycle[a:] = (np.arange(n - a) % 10) < 7
     st, obs = _run(cfg, sig, saturated=cycle)
@@ -113,6 +114,8 @@ def test_a_loop_at_the_envelope_limit_is_unstable_a_tip_in_transient_is_not(f0):
     u = math.exp(-p * TS / tau)
     expected = a // p + math.ceil(math.log(1.0 - 0.5 / 0.7) / math.log(u)) - 1
     assert first == expected
+    _, driven = _run(cfg, _drive(n=n, f=f0), saturated=cycle)  # the driver exciting the mode throughout
+    assert not any("set_unstable" in o.faults for o in driven)
     transient = np.zeros(n)
     transient[a : a + 300] = 1.0
     st_t, obs = _run(cfg, sig, saturated=transient)
@@ -200,8 +203,10 @@ def test_periods_in_one_call_are_the_periods_one_by_one(fault, optional):
     cnt = {"n_bad_input": 2.0, "n_bad_state": 0.0, "n_saturated": 5.0}
     p, K = 25, 120
     st0 = _run(cfg, _drive(n=500, seed=4), period=25)[0]  # a state with history
-    if fault == "set_unstable":  # a history of a loop at the envelope's limit (the counters stay in one call)
-        st0.x[STATE_FIELDS.index("saturated_share")] = 0.9
+    if fault == "set_unstable":  # a history of a loop at the envelope's limit, the excitation gone, the
+        # oscillation kept; the first period saturated throughout (the counters stay in one call)
+        for name, v in (("saturated_share", 0.9), ("excitation_slow", 1e9), ("energy_peak", 0.0), ("n_saturated", -20.0)):
+            st0.x[STATE_FIELDS.index(name)] = v
     if fault == "oscillation_growth":  # a history of windows of growth
         st0.x[STATE_FIELDS.index("growth_run")] = 3.0
     x0, z0 = st0.x.copy(), st0.z.copy()
