@@ -194,7 +194,7 @@ def test_a_folder_of_another_format_is_refused_by_name(oracle_life, tmp_path):
     with pytest.raises(ResumeError, match=r"format 'ocm-life/3', expected 'ocm-life/4': the folder was written by another"):
         read_epochs(old)
     r = CliRunner().invoke(app, ["run", "--resume", str(old)])
-    assert r.exit_code == 2 and "ocm-life/2" in r.output
+    assert r.exit_code == 2 and "ocm-life/3" in r.output
 
 
 def test_the_oracle_keeps_its_set_while_the_truth_is_within_the_threshold():
