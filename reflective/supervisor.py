@@ -186,7 +186,12 @@ class Swap:
 
 @dataclass(frozen=True)
 class RequestReidentification:
+    """Action: ask the cognitive layer for a re-identification. ``restart``: the loop changed
+    (the set in it failed and went off): a window being recorded is started again, so that it
+    holds the drive train as it runs now and not the failing set's loop."""
+
     reason: str
+    restart: bool = False
 
 
 @dataclass(frozen=True)
@@ -348,7 +353,7 @@ class Supervisor:
                     st = replace(st, last_request=tick)
                     seen = sorted(set(obs.faults) & set(SET_FAULTS)) or sorted(obs.faults)
                     actions.append(RequestReidentification(f"the set {failing.id} does not suit the drive train: {seen}"
-                                                           + (" (failed again)" if again else "")))  # fmt: skip
+                                                           + (" (failed again)" if again else ""), restart=True))  # fmt: skip
             return st, actions
         if st.mode == Mode.FALLBACK:
             clear = tick if st.clear_since is None else st.clear_since

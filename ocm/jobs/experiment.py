@@ -36,6 +36,7 @@ from ocm.store.events import write_events
 from ocm.store.files import ParameterSetFileError, ResultsFolderError, check_results_folder, read_parameter_set, write_text
 from ocm.store.tables import write_table
 from reflective.gate import Candidate
+from reflective.supervisor import off_set
 from sim.plant import effective_J2
 
 __all__ = ["run", "Results", "ScenarioResult", "write_results", "ResultsFolderError", "Setup"]
@@ -290,7 +291,9 @@ def _scenario(cfg: ExperimentConfig, su: Setup, sc, injections: list, psets: dic
             entry["after_last_switch"] = after
     if oc.mode != "off":
         truth = changes[-1][1] if changes else cfg.plant
-        final = psets.get(main.active_ids[-1]) if main.active_ids else None
+        last = main.active_ids[-1] if main.active_ids else None
+        # damping off at the end (a fallback, a set rejected): the probe is the drive train's own
+        final = off_set(ps0) if last == "off" else psets.get(last)
         f0_end = mode_hz(truth, off["T_gear_Nm"][-round(min(10.0, sc.duration_s / 2) / ts):], ts)
         entry["final_truth"] = _probe(truth, final or ps0, cfg, f0_end)
         if fixed_run is not None:
@@ -349,8 +352,6 @@ def _probe(truth, ps: ParameterSet, cfg: ExperimentConfig, f0: float) -> dict:
     clean tip-in (the seed's measure, without the uneven pedal), whether it settled within the
     probe, and the oscillation left at the probe's end (:func:`tip_in_residual`), with and
     without control."""
-    if ps.id == "off":
-        return {"parameter_set": "off"}
     rep = ds.design_report(ps, {"truth": ds.NominalPlant.from_plant(truth)})
     drive = tip_in_drive()
     off, on, k = with_and_without(truth, cfg.sensors, cfg.timing, drive, ps, seed=cfg.seed, f0_hz=f0)

@@ -301,8 +301,10 @@ class Reidentify:
         name, scores = self.choose_or_design(options, scores, nominal, model, moved=bool(change))
         info["options"] = scores
         if name == "active" or name is None:
-            return state, JobResult(None, info=info | {"outcome": "the active set stays: no re-design does better on the "
-                                                       "identified model"}, accept_model=True)  # fmt: skip
+            why = ("damping stays off: no design for the identified model qualifies (modulus margin, stationary torque "
+                   "change, settling)" if active.id == "off" else
+                   "the active set stays: no re-design does better on the identified model")  # fmt: skip
+            return state, JobResult(None, info=info | {"outcome": why}, accept_model=True)
         ps, rep = options[name]
         info |= {"chosen": name, "design_damping_ratio": rep.drive_train_damping[0],
                  "design_modulus_margin": rep.modulus_margin[0]}  # fmt: skip

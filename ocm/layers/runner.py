@@ -270,7 +270,12 @@ class _Drive:
                 self.swap(act, g)
             elif isinstance(act, RequestReidentification):
                 self.reid.append(g)
-                if self.cognitive is not None and self.job is None and not any(p.result is not None for p in self.props):
+                # a job still recording starts again where the loop changed under it (its set failed)
+                recording = self.job is not None and self.job.done < 0
+                if self.cognitive is not None and (self.job is None or (act.restart and recording)) and \
+                        not any(p.result is not None for p in self.props):  # fmt: skip
+                    if recording:  # (kept in the record of jobs, with why it stopped)
+                        self.jobs.append(dataclasses.replace(self.job, info={"outcome": f"window abandoned: {act.reason}"}))
                     self.job = Job(act.reason, g, g)
                     self.window = {n: [] for n in WINDOW_SIGNALS}
 

@@ -218,3 +218,32 @@ def test_a_missing_candidate_file_fails_before_anything_is_computed(tmp_path):
     (tmp_path / "set.json").write_text('{"id": "x"}')
     r = CliRunner().invoke(app, ["run", str(p), "--out", str(tmp_path / "out"), "--quiet"])
     assert r.exit_code == 2 and "not a valid parameter set" in r.output
+
+
+def test_an_adaptive_ocm_whose_first_set_does_not_suit_its_vehicle_ends_with_damping_off(tmp_path):
+    """A heavy-motor 30 Hz drive (J1/J2 = 5, a 100 Hz torque loop, 5 ticks) whose engineer
+    believes the motor ten times heavier: the first set oscillates at the envelope's limit,
+    set_unstable switches it off and rejects it, the re-identification that had started when
+    the objectives degraded records again from there (the abandoned window kept in the jobs),
+    and the summary's probe at the end is the drive train without damping (it was the rejected
+    first set's: a damping ratio of -1 and 320 Nm left, where the vehicle drove with damping
+    off). The identified model cannot be right with J1 wrong (not a parameter the
+    identification frees): damping stays off, said so."""
+    plant = {"J1_kgm2": 0.5, "J2_kgm2": 0.1, "stiffness_Nm_per_rad": 2961.0, "backlash_half_width_rad": 0.01,
+             "motor": {"bandwidth_hz": 100.0, "damping_ratio": 0.7}, "load": {"kind": "road"}}
+    cfg = parse_config({
+        "seed": 3, "plant": plant, "nominal": plant | {"J1_kgm2": 5.0},
+        "sensors": {"w2_delay_samples": 5, "w2_quantisation_rad_s": 0.5}, "ocm": {"mode": "adaptive"},
+        "scenario": [{"name": "tip", "duration_s": 14.0, "driver": {"kind": "steps", "ramp_s": 0.04, "points": [
+            [0.0, 0.0], [0.5, 60.0], [4.0, 20.0], [7.0, 80.0], [10.0, 30.0]]}}],
+    })  # fmt: skip
+    res = run(cfg, tmp_path / "res", figures=False)
+    sc = json.loads((tmp_path / "res" / "summary.json").read_text())["scenarios"]["tip"]
+    sv = sc["supervision"]
+    assert sv["final_set"] == "off" and sv["rejected"] == [res.summary["initial_set"]] and sv["fallbacks"] == 1
+    jobs = sv["jobs"]
+    assert jobs[0]["outcome"].startswith("window abandoned: the set") and jobs[0]["window_done_s"] is None
+    assert jobs[1]["requested_s"] > jobs[0]["requested_s"] and jobs[1]["outcome"].startswith("damping stays off")
+    ft = sc["final_truth"]
+    assert ft["parameter_set"] == "off" and ft["tip_in_residual_Nm"] == ft["tip_in_residual_uncontrolled_Nm"]
+    assert 0.0 < ft["closed_loop_damping_ratio"] < 0.01  # the drive train's own
