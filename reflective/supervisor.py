@@ -38,7 +38,7 @@ Modes and what moves between them:
   sensors (``fallback_to_last_good``) if that is not the set that failed (else off: the same
   set again would change nothing); back to NOMINAL with the last known good set once no fault
   was seen for ``recover_ticks``. A switch in progress is abandoned. A fault that blames the
-  set (``set_unstable``, :data:`reflective.faults.SET_FAULTS`) also rejects the failing set,
+  set (``set_unstable``, ``oscillation_growth``: :data:`reflective.faults.SET_FAULTS`) also rejects the failing set,
   makes the fallback's set the one to return to (off, when the failing set was the only one:
   NOMINAL with damping off, open for a new candidate) and asks for a re-identification. So
   does a set's own failure (a ``last_good`` fault: its observer diverging) within
