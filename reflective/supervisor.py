@@ -21,7 +21,8 @@ Modes and what moves between them:
   after the proposal (the decision latency); pass -> SHADOW, fail -> back (the candidate is
   recorded as rejected and can never become active).
 - SHADOW: the candidate's observer runs beside the active one on live signals for
-  ``limits.shadow_ticks``; its innovation against the active set's decides: pass -> waits for a
+  ``limits.shadow_ticks`` (and at least until one period has compared them, at most
+  ``max_switch_wait_ticks`` more); its innovation against the active set's decides: pass -> waits for a
   good moment to switch (low driver torque, the shaft outside the backlash gap; at most
   ``max_switch_wait_ticks``), then CROSSFADE; fail -> back, rejected.
 - CROSSFADE: a bumpless swap over ``crossfade_ticks``; then NOMINAL with the candidate active,
@@ -422,6 +423,11 @@ class Supervisor:
                 a, c, n = a + obs.innovation_active**2, float("inf"), n + 1  # the candidate diverged
             st = replace(st, shadow_sum=(a, c, n))
             if tick - st.since < cfg.limits.shadow_ticks:
+                return st, actions
+            if n == 0 and tick - st.since < cfg.limits.shadow_ticks + cfg.max_switch_wait_ticks:
+                # no comparison yet: the shadow run starts at the first period's boundary and
+                # compares from the next (with supervisor periods longer than the shadow time a
+                # candidate was rejected on no data: "innovation RMS nan")
                 return st, actions
             chk = shadow_check((c / max(n, 1)) ** 0.5 if n else float("nan"), (a / max(n, 1)) ** 0.5 if n else 0.0,
                                cfg.limits)  # fmt: skip

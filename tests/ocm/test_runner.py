@@ -66,6 +66,18 @@ def test_a_candidate_equal_to_the_active_set_passes_its_shadow_run(setup):
     assert r.active_ids[-1] == "twin"
 
 
+def test_a_twin_passes_its_shadow_with_supervisor_periods_longer_than_the_shadow_time(setup):
+    """Supervisor periods of 1 s against a 0.5 s shadow: the twin is compared over a period
+    before the verdict and switched in (before: rejected, "innovation RMS nan", so an OCM with
+    such periods never adapted: the demo's drift kept its first set)."""
+    plant, sensors, timing, ps, alt, sup, mon = setup
+    twin = Candidate.from_parameter_set(ps.model_copy(update={"id": "twin"}))
+    r = run_layers(plant, sensors, timing, paper_drive(duration_s=8.0), ps, sup, mon, (Injection(2.0, candidate=twin),),
+                   period_ticks=1000)  # fmt: skip
+    assert [t.dst for t in r.transitions] == ["CANDIDATE_VALIDATION", "SHADOW", "CROSSFADE", "NOMINAL"], r.transitions
+    assert r.active_ids[-1] == "twin" and "twin" not in r.rejected
+
+
 DETECTABLE = ("w2_lost", "w2_nan", "w1_nan", "w1_glitch", "w1_stuck", "T_mot_nan")
 
 

@@ -338,3 +338,18 @@ def test_a_set_failing_again_within_its_watch_is_rejected(gap):
         assert any(isinstance(a, RequestReidentification) for a in acts)
     else:
         assert "again" not in s.log[2].reason and not s.rejected and s.active.id == "base"
+
+
+def test_the_shadow_waits_for_a_comparison_before_it_decides():
+    """With supervisor periods longer than the shadow time the first observation in SHADOW has
+    no innovations yet (the shadow run starts at its boundary): the verdict waits for one that
+    has them (it was "shadow failed: innovation RMS nan", every candidate rejected); with none
+    at all it fails once max_switch_wait_ticks more have passed."""
+    none = Observation(oscillation_gain=1.0, reference_gain=1.0)
+    ok = Observation(oscillation_gain=1.0, reference_gain=1.0, innovation_active=0.1, innovation_candidate=0.11)
+    evs = [Propose(1000, candidate("good", 1)), Observe(1010, none), Observe(1200, none), Observe(1400, ok), Observe(1600, ok)]
+    s, acts = _run(evs)
+    assert [t.dst for t in s.log] == ["CANDIDATE_VALIDATION", "SHADOW", "CROSSFADE", "NOMINAL"], s.log
+    assert s.log[2].tick == 1400 and "good-1" not in s.rejected and s.active.id == "good-1"
+    s, _ = _run(evs[:3] + [Observe(1010 + CFG.limits.shadow_ticks + CFG.max_switch_wait_ticks, none)])
+    assert s.log[-1].dst == "NOMINAL" and "shadow failed" in s.log[-1].reason and "good-1" in s.rejected
