@@ -51,10 +51,13 @@ def _ripple(Tg: np.ndarray, n: int = 200) -> float:
     return float(np.sqrt(np.mean((Tg - m)[n:-n] ** 2)))
 
 
-def _unsuitable_run(plant, sensors, timing, drive, first, sup, mon) -> dict:
-    r = run_layers(plant, sensors, timing, drive, first, sup, mon)
+def _uncontrolled_ripple(plant, sensors, timing, drive) -> float:
     loop = lp.make_closed_loop(plant, sensors, timing, drive, None, observer_delay_samples=sensors.w2_delay_samples)
-    off = lp.simulate(loop, record=("T_gear_Nm",)).signals["T_gear_Nm"][:, 0]
+    return round(_ripple(lp.simulate(loop, record=("T_gear_Nm",)).signals["T_gear_Nm"][:, 0]), 2)
+
+
+def _unsuitable_run(plant, sensors, timing, drive, first, sup, mon, off_ripple: float) -> dict:
+    r = run_layers(plant, sensors, timing, drive, first, sup, mon)
     fb = [t for t in r.transitions if t.dst == "FALLBACK"]
     Tc = r.signals["T_ctrl_Nm"]
     sat = np.flatnonzero(np.abs(Tc) >= first.envelope.T_ctrl_max_Nm - 1e-9)
@@ -63,16 +66,17 @@ def _unsuitable_run(plant, sensors, timing, drive, first, sup, mon) -> dict:
             "from_first_saturation_ms": (k - int(sat[0])) * timing.sample_time_s * 1e3 if fb and sat.size else None,
             "rejected": first.id in r.rejected, "final_set": r.active_ids[-1],
             "T_ctrl_zero_after": bool(fb) and bool(np.all(Tc[fb[-1].tick + 100 :] == 0.0)),
-            "shaft_ripple_rms_Nm": round(_ripple(r.signals["T_gear_Nm"]), 2), "uncontrolled_ripple_rms_Nm": round(_ripple(off), 2)}
+            "shaft_ripple_rms_Nm": round(_ripple(r.signals["T_gear_Nm"]), 2), "uncontrolled_ripple_rms_Nm": off_ripple}
 
 
 def unsuitable(plant, sensors, timing, ps, sup, mon, drives) -> dict:
     out = {}
     c = ps.controller
+    off = {dname: _uncontrolled_ripple(plant, sensors, timing, drive) for dname, (drive, _) in drives.items()}
     for k in (10.0, 3.0, -1.0, -0.3):
         bad = ps.model_copy(update={"id": f"gc-x{k:g}", "controller": c.model_copy(update={"num": tuple(k * x for x in c.num)})})
         for dname, (drive, _) in drives.items():
-            out[f"G_c x {k:g}, {dname}"] = _unsuitable_run(plant, sensors, timing, drive, bad, sup, mon)
+            out[f"G_c x {k:g}, {dname}"] = _unsuitable_run(plant, sensors, timing, drive, bad, sup, mon, off[dname])
     # a heavy motor on a light wheel side, designed for a motor ten times heavier than it is
     from sim.config import MotorConfig
 
@@ -85,7 +89,8 @@ def unsuitable(plant, sensors, timing, ps, sup, mon, drives) -> dict:
                       ModelAnalysis(believed, heavy, hs, timing))  # fmt: skip
     hmon = MonitorConfig(ts=TS, f0_hz=believed.f0_hz, J1_kgm2=believed.J1_kgm2)
     tip = DriveConfig(duration_s=8.0, driver=StepsProfile(points=[(0.0, 0.0), (0.5, 60.0), (4.0, 20.0)], ramp_s=0.04))
-    out["heavy motor, designed for J1 x 10"] = _unsuitable_run(heavy, hs, timing, tip, hp, hsup, hmon)
+    out["heavy motor, designed for J1 x 10"] = _unsuitable_run(heavy, hs, timing, tip, hp, hsup, hmon,
+                                                               _uncontrolled_ripple(heavy, hs, timing, tip))
     return out
 
 

@@ -72,7 +72,6 @@ has, once per supervisor period (M ticks), as a pure function of an explicit sta
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, fields, replace
 from functools import lru_cache
@@ -183,7 +182,6 @@ class MonitorState:
 
 
 @lru_cache(maxsize=256)
-@functools.lru_cache(maxsize=64)
 def _config_vector(cfg: MonitorConfig) -> np.ndarray:
     """The configuration as the kernel reads it (read-only; one per configuration)."""
     at = [getattr(cfg, n) for n in _CV[: -len(_DERIVED)]] + [getattr(cfg, n)() for n in _DERIVED]

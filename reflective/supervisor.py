@@ -339,7 +339,7 @@ class Supervisor:
                 else:
                     failing = st.active
                     back = st.good if st.good.id != failing.id else st.off
-                to_off = fallback_of(obs.faults) == "off" or not cfg.fallback_to_last_good
+                to_off = not set_failed or not cfg.fallback_to_last_good
                 target = st.off if to_off else back
                 st = self._drop_candidate(st, reject=False)
                 blamed = blamed and failing.id != st.off.id

@@ -33,6 +33,8 @@ from reflective.monitor import MonitorConfig, monitor_init, monitor_restart, mon
 
 __all__ = ["ReplayError", "replay", "replay_file"]
 
+_NOT_JUDGED = frozenset(SET_FAULTS)  # the faults that blame the set in a loop it closes
+
 
 class ReplayError(ValueError):
     """A record or parameter set that cannot be replayed; the message names what is wrong."""
@@ -103,7 +105,7 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
             st = monitor_restart(st, float(sig["w1_meas_rad_s"][0]), float(sig["T_driver_Nm"][0]))
             gap, base = False, counters[p - 1]  # the monitor's counter totals restart too
         st, obs = monitor_step(mcfg, st, sig, {c: v - base[c] for c, v in counters[p].items()})
-        judged = obs.faults - set(SET_FAULTS)  # (open loop: no loop of the set's to judge)
+        judged = obs.faults - _NOT_JUDGED  # (open loop: no loop of the set's to judge)
         gap = gap or "nonfinite_input" in judged
         rows["t_s"].append(t[min(k + m, n) - 1])
         rows["faults"].append(";".join(sorted(judged)))
