@@ -90,6 +90,18 @@ def _user_recorded(X, xb, W, i):
     return np.nan, np.nan
 
 
+@njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)
+def _record(REC, S, sg, sel, j_rec, g_first, W):
+    """Copy the recorded signals of a tile's lanes into column j_rec of REC. A call of its own
+    (not inlined): its addressing then runs on recorded ticks only, not on every tick."""
+    Bp = REC.shape[2]
+    for i in range(W):
+        g = g_first + i
+        if g < Bp:
+            for r in range(sel.size):
+                REC[r, j_rec, g] = S[at(sg, sel[r], W, i)]
+
+
 @njit(cache=True, error_model="numpy", _nrt=False)
 def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel, rec_every, rec_first, g0):
     """Run every tile of the workspace bank WS (per tile: the parameter fields, then the state
@@ -118,8 +130,6 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     nsub = ints[I_NSUB]
     h = ts / nsub
     nrings = max(n_delay, 1)
-    n_sel = sel.size
-    Bp = REC.shape[2]
     # tick counters, advanced without integer division (see sim.sensors.next_counters)
     wslot, s_nj, rslot_nj = tick_counters(k0, N, Pf, L)
     fph = (k0 - N) % Pf
@@ -202,7 +212,8 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
             for _ in range(nsub):
                 for i in range(W):
                     T_load_in = P[at(pp, LOAD_C0, W, i)] + T_dist
-                    T_ref = S[at(sg, G_TREF, W, i)]
+                    if W != 1:  # one lane: T_ref stays in a register (no store-to-load on the tick's chain)
+                        T_ref = S[at(sg, G_TREF, W, i)]
                     if model == 0:
                         two_mass_step(P, pp, S, sp, W, i, T_ref, T_load_in, T_brake, h, full)
                     elif model == 1:
@@ -210,11 +221,7 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
                     else:
                         _user_step(P, pp, S, sp, W, i, T_ref, T_load_in, T_brake, h)
             if rec_now:
-                for i in range(W):
-                    g = g0 + t * W + i
-                    if g < Bp:
-                        for r in range(n_sel):
-                            REC[r, j_rec, g] = S[at(sg, sel[r], W, i)]
+                _record(REC, S, sg, sel, j_rec, g0 + t * W, W)
         wslot, s_nj, rslot_nj, fph = next_counters(wslot, s_nj, rslot_nj, fph, kk, N, Pf, L)
         ring_slot += 1
         if ring_slot == nrings:
