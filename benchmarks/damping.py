@@ -32,8 +32,14 @@ allows (``[ocm] w2_deadband``, the default where the wheel speed has a quantum);
 damping-grid-linear-DATE.json); ``--compare BEFORE.json AFTER.json`` prints two grids as one
 markdown table.
 
-Usage: python benchmarks/damping.py [--quick] [--general | --grid [--linear] [--save] | --figure GRID.json |
-       --table GRID.json | --compare BEFORE.json AFTER.json]   (quick: fewer design iterations)
+With ``--jitter``: CAN latency jitter (frames of 1, 10 and 20 ms arriving up to 2 - 4 ms late)
+at 7, 15 and 20 Hz, each drive with the frames' age known (the real-time layer compares a
+late frame with the estimate of its age, the default), not known (every frame taken as the
+CAN delay old: the layer before 2026-12-25) and without jitter, in the same run; ``--save``:
+damping-jitter-DATE.json.
+
+Usage: python benchmarks/damping.py [--quick] [--general | --grid [--linear] [--save] | --jitter [--save] |
+       --figure GRID.json | --table GRID.json | --compare BEFORE.json AFTER.json]   (quick: fewer design iterations)
 """
 
 from __future__ import annotations
@@ -154,7 +160,7 @@ GRID_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess
 
 
 def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int = 10, motor_hz: float = 40.0,
-              backlash: float = 0.02, jitter: int = 0, w2_deadband: bool = True) -> dict:
+              backlash: float = 0.02, jitter: int = 0, w2_deadband: bool = True, age_known: bool = True) -> dict:
     """One drive train of the grid: the paper's with its first mode at ``f0`` (stiffness
     scaled), J1 = ``ratio`` times the effective J2 if given, the CAN delay, frame period and
     jitter of the wheel speed, the torque loop's bandwidth and the backlash; the default design
@@ -162,7 +168,9 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
     more than a tick its observer corrects at their arrivals) and the nonlinear loop's KPIs.
     ``w2_deadband``: the design's set with the w2 deadband the dead-zone condition allows, as the
     OCM designs it (``[ocm] w2_deadband``, :func:`ocm.layers.methods.with_w2_deadband`); false:
-    the linear w2 correction."""
+    the linear w2 correction. ``age_known``: the real-time layer knows the frames' age
+    (``[sensors] w2_age_known``, the default) and compares a late frame with the estimate of
+    its age; false: every frame taken as ``delay`` old."""
     import warnings
 
     from sim.plant import effective_J2, first_mode_hz
@@ -174,7 +182,7 @@ def grid_case(f0: float, frame: int = 1, ratio: float | None = None, delay: int 
     pl = plant0.model_copy(update=upd)
     plant = pl.model_copy(update={"stiffness_Nm_per_rad": pl.stiffness_Nm_per_rad * (f0 / first_mode_hz(pl)) ** 2})
     sensors = sensors0.model_copy(update={"w2_delay_samples": delay, "w2_frame_period_samples": frame,
-                                          "w2_jitter_samples": jitter})  # fmt: skip
+                                          "w2_jitter_samples": jitter, "w2_age_known": age_known})  # fmt: skip
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ds.DampingInfeasibleWarning)
@@ -222,6 +230,46 @@ def set_faults_seen(on: dict, ts: float, f0_hz: float, T_max: float, period: int
         seen |= obs.faults & set(SET_FAULTS)
         share, run = max(share, st["saturated_share"]), max(run, int(st["growth_run"]))
     return {"set_faults": sorted(seen), "saturated_share_max": round(share, 3), "growth_run_max": run}
+
+
+#: --jitter: CAN latency jitter on framed and every-tick wheel speeds, at 7, 15 and 20 Hz
+JITTER_CASES = tuple((fr, j, f0) for fr, j in ((1, 2), (10, 2), (10, 4), (20, 4)) for f0 in (7.0, 15.0, 20.0))
+JITTER_KEYS = ("peak_reduction_db", "peak_reduction_at_f0_db", "out_of_band_excess_db", "settling_time_s",
+               "crossing_growth_max", "max_abs_T_ctrl_Nm")  # fmt: skip
+
+
+def measure_jitter() -> dict:
+    """Each jittered drive (the default design, which is the same for both) run with the
+    frames' age known (the default) and not known (every frame taken as N ticks old), and
+    the same drive without jitter: the KPIs of the three runs."""
+    out = {"date": datetime.date.today().isoformat(), "method": "convex (the default), w2 deadband", "cases": []}
+    t0 = time.perf_counter()
+    for fr, j, f0 in JITTER_CASES:
+        runs = {name: grid_case(f0, frame=fr, jitter=jj, age_known=known)
+                for name, jj, known in (("age_known", j, True), ("age_not_known", j, False), ("no_jitter", 0, True))}
+        row = {"f0_hz": f0, "frame_ms": fr, "jitter_ms": j, "dead_zone_met": runs["age_known"]["dead_zone_met"],
+               "w2_deadband_depth": runs["age_known"]["w2_deadband_depth"]}
+        row |= {name: {k: r["design_on_loop"][k] for k in JITTER_KEYS} for name, r in runs.items()}
+        out["cases"].append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    return out
+
+
+def jitter_table(res: dict) -> str:
+    """The README's table of --jitter: age known / not known / without jitter."""
+    lines = ["| drive | band (age known / not / no jitter) | out of band | settling | zero crossings |",
+             "|---|---|---|---|---|"]
+    for c in res["cases"]:
+        a, b, n = c["age_known"], c["age_not_known"], c["no_jitter"]
+
+        def three(k, fmt):
+            return " / ".join(format(x[k], fmt) for x in (a, b, n))
+
+        lines.append(f"| {c['f0_hz']:g} Hz, {c['frame_ms']} ms frames, jitter {c['jitter_ms']} ms | "
+                     f"{three('peak_reduction_db', '.1f')} dB | {three('out_of_band_excess_db', '.1f')} dB | "
+                     f"{three('settling_time_s', '.3f')} s | {three('crossing_growth_max', '.2f')} |")  # fmt: skip
+    return "\n".join(lines)
 
 
 def measure_grid(w2_deadband: bool = True) -> dict:
@@ -353,6 +401,13 @@ if __name__ == "__main__":
     elif "--compare" in sys.argv:  # a markdown table of two saved grids: --compare BEFORE.json AFTER.json
         i = sys.argv.index("--compare")
         print(compare_table(*(json.loads(Path(a).read_text()) for a in sys.argv[i + 1 : i + 3])))
+    elif "--jitter" in sys.argv:  # jittered frames, the age known and not: --jitter [--save]
+        res = measure_jitter()
+        text = json.dumps(res, indent=1)
+        print(text)
+        print(jitter_table(res))
+        if "--save" in sys.argv:
+            (Path(__file__).resolve().parent / "results" / f"damping-jitter-{res['date']}.json").write_text(text + "\n")
     elif "--grid" in sys.argv:
         db = "--linear" not in sys.argv
         res = measure_grid(w2_deadband=db)

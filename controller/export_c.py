@@ -29,7 +29,7 @@ from controller.params import RT_FIELDS, ParameterSet, rt_record
 
 __all__ = ["export_c", "c_compiler", "build_shared", "report", "C_INPUTS", "C_OUTPUTS"]
 
-C_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm")
+C_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm", "w2_age")
 C_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
 
 _HEADER = r"""/* ocm_rt.h: the real-time layer of the OCM damping framework (observer, damping
@@ -39,7 +39,9 @@ _HEADER = r"""/* ocm_rt.h: the real-time layer of the OCM damping framework (obs
  *
  * Order at each tick (ocm_rt_step), as in controller/rt.py: inputs w1(k), w2_meas(k) (the CAN
  * value, w2 sampled at k - N) with its validity and whether its frame arrived at this tick,
- * T_mot(k), T_driver(k); e1 = w1 - w1_hat(k), e2 = w2_meas - w2_hat(k - N) from the ring (a
+ * T_mot(k), T_driver(k), the frame's age; e1 = w1 - w1_hat(k), e2 = w2_meas - w2_hat(k - N)
+ * from the ring, or w2_hat(k - age) at the tick a frame arrives late with a known age (CAN
+ * latency jitter; at most OCM_RT_RING, the ring's length, and never less than N) (a
  * set designed for frames, w2_at_arrival != 0, takes e2 only at the ticks a frame arrives
  * and 0 in between); T_gear_hat(k) = C*b(dphi_hat(k)); G_c on its
  * difference; observer update to k + 1; envelope (fade, speed fade, saturation, rate limit).
@@ -57,7 +59,7 @@ _HEADER = r"""/* ocm_rt.h: the real-time layer of the OCM damping framework (obs
 typedef @REAL@ ocm_real;
 
 #define OCM_RT_DELAY @N@            /* CAN delay of w2 in ticks, fixed at export */
-#define OCM_RT_RING @NRING@          /* ring size, max(delay, 1) */
+#define OCM_RT_RING @NRING@          /* ring size: max(delay, 1), the delay plus the latency jitter exported for */
 #define OCM_RT_NFIELDS @NFIELDS@     /* fields of a parameter record */
 
 /* One parameter set, the fields of controller.params.RT_FIELDS in that order. */
@@ -92,9 +94,11 @@ extern const ocm_rt_params ocm_rt_params_default;
 void ocm_rt_init(ocm_rt *rt, const ocm_rt_params *p);
 
 /* One tick. in: w1 [rad/s], w2_meas [rad/s], w2_valid (0 or 1), w2_new (1 at the tick its
- * frame arrived, else 0), T_mot [Nm], T_driver [Nm].
+ * frame arrived, else 0), T_mot [Nm], T_driver [Nm], w2_age (the frame's age in ticks: now
+ * minus the tick the wheel speed was sampled at, where the bus tells it, e.g. by a time stamp
+ * or the sender's schedule; 0 or NaN: not known, the CAN delay is assumed).
  * out: T_ref = T_driver + T_ctrl, T_ctrl, T_gear_hat [Nm]. in is never modified. */
-void ocm_rt_step(ocm_rt *rt, const ocm_real in[6], ocm_real out[3]);
+void ocm_rt_step(ocm_rt *rt, const ocm_real in[7], ocm_real out[3]);
 
 /* Switch to *p at this tick boundary: atomically (crossfade_s <= 0: the active slot's
  * parameters are replaced, observer and controller carry on) or bumplessly (the other slot
@@ -148,7 +152,7 @@ uint32_t ocm_rt_sizeof(void) { return (uint32_t)sizeof(ocm_rt); }
 
 /* One tick of one slot; returns its T_ctrl, and T_gear_hat through *u_out. */
 static ocm_real slot_step(const ocm_rt_params *P, ocm_rt_slot *S, uint32_t pos, ocm_real w1, ocm_real w2m,
-                          ocm_real w2v, ocm_real w2new, ocm_real Tmot, ocm_real *u_out) {
+                          ocm_real w2v, ocm_real w2new, ocm_real w2age, ocm_real Tmot, ocm_real *u_out) {
     const int bad_in = !(finite_(w1) && finite_(Tmot));
     const int w2ok = w2v != R(0.0) && finite_(w2m) && !bad_in;
     const int w2fresh = w2ok && (w2new != R(0.0) || P->w2_at_arrival == R(0.0));
@@ -156,10 +160,18 @@ static ocm_real slot_step(const ocm_rt_params *P, ocm_rt_slot *S, uint32_t pos, 
     ocm_real w2h_del, e1, e2, u, d, y, z1, z2, z3, w1n, w2n, dphn, tln, g, sp, T, last, dmax, tmax;
     int enabled;
 #if OCM_RT_DELAY > 0
-    w2h_del = S->ring[pos];
+    {   /* w2_hat of the comparison's age: the delay, or a frame's known age at its arrival */
+        uint32_t a = (uint32_t)OCM_RT_DELAY, j;
+        if (w2new != R(0.0) && w2age > (ocm_real)OCM_RT_DELAY) /* a late frame (false for NaN) */
+            a = w2age >= (ocm_real)OCM_RT_RING ? (uint32_t)OCM_RT_RING : (uint32_t)w2age;
+        j = pos + (uint32_t)OCM_RT_RING - a;
+        if (j >= (uint32_t)OCM_RT_RING) j -= (uint32_t)OCM_RT_RING;
+        w2h_del = S->ring[j];
+    }
     S->ring[pos] = w2h;
 #else
     (void)pos;
+    (void)w2age;
     w2h_del = w2h;
 #endif
     e1 = bad_in ? R(0.0) : w1 - w1h;
@@ -223,13 +235,13 @@ static ocm_real slot_step(const ocm_rt_params *P, ocm_rt_slot *S, uint32_t pos, 
     return T;
 }
 
-void ocm_rt_step(ocm_rt *rt, const ocm_real in[6], ocm_real out[3]) {
-    const ocm_real w1 = in[0], w2m = in[1], w2v = in[2], w2new = in[3], Tmot = in[4], Tdrv = in[5];
+void ocm_rt_step(ocm_rt *rt, const ocm_real in[7], ocm_real out[3]) {
+    const ocm_real w1 = in[0], w2m = in[1], w2v = in[2], w2new = in[3], Tmot = in[4], Tdrv = in[5], w2age = in[6];
     const int a = rt->active, o = 1 - a;
     ocm_real u, uo, T, To, lam, last, dmax;
-    T = slot_step(&rt->p[a], &rt->s[a], rt->pos, w1, w2m, w2v, w2new, Tmot, &u);
+    T = slot_step(&rt->p[a], &rt->s[a], rt->pos, w1, w2m, w2v, w2new, w2age, Tmot, &u);
     if (rt->lam_step > R(0.0)) {
-        To = slot_step(&rt->p[o], &rt->s[o], rt->pos, w1, w2m, w2v, w2new, Tmot, &uo);
+        To = slot_step(&rt->p[o], &rt->s[o], rt->pos, w1, w2m, w2v, w2new, w2age, Tmot, &uo);
         lam = OCM_MIN(rt->lam + rt->lam_step, R(1.0));
         T = (R(1.0) - lam) * T + lam * To;
         u = (R(1.0) - lam) * u + lam * uo;
@@ -296,7 +308,7 @@ _BENCH = r"""#define _POSIX_C_SOURCE 199309L
 /* time per tick of ocm_rt_step on a drive-like input (a moving motor torque, w2 valid) */
 int main(void) {
     static ocm_rt rt;
-    ocm_real in[6] = {R0(100.0), R0(100.0), R0(1.0), R0(1.0), R0(20.0), R0(30.0)}, out[3];
+    ocm_real in[7] = {R0(100.0), R0(100.0), R0(1.0), R0(1.0), R0(20.0), R0(30.0), R0(0.0)}, out[3];
     volatile ocm_real sink = 0;
     struct timespec t0, t1;
     const long n = 20000000L;
@@ -333,11 +345,15 @@ def _literal(v: float, real: str) -> str:
     return s + ("f" if real == "float" else "")
 
 
-def export_c(ps: ParameterSet, out: Path, real: str = "double") -> tuple[Path, Path]:
+def export_c(ps: ParameterSet, out: Path, real: str = "double", w2_jitter_samples: int = 0) -> tuple[Path, Path]:
     """Write ``ocm_rt.h`` and ``ocm_rt.c`` for ``ps`` (compiled in as the default set) into
-    ``out``; ``real`` is ``"double"`` or ``"float"``. Returns the paths (.h, .c)."""
+    ``out``; ``real`` is ``"double"`` or ``"float"``; ``w2_jitter_samples``: how many ticks
+    after the CAN delay a frame may arrive (the ring then keeps that many more past estimates
+    for the input w2_age). Returns the paths (.h, .c)."""
     if real not in ("double", "float"):
         raise ValueError(f"real must be 'double' or 'float', got {real!r}")
+    if isinstance(w2_jitter_samples, bool) or not isinstance(w2_jitter_samples, int) or w2_jitter_samples < 0:
+        raise ValueError(f"w2_jitter_samples must be an integer >= 0, got {w2_jitter_samples!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rec = rt_record(ps)
@@ -345,7 +361,7 @@ def export_c(ps: ParameterSet, out: Path, real: str = "double") -> tuple[Path, P
     fields = "\n".join(f"    ocm_real {name};" for name in RT_FIELDS)
     prov = re.sub(r"\*/", "* /", ps.provenance or "(no provenance)")[:2000]
     h = (_HEADER.replace("@ID@", ps.id.replace("*/", "* /")).replace("@PROV@", "Provenance: " + prov)
-         .replace("@REAL@", real).replace("@N@", str(N)).replace("@NRING@", str(max(N, 1)))
+         .replace("@REAL@", real).replace("@N@", str(N)).replace("@NRING@", str(N + w2_jitter_samples if N > 0 else 1))
          .replace("@NFIELDS@", str(len(RT_FIELDS))).replace("@FIELDS@", fields))  # fmt: skip
     values = ",\n".join(f"    {_literal(v, real)} /* {name} */" for name, v in zip(RT_FIELDS, rec))
     load = "\n".join(f"    p->{name} = (ocm_real)rec[{j}];" for j, name in enumerate(RT_FIELDS))

@@ -6,10 +6,17 @@ Order at tick k inside :func:`slot_step` (one parameter set):
 
 1. Inputs: w1(k), the CAN value w2_meas(k) (= w2 sampled at k - N) with its validity and
    whether its frame arrived at this tick (``w2_new``), the T_mot estimate T_mot(k),
-   T_driver(k). A non-finite w1 or T_mot is a *bad input*: the observer is held, the damping
-   fades out. A non-finite or invalid w2 switches the w2 correction off.
+   T_driver(k), and the age of the wheel-speed frame in ticks (``w2_age``: k minus the tick
+   it was sampled at, where the bus tells it; NaN or < 1: not known). A non-finite w1 or T_mot
+   is a *bad input*: the observer is held, the damping fades out. A non-finite or invalid w2
+   switches the w2 correction off.
 2. ``e1 = w1 - w1_hat(k)``; the ring gives ``w2_hat(k-N)`` and stores ``w2_hat(k)``;
-   ``e2 = w2_meas - w2_hat(k-N)``. A set designed for frames (observer
+   ``e2 = w2_meas - w2_hat(k-N)``. At the tick a frame arrives late with a known age a (CAN
+   latency jitter: a in N .. N + J), e2 compares it with the estimate of the tick it was
+   sampled at, ``w2_hat(k-a)`` (the ring keeps N + J past estimates; an older frame is read at
+   its end, a younger one as N old, the delay the set assumes): a late frame is not compared
+   with an estimate of a later tick. Without jitter every frame arrives N ticks old and this
+   is the same comparison. A set designed for frames (observer
    ``w2_frame_period_samples > 1``, record field ``w2_at_arrival``) takes e2 only at the
    ticks a frame arrives (``w2_new != 0``) and 0 in between: the value held between frames is
    not news, and correcting with it every tick would compare it with estimates of later
@@ -72,7 +79,7 @@ RT_SLOT_STATE = (
 )  # fmt: skip
 RT_XFADE_STATE = ("active", "lam", "lam_step", "n_swaps", "T_last")
 COUNTERS = ("n_saturated", "n_rate_limited", "n_faded", "n_bad_input", "n_bad_state")
-RT_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm")
+RT_INPUTS = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm", "w2_age")
 RT_OUTPUTS = ("T_ref_Nm", "T_ctrl_Nm", "T_gear_hat_Nm")
 
 (TS_J1, TS_J2, HALF_TS, C_, PHIB, L11, L12, L21, L22, L31, L32, L41, L42, N0, N1, N2, A1, A2, A3,
@@ -102,7 +109,20 @@ def gc_step(n0, n1, n2, a1, a2, a3, u_prev, z1, z2, z3, u):
 
 
 @njit(inline="always")
-def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tmot):
+def ring_read_slot(oslot, n_delay, n_ring, w2new, w2age):
+    """The ring slot of w2_hat at the age of this tick's comparison: ``n_delay`` ticks back, or,
+    at the tick a frame arrives late (its age ``w2age`` above the delay, when known), the
+    frame's age, at most ``n_ring``. A frame is never taken as younger than the delay the set
+    assumes. ``oslot`` is this tick's slot (k mod n_ring), which holds w2_hat(k - n_ring)."""
+    a = n_delay
+    if w2new != 0.0 and w2age > n_delay:  # (False for NaN)
+        a = n_ring if w2age >= n_ring else np.int64(w2age)
+    j = oslot + n_ring - a
+    return j - n_ring if j >= n_ring else j
+
+
+@njit(inline="always")
+def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, n_ring, w1, w2m, w2v, w2new, w2age, Tmot):
     """One tick of one parameter slot for lane i: returns (T_ctrl of this slot, T_gear_hat)."""
     bad_in = not (_finite(w1) and _finite(Tmot))
     w2ok = w2v != 0.0 and _finite(w2m) and not bad_in
@@ -112,7 +132,7 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tm
     dph = S[lane_at(sb, DPHIH, W, i)]
     tlh = S[lane_at(sb, TLH, W, i)]
     if n_delay > 0:
-        w2h_del = R[lane_at(rb, oslot, W, i)]
+        w2h_del = R[lane_at(rb, ring_read_slot(oslot, n_delay, n_ring, w2new, w2age), W, i)]
         R[lane_at(rb, oslot, W, i)] = w2h
     else:
         w2h_del = w2h
@@ -190,7 +210,8 @@ def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tm
     return T, u
 
 
-def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tmot, Tdrv):
+def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, n_ring, w1, w2m, w2v, w2new, w2age, Tmot,
+                Tdrv):  # fmt: skip
     """One tick of the real-time layer for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 
     Slot bases: parameters p0/p1, states s0/s1, rings r0/r1; ``sx`` the cross-fade state.
@@ -200,11 +221,11 @@ def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, w1, w
     other_active = S[lane_at(sx, ACTIVE, W, i)] != 0.0
     pa, sa, ra = (p1, s1, r1) if other_active else (p0, s0, r0)
     po, so, ro = (p0, s0, r0) if other_active else (p1, s1, r1)
-    Ta, u = slot_step(P, pa, S, sa, R, ra, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tmot)
+    Ta, u = slot_step(P, pa, S, sa, R, ra, W, i, oslot, n_delay, n_ring, w1, w2m, w2v, w2new, w2age, Tmot)
     T = Ta
     lam_step = S[lane_at(sx, LAM_STEP, W, i)]
     if lam_step > 0.0:
-        To, uo = slot_step(P, po, S, so, R, ro, W, i, oslot, n_delay, w1, w2m, w2v, w2new, Tmot)
+        To, uo = slot_step(P, po, S, so, R, ro, W, i, oslot, n_delay, n_ring, w1, w2m, w2v, w2new, w2age, Tmot)
         lam = min(S[lane_at(sx, LAM, W, i)] + lam_step, 1.0)
         T = (1.0 - lam) * Ta + lam * To
         u = (1.0 - lam) * u + lam * uo
@@ -247,10 +268,9 @@ _SX = 2 * NRS
 
 
 @njit(cache=True, error_model="numpy")
-def _tick(P, S, R, k, n_delay, u, y):
-    n = max(n_delay, 1)
-    a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, u[0], u[1], u[2], u[3], u[4],
-                             u[5])
+def _tick(P, S, R, k, n_delay, n, u, y):
+    a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, k % n, n_delay, n, u[0], u[1], u[2], u[3], u[6],
+                             u[4], u[5])  # fmt: skip
     y[0] = a
     y[1] = b
     y[2] = c
@@ -259,14 +279,21 @@ def _tick(P, S, R, k, n_delay, u, y):
 @dataclass(frozen=True)
 class RealTime:
     """Parameters of the real-time layer for one vehicle: the records of two slots (read only),
-    the CAN delay the observers assume, and the ids of the sets in the slots."""
+    the CAN delay the observers assume, the ids of the sets in the slots, and the length of the
+    observers' delay rings (``max(n_delay, 1)``; ``n_delay + J`` for frames arriving up to J
+    ticks late, whose age the input ``w2_age`` gives)."""
 
     P: np.ndarray
     n_delay: int
     ids: tuple[str, str]
+    n_ring: int = 0
 
     def __post_init__(self):
         self.P.flags.writeable = False
+        if self.n_ring == 0:
+            object.__setattr__(self, "n_ring", max(self.n_delay, 1))
+        if self.n_ring < max(self.n_delay, 1):
+            raise ValueError(f"the delay ring ({self.n_ring}) must hold at least the CAN delay ({self.n_delay} ticks)")
 
 
 @dataclass
@@ -281,8 +308,12 @@ class RealTimeState:
         return RealTimeState(self.k, self.S.copy(), self.R.copy())
 
 
-def make_realtime(active: ParameterSet, other: ParameterSet | None = None) -> RealTime:
-    """Real-time parameters with ``active`` in slot 0 (and a second set in slot 1)."""
+def make_realtime(active: ParameterSet, other: ParameterSet | None = None, *, w2_jitter_samples: int = 0) -> RealTime:
+    """Real-time parameters with ``active`` in slot 0 (and a second set in slot 1).
+    ``w2_jitter_samples``: how many ticks later than the CAN delay a frame may arrive (the
+    delay ring then keeps that many more past estimates, for the input ``w2_age``)."""
+    if isinstance(w2_jitter_samples, bool) or not isinstance(w2_jitter_samples, (int, np.integer)) or w2_jitter_samples < 0:
+        raise ValueError(f"w2_jitter_samples must be an integer >= 0, got {w2_jitter_samples!r}")
     other = other or active
     if other.observer.delay_samples != active.observer.delay_samples:
         raise ValueError(
@@ -292,16 +323,17 @@ def make_realtime(active: ParameterSet, other: ParameterSet | None = None) -> Re
     if other.sample_time_s != active.sample_time_s:
         raise ValueError("both slots must have the same sample time")
     P = np.concatenate([rt_record(active), rt_record(other)])
-    return RealTime(P, active.observer.delay_samples, (active.id, other.id))
+    N = active.observer.delay_samples
+    return RealTime(P, N, (active.id, other.id), max(N + int(w2_jitter_samples), 1) if N > 0 else 1)
 
 
 def initial_rt_state(rt: RealTime) -> RealTimeState:
     """Observer, controller and envelope at 0 (damping faded out), slot 0 active."""
-    return RealTimeState(0, np.zeros(2 * NRS + NRX), np.zeros(2 * max(rt.n_delay, 1)))
+    return RealTimeState(0, np.zeros(2 * NRS + NRX), np.zeros(2 * rt.n_ring))
 
 
 def step(rt: RealTime, state: RealTimeState, u: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
-    """One tick: ``u`` = RT_INPUTS (float64, 6), returns RT_OUTPUTS (float64, 3).
+    """One tick: ``u`` = RT_INPUTS (float64, 7), returns RT_OUTPUTS (float64, 3).
 
     The state is advanced in place (state in, state out); ``u`` is never modified; pass ``y``
     to reuse an output array. No allocation when ``y`` is given.
@@ -310,19 +342,18 @@ def step(rt: RealTime, state: RealTimeState, u: np.ndarray, y: np.ndarray | None
         raise ValueError(f"u must hold the {len(RT_INPUTS)} inputs {RT_INPUTS}, got shape {u.shape}")
     if y is None:
         y = np.empty(3)
-    _tick(rt.P, state.S, state.R, state.k, rt.n_delay, u, y)
+    _tick(rt.P, state.S, state.R, state.k, rt.n_delay, rt.n_ring, u, y)
     state.k += 1
     return y
 
 
 @njit(cache=True, error_model="numpy")
-def _run_kernel(P, S, R, k0, n_delay, U, Y, E):
-    n = max(n_delay, 1)
+def _run_kernel(P, S, R, k0, n_delay, n, U, Y, E):
     for j in range(U.shape[0]):
         active = S[_SX + ACTIVE] != 0.0
         E[j] = U[j, 0] - S[(_S1 if active else 0) + W1H]
-        a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, (k0 + j) % n, n_delay, U[j, 0], U[j, 1],
-                                 U[j, 2], U[j, 3], U[j, 4], U[j, 5])  # fmt: skip
+        a, b, c = rt_step_kernel(P, 0, _P1, S, 0, _S1, _SX, R, 0, n, 1, 0, (k0 + j) % n, n_delay, n, U[j, 0], U[j, 1],
+                                 U[j, 2], U[j, 3], U[j, 6], U[j, 4], U[j, 5])  # fmt: skip
         Y[j, 0] = a
         Y[j, 1] = b
         Y[j, 2] = c
@@ -337,7 +368,7 @@ def run(rt: RealTime, state: RealTimeState, U: np.ndarray) -> tuple[np.ndarray, 
         raise ValueError(f"U must have the {len(RT_INPUTS)} columns {RT_INPUTS}, got shape {U.shape}")
     Y = np.empty((U.shape[0], 3))
     E = np.empty(U.shape[0])
-    _run_kernel(rt.P, state.S, state.R, state.k, rt.n_delay, U, Y, E)
+    _run_kernel(rt.P, state.S, state.R, state.k, rt.n_delay, rt.n_ring, U, Y, E)
     state.k += U.shape[0]
     return Y, E
 
@@ -379,12 +410,11 @@ def swap(
         raise ValueError(f"the new set is for a sample time of {new.sample_time_s} s")
     P = rt.P.copy()
     st = state.copy()
-    n = max(rt.n_delay, 1)
-    place_set(P, st.S, st.R.reshape(2, n), (0, _P1), (0, _S1), _SX, new, crossfade_s, rt.n_delay)
+    place_set(P, st.S, st.R.reshape(2, rt.n_ring), (0, _P1), (0, _S1), _SX, new, crossfade_s, rt.n_delay)
     a = int(state.S[_SX + ACTIVE])
     slot = a if crossfade_s <= 0.0 else 1 - a
     ids = (new.id, rt.ids[1]) if slot == 0 else (rt.ids[0], new.id)
-    return RealTime(P, rt.n_delay, ids), st
+    return RealTime(P, rt.n_delay, ids, rt.n_ring), st
 
 
 def counters(state: RealTimeState) -> dict[str, float]:

@@ -329,6 +329,8 @@ def export_c(
     params: Path = typer.Option(..., "--params", help="parameter set (JSON, as written to paramsets/<id>.json)"),
     out: Path = typer.Option(..., "--out", help="folder for ocm_rt.h, ocm_rt.c and export_report.json"),
     real: str = typer.Option("double", "--real", help="double or float"),
+    w2_jitter: int = typer.Option(0, "--w2-jitter-samples", help="ticks a wheel-speed frame may arrive after the CAN delay "
+                                  "(the module then compares a late frame of known age, input w2_age, with the estimate of its age)"),
     no_report: bool = typer.Option(False, "--no-report", help="skip compiling and timing the module"),
 ) -> None:
     """Export the real-time layer with a parameter set as a C99 module (one .c, one .h)."""
@@ -337,12 +339,14 @@ def export_c(
 
     if real not in ("double", "float"):
         _fail_input(f"--real must be 'double' or 'float', got {real!r}")
+    if w2_jitter < 0:
+        _fail_input(f"--w2-jitter-samples must be >= 0, got {w2_jitter}")
     try:
         ps = read_parameter_set(params)
     except ParameterSetFileError as e:
         _fail_input(str(e))
-    h, c = ex.export_c(ps, out, real)
-    rep = {"parameter_set": ps.id, "header": str(h), "source": str(c)}
+    h, c = ex.export_c(ps, out, real, w2_jitter)
+    rep = {"parameter_set": ps.id, "header": str(h), "source": str(c), "w2_jitter_samples": w2_jitter}
     if not no_report:
         rep |= ex.report(out)
     (out / "export_report.json").write_text(json.dumps(rep, indent=2))

@@ -202,6 +202,11 @@ class SensorConfig(Model):
     w2_min_speed_rad_s: float = Field(0.0, ge=0.0, le=1.0e4, description="|w2| below this: invalid")
     w2_frame_period_samples: int = _int(1, ge=1, le=10_000, description="a CAN frame every this many ticks")
     w2_jitter_samples: int = _int(0, ge=0, le=1000, description="extra random latency 0..jitter ticks")
+    w2_age_known: bool = Field(
+        True, description="the controller knows each frame's age (a time stamp or message counter, or the sender's "
+        "schedule where the jitter is shorter than the frame period) and compares a late frame with the estimate of its "
+        "age; false: every frame is taken as w2_delay_samples old"
+    )
     w2_frame_loss_probability: float = Field(0.0, ge=0.0, lt=1.0)
     w2_timeout_samples: int = _int(
         100, ge=1, le=10**7, description="w2 invalid when no fresh frame arrived for this many ticks (default: 100, "

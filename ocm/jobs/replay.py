@@ -49,8 +49,11 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
            frame_ticks: dict[str, float] | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict]:  # fmt: skip
     """(per-tick columns, per-period monitor columns, summary) of ``ps`` replayed on ``cols``
     (``t_s``, ``w1_rad_s``, ``w2_rad_s``, ``T_mot_Nm``, optional ``w2_valid``, ``w2_frame``,
-    ``T_ref_Nm``). ``w2_frame`` (an imported log's, :mod:`ocm.jobs.canlog`) marks the ticks a
+    ``T_ref_Nm``, ``w2_age_samples``). ``w2_frame`` (an imported log's, :mod:`ocm.jobs.canlog`) marks the ticks a
     wheel-speed frame arrived; without it every row's w2 is taken as a new value.
+    ``w2_age_samples`` (a simulated record's) is the age of the CAN value in ticks: a frame
+    that arrived late is compared with the estimate of its age (without it, or NaN: the set's
+    CAN delay, as for a log, whose frames carry no sampling time).
 
     ``frame_ticks``: the frame period in ticks of ``w1_rad_s``, ``w2_rad_s`` and ``T_mot_Nm``
     (an imported log's): the monitor's stuck and lost detections then wait at least three
@@ -70,10 +73,15 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
     valid = np.asarray(cols.get("w2_valid", np.ones(n)), dtype=np.float64)
     w2 = np.where(valid > 0.5, np.asarray(cols["w2_rad_s"], dtype=np.float64), 0.0)
     new = np.asarray(cols["w2_frame"], dtype=np.float64) if "w2_frame" in cols else np.ones(n)
-    U = np.column_stack([cols["w1_rad_s"], w2, valid, new, cols["T_mot_Nm"], np.nan_to_num(Td)])
+    age = np.asarray(cols["w2_age_samples"], dtype=np.float64) if "w2_age_samples" in cols else np.full(n, np.nan)
+    U = np.column_stack([cols["w1_rad_s"], w2, valid, new, cols["T_mot_Nm"], np.nan_to_num(Td), age])
+    # the delay ring long enough for the latest frame's age (arrivals only; a held value is not compared by age)
+    N = ps.observer.delay_samples
+    late = age[(new != 0.0) & np.isfinite(age)]
+    jitter = int(min(max(late.max() - N, 0.0), 10 * N + 100)) if late.size and N > 0 else 0
     m = max(1, int(round(period_s / ts)))
     t0 = time.perf_counter()
-    Y, E, counters = _run_periods(ps, U, m)
+    Y, E, counters = _run_periods(ps, U, m, jitter)
     t_rt = time.perf_counter() - t0
     ticks = (dict(zip(rt.RT_OUTPUTS, Y.T)) | {"t_s": t, "w1_innovation_rad_s": E})
     ticks.pop("T_ref_Nm")  # the driver's demand plus T_ctrl: what the set would have asked the motor for
@@ -136,11 +144,11 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
     return ticks, periods, summary
 
 
-def _run_periods(ps: ParameterSet, U: np.ndarray, m: int):
+def _run_periods(ps: ParameterSet, U: np.ndarray, m: int, jitter: int = 0):
     """The real-time layer with ``ps`` on ``U``, compiled, a period of ``m`` ticks per call:
     (outputs, w1 innovations, the counters' totals at the end of each period, which the
-    monitor reads)."""
-    layer = rt.make_realtime(ps)
+    monitor reads). ``jitter``: the ticks a frame may arrive later than the CAN delay."""
+    layer = rt.make_realtime(ps, w2_jitter_samples=jitter)
     state = rt.initial_rt_state(layer)
     idx = [rt.RT_SLOT_STATE.index(c) for c in rt.COUNTERS]
     n = U.shape[0]

@@ -251,7 +251,7 @@ class _Drive:
             # the incoming set starts where its shadow run is: its observer has followed the
             # live signals with its own model (the outgoing set's state would start it off)
             rst = self.shadow.state
-            n = max(int(self.loop.ints[lp.I_NOBS]), 1)
+            n = int(self.loop.ints[lp.I_NRING])
             self.state = lp.start_fading_slot(self.loop, self.state, rst.S[: rt.NRS], rst.R[:n])
         if act.reason.startswith(("switch", "rollback", "recovered")):
             self.monitor_state = reset_baseline(self.monitor_state)

@@ -53,7 +53,8 @@ def warm_replay(loop: lp.ClosedLoop, state: lp.LoopState, ps: ParameterSet):
     """A per-tick real-time layer with ``ps`` (:func:`controller.rt.make_realtime`) and its state,
     the observer started from the state (and the delay ring) of the loop's active observer at
     this tick boundary."""
-    layer = rt.make_realtime(ps)
+    n = int(loop.ints[lp.I_NRING])
+    layer = rt.make_realtime(ps, w2_jitter_samples=n - max(ps.observer.delay_samples, 1))
     st = rt.initial_rt_state(layer)
     x = lp.lane_values(loop, state, "rtx")[0]
     active = int(x[rt.RT_XFADE_STATE.index("active")])
@@ -65,7 +66,6 @@ def warm_replay(loop: lp.ClosedLoop, state: lp.LoopState, ps: ParameterSet):
     observer = loop_params_observer(loop, active)
     j = rt.RT_SLOT_STATE.index("dphih")
     st.S[j] = equivalent_twist(float(slot[j]), *observer, ps.observer.stiffness_Nm_per_rad, ps.observer.backlash_half_width_rad)
-    n = max(int(loop.ints[lp.I_NOBS]), 1)
     st.R[:n] = state.CR.reshape(-1, 2, n, loop.W)[0, active, :, 0]
     st.k = state.k
     return layer, st

@@ -27,11 +27,11 @@ Modules, bottom up: :mod:`~ocm.loop.layout` (the banks' fields and offsets),
 from ocm.loop.build import ClosedLoop, LoopState, initial_state, make_closed_loop
 from ocm.loop.edits import abort_crossfade, crossfade_running, inject_sensor_fault, set_plant, start_fading_slot, swap_parameters
 from ocm.loop.inspection import lane_values, lane_values_params, plant_state, rt_counters, stats
-from ocm.loop.layout import BATCH_TILE, CONTROLLERS, I_NOBS, SIGNALS, STATS
+from ocm.loop.layout import BATCH_TILE, CONTROLLERS, I_NOBS, I_NRING, SIGNALS, STATS
 from ocm.loop.run import SimResult, advance, simulate
 
 __all__ = [
-    "SIGNALS", "STATS", "CONTROLLERS", "BATCH_TILE", "I_NOBS", "ClosedLoop", "LoopState", "make_closed_loop",
+    "SIGNALS", "STATS", "CONTROLLERS", "BATCH_TILE", "I_NOBS", "I_NRING", "ClosedLoop", "LoopState", "make_closed_loop",
     "initial_state", "advance", "simulate", "SimResult", "swap_parameters", "crossfade_running", "start_fading_slot",
     "abort_crossfade", "inject_sensor_fault", "set_plant", "rt_counters", "lane_values", "lane_values_params",
     "plant_state", "stats",

@@ -10,7 +10,7 @@ import numpy as np
 
 from controller.kernels import CTRL_FIELDS, CTRL_STATE_FIELDS, initial_controller_state
 from controller.params import RT_FIELDS, ParameterSet, rt_record
-from ocm.loop.layout import (BATCH_TILE, CONTROLLERS, F_FULL_LOAD, F_JITTER, F_NOISE, I_L, I_NOBS, NP, NS,
+from ocm.loop.layout import (BATCH_TILE, CONTROLLERS, F_FULL_LOAD, F_JITTER, F_NOISE, I_L, I_NRING, NP, NS,
                              OP_CTRL, OP_PLANT, OP_RT0, OP_RT1, OP_SENS, OS_CTRL, OS_PLANT, OS_SENS, PARAM_LAYOUT)  # fmt: skip
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
 from sim.fields import MODELS, PLANT_FIELDS, STATE_FIELDS
@@ -176,8 +176,13 @@ def make_closed_loop(
     nobs = N if observer_delay_samples is None else int(observer_delay_samples)
     if nobs < 0:
         raise ValueError(f"observer_delay_samples must be >= 0, got {nobs}")
+    # the observers' delay rings: nobs past estimates, and J more for the real-time layer, which
+    # compares a frame arriving late (CAN latency jitter) with the estimate of its age (read at
+    # the ring's end, nobs, where the age is not known: every frame taken as nobs old)
+    late = J if ctrl == CONTROLLERS["rt"] and nobs > 0 and sensors.w2_age_known else 0
+    nring = max(nobs + late, 1)
     # an FMU takes its steps per tick itself (sim.fmu): the loop calls it once a tick
-    ints = np.array([N, J, Pf, L, timeout, nobs, 1 if fmu is not None else timing.rk4_substeps], dtype=np.int64)
+    ints = np.array([N, J, Pf, L, timeout, nobs, 1 if fmu is not None else timing.rk4_substeps, nring], dtype=np.int64)
     ints.flags.writeable = False
     threads = n_threads or numba.get_num_threads()
     drv = make_drive(drive, timing.sample_time_s)
@@ -229,5 +234,5 @@ def initial_state(loop: ClosedLoop, plant_state: np.ndarray | None = None) -> Lo
     S = pack_lanes(rows, loop.W)
     T = n_tiles(B, loop.W)
     SR = np.zeros(T * int(loop.ints[I_L]) * loop.W)
-    CR = np.zeros(T * 2 * max(int(loop.ints[I_NOBS]), 1) * loop.W)
+    CR = np.zeros(T * 2 * int(loop.ints[I_NRING]) * loop.W)
     return LoopState(0, S, SR, CR)

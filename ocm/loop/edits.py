@@ -13,7 +13,7 @@ from controller.params import ParameterSet
 from controller.rt import NSAT, RT_XFADE_STATE, place_set
 from ocm.loop.build import ClosedLoop, LoopState, as_list
 from ocm.loop.inspection import lane_values
-from ocm.loop.layout import (CONTROLLERS, F_FULL_LOAD, I_NOBS, NP, NS, OP_PLANT, OP_RT0, OP_RT1, OP_SENS, OS_RT0, OS_RT1,
+from ocm.loop.layout import (CONTROLLERS, F_FULL_LOAD, I_NOBS, I_NRING, NP, NS, OP_PLANT, OP_RT0, OP_RT1, OP_SENS, OS_RT0, OS_RT1,
                              OS_RTX, PARAM_LAYOUT)  # fmt: skip
 from sim.config import PlantConfig, TimingConfig
 from sim.fields import PLANT_FIELDS
@@ -62,7 +62,7 @@ def swap_parameters(
     P = unpack_lanes(loop.P, NP, W, B)
     S = unpack_lanes(state.S, NS, W, B)
     T = n_tiles(B, W)
-    n = max(int(loop.ints[I_NOBS]), 1)
+    n = int(loop.ints[I_NRING])
     CR = state.CR.copy().reshape(T, 2, n, W)
     for v, ps in zip(lanes, news):
         rings = CR[v // W, :, :, v % W].copy()
@@ -87,7 +87,7 @@ def start_fading_slot(loop: ClosedLoop, state: LoopState, slot_state: np.ndarray
         raise ValueError("no cross-fade is running: the incoming slot is the active one")
     B, W = loop.n_lanes, loop.W
     S = unpack_lanes(state.S, NS, W, B)
-    n = max(int(loop.ints[I_NOBS]), 1)
+    n = int(loop.ints[I_NRING])
     CR = state.CR.copy().reshape(-1, 2, n, W)
     x = np.asarray(slot_state, dtype=np.float64)
     r = np.asarray(ring, dtype=np.float64)

@@ -15,7 +15,7 @@ from controller.kernels import seed_step, seed_step_kernel
 from controller.rt import rt_step, rt_step_kernel
 from ocm.loop.layout import (CONTROLLERS, CTRL_RT, CTRL_SEED, F_FULL_LOAD, F_JITTER, F_NOISE, G_AGE, G_DPHI, G_INNOV, G_TB,
                              G_TCTRL, G_TDIST, G_TDRV, G_TGEAR, G_TGH, G_TLM, G_TLOAD, G_TME, G_TMOT, G_TREF, G_W1, G_W1M,
-                             G_W2, G_W2M, G_W2NEW, G_W2V, G_W3, I_J, I_L, I_N, I_NOBS, I_NSUB, I_PF, I_TIMEOUT, NP, NW, OP_CTRL,
+                             G_W2, G_W2M, G_W2NEW, G_W2V, G_W3, I_J, I_L, I_N, I_NOBS, I_NRING, I_NSUB, I_PF, I_TIMEOUT, NP, NW, OP_CTRL,
                              OP_PLANT, OP_RT0, OP_RT1, OP_SENS, OS_CTRL, OS_PLANT, OS_RT0, OS_RT1, OS_RTX, OS_SENS, OS_SIG,
                              OS_STAT, RT_W1H, RTX_ACTIVE, SEED_W1H)  # fmt: skip
 from sim.layout import at
@@ -27,8 +27,8 @@ from sim.sensors import can_transfer, next_counters, sense, tick_counters
 __all__ = ["realtime_step", "run_tiles", "run_batch", "call_specialised", "user_runners"]
 
 
-def realtime_step(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, w1_meas, w2_meas, w2_valid,
-                  w2_new, T_mot_est, T_drv):  # fmt: skip
+def realtime_step(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, n_ring, w1_meas, w2_meas, w2_valid,
+                  w2_new, w2_age, T_mot_est, T_drv):  # fmt: skip
     """The real-time step of kind ``ctrl`` (CONTROLLERS) for lane i of the tile at ``tb``:
     returns (T_ref, T_ctrl, T_gear_hat). Compiled, ``ctrl`` must be a compile-time constant:
     only that kind is typed and compiled (numba ``overload``)."""
@@ -37,36 +37,36 @@ def realtime_step(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, w1
                          w2_meas, w2_valid, T_mot_est, T_drv)  # fmt: skip
     if ctrl == CONTROLLERS["rt"]:
         return rt_step(P, tb + OP_RT0 * W, tb + OP_RT1 * W, S, tb + (NP + OS_RT0) * W, tb + (NP + OS_RT1) * W,
-                       tb + (NP + OS_RTX) * W, CR, ring0, ring1, W, i, ring_slot, n_delay, w1_meas, w2_meas, w2_valid,
-                       w2_new, T_mot_est, T_drv)  # fmt: skip
+                       tb + (NP + OS_RTX) * W, CR, ring0, ring1, W, i, ring_slot, n_delay, n_ring, w1_meas, w2_meas,
+                       w2_valid, w2_new, w2_age, T_mot_est, T_drv)  # fmt: skip
     return T_drv, 0.0, 0.0
 
 
 @overload(realtime_step, inline="always")
-def _ol_realtime_step(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, w1_meas, w2_meas, w2_valid,
-                      w2_new, T_mot_est, T_drv):  # fmt: skip
+def _ol_realtime_step(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, n_ring, w1_meas, w2_meas, w2_valid,
+                      w2_new, w2_age, T_mot_est, T_drv):  # fmt: skip
     if not isinstance(ctrl, numba.types.IntegerLiteral):
         raise numba.errors.TypingError(f"the controller kind must be a compile-time constant, got {ctrl}")
     kind = ctrl.literal_value
     if kind == CONTROLLERS["seed"]:
 
-        def impl(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, w1_meas, w2_meas, w2_valid, w2_new, T_mot_est,
-                 T_drv):  # fmt: skip
+        def impl(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, n_ring, w1_meas, w2_meas, w2_valid, w2_new,
+                 w2_age, T_mot_est, T_drv):  # fmt: skip
             return seed_step_kernel(P, tb + OP_CTRL * W, S, tb + (NP + OS_CTRL) * W, CR, ring0, W, i, ring_slot, n_delay,
                                     w1_meas, w2_meas, w2_valid, T_mot_est, T_drv)  # fmt: skip
 
     elif kind == CONTROLLERS["rt"]:
 
-        def impl(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, w1_meas, w2_meas, w2_valid, w2_new, T_mot_est,
-                 T_drv):  # fmt: skip
+        def impl(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, n_ring, w1_meas, w2_meas, w2_valid, w2_new,
+                 w2_age, T_mot_est, T_drv):  # fmt: skip
             return rt_step_kernel(P, tb + OP_RT0 * W, tb + OP_RT1 * W, S, tb + (NP + OS_RT0) * W, tb + (NP + OS_RT1) * W,
-                                  tb + (NP + OS_RTX) * W, CR, ring0, ring1, W, i, ring_slot, n_delay, w1_meas, w2_meas,
-                                  w2_valid, w2_new, T_mot_est, T_drv)  # fmt: skip
+                                  tb + (NP + OS_RTX) * W, CR, ring0, ring1, W, i, ring_slot, n_delay, n_ring, w1_meas,
+                                  w2_meas, w2_valid, w2_new, w2_age, T_mot_est, T_drv)  # fmt: skip
 
     else:
 
-        def impl(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, w1_meas, w2_meas, w2_valid, w2_new, T_mot_est,
-                 T_drv):  # fmt: skip
+        def impl(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, n_ring, w1_meas, w2_meas, w2_valid, w2_new,
+                 w2_age, T_mot_est, T_drv):  # fmt: skip
             return T_drv, 0.0, 0.0
 
     return impl
@@ -129,7 +129,7 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     n_delay = ints[I_NOBS]
     nsub = ints[I_NSUB]
     h = ts / nsub
-    nrings = max(n_delay, 1)
+    nrings = ints[I_NRING]
     # tick counters, advanced without integer division (see sim.sensors.next_counters)
     wslot, s_nj, rslot_nj = tick_counters(k0, N, Pf, L)
     fph = (k0 - N) % Pf
@@ -178,8 +178,8 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
                     else:
                         S[at(sg, G_INNOV, W, i)] = np.nan
                 T_ref, T_ctrl, T_gear_hat = realtime_step(
-                    ctrl, P, S, CR, t * NW * W, ring0, ring1, W, i, ring_slot, n_delay, w1_meas, w2_meas, w2_valid, w2_new,
-                    T_mot_est, T_drv,
+                    ctrl, P, S, CR, t * NW * W, ring0, ring1, W, i, ring_slot, n_delay, nrings, w1_meas, w2_meas, w2_valid,
+                    w2_new, np.float64(w2_age), T_mot_est, T_drv,
                 )
                 S[at(sg, G_TREF, W, i)] = T_ref
                 S[at(st, 0, W, i)] = max(S[at(st, 0, W, i)], abs(T_gear))
@@ -241,7 +241,7 @@ def run_batch(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     literally(features)
     NT = WS.size // (NW * W)
     L = ints[I_L]
-    nrings = max(ints[I_NOBS], 1)
+    nrings = ints[I_NRING]
     per = (NT + n_chunks - 1) // n_chunks
     for c in prange(n_chunks):
         t0 = c * per

@@ -60,7 +60,7 @@ F_JITTER = 1  # CAN latency jitter: each lane reads its own ring slot
 F_FULL_LOAD = 2  # quadratic, sign-dependent or brake load terms are present
 F_NOISE = 4  # some lane has sensor noise or CAN frame loss
 # structural integers shared by all lanes
-I_N, I_J, I_PF, I_L, I_TIMEOUT, I_NOBS, I_NSUB = range(7)
+I_N, I_J, I_PF, I_L, I_TIMEOUT, I_NOBS, I_NSUB, I_NRING = range(8)
 
 #: lanes per tile for batches (16 vectorise the whole tick, 8 did not pay off: benchmarks/closed_loop.py)
 BATCH_TILE = 16

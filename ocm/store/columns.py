@@ -14,9 +14,9 @@ DRIVE_RECORD = ("T_driver_Nm", "T_ref_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm",
                 "w1_rad_s", "w2_rad_s", "w2_meas_rad_s", "w2_valid")  # fmt: skip
 
 #: what a run of the OCM records: the drive's signals and what the reflective layer reads
-#: (the T_mot estimate, the measured w1, the active observer's w1 innovation and the ticks a
-#: wheel-speed frame arrived)
-OCM_RECORD = DRIVE_RECORD + ("T_mot_est_Nm", "w1_meas_rad_s", "w1_innovation_rad_s", "w2_new")
+#: (the T_mot estimate, the measured w1, the active observer's w1 innovation, the ticks a
+#: wheel-speed frame arrived and the age of the CAN value in ticks)
+OCM_RECORD = DRIVE_RECORD + ("T_mot_est_Nm", "w1_meas_rad_s", "w1_innovation_rad_s", "w2_new", "w2_age_samples")
 
 #: columns of ``timeseries/<scenario>.parquet``: the time and the OCM's record
 TIMESERIES_COLUMNS = ("t_s", *OCM_RECORD)
@@ -30,7 +30,7 @@ WINDOW_SIGNALS = ("T_ref_Nm", "T_mot_est_Nm", "w1_meas_rad_s", "w2_meas_rad_s", 
 
 #: the real-time layer's inputs, in the order of :func:`reflective.monitor.innovations` (the
 #: shadow run replays a candidate's observer on them)
-RT_INPUTS = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_est_Nm", "T_driver_Nm")
+RT_INPUTS = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_est_Nm", "T_driver_Nm", "w2_age_samples")
 
 #: columns of ``events.parquet``
 EVENT_COLUMNS = ("scenario", "t_s", "tick", "kind", "src", "dst", "reason", "active_id", "candidate_id")

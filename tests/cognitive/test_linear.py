@@ -180,7 +180,8 @@ def test_observer_error_matrix_is_the_real_time_observers_own_map(load, frames):
     rng = np.random.default_rng(4)
     n = 60
     U = np.column_stack([rng.normal(100.0, 1.0, n), rng.normal(100.0, 1.0, n), np.ones(n),
-                         (np.arange(n) % frames == 0).astype(float), rng.normal(50.0, 10.0, n), np.zeros(n)])  # fmt: skip
+                         (np.arange(n) % frames == 0).astype(float), rng.normal(50.0, 10.0, n), np.zeros(n),
+                         np.full(n, np.nan)])  # fmt: skip
     d = np.r_[-d0, np.zeros(A.shape[0] - d0.size)]  # the error of b relative to a: a's estimate minus b's
     worst = 0.0
     for k in range(n):

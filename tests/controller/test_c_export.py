@@ -80,8 +80,8 @@ class CLayer:
         return list(self.y), list(self.c)
 
 
-def run_python(first, U, events):
-    r = rt.make_realtime(first)
+def run_python(first, U, events, jitter=0):
+    r = rt.make_realtime(first, w2_jitter_samples=jitter)
     s = rt.initial_rt_state(r)
     Y, C, rejected = np.empty((len(U), 3)), np.empty((len(U), 6)), []
     for k, u in enumerate(U):
@@ -110,18 +110,18 @@ def run_c(layer, first, U, events):
 # --- recorded input sequences ----------------------------------------------------------------
 
 
-RECORDED = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm")
+RECORDED = ("w1_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_Nm", "T_driver_Nm", "w2_age_samples")
 
 
-def drive_record(n=6000, frame=1):
-    """w1, w2_meas, w2_valid, w2_new, T_mot, T_driver recorded from the paper scenario without
-    control (uneven tip-ins through zero: backlash crossings; CAN delay and quantisation), the
-    wheel speed in frames every ``frame`` ticks."""
+def drive_record(n=6000, frame=1, jitter=0):
+    """w1, w2_meas, w2_valid, w2_new, T_mot, T_driver, the CAN value's age recorded from the
+    paper scenario without control (uneven tip-ins through zero: backlash crossings; CAN delay
+    and quantisation), the wheel speed in frames every ``frame`` ticks, up to ``jitter`` late."""
     from ocm import loop as lp
     from ocm.evaluate.paper import paper_drive, paper_setup
 
     plant, sensors, timing = paper_setup()
-    sensors = sensors.model_copy(update={"w2_frame_period_samples": frame})
+    sensors = sensors.model_copy(update={"w2_frame_period_samples": frame, "w2_jitter_samples": jitter})
     d = paper_drive(duration_s=n / 1000.0 + 0.001)
     res = lp.simulate(lp.make_closed_loop(plant, sensors, timing, d, None, observer_delay_samples=10), record=RECORDED)
     sig = res.signals
@@ -160,7 +160,7 @@ def scenarios(rec):
                                             4000: [(pset("d", L_load=(0.0, 0.0)), 0.05)]})  # fmt: skip
     out["no_delay"] = (pset(N=0), rec, {3000: [(pset("e", N=0, num=(-10.0, 0.0, 0.0)), 0.02)]})
     wild = np.column_stack([rng.normal(0, 1e3, n), rng.normal(0, 1e3, n), rng.random(n) < 0.7, rng.random(n) < 0.3,
-                            rng.normal(0, 1e4, n), rng.normal(0, 1e3, n)])  # fmt: skip
+                            rng.normal(0, 1e4, n), rng.normal(0, 1e3, n), rng.integers(-3, 30, n)])  # fmt: skip
     blow = pset(L=((3.0, 2.0), (2.0, 3.0), (1.0, 1.0)), L_load=(5.0, 5.0))  # unstable: overflows, restarts
     out["wild_and_blow_up"] = (blow, wild, {n // 3: [(pset(), 0.0)], 2 * n // 3: [(blow, 0.1)]})
     out["w2_not_required"] = (pset(require_w2_valid=False), lost, {})
@@ -184,7 +184,28 @@ def compiled(tmp_path_factory):
             d = tmp_path_factory.mktemp(f"c_{N}_{real}")
             ex.export_c(pset(N=N), d, real)
             libs[N, real] = ex.build_shared(d, d / "libocm_rt.so")
+    d = tmp_path_factory.mktemp("c_10_double_jitter_3")
+    ex.export_c(pset(N=10), d, "double", w2_jitter_samples=3)
+    libs["jitter 3"] = ex.build_shared(d, d / "libocm_rt.so")
     return libs
+
+
+def test_frames_late_by_jitter_are_compared_at_their_age_in_c_as_in_python(compiled):
+    """CAN frames every 10 ticks arriving 10 - 13 ticks after their sampling: the module
+    exported for 3 ticks of jitter and the Python layer give the same bits, and both differ
+    from the layer that takes every frame as N ticks old (the age is used)."""
+    U = drive_record(3000, frame=10, jitter=3)
+    ages = U[U[:, 3] != 0.0, 6]
+    assert set(np.unique(ages)) == {10.0, 11.0, 12.0, 13.0}  # the frames' ages at their arrival
+    first = pset("j", w2_frames=10)
+    events = {1500: [(pset("k", w2_frames=10, deadband=(0.25, 0.5)), 0.05)]}
+    Yp, Cp, _ = run_python(first, U, events, jitter=3)
+    Yc, Cc, _ = run_c(CLayer(compiled["jitter 3"], "double"), first, U, events)
+    np.testing.assert_array_equal(Yc, Yp)
+    np.testing.assert_array_equal(Cc, Cp)
+    unaware = U.copy()
+    unaware[:, 6] = np.nan  # the age not known: every frame taken as N ticks old
+    assert np.max(np.abs(run_python(first, unaware, events, jitter=3)[0][:, 2] - Yp[:, 2])) > 1e-3
 
 
 @pytest.mark.slow
@@ -240,7 +261,7 @@ def test_export_report_and_the_compiled_in_set(tmp_path):
     a, b = CLayer(lib, "double"), CLayer(lib, "double")
     a.init(ps)
     b.lib.ocm_rt_init(b.buf, None)
-    u = [100.0, 99.0, 1.0, 1.0, 30.0, 40.0]
+    u = [100.0, 99.0, 1.0, 1.0, 30.0, 40.0, 10.0]
     for k in range(50):
         u[4] = 30.0 + 10.0 * math.sin(k * 0.3)
         assert a.step(u) == b.step(u)
@@ -308,7 +329,8 @@ def test_property_random_sets_inputs_and_swaps_give_the_same_bits(compiled, data
     rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
     scale = data.draw(st.sampled_from([1.0, 100.0, 1e4]))
     U = np.column_stack([rng.normal(50.0, scale, n), rng.normal(50.0, scale, n), rng.random(n) < 0.8, rng.random(n) < 0.2,
-                         rng.normal(0.0, 3.0 * scale, n), rng.normal(0.0, scale, n)])  # fmt: skip
+                         rng.normal(0.0, 3.0 * scale, n), rng.normal(0.0, scale, n),
+                         np.where(rng.random(n) < 0.1, math.nan, rng.integers(-2, 20, n))])  # fmt: skip
     p_bad = data.draw(st.sampled_from([0.0, 0.02, 0.2]))
     for col in (0, 1, 4):
         bad = rng.random(n) < p_bad

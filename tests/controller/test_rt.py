@@ -74,7 +74,7 @@ def drive_inputs(n, seed=0, nan_every=0):
     rng = np.random.default_rng(seed)
     w1 = 50 + np.cumsum(rng.normal(0, 0.3, n))
     U = np.column_stack([w1, w1 + rng.normal(0, 0.5, n), np.ones(n), np.ones(n), 40 * np.sin(np.arange(n) * 0.05),
-                         np.full(n, 30.0)])  # fmt: skip
+                         np.full(n, 30.0), np.full(n, np.nan)])  # fmt: skip  (the frames' age not known)
     if nan_every:
         U[::nan_every, 0] = np.nan
         U[3::nan_every, 4] = np.inf
@@ -161,7 +161,8 @@ def test_crossfade_is_bumpless_and_switches_the_active_set():
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 anyf = st.one_of(finite, st.just(math.nan), st.just(math.inf), st.just(-math.inf), st.floats(-1e9, 1e9))
-inputs = st.tuples(anyf, anyf, st.sampled_from([0.0, 1.0]), st.sampled_from([0.0, 1.0]), anyf, finite)
+inputs = st.tuples(anyf, anyf, st.sampled_from([0.0, 1.0]), st.sampled_from([0.0, 1.0]), anyf, finite,
+                   st.one_of(anyf, st.integers(-3, 30).map(float)))  # (any frame age, in and beyond the ring)
 gains = st.tuples(*[st.tuples(st.floats(-2, 2), st.floats(-2, 2))] * 3)
 sets = st.builds(
     lambda i, L, k, tmax, rate, fade: pset(
@@ -175,7 +176,7 @@ sets = st.builds(
 @given(first=sets, ops=st.lists(st.one_of(st.tuples(st.just("tick"), inputs),
                                           st.tuples(st.just("swap"), sets, st.floats(0.0, 0.05))), max_size=120))
 def test_property_output_finite_inside_envelope_state_finite(first, ops):
-    r = rt.make_realtime(first)
+    r = rt.make_realtime(first, w2_jitter_samples=4)
     s = rt.initial_rt_state(r)
     tmax = first.envelope.T_ctrl_max_Nm
     for op in ops:
@@ -206,7 +207,7 @@ def test_load_estimate_removes_the_bias_and_zero_gains_are_the_seeds_observer():
     assert L4.shape == (4, 2) and rho4 < 1.0
     T = 40.0  # motor torque = load = gear torque, constant speed
     w = 100.0
-    U = np.tile([w, w, 1.0, 1.0, T, 0.0], (6000, 1))
+    U = np.tile([w, w, 1.0, 1.0, T, 0.0, np.nan], (6000, 1))
     out = {}
     for name, L in (("seed", L3), ("load", L4)):
         ps = ds.with_parts(ds.template_set(p, 0.001, 10), L=L).model_copy(update={"envelope": Envelope(**OPEN)})
@@ -228,7 +229,7 @@ def test_a_crossfade_does_not_count_the_active_slots_interventions_twice():
     a = pset("a", T_ctrl_max_Nm=0.5)  # saturates on every tick of a transient
     r = rt.make_realtime(a)
     s = rt.initial_rt_state(r)
-    U = np.tile([50.0, 50.0, 1.0, 1.0, 20.0, 30.0], (200, 1))
+    U = np.tile([50.0, 50.0, 1.0, 1.0, 20.0, 30.0, np.nan], (200, 1))
     U[:, 4] += 40.0 * np.sin(np.arange(200) * 0.3)
     run(r, s, U)
     before = rt.counters(s)
@@ -258,8 +259,8 @@ def test_a_set_for_frames_corrects_only_at_arrivals_a_set_for_every_tick_ignores
     flagless[:, 3] = 1.0
     np.testing.assert_array_equal(run(every, rt.initial_rt_state(every), U), run(every, rt.initial_rt_state(every), flagless))
     assert np.max(np.abs(run(every, rt.initial_rt_state(every), other)[:, 2] - run(every, rt.initial_rt_state(every), U)[:, 2])) > 1e-3
-    with pytest.raises(ValueError, match="6 inputs"):
-        rt.step(every, rt.initial_rt_state(every), U[0, :5])
+    with pytest.raises(ValueError, match="7 inputs"):
+        rt.step(every, rt.initial_rt_state(every), U[0, :6])
 
 
 def test_the_w2_deadband_takes_a_quantum_error_at_its_depth_and_is_off_at_zero():
@@ -298,3 +299,43 @@ def test_the_w2_deadband_takes_a_quantum_error_at_its_depth_and_is_off_at_zero()
         d_db = out(wide, nudged)[:, 2] - out(wide)[:, 2]
         k = slice(700, 712)  # until the estimate's own change comes back through the CAN delay (10 ticks)
         np.testing.assert_allclose(d_db[k], (1.0 - beta) * d_lin[k], rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("frames", [1, 10])
+def test_a_late_frame_is_compared_with_the_estimate_of_the_tick_it_was_sampled_at(frames):
+    """Exact delays under CAN latency jitter. A first run without w2 (w2_valid 0: no w2
+    correction) gives the estimates w2_hat(k); a second run gets at each arrival (every
+    ``frames`` ticks, 0 - 4 ticks late) the first run's estimate of the frame's sampling tick
+    as its wheel speed, and its age: every w2 error is then exactly 0, and the observer's
+    estimates are the first run's bit for bit. Told no age, the layer compares the late frames
+    with the estimates N ticks back and drifts off (the timing the age corrects)."""
+    n, N, J = 1200, 10, 4
+    obs = pset().observer.model_copy(update={"w2_frame_period_samples": frames, "w2_deadband_rad_s": 0.25,
+                                             "w2_deadband_depth": 0.5})  # fmt: skip
+    ps = pset(**OPEN).model_copy(update={"observer": obs})
+    layer = rt.make_realtime(ps, w2_jitter_samples=J)
+    U = drive_inputs(n)
+    U[:, 2] = 0.0
+    s = rt.initial_rt_state(layer)
+    w2h = np.empty(n)
+    ref = np.empty((n, 3))
+    for k in range(n):
+        w2h[k] = s.S[rt.RT_SLOT_STATE.index("w2h")]
+        ref[k] = rt.step(layer, s, U[k])
+    rng = np.random.default_rng(3)
+    late = U.copy()
+    late[:, 2], late[:, 3], late[:, 6] = 1.0, 0.0, np.nan
+    for k in range(N + J, n):
+        if k % frames == 0:
+            age = N + int(rng.integers(0, J + 1))
+            late[k, 1], late[k, 3], late[k, 6] = w2h[k - age], 1.0, age
+    late[:N + J, 2] = 0.0  # no frame before the ring is full
+    got = run(layer, rt.initial_rt_state(layer), late)
+    np.testing.assert_array_equal(got[:, 2], ref[:, 2])  # T_gear_hat: the same estimates
+    told_nothing = late.copy()
+    told_nothing[:, 6] = np.nan
+    assert np.max(np.abs(run(layer, rt.initial_rt_state(layer), told_nothing)[:, 2] - ref[:, 2])) > 1e-6
+    # the ring is as long as the delay and the jitter; an age beyond it is read at its end
+    assert layer.n_ring == N + J and rt.initial_rt_state(layer).R.size == 2 * (N + J)
+    with pytest.raises(ValueError, match="w2_jitter_samples"):
+        rt.make_realtime(ps, w2_jitter_samples=-1)

@@ -147,6 +147,30 @@ def _rt_sets():
     return ps("a", (-8.0, 11.2, -3.6)), ps("b", (-5.0, 7.0, -2.25))
 
 
+def test_the_loop_compares_late_frames_at_their_age_when_the_age_is_known():
+    """CAN frames with latency jitter (NOISY: up to 2 ticks late): the loop's real-time layer
+    is the per-tick layer given the frames' age, with a ring of N + J estimates; with
+    ``w2_age_known = false`` it is the layer that takes every frame as N ticks old (ring N);
+    the two differ (the age is used)."""
+    from controller import rt
+
+    plant, sensors, timing, drive, _ = bench.spec_setup(3.0)
+    a, _ = _rt_sets()
+    rec = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_est_Nm", "T_driver_Nm", "w2_age_samples",
+           "T_gear_hat_Nm")  # fmt: skip
+    out = {}
+    for known in (True, False):
+        sens = NOISY.model_copy(update={"w2_age_known": known, "w2_delay_samples": a.observer.delay_samples})
+        loop = lp.make_closed_loop(plant, sens, timing, drive, a, seed=4)
+        assert int(loop.ints[lp.I_NRING]) == a.observer.delay_samples + (NOISY.w2_jitter_samples if known else 0)
+        sig = {k: v[:, 0] for k, v in lp.simulate(loop, record=rec).signals.items()}
+        R = rt.make_realtime(a, w2_jitter_samples=NOISY.w2_jitter_samples if known else 0)
+        Y, _ = rt.run(R, rt.initial_rt_state(R), np.column_stack([sig[k] for k in rec[:7]]))
+        np.testing.assert_array_equal(Y[:, 2], sig["T_gear_hat_Nm"])
+        out[known] = sig["T_gear_hat_Nm"]
+    assert np.max(np.abs(out[True] - out[False])) > 1e-3
+
+
 @pytest.mark.parametrize("crossfade_s", [0.0, 0.1])
 def test_per_tick_api_equals_the_compiled_loop_across_a_swap(crossfade_s):
     from controller import rt
@@ -154,16 +178,16 @@ def test_per_tick_api_equals_the_compiled_loop_across_a_swap(crossfade_s):
     plant, sensors, timing, drive, _ = bench.spec_setup(6.0)
     a, b = _rt_sets()
     loop = lp.make_closed_loop(plant, NOISY, timing, drive, a, seed=4)
-    rec = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_est_Nm", "T_driver_Nm", "T_ctrl_Nm", "T_ref_Nm",
-           "T_gear_hat_Nm")  # fmt: skip
+    rec = ("w1_meas_rad_s", "w2_meas_rad_s", "w2_valid", "w2_new", "T_mot_est_Nm", "T_driver_Nm", "w2_age_samples",
+           "T_ctrl_Nm", "T_ref_Nm", "T_gear_hat_Nm")  # fmt: skip
     s0 = lp.initial_state(loop)
     s1, r1 = lp.advance(loop, s0, 2500, record=rec)
     loop2, s1b = lp.swap_parameters(loop, s1, b, crossfade_s=crossfade_s)
     s2, r2 = lp.advance(loop2, s1b, 3500, record=rec)
     sig = {k: np.r_[r1[k][:, 0], r2[k][:, 0]] for k in rec}
-    R = rt.make_realtime(a)
+    R = rt.make_realtime(a, w2_jitter_samples=NOISY.w2_jitter_samples)
     S = rt.initial_rt_state(R)
-    U = np.column_stack([sig[k] for k in rec[:6]])
+    U = np.column_stack([sig[k] for k in rec[:7]])
     out = []
     for k in range(U.shape[0]):
         if k == 2500:

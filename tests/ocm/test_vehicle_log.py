@@ -167,9 +167,10 @@ def test_run_of_a_record_is_per_tick_step(vehicle_set):
     ps = vehicle_set
     rng = np.random.default_rng(1)
     U = np.column_stack([rng.normal(50, 3, 700), rng.normal(50, 3, 700), (rng.random(700) > 0.1) * 1.0,
-                         (rng.random(700) > 0.5) * 1.0, rng.normal(20, 10, 700), rng.normal(20, 10, 700)])  # fmt: skip
+                         (rng.random(700) > 0.5) * 1.0, rng.normal(20, 10, 700), rng.normal(20, 10, 700),
+                         np.where(rng.random(700) > 0.2, rng.integers(0, 20, 700), np.nan)])  # fmt: skip
     U[300, 0] = np.nan
-    layer = rt.make_realtime(ps)
+    layer = rt.make_realtime(ps, w2_jitter_samples=5)
     a, b = rt.initial_rt_state(layer), rt.initial_rt_state(layer)
     Y, E = rt.run(layer, a, U[:400])
     Y2, E2 = rt.run(layer, a, U[400:])
