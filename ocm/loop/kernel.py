@@ -136,9 +136,13 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     ring_slot = k0 % nrings
     rec_in = (rec_first - k0) if rec_every > 0 else -1  # ticks until the next recorded one
     j_rec = 0
+    # the drive one tick ahead: its sines (a function of the tick alone) then run beside this
+    # tick's sensors, real-time step and RK4 instead of ahead of them on the tick's chain
+    T_drv_n, T_brake_n, T_dist_n = drive_at_kernel(D, k0)
     for k in range(n):
         kk = k0 + k
-        T_drv, T_brake, T_dist = drive_at_kernel(D, kk)
+        T_drv, T_brake, T_dist = T_drv_n, T_brake_n, T_dist_n
+        T_drv_n, T_brake_n, T_dist_n = drive_at_kernel(D, kk + 1)
         rec_now = rec_in == 0
         for t in range(NT):
             pp = t * NW * W + OP_PLANT * W
