@@ -176,11 +176,12 @@ def can_transfer(P, pb, S, sb, R, rb, W, i, k, w2, wslot, s_nj, rslot_nj, N, J, 
 
 
 @njit(inline="always")
-def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
+def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise, faults=True):
     """Sample lane i's sensors at tick k (after :func:`can_transfer`) from x_k's values.
 
     Receives the candidate CAN frame unless it is lost, older than the last one, or from
-    before tick 0; updates the sensor state; returns SENSOR_OUTPUTS.
+    before tick 0; updates the sensor state; returns SENSOR_OUTPUTS. ``faults`` (a
+    compile-time flag; False: no lane has an injected fault) applies the injected faults.
     """
     kk = np.uint64(k)
     s = S[at(sb, CAND_FRAME, W, i)]
@@ -214,16 +215,17 @@ def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise):
     S[at(sb, TM_LAG, W, i)] = lag
     tme = P[at(pb, TM_GAIN, W, i)] * lag
     # --- injected faults (selects on read-only fields: the lane loop stays branch free)
-    f1 = P[at(pb, FLT_W1, W, i)]
-    v1 = P[at(pb, FLT_W1_V, W, i)]
-    w1m = v1 if f1 == 1.0 else (np.nan if f1 == 2.0 else (w1m + v1 if f1 == 3.0 else w1m))
-    f2 = P[at(pb, FLT_W2, W, i)]
-    v2 = P[at(pb, FLT_W2_V, W, i)]
-    valid = valid and f2 != 2.0
-    w2m = v2 if f2 == 1.0 else (0.0 if f2 == 2.0 else (np.nan if f2 == 3.0 else w2m))
-    ft = P[at(pb, FLT_TM, W, i)]
-    vt = P[at(pb, FLT_TM_V, W, i)]
-    tme = vt if ft == 1.0 else (np.nan if ft == 2.0 else tme)
+    if faults:
+        f1 = P[at(pb, FLT_W1, W, i)]
+        v1 = P[at(pb, FLT_W1_V, W, i)]
+        w1m = v1 if f1 == 1.0 else (np.nan if f1 == 2.0 else (w1m + v1 if f1 == 3.0 else w1m))
+        f2 = P[at(pb, FLT_W2, W, i)]
+        v2 = P[at(pb, FLT_W2_V, W, i)]
+        valid = valid and f2 != 2.0
+        w2m = v2 if f2 == 1.0 else (0.0 if f2 == 2.0 else (np.nan if f2 == 3.0 else w2m))
+        ft = P[at(pb, FLT_TM, W, i)]
+        vt = P[at(pb, FLT_TM_V, W, i)]
+        tme = vt if ft == 1.0 else (np.nan if ft == 2.0 else tme)
     return w1m, w2m, 1.0 if valid else 0.0, tme, tlm, k - last, 1.0 if accept else 0.0
 
 

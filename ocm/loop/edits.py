@@ -13,8 +13,8 @@ from controller.params import ParameterSet
 from controller.rt import NSAT, RT_XFADE_STATE, place_set
 from ocm.loop.build import ClosedLoop, LoopState, as_list
 from ocm.loop.inspection import lane_values
-from ocm.loop.layout import (CONTROLLERS, F_FULL_LOAD, I_NOBS, I_NRING, NP, NS, OP_PLANT, OP_RT0, OP_RT1, OP_SENS, OS_RT0, OS_RT1,
-                             OS_RTX, PARAM_LAYOUT)  # fmt: skip
+from ocm.loop.layout import (CONTROLLERS, F_FAULTS, F_FULL_LOAD, I_NOBS, I_NRING, NP, NS, OP_PLANT, OP_RT0, OP_RT1,
+                             OP_SENS, OS_RT0, OS_RT1, OS_RTX, PARAM_LAYOUT)  # fmt: skip
 from sim.config import PlantConfig, TimingConfig
 from sim.fields import PLANT_FIELDS
 from sim.layout import n_tiles, pack_lanes, unpack_lanes
@@ -132,7 +132,10 @@ def inject_sensor_fault(loop: ClosedLoop, sensor: str, kind: str | None, value: 
     for v in lanes:
         P[v, j] = 0.0 if kind is None else float(FAULT_CODES[sensor][kind])
         P[v, j + 1] = value
-    return _with_params(loop, P)
+    # the fault selects are compiled in only while some lane has a fault (F_FAULTS)
+    codes = [OP_SENS + SENSOR_FIELDS.index(t) for t in ("flt_w1", "flt_w2", "flt_tm")]
+    features = (loop.features | F_FAULTS) if P[:, codes].any() else (loop.features & ~F_FAULTS)
+    return replace(_with_params(loop, P), features=features)
 
 
 def set_plant(loop: ClosedLoop, plant: PlantConfig, timing: TimingConfig,

@@ -13,7 +13,7 @@ from numba.extending import overload
 
 from controller.kernels import seed_step, seed_step_kernel
 from controller.rt import rt_step, rt_step_kernel
-from ocm.loop.layout import (CONTROLLERS, CTRL_RT, CTRL_SEED, F_FULL_LOAD, F_JITTER, F_NOISE, G_AGE, G_DPHI, G_INNOV, G_TB,
+from ocm.loop.layout import (CONTROLLERS, CTRL_RT, CTRL_SEED, F_FAULTS, F_FULL_LOAD, F_JITTER, F_NOISE, G_AGE, G_DPHI, G_INNOV, G_TB,
                              G_TCTRL, G_TDIST, G_TDRV, G_TGEAR, G_TGH, G_TLM, G_TLOAD, G_TME, G_TMOT, G_TREF, G_W1, G_W1M,
                              G_W2, G_W2M, G_W2NEW, G_W2V, G_W3, I_J, I_L, I_N, I_NOBS, I_NRING, I_NSUB, I_PF, I_TIMEOUT, NP, NW, OP_CTRL,
                              OP_PLANT, OP_RT0, OP_RT1, OP_SENS, OS_CTRL, OS_PLANT, OS_RT0, OS_RT1, OS_RTX, OS_SENS, OS_SIG,
@@ -118,6 +118,7 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     jitter = (features & F_JITTER) != 0
     full = (features & F_FULL_LOAD) != 0
     noise = (features & F_NOISE) != 0
+    faults = (features & F_FAULTS) != 0
     P = WS
     S = WS
     NT = WS.size // (NW * W)
@@ -170,7 +171,7 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
                 w1 = S[at(sp, 0, W, i)]
                 w2 = S[at(sp, 1, W, i)]
                 w1_meas, w2_meas, w2_valid, T_mot_est, T_load_meas, w2_age, w2_new = sense(
-                    P, ps, S, ss, W, i, kk, w1, T_mot, T_load, timeout, noise)
+                    P, ps, S, ss, W, i, kk, w1, T_mot, T_load, timeout, noise, faults)
                 if rec_now:  # the active observer's innovation, before its update
                     tb = t * NW * W
                     if ctrl == CTRL_RT:

@@ -59,6 +59,7 @@ RTX_ACTIVE = RT_XFADE_STATE.index("active")
 F_JITTER = 1  # CAN latency jitter: each lane reads its own ring slot
 F_FULL_LOAD = 2  # quadratic, sign-dependent or brake load terms are present
 F_NOISE = 4  # some lane has sensor noise or CAN frame loss
+F_FAULTS = 8  # some lane has an injected sensor fault (ocm.loop.inject_sensor_fault)
 # structural integers shared by all lanes
 I_N, I_J, I_PF, I_L, I_TIMEOUT, I_NOBS, I_NSUB, I_NRING = range(8)
 

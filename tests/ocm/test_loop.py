@@ -1,5 +1,7 @@
 """The compiled closed-loop runner: SPEC reference values, determinism, chunking, batches."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -217,3 +219,34 @@ def test_swap_selected_vehicles_of_a_batch():
         lp.swap_parameters(loop, s, b, vehicles=[20])
     with pytest.raises(ValueError, match="ParameterSet"):
         lp.swap_parameters(lp.make_closed_loop(plant, sensors, timing, drive, None), s, b)
+
+
+def test_an_injected_fault_compiles_its_selects_in_and_clearing_it_restores_the_bits():
+    """``inject_sensor_fault`` sets the loop's F_FAULTS feature (the fault selects compiled in)
+    while some vehicle has a fault, and clears it with the last one: a run that had a w1 NaN
+    fault for 50 ticks differs from a clean one there; with the fault cleared, the loop with
+    the selects compiled out and the same loop with them compiled in (forced) give the same
+    bits on the same state, so compiling them out changes nothing but the speed."""
+    from ocm.loop.layout import F_FAULTS
+
+    plant, sensors, timing, drive, _ = bench.spec_setup(2.0)
+    a, _ = _rt_sets()
+    loop = lp.make_closed_loop(plant, sensors, timing, drive, a, seed=1)
+    assert not loop.features & F_FAULTS
+    s0, _ = lp.advance(loop, lp.initial_state(loop), 300)
+    faulty = lp.inject_sensor_fault(loop, "w1", "nan")
+    assert faulty.features & F_FAULTS
+    both = lp.inject_sensor_fault(faulty, "T_mot", "stuck", 3.0)
+    assert lp.inject_sensor_fault(both, "w1", None).features & F_FAULTS  # T_mot still has one
+    s1, r1 = lp.advance(faulty, s0, 50, record=("T_ctrl_Nm",))
+    _, r_clean = lp.advance(loop, s0, 50, record=("T_ctrl_Nm",))
+    assert not np.array_equal(r1["T_ctrl_Nm"], r_clean["T_ctrl_Nm"])
+    cleared = lp.inject_sensor_fault(faulty, "w1", None)
+    assert not cleared.features & F_FAULTS
+    forced = replace(cleared, features=cleared.features | F_FAULTS)
+    rec = ("T_ctrl_Nm", "T_gear_Nm", "w1_meas_rad_s", "T_mot_est_Nm", "w2_meas_rad_s")
+    e1, x1 = lp.advance(cleared, s1, 700, record=rec)
+    e2, x2 = lp.advance(forced, s1, 700, record=rec)
+    for k in rec:
+        np.testing.assert_array_equal(x1[k], x2[k])
+    np.testing.assert_array_equal(e1.S, e2.S)
