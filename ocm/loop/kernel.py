@@ -21,7 +21,7 @@ from ocm.loop.layout import (CONTROLLERS, CTRL_RT, CTRL_SEED, F_FAULTS, F_FULL_L
 from sim.layout import at
 from sim.plant import C0 as LOAD_C0
 from sim.plant import extended_outputs_kernel, extended_step_kernel, two_mass_outputs, two_mass_step
-from sim.profiles import drive_at_kernel
+from sim.profiles import drive_at_call, drive_at_kernel
 from sim.sensors import can_transfer, next_counters, sense, tick_counters
 
 __all__ = ["realtime_step", "run_tiles", "run_batch", "call_specialised", "user_runners"]
@@ -139,7 +139,7 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     j_rec = 0
     # the drive one tick ahead: its sines (a function of the tick alone) then run beside this
     # tick's sensors, real-time step and RK4 instead of ahead of them on the tick's chain
-    T_drv_n, T_brake_n, T_dist_n = drive_at_kernel(D, k0)
+    T_drv_n, T_brake_n, T_dist_n = drive_at_call(D, k0)
     for k in range(n):
         kk = k0 + k
         T_drv, T_brake, T_dist = T_drv_n, T_brake_n, T_dist_n
