@@ -121,7 +121,8 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     faults = (features & F_FAULTS) != 0
     P = WS
     S = WS
-    NT = WS.size // (NW * W)
+    # one lane is one tile (ocm.loop.build): a constant, so that the tile's offsets fold away
+    NT = 1 if W == 1 else WS.size // (NW * W)
     N = ints[I_N]
     J = ints[I_J]
     Pf = ints[I_PF]
