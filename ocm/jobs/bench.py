@@ -178,6 +178,33 @@ def _tuned_c_reference(n: int) -> dict | None:
         return None
 
 
+def _tuned_c_paired(n: int, rounds: int) -> dict | None:
+    """The single vehicle against the tuned C reference in ``rounds`` alternating pairs (ours,
+    then the C, ``n`` steps each): this machine's speed drifts by 10 % within a minute, so a
+    ratio of runs a minute apart can be off by that much; the median of paired ratios is not.
+    None without the reference or a C compiler."""
+    d = Path(os.environ.get("OCM_TUNED_C_DIR", TUNED_C_DIR))
+    src = d / "sim_c.c"
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None or not src.is_file():
+        return None
+    ours, theirs = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        exe = os.path.join(tmp, "sim_c")
+        if subprocess.run([cc, "-O2", "-o", exe, str(src), "-lm"], capture_output=True, text=True).returncode != 0:
+            return None
+        for _ in range(rounds):
+            ours.append(n / single_vehicle_run(n)[2])
+            run = subprocess.run([exe, str(n), "1"], capture_output=True, text=True)
+            try:
+                theirs.append(n / json.loads(run.stdout)["t_min"])
+            except (json.JSONDecodeError, KeyError, TypeError, ZeroDivisionError):
+                return None
+    ratios = [a / b for a, b in zip(ours, theirs)]
+    return {"speed_vs_tuned_c": float(np.median(ratios)), "speed_vs_tuned_c_rounds": [round(r, 4) for r in ratios],
+            "paired_steps": n, "tuned_c_steps_per_s": max(theirs), "steps_per_s_paired_best": max(ours)}
+
+
 def _rel(a: float, b: float) -> float:
     return abs(a - b) / abs(b)
 
@@ -242,7 +269,10 @@ def run_benchmark(quick: bool = False, cold_compile: bool = True) -> dict:
     t = _tuned_c_reference(n_single)
     if t is not None:
         out.update(t)
-        out["speed_vs_tuned_c"] = out["steps_per_s"] / t["tuned_c_steps_per_s"]
+        out["speed_vs_tuned_c_unpaired"] = out["steps_per_s"] / t["tuned_c_steps_per_s"]
+        paired = _tuned_c_paired(n_single // 2, 3 if quick else 7)
+        if paired is not None:  # the ratio reported: the median of paired runs
+            out.update(paired)
     out["c_steps_per_s_spec"] = REFERENCE["c_steps_per_s_spec"]
     return out
 
