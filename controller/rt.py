@@ -7,7 +7,8 @@ Order at tick k inside :func:`slot_step` (one parameter set):
 1. Inputs: w1(k), the CAN value w2_meas(k) (= w2 sampled at k - N) with its validity and
    whether its frame arrived at this tick (``w2_new``), the T_mot estimate T_mot(k),
    T_driver(k), and the age of the wheel-speed frame in ticks (``w2_age``: k minus the tick
-   it was sampled at, where the bus tells it; NaN or < 1: not known). A non-finite w1 or T_mot
+   it was sampled at, where the bus tells it; NaN: not known; an age at or below the set's
+   delay N counts as N). A non-finite w1 or T_mot
    is a *bad input*: the observer is held, the damping fades out. A non-finite or invalid w2
    switches the w2 correction off.
 2. ``e1 = w1 - w1_hat(k)``; the ring gives ``w2_hat(k-N)`` and stores ``w2_hat(k)``;
