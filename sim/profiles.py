@@ -313,9 +313,7 @@ def _drive_at_py(D, k):
 #: variant below); compiled code calls the variant below
 drive_at = njit(error_model="numpy")(_drive_at_py)
 #: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-drive_at_kernel = njit(cache=True, error_model="numpy", no_cpython_wrapper=True, inline="always")(_drive_at_py)
-#: the same, a call of its own: for a caller that needs it once (inlining it twice doubles the code)
-drive_at_call = njit(cache=True, error_model="numpy", no_cpython_wrapper=True)(_drive_at_py)
+drive_at_kernel = njit(cache=True, error_model="numpy", no_cpython_wrapper=True)(_drive_at_py)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)

@@ -21,7 +21,7 @@ from ocm.loop.layout import (CONTROLLERS, CTRL_RT, CTRL_SEED, F_FAULTS, F_FULL_L
 from sim.layout import at
 from sim.plant import C0 as LOAD_C0
 from sim.plant import extended_outputs_kernel, extended_step_kernel, two_mass_outputs, two_mass_step
-from sim.profiles import drive_at_call
+from sim.profiles import drive_at_kernel
 from sim.sensors import can_transfer, next_counters, sense, tick_counters
 
 __all__ = ["realtime_step", "run_tiles", "run_batch", "call_specialised", "user_runners"]
@@ -142,11 +142,11 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     # tick's sensors, real-time step and RK4 instead of ahead of them on the tick's chain. A
     # call, not inlined: inlined it was 3 % faster on the SPEC workload but made every
     # specialisation of the loop compile 2 - 3 s longer (the suite compiles some 35)
-    T_drv_n, T_brake_n, T_dist_n = drive_at_call(D, k0)
+    T_drv_n, T_brake_n, T_dist_n = drive_at_kernel(D, k0)
     for k in range(n):
         kk = k0 + k
         T_drv, T_brake, T_dist = T_drv_n, T_brake_n, T_dist_n
-        T_drv_n, T_brake_n, T_dist_n = drive_at_call(D, kk + 1)
+        T_drv_n, T_brake_n, T_dist_n = drive_at_kernel(D, kk + 1)
         rec_now = rec_in == 0
         for t in range(NT):
             pp = t * NW * W + OP_PLANT * W
