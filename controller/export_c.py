@@ -26,6 +26,7 @@ import tempfile
 from pathlib import Path
 
 from controller.params import RT_FIELDS, ParameterSet, rt_record
+from controller.rt import ring_length
 
 __all__ = ["export_c", "c_compiler", "build_shared", "report", "C_INPUTS", "C_OUTPUTS"]
 
@@ -361,7 +362,7 @@ def export_c(ps: ParameterSet, out: Path, real: str = "double", w2_jitter_sample
     fields = "\n".join(f"    ocm_real {name};" for name in RT_FIELDS)
     prov = re.sub(r"\*/", "* /", ps.provenance or "(no provenance)")[:2000]
     h = (_HEADER.replace("@ID@", ps.id.replace("*/", "* /")).replace("@PROV@", "Provenance: " + prov)
-         .replace("@REAL@", real).replace("@N@", str(N)).replace("@NRING@", str(N + w2_jitter_samples if N > 0 else 1))
+         .replace("@REAL@", real).replace("@N@", str(N)).replace("@NRING@", str(ring_length(N, w2_jitter_samples)))
          .replace("@NFIELDS@", str(len(RT_FIELDS))).replace("@FIELDS@", fields))  # fmt: skip
     values = ",\n".join(f"    {_literal(v, real)} /* {name} */" for name, v in zip(RT_FIELDS, rec))
     load = "\n".join(f"    p->{name} = (ocm_real)rec[{j}];" for j, name in enumerate(RT_FIELDS))

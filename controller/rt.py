@@ -72,6 +72,7 @@ __all__ = [
     "slot_step",
     "rt_step",
     "gc_step",
+    "ring_length",
 ]
 
 RT_SLOT_STATE = (
@@ -107,6 +108,12 @@ def gc_step(n0, n1, n2, a1, a2, a3, u_prev, z1, z2, z3, u):
     d = u - u_prev
     y = n0 * d + z1
     return y, n1 * d - a1 * y + z2, n2 * d - a2 * y + z3, -a3 * y
+
+
+def ring_length(n_delay: int, w2_jitter_samples: int = 0) -> int:
+    """The length of an observer's delay ring: the CAN delay's past estimates and, for frames
+    arriving up to ``w2_jitter_samples`` ticks late, that many more (1 without a delay)."""
+    return n_delay + w2_jitter_samples if n_delay > 0 else 1
 
 
 @njit(inline="always")
@@ -292,8 +299,8 @@ class RealTime:
     def __post_init__(self):
         self.P.flags.writeable = False
         if self.n_ring == 0:
-            object.__setattr__(self, "n_ring", max(self.n_delay, 1))
-        if self.n_ring < max(self.n_delay, 1):
+            object.__setattr__(self, "n_ring", ring_length(self.n_delay))
+        if self.n_ring < ring_length(self.n_delay):
             raise ValueError(f"the delay ring ({self.n_ring}) must hold at least the CAN delay ({self.n_delay} ticks)")
 
 
@@ -325,7 +332,7 @@ def make_realtime(active: ParameterSet, other: ParameterSet | None = None, *, w2
         raise ValueError("both slots must have the same sample time")
     P = np.concatenate([rt_record(active), rt_record(other)])
     N = active.observer.delay_samples
-    return RealTime(P, N, (active.id, other.id), max(N + int(w2_jitter_samples), 1) if N > 0 else 1)
+    return RealTime(P, N, (active.id, other.id), ring_length(N, int(w2_jitter_samples)))
 
 
 def initial_rt_state(rt: RealTime) -> RealTimeState:

@@ -10,6 +10,7 @@ import numpy as np
 
 from controller.kernels import CTRL_FIELDS, CTRL_STATE_FIELDS, initial_controller_state
 from controller.params import RT_FIELDS, ParameterSet, rt_record
+from controller.rt import ring_length
 from ocm.loop.layout import (BATCH_TILE, CONTROLLERS, F_FULL_LOAD, F_JITTER, F_NOISE, I_L, I_NRING, NP, NS,
                              OP_CTRL, OP_PLANT, OP_RT0, OP_RT1, OP_SENS, OS_CTRL, OS_PLANT, OS_SENS, PARAM_LAYOUT)  # fmt: skip
 from sim.config import DriveConfig, PlantConfig, SensorConfig, TimingConfig
@@ -179,8 +180,7 @@ def make_closed_loop(
     # the observers' delay rings: nobs past estimates, and J more for the real-time layer, which
     # compares a frame arriving late (CAN latency jitter) with the estimate of its age (read at
     # the ring's end, nobs, where the age is not known: every frame taken as nobs old)
-    late = J if ctrl == CONTROLLERS["rt"] and nobs > 0 and sensors.w2_age_known else 0
-    nring = max(nobs + late, 1)
+    nring = ring_length(nobs, J if ctrl == CONTROLLERS["rt"] and sensors.w2_age_known else 0)
     # an FMU takes its steps per tick itself (sim.fmu): the loop calls it once a tick
     ints = np.array([N, J, Pf, L, timeout, nobs, 1 if fmu is not None else timing.rk4_substeps, nring], dtype=np.int64)
     ints.flags.writeable = False
