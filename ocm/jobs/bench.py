@@ -9,6 +9,7 @@ sensors a :class:`sim.config.SensorConfig`, its driver and disturbance a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -157,49 +158,54 @@ def _c_reference(n: int) -> dict | None:
 TUNED_C_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "bench" / "reference_c"
 
 
-def _tuned_c_reference(n: int) -> dict | None:
-    """Build the tuned C reference (``sim_c.c``, gcc -O2 as its README says) and run it for
-    ``n`` steps, best of 3 in its process; None without it or without a C compiler."""
-    d = Path(os.environ.get("OCM_TUNED_C_DIR", TUNED_C_DIR))
-    src = d / "sim_c.c"
+@contextlib.contextmanager
+def _tuned_c_built():
+    """The tuned C reference (``sim_c.c``, gcc -O2 as its README says) built in a temporary
+    folder: (its executable, its source), or None without it or without a C compiler."""
+    src = Path(os.environ.get("OCM_TUNED_C_DIR", TUNED_C_DIR)) / "sim_c.c"
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None or not src.is_file():
-        return None
+        yield None
+        return
     with tempfile.TemporaryDirectory() as tmp:
         exe = os.path.join(tmp, "sim_c")
-        build = subprocess.run([cc, "-O2", "-o", exe, str(src), "-lm"], capture_output=True, text=True)
-        if build.returncode != 0:
-            return None
-        run = subprocess.run([exe, str(n), "3"], capture_output=True, text=True)
+        ok = subprocess.run([cc, "-O2", "-o", exe, str(src), "-lm"], capture_output=True, text=True).returncode == 0
+        yield (exe, src) if ok else None
+
+
+def _run_tuned_c(exe: str, n: int, reps: int) -> dict | None:
+    """(steps per second of its best run, w1 at the end) of ``n`` steps, best of ``reps`` in
+    its process; None for another sim_c than the one expected."""
+    run = subprocess.run([exe, str(n), str(reps)], capture_output=True, text=True)
     try:
         out = json.loads(run.stdout)
-        return {"tuned_c_steps_per_s": n / out["t_min"], "tuned_c_w1_end": out["w1_end"], "tuned_c_source": str(src)}
-    except (json.JSONDecodeError, KeyError, TypeError, ZeroDivisionError):  # another sim_c than the one expected
+        return {"steps_per_s": n / out["t_min"], "w1_end": out["w1_end"]}
+    except (json.JSONDecodeError, KeyError, TypeError, ZeroDivisionError):
         return None
 
 
-def _tuned_c_paired(n: int, rounds: int) -> dict | None:
-    """The single vehicle against the tuned C reference in ``rounds`` alternating pairs (ours,
-    then the C, ``n`` steps each): this machine's speed drifts by 10 % within a minute, so a
-    ratio of runs a minute apart can be off by that much; the median of paired ratios is not.
-    None without the reference or a C compiler."""
-    d = Path(os.environ.get("OCM_TUNED_C_DIR", TUNED_C_DIR))
-    src = d / "sim_c.c"
-    cc = shutil.which("gcc") or shutil.which("cc")
-    if cc is None or not src.is_file():
-        return None
-    ours, theirs = [], []
-    with tempfile.TemporaryDirectory() as tmp:
-        exe = os.path.join(tmp, "sim_c")
-        if subprocess.run([cc, "-O2", "-o", exe, str(src), "-lm"], capture_output=True, text=True).returncode != 0:
+def _tuned_c_reference(n: int) -> dict | None:
+    """The tuned C reference built and run for ``n`` steps, best of 3 in its process; None
+    without it or without a C compiler."""
+    with _tuned_c_built() as built:
+        r = _run_tuned_c(built[0], n, 3) if built else None
+        if r is None:
             return None
-        for _ in range(rounds):
-            ours.append(n / single_vehicle_run(n)[2])
-            run = subprocess.run([exe, str(n), "1"], capture_output=True, text=True)
-            try:
-                theirs.append(n / json.loads(run.stdout)["t_min"])
-            except (json.JSONDecodeError, KeyError, TypeError, ZeroDivisionError):
-                return None
+        return {"tuned_c_steps_per_s": r["steps_per_s"], "tuned_c_w1_end": r["w1_end"], "tuned_c_source": str(built[1])}
+
+
+def _tuned_c_paired(exe: str, n: int, rounds: int) -> dict | None:
+    """The single vehicle against the built tuned C reference in ``rounds`` alternating pairs
+    (ours, then the C, ``n`` steps each): this machine's speed drifts by 10 % within a minute,
+    so a ratio of runs a minute apart can be off by that much; the median of paired ratios is
+    not."""
+    ours, theirs = [], []
+    for _ in range(rounds):
+        ours.append(n / single_vehicle_run(n)[2])
+        r = _run_tuned_c(exe, n, 1)
+        if r is None:
+            return None
+        theirs.append(r["steps_per_s"])
     ratios = [a / b for a, b in zip(ours, theirs)]
     return {"speed_vs_tuned_c": float(np.median(ratios)), "speed_vs_tuned_c_rounds": [round(r, 4) for r in ratios],
             "paired_steps": n, "tuned_c_steps_per_s": max(theirs), "steps_per_s_paired_best": max(ours)}
@@ -266,13 +272,14 @@ def run_benchmark(quick: bool = False, cold_compile: bool = True) -> dict:
     if c is not None:
         out.update(c)
         out["speed_vs_c"] = out["steps_per_s"] / c["c_steps_per_s"]
-    t = _tuned_c_reference(n_single)
-    if t is not None:
-        out.update(t)
-        out["speed_vs_tuned_c_unpaired"] = out["steps_per_s"] / t["tuned_c_steps_per_s"]
-        paired = _tuned_c_paired(n_single // 2, 3 if quick else 7)
-        if paired is not None:  # the ratio reported: the median of paired runs
-            out.update(paired)
+    with _tuned_c_built() as built:  # built once: its best of 3, then the pairs
+        t = _run_tuned_c(built[0], n_single, 3) if built else None
+        if t is not None:
+            out.update(tuned_c_steps_per_s=t["steps_per_s"], tuned_c_w1_end=t["w1_end"], tuned_c_source=str(built[1]))
+            out["speed_vs_tuned_c_unpaired"] = out["steps_per_s"] / t["steps_per_s"]
+            paired = _tuned_c_paired(built[0], n_single // 2, 3 if quick else 7)
+            if paired is not None:  # the ratio reported: the median of paired runs
+                out.update(paired)
     out["c_steps_per_s_spec"] = REFERENCE["c_steps_per_s_spec"]
     return out
 
