@@ -7,11 +7,13 @@ vehicles; :func:`drive_block` evaluates a range of ticks for plots and tests. Be
 value is a function of the absolute tick, a run gives the same inputs in chunks of any size.
 
 The uneven pedal (a multisine of 24 components by default: 24 sines a tick, three quarters of a
-single vehicle's tick) is tabulated over the drive once, in the record, by the same compiled
-evaluation the runner would make per tick (the same values, bit for bit; tested), and a drive
-record is kept per process for its config (:func:`make_drive`): the loops of one drive (a
-life's reference and its modes) share it. Beyond :data:`UNEVEN_TABLE_MAX_TICKS` the
-multisine is evaluated per tick.
+single vehicle's tick) is tabulated over the drive once, in the record, with the sine of
+:mod:`sim.sine` that the compiler vectorises (1.9 ms for a minute at 1 kHz against 15 ms with
+the C library's; a life builds one table per epoch), giving the values the per-tick
+evaluation gives (the same sums of the same sines, bit for bit; tested), and a drive record
+is kept per process for its config (:func:`make_drive`): the loops of one drive (a life's
+reference and its modes) share it. Beyond :data:`UNEVEN_TABLE_MAX_TICKS` the multisine is
+evaluated per tick.
 
 Times given in seconds are rounded to the nearest tick (one clock, DESIGN.md).
 """
@@ -25,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 from scipy.signal import max_len_seq
+
+from sim.sine import KERNEL_LIMIT, sin_fast, sin_kernel
 
 from sim.config import (
     BumpsDisturbance,
@@ -240,13 +244,43 @@ def _multisine_eval(D, off, n, t):
     return s
 
 
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True)
+def _uneven_at(D, t):
+    """The uneven pedal at time t: its multisine with :func:`sim.sine.sin_fast` (the sine the
+    table is made with), the components summed in their order from 0.0."""
+    off, n = np.int64(D[H_UNEVEN_OFF]), np.int64(D[H_UNEVEN_N])
+    s = 0.0
+    for j in range(n):
+        s += D[off + 3 * j] * sin_fast(D[off + 3 * j + 1] * t + D[off + 3 * j + 2])
+    return s
+
+
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _uneven_table(D, out):
-    """The uneven pedal at ticks 0 .. out.size-1 of the record D (its table not yet in it)."""
+    """The uneven pedal at ticks 0 .. out.size-1 of the record D (its table not yet in it):
+    the values :func:`_uneven_at` gives, bit for bit (the same sums in the same order), a
+    component at a time over the ticks, which LLVM vectorises while every argument is within
+    the sine kernel's range (8x faster than a call of the C library's sine per value)."""
     ts = D[H_TS]
     off, n = np.int64(D[H_UNEVEN_OFF]), np.int64(D[H_UNEVEN_N])
-    for k in range(out.size):
-        out[k] = _multisine_eval(D, off, n, k * ts)
+    m = out.size
+    # the ticks below k_fast have every component's argument |omega t + phase| < KERNEL_LIMIT
+    # (half the limit: a wide margin for the argument's rounding)
+    k_fast = m
+    for j in range(n):
+        w, room = abs(D[off + 3 * j + 1]) * ts, 0.5 * KERNEL_LIMIT - abs(D[off + 3 * j + 2])
+        if room <= 0.0:
+            k_fast = 0
+        elif w > 0.0:
+            k_fast = min(k_fast, np.int64(min(room / w, float(m))))
+    for k in range(m):
+        out[k] = 0.0
+    for j in range(n):
+        a, w, p = D[off + 3 * j], D[off + 3 * j + 1], D[off + 3 * j + 2]
+        for k in range(k_fast):
+            out[k] += a * sin_kernel(w * (k * ts) + p)
+        for k in range(k_fast, m):
+            out[k] += a * sin_fast(w * (k * ts) + p)
 
 
 def _drive_at_py(D, k):
@@ -288,7 +322,7 @@ def _drive_at_py(D, k):
         if 0 <= k < np.int64(D[H_UNEVEN_TAB_N]):
             Td += D[np.int64(D[H_UNEVEN_TAB_OFF]) + k]
         else:
-            Td += _multisine_eval(D, np.int64(D[H_UNEVEN_OFF]), nu, t)
+            Td += _uneven_at(D, t)
     Tb = 0.0
     if D[H_BRAKE_ON] != 0.0:
         Tb = _steps_eval(D, np.int64(D[H_BRAKE_OFF]), np.int64(D[H_BRAKE_N]), D[H_BRAKE_STEP] != 0.0, t)

@@ -146,3 +146,28 @@ def test_the_uneven_pedal_table_is_the_per_tick_evaluation_bit_for_bit():
     a = lp.simulate(loop, record=rec).signals
     b = lp.simulate(dataclasses.replace(loop, drive=plain), record=rec).signals
     assert all(np.array_equal(a[k], b[k]) for k in rec)
+
+
+def test_the_uneven_pedal_table_past_the_sine_kernels_range_is_the_per_tick_evaluation():
+    """A component whose argument leaves the vectorised sine kernel's range inside the table
+    (an absurd phase, a fast component on a long drive): the table switches to the per-value
+    sine there and still gives the per-tick values bit for bit."""
+    from sim.profiles import H_UNEVEN_N, H_UNEVEN_OFF, H_UNEVEN_TAB_N, H_UNEVEN_TAB_OFF, Drive, _uneven_table
+    from sim.sine import KERNEL_LIMIT
+
+    cfg = DriveConfig(duration_s=5.0, uneven=UnevenPedal(std_Nm=1.0, components=3), seed=2)
+    d = make_drive(cfg, TS)
+    rec = d.record.copy()
+    off = int(rec[H_UNEVEN_OFF])
+    assert rec[H_UNEVEN_N] == 3
+    # the second component's phase beyond the margin (the whole table per value), its argument
+    # past the kernel's limit after 50 ticks; the third's frequency leaves the
+    # margin after 2000 ticks and the limit after 4000
+    rec[off + 3 * 1 + 2] = KERNEL_LIMIT - 0.05 * rec[off + 3 * 1 + 1]
+    rec[off + 3 * 2 + 1] = KERNEL_LIMIT / 4.0
+    tab = np.empty(int(rec[H_UNEVEN_TAB_N]))
+    _uneven_table(rec, tab)
+    rec[int(rec[H_UNEVEN_TAB_OFF]) : int(rec[H_UNEVEN_TAB_OFF]) + tab.size] = tab
+    rec.flags.writeable = False
+    tabled = Drive(d.cfg, d.ts, rec)
+    assert np.array_equal(drive_block(tabled, 0, tab.size), drive_block(_without_table(tabled), 0, tab.size))
