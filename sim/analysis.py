@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.signal import butter, find_peaks, sosfiltfilt
@@ -39,12 +41,21 @@ def mode_filter_sos(ts: float, f0_hz: float) -> np.ndarray:
     the wheel speed steps, 53 Hz and its harmonics on a 15 Hz plant) is in T_gear - reference.
     A 2nd-order edge at 3 f0 left enough of it there to exceed 5 % of a tip-in's first peak;
     this one takes it out. The edge stays below 0.9 times the Nyquist
-    frequency (it is lower than 2 f0 for a mode above 0.225 times the sampling rate)."""
+    frequency (it is lower than 2 f0 for a mode above 0.225 times the sampling rate).
+
+    Designed once per (ts, f0_hz) (a life's epoch reads four runs of one plant); a copy."""
+    return _mode_filter_sos(float(ts), float(f0_hz)).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _mode_filter_sos(ts: float, f0_hz: float) -> np.ndarray:
     nyquist = 0.5 / ts if ts > 0.0 else 0.0
     if not (f0_hz > 0.0 and ts > 0.0 and f0_hz < 0.8 * nyquist):
         raise ValueError(f"need 0 < f0_hz < 0.8 times the Nyquist frequency, got f0_hz={f0_hz}, ts={ts}")
     edge = min(MODE_LOWPASS_FACTOR * f0_hz, 0.9 * nyquist)
-    return butter(MODE_LOWPASS_ORDER, edge, btype="low", fs=1.0 / ts, output="sos")
+    sos = butter(MODE_LOWPASS_ORDER, edge, btype="low", fs=1.0 / ts, output="sos")
+    sos.flags.writeable = False
+    return sos
 
 
 def mode_lowpass(x: np.ndarray, ts: float, f0_hz: float) -> np.ndarray:
