@@ -48,7 +48,7 @@ from cognitive.blas import single_threaded
 from sim.config import (
     CoefficientLoadConfig, DriveConfig, MotorConfig, PlantConfig, PRBSProfile, SensorConfig, TimingConfig,
 )  # fmt: skip
-from sim.openloop import INPUT_KINDS, N_STATE, identification_record, run_free, run_segments
+from sim.openloop import INPUT_KINDS, LANES, N_STATE, identification_record, run_free, run_segments, run_segments_lanes
 from sim.plant import DPHI, W1, W2, first_mode_hz
 
 __all__ = [
@@ -318,6 +318,45 @@ class _Problem:
                      self.timing.rk4_substeps, w1, w2, dphi)
         return w1, w2
 
+    def residuals_lanes(self, xs: list[np.ndarray]) -> np.ndarray:
+        """:meth:`residuals` of each of ``xs``, (len(xs), S * 2L), bit for bit, from runs
+        :data:`sim.openloop.LANES` at a time (:func:`sim.openloop.run_segments_lanes`): the
+        forward-difference Jacobian's runs, one compiled call for up to eight columns where
+        :meth:`residuals` would make eight."""
+        W, S, L, n = LANES, self.S, self.L, self.rec.n
+        out = np.empty((len(xs), S, 2 * L))
+        w1 = np.empty((W, S, L))
+        w2 = np.empty((W, S, L))
+        if not self.load_known:  # the ticks of the segments, in order (they do not overlap)
+            ticks = (self.starts[:, None] + np.arange(L)[None, :]).ravel()
+        for t0 in range(0, len(xs), W):
+            tile = xs[t0 : t0 + W]
+            m = len(tile)
+            P = None
+            X0 = np.empty((S, N_STATE, W))
+            Tl = np.zeros((W, n))
+            for i in range(W):
+                x = tile[min(i, m - 1)]  # (a short tile's free lanes repeat its last run)
+                cfg = self.plant(x)
+                rec_i = identification_record(cfg, self.timing, self.rec.input_kind)
+                if P is None:
+                    P = np.empty((rec_i.size, W))
+                P[:, i] = rec_i
+                sp = self.seg(x)
+                X0[:, :, i] = self._motor_cache(cfg)
+                X0[:, W1, i] = sp[:, 0]
+                X0[:, W2, i] = sp[:, 1]
+                X0[:, DPHI, i] = sp[:, 2]
+                if self.load_known:
+                    Tl[i] = self.Tl_rec
+                else:  # each segment's constant load over its ticks (as simulate sets it)
+                    Tl[i, ticks] = np.repeat(sp[:, 3], L)
+            run_segments_lanes(P, X0, self.u, Tl, self.starts, L, self.kind, self.timing.sample_time_s,
+                               self.timing.rk4_substeps, w1, w2)  # fmt: skip
+            out[t0 : t0 + m, :, :L] = np.where(self.w1_mask, (w1[:m] - self.w1_y) / self.sigma[0], 0.0)
+            out[t0 : t0 + m, :, L:] = np.where(self.w2_mask, (w2[:m] - self.w2_y) / self.sigma[1], 0.0)
+        return out.reshape(len(xs), -1)
+
     def _motor_cache(self, cfg: PlantConfig) -> np.ndarray:
         key = (cfg.motor.bandwidth_hz, cfg.motor.damping_ratio)
         if getattr(self, "_mkey", None) != key:
@@ -397,17 +436,25 @@ def _blocks(prob: _Problem, x: np.ndarray, r: np.ndarray):
     Jt = np.empty((S, R.shape[1], p))
     Js = np.empty((S, R.shape[1], q))
     eps = np.sqrt(np.finfo(float).eps)
+    xs, hs = [], []
     for i in range(p):
         xp = x.copy()
         h = eps * max(1.0, abs(x[i]))
         xp[i] += h
-        Jt[:, :, i] = (prob.residuals(xp).reshape(S, -1) - R) / h
+        xs.append(xp)
+        hs.append(h)
     seg = prob.seg(x)
     for j in range(q):
         xp = x.copy()
         h = eps * np.maximum(1.0, np.abs(seg[:, j]))
         prob.seg(xp)[:, j] += h
-        Js[:, :, j] = (prob.residuals(xp).reshape(S, -1) - R) / h[:, None]
+        xs.append(xp)
+        hs.append(h)
+    Rs = prob.residuals_lanes(xs)  # the columns' runs, eight at a time
+    for i in range(p):
+        Jt[:, :, i] = (Rs[i].reshape(S, -1) - R) / hs[i]
+    for j in range(q):
+        Js[:, :, j] = (Rs[p + j].reshape(S, -1) - R) / hs[p + j][:, None]
     return Jt, Js
 
 

@@ -22,14 +22,17 @@ import numpy as np
 from numba import njit
 
 from sim.config import PlantConfig, TimingConfig
+from sim.layout import at
 from sim.plant import DPHI, DTM, PLANT_FIELDS, TM, W1, W2, plant_record, two_mass_step
 
-__all__ = ["INPUT_KINDS", "identification_record", "run_segments", "run_free", "N_STATE"]
+__all__ = ["INPUT_KINDS", "identification_record", "run_segments", "run_segments_lanes", "run_free", "N_STATE", "LANES"]
 
 #: input kinds: 0 torque reference through the motor loop, 1 motor torque (first-order hold)
 INPUT_KINDS = {"T_ref": 0, "T_mot": 1}
 #: two-mass states (w1, w2, dphi, Tm, dTm)
 N_STATE = 5
+#: the runs :func:`run_segments_lanes` makes at once (a tile of lanes the compiler vectorises)
+LANES = 8
 
 _F = {n: i for i, n in enumerate(PLANT_FIELDS)}
 
@@ -96,3 +99,54 @@ def run_free(P, x0, u, Tl, kind, ts, substeps, out):
         for j in range(N_STATE):
             out[k, j] = X[j]
         _step(P, X, u, Tl, k, kind, ts, substeps)
+
+
+def run_segments_lanes(P, X0, u, Tl, starts, length, kind, ts, substeps, w1_out, w2_out):
+    """:func:`run_segments` for :data:`LANES` runs at once, each on its own plant record and
+    segment start states and load (the runs of a forward-difference Jacobian), the lanes
+    innermost so that the tick's RK4 is vectorised over them; each lane's values are those
+    :func:`run_segments` gives for its run, bit for bit (the same operations; the branch-free
+    dead zone has the same bits as the branches).
+
+    ``P``: (n_fields, LANES) the plant records; ``X0``: (S, N_STATE, LANES); ``Tl``: (LANES, n)
+    the loads per tick; outputs (LANES, S, length) of w1 and w2."""
+    # the lanes' states, the tick's loads and the plant records in one array at constant
+    # offsets, passed in: LLVM then proves the lanes independent and vectorises the RK4 over
+    # them (with separate arrays it needs run-time alias checks, as the closed loop's run_tiles
+    # explains, and an array allocated inside is reached through its NRT struct)
+    WS = np.empty((N_STATE + 1 + P.shape[0]) * LANES)
+    _segments_lanes(WS, np.ascontiguousarray(P, dtype=np.float64), X0, u, Tl, starts, length, kind, ts, substeps,
+                    w1_out, w2_out)  # fmt: skip
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _segments_lanes(WS, P, X0, u, Tl, starts, length, kind, ts, substeps, w1_out, w2_out):
+    W = LANES
+    n = u.shape[0]
+    xb = 0  # the states, then the tick's loads, then the plant records
+    lb = N_STATE * W
+    pb = lb + W
+    for f in range(P.shape[0]):
+        for i in range(W):
+            WS[at(pb, f, W, i)] = P[f, i]
+    h = ts / substeps
+    for s in range(starts.shape[0]):
+        for j in range(N_STATE):
+            for i in range(W):
+                WS[at(xb, j, W, i)] = X0[s, j, i]
+        k0 = starts[s]
+        for j in range(length):
+            k = k0 + j
+            for i in range(W):
+                w1_out[i, s, j] = WS[at(xb, W1, W, i)]
+                w2_out[i, s, j] = WS[at(xb, W2, W, i)]
+                WS[at(lb, 0, W, i)] = Tl[i, k]
+            if kind == 1:
+                slope = (u[k + 1] - u[k]) / ts if k + 1 < n else 0.0
+                for i in range(W):
+                    WS[at(xb, TM, W, i)] = u[k]
+                    WS[at(xb, DTM, W, i)] = slope
+            uk = u[k]
+            for _ in range(substeps):
+                for i in range(W):
+                    two_mass_step(WS, pb, WS, xb, W, i, uk, WS[at(lb, 0, W, i)], 0.0, h, False)

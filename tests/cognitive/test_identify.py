@@ -279,3 +279,32 @@ def test_shaft_damping_and_motor_bandwidth_can_be_estimated_too(paper):
     cols = columns(plant, sensors, design_prbs(plant, 0.001, 20.0), input_kind="T_mot")
     with pytest.raises(IdentificationError, match="bandwidth"):
         identify(Record.from_columns(cols, 0.001), g, sensors, TIMING, estimate=names)
+
+
+@pytest.mark.parametrize("input_kind, load", [("T_ref", "measured"), ("T_mot", "unknown"), ("T_ref", "unknown")])
+def test_the_jacobians_lane_runs_are_the_single_runs_bit_for_bit(paper, input_kind, load):
+    """The forward-difference Jacobian's runs eight at a time (sim.openloop.run_segments_lanes)
+    give each run's residuals as its own run does: theta and segment perturbations, a tile
+    that is not full, and a second tile; with the motor bandwidth estimated (its lanes' motor
+    states differ) where T_ref drives the motor loop."""
+    from cognitive.identify import _Problem, open_loop_model
+
+    plant, sensors = paper
+    drive = DriveConfig(duration_s=4.0, driver=StepsProfile(points=[(0.0, 0.0), (0.5, 60.0), (2.0, -20.0), (3.0, 40.0)],
+                                                          ramp_s=0.03), uneven=UnevenPedal(std_Nm=2.0), seed=2)  # fmt: skip
+    rec = Record.from_columns(columns(plant, sensors, drive, input_kind=input_kind), 0.001)
+    est = NAMES + (("motor_bandwidth_hz",) if input_kind == "T_ref" else ())
+    prob = _Problem(rec, open_loop_model(guess(plant, 1.3, 0.8, 1.2)), TIMING, est, sensors.w2_delay_samples,
+                    sensors.w2_frame_period_samples, 60, load == "measured", (0.1, 0.2))  # fmt: skip
+    x0 = np.concatenate([np.zeros(len(est)), prob.initial_segments(prob.plant(np.zeros(len(est)))).ravel()])
+    rng = np.random.default_rng(0)
+    xs = []
+    for m in range(11):  # two tiles, the second one not full
+        x = x0.copy()
+        x[: len(est)] += rng.normal(0.0, 0.05, len(est)) if m % 2 else 0.0
+        prob.seg(x)[:, m % prob.n_seg_par] += 1e-3 * (m + 1)
+        xs.append(x)
+    lanes = prob.residuals_lanes(xs)
+    for x, r in zip(xs, lanes):
+        assert np.array_equal(r, prob.residuals(x))
+    assert not np.array_equal(lanes[0], lanes[1])
