@@ -149,6 +149,10 @@ def oracle_design(su, truth: PlantConfig, prev: OracleDesign | None) -> OracleDe
 
 _ORACLE_DESIGNS: dict = {}
 
+#: what an epoch reads of its drive without damping (its KPIs' reference, the transmitted work,
+#: the off mode's row), beside the signals it stores
+_OFF_RECORD = ("T_driver_Nm", "T_mot_Nm", "T_ctrl_Nm", "T_gear_Nm", "T_load_Nm", "w2_rad_s")
+
 
 def _epoch_seed(seed: int, epoch: int) -> int:
     return int(np.random.SeedSequence([int(seed), 0xA9E, int(epoch)]).generate_state(1, np.uint64)[0] >> np.uint64(1))
@@ -340,7 +344,7 @@ def _epoch(cfg: ExperimentConfig, su, law, e: int, age: float, transmitted: floa
     seed = _epoch_seed(cfg.seed, e)
     sc = cfg.scenario[0].model_copy(update={"seed": seed})
     cfg_e = cfg.model_copy(update={"plant": plant, "seed": seed})
-    off = uncontrolled(cfg_e, sc, su.ps0)
+    off = uncontrolled(cfg_e, sc, su.ps0, record=_OFF_RECORD + tuple(ag.timeseries_signals))
     f0 = mode_hz(plant, off["T_gear_Nm"], ts)
     inertias = (plant.J1_kgm2, effective_J2(plant))
     T, w2 = off["T_gear_Nm"], off["w2_rad_s"]

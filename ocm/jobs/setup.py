@@ -241,10 +241,15 @@ def drifted(plant: PlantConfig, d) -> PlantConfig:
 
 
 def uncontrolled(cfg: ExperimentConfig, sc, ps: ParameterSet, changes=(), progress=None,
-                 period_ticks: int | None = None) -> dict[str, np.ndarray]:
+                 period_ticks: int | None = None, record: tuple[str, ...] = OCM_RECORD) -> dict[str, np.ndarray]:
     """The scenario without damping (the KPIs' reference): the compiled loop with the off set
     of ``ps`` (its observer runs, G_c = 0), the drifts applied, no supervisor (nothing it could
-    do: the same as :func:`ocm.layers.runner.run_layers` with ``enabled=False``, in a few calls)."""
+    do: the same as :func:`ocm.layers.runner.run_layers` with ``enabled=False``, in a few calls).
+    ``record``: the signals returned (beside ``t_s``; default the OCM's whole record); each
+    recorded signal costs the loop a store a tick and its array (a life records what it reads)."""
+    unknown = [k for k in record if k not in OCM_RECORD]
+    if unknown:
+        raise ValueError(f"uncontrolled: {unknown} are not signals of the OCM's record {OCM_RECORD}")
     ts = cfg.timing.sample_time_s
     off = off_set(ps)
     loop = lp.make_closed_loop(cfg.plant, cfg.sensors, cfg.timing, sc, off, seed=cfg.seed,
@@ -259,17 +264,19 @@ def uncontrolled(cfg: ExperimentConfig, sc, ps: ParameterSet, changes=(), progre
     plants = {}
     for t, p in changes:
         plants[at(t)] = p
-    parts: dict[str, list] = {k: [] for k in OCM_RECORD}
+    rec = tuple(k for k in TIMESERIES_COLUMNS[1:] if k in record)  # (in the record's order)
+    parts: dict[str, list] = {k: [] for k in rec}
+    n_run = 0
     for m in marks:
         for k in sorted(plants):
             if k <= state.k:
                 loop = lp.set_plant(loop, plants.pop(k), cfg.timing)
         if m > state.k:
-            res = lp.simulate(loop, state, m - state.k, record=OCM_RECORD)
+            res = lp.simulate(loop, state, m - state.k, record=rec)
             state = res.state
-            for k in OCM_RECORD:
+            n_run += res.t_s.size
+            for k in rec:
                 parts[k].append(res.signals[k][:, 0])
             if progress is not None:
                 progress(res.t_s.size)
-    sig = {k: np.concatenate(v) for k, v in parts.items()}
-    return {"t_s": np.arange(sig["T_ref_Nm"].size) * ts} | {c: sig[c] for c in TIMESERIES_COLUMNS[1:]}
+    return {"t_s": np.arange(n_run) * ts} | {k: np.concatenate(v) for k, v in parts.items()}
