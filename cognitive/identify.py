@@ -94,7 +94,10 @@ class Record:
     ticks where a new frame of the signal arrived (None: w1 is measured every tick, and the
     w2 frames are those of the sensor config's frame period). A held value then counts once,
     at its arrival, as the sample of the tick its transport delay before. An input with frames
-    (``T_mot_frame``, ``T_ref_frame``) is interpolated linearly between its arrivals."""
+    (``T_mot_frame``, ``T_ref_frame``) is interpolated linearly between its arrivals.
+    ``w2_late`` (an imported log's ``w2_late_samples``, :func:`ocm.jobs.canlog.frame_lateness`):
+    at a w2 frame's arrival, the ticks it came later than the transport delay; its value is then
+    the sample of the tick its delay and its lateness before (NaN or None: the delay alone)."""
 
     ts: float
     u: np.ndarray
@@ -105,13 +108,14 @@ class Record:
     T_load: np.ndarray | None = None
     w2_frame: np.ndarray | None = None
     w1_frame: np.ndarray | None = None
+    w2_late: np.ndarray | None = None
 
     @classmethod
     def from_columns(cls, cols: dict[str, np.ndarray], ts: float | None = None,
                      input_kind: Literal["auto", "T_ref", "T_mot"] = "auto") -> "Record":
         """A record from named columns: ``t_s``, ``T_ref_Nm`` or ``T_mot_Nm`` (``auto``: T_ref
         when there is one), ``w1_rad_s``, ``w2_rad_s`` as received over CAN, optional
-        ``T_load_Nm``, ``w2_valid``, ``w2_frame`` and ``w1_frame``. A simulator's time series, which has the true speeds
+        ``T_load_Nm``, ``w2_valid``, ``w2_frame``, ``w1_frame`` and ``w2_late_samples``. A simulator's time series, which has the true speeds
         beside the measured ones, is read through ``w2_meas_rad_s`` (and ``w1_meas_rad_s``)
         when present. Checks the time axis (against ``ts``, if given)."""
         w1c = "w1_meas_rad_s" if "w1_meas_rad_s" in cols else "w1_rad_s"
@@ -153,7 +157,7 @@ class Record:
             if k.size >= 2:
                 u = np.where(np.isfinite(u), np.interp(np.arange(n), k, u[k]), np.nan)
         return cls(ts, u, input_kind, arr[w1c], arr[w2c], valid, arr.get("T_load_Nm"), frame["w2_frame"],
-                   frame["w1_frame"])
+                   frame["w1_frame"], arr.get("w2_late_samples") if frame["w2_frame"] is not None else None)
 
     @property
     def n(self) -> int:
@@ -241,7 +245,11 @@ class _Problem:
         k = np.arange(n)
         arrival = ((k - delay) % frame_period == 0) if rec.w2_frame is None else rec.w2_frame
         last = np.maximum.accumulate(np.where(arrival, k, -1))
-        self.src = np.where(last >= 0, last - delay, -1)
+        # a frame that came late (a log's w2_late) was sampled its lateness earlier still
+        late = None
+        if rec.w2_late is not None:
+            late = np.where(arrival & np.isfinite(rec.w2_late), np.round(np.nan_to_num(rec.w2_late)), 0.0).astype(np.int64)
+        self.src = np.where(last >= 0, last - delay - (late[np.maximum(last, 0)] if late is not None else 0), -1)
         usable = rec.w2_valid & (self.src >= 0) & np.isfinite(rec.w2_meas)
         bad = ~np.isfinite(rec.u) | ~np.isfinite(rec.w1)  # (an imported log's gaps are NaN)
         if load_known:
@@ -260,10 +268,19 @@ class _Problem:
         # measured w2 for each model tick j = start + i: the CAN value read at j + N (+ the hold)
         # whose source is j; with frames every Pf ticks only the frame ticks have one
         j = self.starts[:, None] + np.arange(length)[None, :]
-        kk = j + delay
-        inside = kk < n
-        kk = np.minimum(kk, n - 1)
-        self.w2_mask = inside & usable[kk] & arrival[kk]
+        if late is None:
+            kk = j + delay
+            inside = kk < n
+            kk = np.minimum(kk, n - 1)
+            self.w2_mask = inside & usable[kk] & arrival[kk]
+        else:  # each arrival at the model tick its value was sampled at (the same as above where none is late)
+            arr = np.flatnonzero(arrival & usable)
+            s_arr = arr - delay - late[arr]
+            at = np.full(n, -1, dtype=np.int64)
+            at[s_arr[s_arr >= 0]] = arr[s_arr >= 0]
+            kk = at[j]
+            self.w2_mask = kk >= 0
+            kk = np.maximum(kk, 0)
         self.w2_y = np.where(self.w2_mask, np.nan_to_num(rec.w2_meas[kk]), 0.0)
         self.w1_y = np.nan_to_num(rec.w1[j])
         # w1 from frames: compared at the ticks a frame arrived (else at every tick)

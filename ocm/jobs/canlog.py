@@ -17,7 +17,13 @@ one is stale (its value is not taken), a jump of the counter counts the frames l
 Per signal the import measures the frame period (median), the jitter (standard deviation of
 the receive intervals), the lost and stale frames, the gaps and the resolution (the DBC scale in
 the record's units); they are written into the record's Parquet metadata and beside it as
-``<record>.json``, and printed as a table.
+``<record>.json``, and printed as a table. For the wheel speed it also measures how late each
+frame came against its sender's schedule (:func:`frame_lateness`): ``w2_late_samples``, at
+the ticks a frame arrived, is how many ticks later it was taken than a frame on time (with the
+least latency, the transport delay the config's CAN delay stands for, which no log can show),
+so that ``ocm replay`` compares a late frame with the estimate of its age, as the real-time
+layer does with a time-stamped frame, and ``ocm identify`` compares it with the model's speed
+at the tick it was sampled.
 
 Every bad input raises :class:`LogImportError` naming the file, the line or frame, the message
 or the signal; nothing is written then.
@@ -38,7 +44,8 @@ from ocm.store.tables import write_table
 
 __all__ = ["LogImportError", "SignalRef", "WheelSpeedRef", "Referral", "SignalMap", "load_signal_map",
            "read_frames", "import_log", "ImportResult", "timing_table", "SPEED_UNITS", "TORQUE_UNITS",
-           "IMPORT_FORMAT", "FRAME_COLUMNS", "write_import", "decode_columns"]  # fmt: skip
+           "IMPORT_FORMAT", "FRAME_COLUMNS", "write_import", "decode_columns", "frame_lateness",
+           "LATENESS_WINDOW_FRAMES"]  # fmt: skip
 
 IMPORT_FORMAT = "ocm-import/1"
 
@@ -402,6 +409,62 @@ def _timing(t: np.ndarray, counter: np.ndarray | None, counter_len: int, timeout
             "gaps": [[float(t[i] - t[0]), float(dt[i])] for i in long[:100]], "fresh": fresh}  # fmt: skip
 
 
+#: frames each side of a frame over which the sender's schedule is taken as the earliest arrival
+LATENESS_WINDOW_FRAMES = 50
+
+
+def frame_lateness(t: np.ndarray, window_frames: int = LATENESS_WINDOW_FRAMES) -> tuple[np.ndarray | None, dict]:
+    """How late each frame of a periodic message arrived against its sender's schedule, in
+    seconds (>= 0): (per frame, or None where the timing is not a periodic schedule; a summary
+    with the reason).
+
+    A periodic sender (an ABS/ESP sends its wheel speeds every 10 - 20 ms by its own clock)
+    puts frame j on the bus at ``a + P j``; arbitration, gateways and the logger add a latency
+    that varies from frame to frame (the jitter) on top of the least one (the transport delay,
+    which a log cannot show). Each frame's slot j is its receive time over the median interval
+    (lost frames leave their slots empty), the schedule a line fitted through the receive times
+    of the slots, and the lateness each frame's distance above the earliest arrival within
+    ``window_frames`` frames each side (the lower envelope: the frames that met the least
+    latency; it follows a drift of the sender's clock against the logger's). A timing whose
+    frames do not keep one slot each (an interval under half the period: event-triggered
+    frames, or a jitter of more than half the period) has no schedule to measure against."""
+    t = np.asarray(t, dtype=np.float64)
+    if t.size < 3 * window_frames // 2 or t.size < 20:
+        return None, {"estimated": False, "reason": f"{t.size} frames: too few to find the sender's schedule"}
+    period = float(np.median(np.diff(t)))
+    if not period > 0.0:
+        return None, {"estimated": False, "reason": "frames with the same receive time: no schedule"}
+    # slots from frame to frame (a lost frame leaves one empty; the median's error does not add up)
+    steps = np.round(np.diff(t) / period)
+    if np.any(steps < 1):
+        return None, {"estimated": False, "reason": f"two frames within half a period ({1e3 * period:.3g} ms) of each "
+                                                    "other: not a periodic schedule (event-triggered frames, or a "
+                                                    "jitter of more than half the period)"}  # fmt: skip
+    j = np.concatenate([[0.0], np.cumsum(steps)])
+    a, P = np.polynomial.polynomial.polyfit(j, t, 1)  # the sender's period by its clock, as the logger's reads it
+    from scipy.ndimage import minimum_filter1d
+
+    r = t - (a + P * j)
+    late = r - minimum_filter1d(r, size=2 * window_frames + 1, mode="nearest")
+    return late, {"estimated": True, "sender_period_s": float(P), "window_frames": int(window_frames),
+                  "lateness_p50_s": float(np.median(late)), "lateness_p95_s": float(np.quantile(late, 0.95)),
+                  "lateness_max_s": float(late.max())}  # fmt: skip
+
+
+def _lateness_ticks(t_rel: np.ndarray, late_s: np.ndarray, fresh: np.ndarray, n: int, ts: float) -> np.ndarray:
+    """Per tick: at a tick a fresh frame arrived (the newest, as :func:`_hold` takes it), how
+    many ticks later it was taken than it would have been on time (with the least latency: the
+    transport delay the config's CAN delay stands for); NaN elsewhere. A whole number >= 0: the
+    real-time layer's frame age is the CAN delay plus it (0 for every frame of a log without
+    jitter, which then reads as it did without)."""
+    k = np.ceil(t_rel[fresh] / ts - 1e-9).astype(np.int64)
+    extra = (k - np.ceil((t_rel[fresh] - late_s[fresh]) / ts - 1e-9)).astype(np.float64)
+    inside = k < n
+    out = np.full(n, np.nan)
+    out[k[inside]] = extra[inside]  # (frames arriving in one tick: the last, the newest, stays)
+    return out
+
+
 def _hold(t_rel: np.ndarray, values: np.ndarray, fresh: np.ndarray, n: int, ts: float, timeout_s: float
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Per tick: the value of the newest fresh frame received at or before the tick, NaN before
@@ -483,13 +546,19 @@ def import_log(log: Path, dbc: Path, smap: SignalMap) -> ImportResult:
         held, arrival, valid = _hold(times[m.name] - t0, v, tm["fresh"], n, ts, smap.timeout_periods * tm["period_s"])
         cols[col] = held
         cols[FRAME_COLUMNS[col]] = arrival.astype(np.float64)
+        late_info = None
         if col == "w2_rad_s":
             cols["w2_valid"] = valid.astype(np.float64)
             cols["w2_rad_s"] = np.where(valid, held, 0.0)
+            late, late_info = frame_lateness(times[m.name])
+            if late is not None:
+                cols["w2_late_samples"] = _lateness_ticks(times[m.name] - t0, late, tm["fresh"], n, ts)
         meta_sig[col] = {"message": m.name, "frame_id": int(m.frame_id), "signals": sigs, "unit": unit,
                          "to_record_factor": f, "resolution": res,
                          "alive_counter": counters[m.name].name if counters[m.name] else None,
                          **{k: v for k, v in tm.items() if k != "fresh"}}  # fmt: skip
+        if late_info is not None:
+            meta_sig[col]["lateness"] = late_info
     meta = {"format": IMPORT_FORMAT, "log": str(log), "dbc": str(dbc), "start_epoch_s": t0, "tick_s": ts,
             "n_ticks": n, "signals": meta_sig, "signal_map": smap.model_dump()}  # fmt: skip
     return ImportResult(cols, meta)
@@ -502,6 +571,16 @@ def timing_table(meta: dict) -> str:
     for col, s in meta["signals"].items():
         rows.append(f"{col:<10} {s['message']:<20} {s['frames']:>8d} {1e3 * s['period_s']:>10.3f} {1e3 * s['jitter_s']:>10.3f} "
                     f"{s['lost']:>6d} {s['stale']:>6d} {len(s['gaps']):>5d} {s['resolution']:>11.4g}")  # fmt: skip
+    for col, s in meta["signals"].items():
+        la = s.get("lateness")
+        if la is None:
+            continue
+        if la["estimated"]:
+            rows.append(f"{col}: frames late against the sender's schedule (every {1e3 * la['sender_period_s']:.4g} ms): "
+                        f"median {1e3 * la['lateness_p50_s']:.3g} ms, 95 % {1e3 * la['lateness_p95_s']:.3g} ms, "
+                        f"most {1e3 * la['lateness_max_s']:.3g} ms (w2_late_samples; the frame ages of ocm replay)")  # fmt: skip
+        else:
+            rows.append(f"{col}: no frame ages: {la['reason']}")
     return "\n".join(rows)
 
 

@@ -52,8 +52,10 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
     ``T_ref_Nm``, ``w2_age_samples``). ``w2_frame`` (an imported log's, :mod:`ocm.jobs.canlog`) marks the ticks a
     wheel-speed frame arrived; without it every row's w2 is taken as a new value.
     ``w2_age_samples`` (a simulated record's) is the age of the CAN value in ticks: a frame
-    that arrived late is compared with the estimate of its age (without it, or NaN: the set's
-    CAN delay, as for a log, whose frames carry no sampling time).
+    that arrived late is compared with the estimate of its age; an imported log's
+    ``w2_late_samples`` (how late each frame came against its sender's schedule,
+    :func:`ocm.jobs.canlog.frame_lateness`) gives the age as the set's CAN delay plus it
+    (without either, or NaN: the set's CAN delay).
 
     ``frame_ticks``: the frame period in ticks of ``w1_rad_s``, ``w2_rad_s`` and ``T_mot_Nm``
     (an imported log's): the monitor's stuck and lost detections then wait at least three
@@ -73,10 +75,15 @@ def replay(cols: dict[str, np.ndarray], ps: ParameterSet, *, period_s: float = 0
     valid = np.asarray(cols.get("w2_valid", np.ones(n)), dtype=np.float64)
     w2 = np.where(valid > 0.5, np.asarray(cols["w2_rad_s"], dtype=np.float64), 0.0)
     new = np.asarray(cols["w2_frame"], dtype=np.float64) if "w2_frame" in cols else np.ones(n)
-    age = np.asarray(cols["w2_age_samples"], dtype=np.float64) if "w2_age_samples" in cols else np.full(n, np.nan)
+    N = ps.observer.delay_samples
+    if "w2_age_samples" in cols:
+        age = np.asarray(cols["w2_age_samples"], dtype=np.float64)
+    elif "w2_late_samples" in cols:  # an imported log's: the set's CAN delay plus how late the frame came
+        age = N + np.round(np.asarray(cols["w2_late_samples"], dtype=np.float64))
+    else:
+        age = np.full(n, np.nan)
     U = np.column_stack([cols["w1_rad_s"], w2, valid, new, cols["T_mot_Nm"], np.nan_to_num(Td), age])
     # the delay ring long enough for the latest frame's age (arrivals only; a held value is not compared by age)
-    N = ps.observer.delay_samples
     late = age[(new != 0.0) & np.isfinite(age)]
     jitter = int(min(max(late.max() - N, 0.0), 10 * N + 100)) if late.size and N > 0 else 0
     m = max(1, int(round(period_s / ts)))

@@ -335,3 +335,83 @@ def test_column_decoder_equals_cantools():
         ref = [m.decode(bytes(r), decode_choices=False) for r in data]
         for s in names:
             np.testing.assert_array_equal(got[s], [r[s] for r in ref], err_msg=f"{m.name}.{s}")
+
+
+def test_frame_lateness_against_the_senders_schedule():
+    """A sender every 20 ms by a clock 50 ppm fast against the logger's, a transport delay of
+    4 ms, a jitter uniform in 0 .. 3 ms, 2 % of the frames lost: each frame's lateness within
+    0.1 ms of its jitter above the window's earliest; irregular timing has no schedule."""
+    rng = np.random.default_rng(5)
+    j = np.arange(3000)[rng.random(3000) > 0.02]
+    jit = rng.uniform(0.0, 0.003, j.size)
+    t = 100.0 + 0.004 + 0.02 * (1.0 + 50e-6) * j + jit
+    late, info = canlog.frame_lateness(t)
+    assert info["estimated"] and info["sender_period_s"] == pytest.approx(0.02 * (1.0 + 50e-6), rel=1e-5)
+    from scipy.ndimage import minimum_filter1d
+
+    want = jit - minimum_filter1d(jit, 2 * canlog.LATENESS_WINDOW_FRAMES + 1, mode="nearest")
+    assert np.max(np.abs(late - want)) < 1e-4 and np.all(late >= 0.0)
+    assert info["lateness_max_s"] == pytest.approx(0.003, abs=2e-4) and info["lateness_p50_s"] == pytest.approx(0.0015, abs=2e-4)
+    # event-triggered frames (intervals of 1 - 30 ms) and a short log: no schedule, and why
+    ev = np.cumsum(rng.uniform(0.001, 0.03, 500))
+    assert canlog.frame_lateness(ev)[0] is None and "not a periodic schedule" in canlog.frame_lateness(ev)[1]["reason"]
+    assert "too few" in canlog.frame_lateness(t[:10])[1]["reason"]
+
+
+def test_import_gives_the_frame_ages_and_replay_compares_with_them(cfg, truth, vehicle_set, tmp_path):
+    """Wheel speeds every 10 ms with 4 ms of jitter: the record's ``w2_late_samples`` (the ticks
+    a frame was taken later than on time) gives each frame the age of its value less the same
+    fraction of a tick for all (the on-time frames' wait for their tick, which the CAN delay
+    stands for); replay compares a late frame at that age (the same as with the ages given),
+    which it did not without them."""
+    sp = logsim.LogSpec(messages={"INV_Status": logsim.MessageTiming(0.002, 0.0, 0.0005, 0.0003),
+                                  "ESP_WheelSpeeds": logsim.MessageTiming(0.01, 0.007, 0.005, 0.004, 0.01)})  # fmt: skip
+    frames = logsim.log_messages(truth, sp, seed=3)
+    r = canlog.import_log(logsim.write_log(frames, tmp_path / "j.blf"), logsim.EV_DBC, SMAP)
+    c, la = r.columns, r.metadata["signals"]["w2_rad_s"]["lateness"]
+    assert la["estimated"] and la["lateness_max_s"] == pytest.approx(0.004, abs=3e-4)
+    assert "frames late against the sender's schedule" in canlog.timing_table(r.metadata)
+    N = cfg.sensors.w2_delay_samples
+    arr = np.flatnonzero(c["w2_frame"] > 0)
+    assert np.all(np.isfinite(c["w2_late_samples"][arr])) and np.all(np.isnan(np.delete(c["w2_late_samples"], arr)))
+    # the true age: from the value's sampling (its send time) to the tick that takes the frame
+    t0 = r.metadata["start_epoch_s"] - sp.epoch_s
+    rx = np.array([f.timestamp - sp.epoch_s for f in frames if f.arbitration_id == 0x1A0])
+    send = np.round((rx - 0.007 - 0.005 - 0.002) / 0.01) * 0.01 + 0.007
+    k_arr = np.ceil((rx - t0) / 0.001 - 1e-9).astype(int)
+    inside = k_arr < c["t_s"].size
+    true_age = ((t0 + k_arr * 0.001) - send)[inside] / 0.001
+    est = N + c["w2_late_samples"][k_arr[inside]]
+    assert np.all(est == np.round(est)) and true_age.max() > N + 3  # (whole ticks; late frames there are)
+    off = est - true_age
+    assert np.ptp(off) < 0.05 and -1.0 < off.mean() <= 0.0
+    a = replay(c, vehicle_set)[0]
+    given = {k: v for k, v in c.items() if k != "w2_late_samples"} | {"w2_age_samples": N + np.round(c["w2_late_samples"])}
+    b = replay(given, vehicle_set)[0]
+    none = replay({k: v for k, v in c.items() if k != "w2_late_samples"}, vehicle_set)[0]
+    assert np.array_equal(a["T_gear_hat_Nm"], b["T_gear_hat_Nm"], equal_nan=True)
+    assert not np.array_equal(a["T_gear_hat_Nm"], none["T_gear_hat_Nm"], equal_nan=True)
+
+
+@pytest.mark.parametrize("wheel_s, jitter_s", [(0.02, 0.008), (0.01, 0.0)])
+def test_identification_takes_the_frame_ages_of_a_log(cfg, truth, tmp_path, wheel_s, jitter_s):
+    """A log whose wheel speeds (every 20 ms) come up to 8 ms late identifies as one without
+    jitter when the frames' ages are taken (J2 0.98 % off without them, -0.03 % with; the
+    backlash -2.0 % and -0.25 %; here on the example's PRBS drive); without jitter every frame is
+    on time and the identification is that without the column, bit for bit."""
+    sp = logsim.LogSpec(messages={"INV_Status": logsim.MessageTiming(0.002, 0.0, 0.0005, 0.0003),
+                                  "ESP_WheelSpeeds": logsim.MessageTiming(wheel_s, 0.007, 0.005, jitter_s, 0.01)})  # fmt: skip
+    r = canlog.import_log(logsim.write_log(logsim.log_messages(truth, sp, seed=3), tmp_path / "j.blf"), logsim.EV_DBC, SMAP)
+    sens = cfg.sensors.model_copy(update={"w2_quantisation_rad_s": r.metadata["signals"]["w2_rad_s"]["resolution"],
+                                          "w2_frame_period_samples": round(wheel_s / 0.001)})  # fmt: skip
+    bare = {k: v for k, v in r.columns.items() if k != "w2_late_samples"}
+    a = identify(Record.from_columns(r.columns, 0.001), cfg.nominal_plant, sens, cfg.timing, load="unknown")
+    b = identify(Record.from_columns(bare, 0.001), cfg.nominal_plant, sens, cfg.timing, load="unknown")
+    err = {k: (a.params[k] / t - 1.0, b.params[k] / t - 1.0) for k, t in (("J2_kgm2", effective_J2(cfg.plant)),
+           ("backlash_half_width_rad", cfg.plant.backlash_half_width_rad))}  # fmt: skip
+    if jitter_s == 0.0:
+        assert np.nanmax(r.columns["w2_late_samples"]) == 0.0
+        assert a.params == b.params
+        return
+    assert abs(err["J2_kgm2"][0]) < 0.002 and abs(err["backlash_half_width_rad"][0]) < 0.01, err
+    assert abs(err["J2_kgm2"][1]) > 0.005 and a.fit_percent["w2_rad_s"] > b.fit_percent["w2_rad_s"] + 1.0, err
