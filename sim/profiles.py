@@ -28,8 +28,6 @@ import numpy as np
 from numba import njit
 from scipy.signal import max_len_seq
 
-from sim.sine import KERNEL_LIMIT, sin_fast, sin_kernel
-
 from sim.config import (
     BumpsDisturbance,
     ConstantProfile,
@@ -39,6 +37,7 @@ from sim.config import (
     StepsProfile,
     TipInProfile,
 )
+from sim.sine import KERNEL_LIMIT, sin_fast, sin_kernel
 
 __all__ = ["DRIVE_ROWS", "Drive", "make_drive", "drive_at", "drive_block", "prbs_sequence", "n_ticks"]
 
