@@ -25,8 +25,11 @@ def identify_file(data: Path, cfg: ExperimentConfig, out: Path, *, estimate=DEFA
 
     A record imported from a vehicle log (``ocm import``, :mod:`ocm.jobs.canlog`) brings its
     frame arrivals (the fit compares each frame once, at its arrival) and the wheel speed's
-    resolution, which replaces ``[sensors] w2_quantisation_rad_s``; what the log cannot show,
-    the transport delay before the receive timestamp, is ``[sensors] w2_delay_samples``."""
+    resolution, which replaces ``[sensors] w2_quantisation_rad_s``, and each wheel-speed frame's
+    lateness against its sender's schedule (``w2_late_samples``: the frame is compared with the
+    model at the tick it was sampled; the summary under ``from_import.w2_frame_ages``); what the
+    log cannot show, the transport delay before the receive timestamp, is ``[sensors]
+    w2_delay_samples``."""
     cols = read_table(data)
     rec = Record.from_columns(cols, cfg.timing.sample_time_s)
     load = "measured" if rec.T_load is not None else "unknown"
@@ -36,7 +39,9 @@ def identify_file(data: Path, cfg: ExperimentConfig, out: Path, *, estimate=DEFA
         w2 = json.loads(meta)["signals"]["w2_rad_s"]
         sensors = sensors.model_copy(update={"w2_quantisation_rad_s": float(w2["resolution"])})
         taken = {"w2_quantisation_rad_s": float(w2["resolution"]), "w2_frame_period_s": w2["period_s"],
-                 "w2_jitter_s": w2["jitter_s"], "w2_delay_samples (config)": sensors.w2_delay_samples}  # fmt: skip
+                 "w2_jitter_s": w2["jitter_s"], "w2_delay_samples (config)": sensors.w2_delay_samples,
+                 "w2_frame_ages": (w2.get("lateness") or {"estimated": False, "reason": "an import without them"})
+                 if rec.w2_late is not None or "lateness" in w2 else None}  # fmt: skip
     res = identify(rec, cfg.nominal_plant, sensors, cfg.timing, estimate=tuple(estimate), horizon_s=horizon_s,
                    load=load)
     out = Path(out)
