@@ -96,8 +96,9 @@ class Record:
     at its arrival, as the sample of the tick its transport delay before. An input with frames
     (``T_mot_frame``, ``T_ref_frame``) is interpolated linearly between its arrivals.
     ``w2_late`` (an imported log's ``w2_late_samples``, :func:`ocm.jobs.canlog.frame_lateness`):
-    at a w2 frame's arrival, the ticks it came later than the transport delay; its value is then
-    the sample of the tick its delay and its lateness before (NaN or None: the delay alone)."""
+    at a w2 frame's arrival, the ticks it was taken later than a frame on time would have been;
+    its value is then the sample of the tick its delay and its lateness before (NaN or None: the
+    delay alone)."""
 
     ts: float
     u: np.ndarray

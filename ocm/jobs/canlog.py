@@ -451,14 +451,14 @@ def frame_lateness(t: np.ndarray, window_frames: int = LATENESS_WINDOW_FRAMES) -
                   "lateness_max_s": float(late.max())}  # fmt: skip
 
 
-def _lateness_ticks(t_rel: np.ndarray, late_s: np.ndarray, fresh: np.ndarray, n: int, ts: float) -> np.ndarray:
-    """Per tick: at a tick a fresh frame arrived (the newest, as :func:`_hold` takes it), how
-    many ticks later it was taken than it would have been on time (with the least latency: the
-    transport delay the config's CAN delay stands for); NaN elsewhere. A whole number >= 0: the
-    real-time layer's frame age is the CAN delay plus it (0 for every frame of a log without
-    jitter, which then reads as it did without)."""
-    k = np.ceil(t_rel[fresh] / ts - 1e-9).astype(np.int64)
-    extra = (k - np.ceil((t_rel[fresh] - late_s[fresh]) / ts - 1e-9)).astype(np.float64)
+def _lateness_ticks(t_rel: np.ndarray, late_s: np.ndarray, n: int, ts: float) -> np.ndarray:
+    """Per tick: at a tick a (fresh) frame arrived at ``t_rel`` (the newest, as :func:`_hold`
+    takes it), how many ticks later it was taken than it would have been on time (with the least
+    latency: the transport delay the config's CAN delay stands for); NaN elsewhere. A whole
+    number >= 0: the real-time layer's frame age is the CAN delay plus it (0 for every frame of a
+    log without jitter, which then reads as it did without)."""
+    k = np.ceil(t_rel / ts - 1e-9).astype(np.int64)
+    extra = (k - np.ceil((t_rel - late_s) / ts - 1e-9)).astype(np.float64)
     inside = k < n
     out = np.full(n, np.nan)
     out[k[inside]] = extra[inside]  # (frames arriving in one tick: the last, the newest, stays)
@@ -550,9 +550,10 @@ def import_log(log: Path, dbc: Path, smap: SignalMap) -> ImportResult:
         if col == "w2_rad_s":
             cols["w2_valid"] = valid.astype(np.float64)
             cols["w2_rad_s"] = np.where(valid, held, 0.0)
-            late, late_info = frame_lateness(times[m.name])
+            # (the fresh frames: a stale repeat is not a frame of the schedule, and is not taken)
+            late, late_info = frame_lateness(times[m.name][tm["fresh"]])
             if late is not None:
-                cols["w2_late_samples"] = _lateness_ticks(times[m.name] - t0, late, tm["fresh"], n, ts)
+                cols["w2_late_samples"] = _lateness_ticks(times[m.name][tm["fresh"]] - t0, late, n, ts)
         meta_sig[col] = {"message": m.name, "frame_id": int(m.frame_id), "signals": sigs, "unit": unit,
                          "to_record_factor": f, "resolution": res,
                          "alive_counter": counters[m.name].name if counters[m.name] else None,

@@ -142,6 +142,8 @@ def test_alive_counter_marks_stale_and_lost_frames(truth, tmp_path):
     m, m0 = r.metadata["signals"]["w2_rad_s"], base["signals"]["w2_rad_s"]
     assert (m["stale"], m0["stale"]) == (1, 0)
     assert m["lost"] == m0["lost"] + 3
+    # the frame ages are measured on the fresh frames (a stale repeat 2 ms after its frame is no slot)
+    assert m["lateness"]["estimated"] and "w2_late_samples" in r.columns
     # the stale frame's arrival is not a new sample
     assert r.columns["w2_frame"].sum() == m0["frames"] - 3 - 0 * m["stale"] - (m0["frames"] - np.sum(
         canlog.import_log(tmp_path / "a.trc", logsim.EV_DBC, SMAP).columns["w2_frame"]))
