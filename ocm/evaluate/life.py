@@ -5,6 +5,7 @@ epoch tables."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -42,10 +43,15 @@ def fatigue_damage(T_gear: np.ndarray, fatigue, repetitions: float = 1.0) -> flo
 
 def band_rms(T_gear: np.ndarray, ts: float, f0: float) -> float:
     """RMS of T_gear band-passed over the first mode's band (f0/sqrt 2 .. f0 sqrt 2): the oscillation left."""
-    lo, hi = band_of(f0)
-    sos = butter(2, [lo, min(hi, 0.45 / ts)], btype="band", fs=1.0 / ts, output="sos")
-    y = sosfiltfilt(sos, np.asarray(T_gear, float) - float(np.mean(T_gear)))
+    y = sosfiltfilt(_band_sos(float(ts), float(f0)), np.asarray(T_gear, float) - float(np.mean(T_gear)))
     return float(np.sqrt(np.mean(y * y)))
+
+
+@functools.lru_cache(maxsize=64)
+def _band_sos(ts: float, f0: float) -> np.ndarray:
+    """The band-pass of :func:`band_rms`, designed once per (ts, f0): an epoch's modes share it."""
+    lo, hi = band_of(f0)
+    return butter(2, [lo, min(hi, 0.45 / ts)], btype="band", fs=1.0 / ts, output="sos")
 
 
 def tip_in_probe(plant, sensors, timing, sets: dict, f0_hz: float, seed: int = 0) -> dict[str, float]:
