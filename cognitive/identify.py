@@ -293,6 +293,8 @@ class _Problem:
         self.n_seg_par = len(_STATES) + (0 if load_known else 1)
         self.kind = INPUT_KINDS[rec.input_kind]
         self._out = tuple(np.empty((self.S, length)) for _ in range(3))
+        #: the segments' ticks in order (the segments do not overlap)
+        self.seg_ticks = j.ravel()
 
     # --- parameter vector: [log ratios of theta | per segment: w1, w2, dphi (, T_load)] ---
     def plant(self, x: np.ndarray) -> PlantConfig:
@@ -316,25 +318,39 @@ class _Problem:
             X0[:, 3:] = tr[self.starts, 3:]
         return X0
 
-    def simulate(self, x: np.ndarray):
+    def fill_inputs(self, x: np.ndarray, X0: np.ndarray, Tl: np.ndarray | None) -> np.ndarray:
+        """The model run of ``x``: its plant record, returned; the segments' start states
+        written into ``X0`` (S, N_STATE); for an unknown load each segment's constant written
+        over its ticks into ``Tl`` (n, zeros elsewhere; None where the record's load is used)."""
         cfg = self.plant(x)
-        P = identification_record(cfg, self.timing, self.rec.input_kind)
-        X0 = self._motor_cache(cfg)
         sp = self.seg(x)
-        X0 = X0.copy()
+        X0[:] = self._motor_cache(cfg)
         X0[:, W1] = sp[:, 0]
         X0[:, W2] = sp[:, 1]
         X0[:, DPHI] = sp[:, 2]
-        if self.load_known:
-            Tl = self.Tl_rec
-        else:
-            Tl = np.zeros(self.rec.n)
-            for s, k0 in enumerate(self.starts):
-                Tl[k0 : k0 + self.L] = sp[s, 3]
+        if Tl is not None:
+            Tl[self.seg_ticks] = np.repeat(sp[:, 3], self.L)
+        return identification_record(cfg, self.timing, self.rec.input_kind)
+
+    def simulate(self, x: np.ndarray):
+        X0 = np.empty((self.S, N_STATE))
+        Tl = self.Tl_rec if self.load_known else np.zeros(self.rec.n)
+        P = self.fill_inputs(x, X0, None if self.load_known else Tl)
         w1, w2, dphi = self._out
         run_segments(P, X0, self.u, Tl, self.starts, self.L, self.kind, self.timing.sample_time_s,
                      self.timing.rk4_substeps, w1, w2, dphi)
         return w1, w2
+
+    def weighted_errors(self, w1: np.ndarray, w2: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The model's w1 and w2 (..., S, L) less the measured, over their weights, 0 where
+        nothing was measured: (..., S, 2L), a segment's w1 errors and then its w2 errors (into
+        ``out`` if given)."""
+        L = w1.shape[-1]
+        if out is None:
+            out = np.empty(w1.shape[:-1] + (2 * L,))
+        out[..., :L] = np.where(self.w1_mask, (w1 - self.w1_y) / self.sigma[0], 0.0)
+        out[..., L:] = np.where(self.w2_mask, (w2 - self.w2_y) / self.sigma[1], 0.0)
+        return out
 
     def residuals_lanes(self, xs: list[np.ndarray]) -> np.ndarray:
         """:meth:`residuals` of each of ``xs``, (len(xs), S * 2L), bit for bit, from runs
@@ -345,34 +361,16 @@ class _Problem:
         out = np.empty((len(xs), S, 2 * L))
         w1 = np.empty((W, S, L))
         w2 = np.empty((W, S, L))
-        if not self.load_known:  # the ticks of the segments, in order (they do not overlap)
-            ticks = (self.starts[:, None] + np.arange(L)[None, :]).ravel()
+        X0 = np.empty((W, S, N_STATE))
         for t0 in range(0, len(xs), W):
             tile = xs[t0 : t0 + W]
             m = len(tile)
-            P = None
-            X0 = np.empty((S, N_STATE, W))
-            Tl = np.zeros((W, n))
-            for i in range(W):
-                x = tile[min(i, m - 1)]  # (a short tile's free lanes repeat its last run)
-                cfg = self.plant(x)
-                rec_i = identification_record(cfg, self.timing, self.rec.input_kind)
-                if P is None:
-                    P = np.empty((rec_i.size, W))
-                P[:, i] = rec_i
-                sp = self.seg(x)
-                X0[:, :, i] = self._motor_cache(cfg)
-                X0[:, W1, i] = sp[:, 0]
-                X0[:, W2, i] = sp[:, 1]
-                X0[:, DPHI, i] = sp[:, 2]
-                if self.load_known:
-                    Tl[i] = self.Tl_rec
-                else:  # each segment's constant load over its ticks (as simulate sets it)
-                    Tl[i, ticks] = np.repeat(sp[:, 3], L)
-            run_segments_lanes(P, X0, self.u, Tl, self.starts, L, self.kind, self.timing.sample_time_s,
-                               self.timing.rk4_substeps, w1, w2)  # fmt: skip
-            out[t0 : t0 + m, :, :L] = np.where(self.w1_mask, (w1[:m] - self.w1_y) / self.sigma[0], 0.0)
-            out[t0 : t0 + m, :, L:] = np.where(self.w2_mask, (w2[:m] - self.w2_y) / self.sigma[1], 0.0)
+            Tl = np.repeat(self.Tl_rec[None, :], W, axis=0) if self.load_known else np.zeros((W, n))
+            rec = [self.fill_inputs(tile[min(i, m - 1)], X0[i], None if self.load_known else Tl[i])
+                   for i in range(W)]  # (a short tile's free lanes repeat its last run)
+            run_segments_lanes(np.column_stack(rec), X0, self.u, Tl, self.starts, L, self.kind,
+                               self.timing.sample_time_s, self.timing.rk4_substeps, w1, w2)  # fmt: skip
+            self.weighted_errors(w1[:m], w2[:m], out[t0 : t0 + m])
         return out.reshape(len(xs), -1)
 
     def _motor_cache(self, cfg: PlantConfig) -> np.ndarray:
@@ -382,10 +380,7 @@ class _Problem:
         return self._mval
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
-        w1, w2 = self.simulate(x)
-        r1 = np.where(self.w1_mask, (w1 - self.w1_y) / self.sigma[0], 0.0)
-        r2 = np.where(self.w2_mask, (w2 - self.w2_y) / self.sigma[1], 0.0)
-        return np.concatenate([r1, r2], axis=1).ravel()  # segment-major: a segment's rows together
+        return self.weighted_errors(*self.simulate(x)).ravel()  # segment-major: a segment's rows together
 
     def sparsity(self) -> csr_matrix:
         """Pattern of the Jacobian (for checking the block solver against scipy's least_squares)."""

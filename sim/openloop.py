@@ -108,7 +108,7 @@ def run_segments_lanes(P, X0, u, Tl, starts, length, kind, ts, substeps, w1_out,
     :func:`run_segments` gives for its run, bit for bit (the same operations; the branch-free
     dead zone has the same bits as the branches).
 
-    ``P``: (n_fields, LANES) the plant records; ``X0``: (S, N_STATE, LANES); ``Tl``: (LANES, n)
+    ``P``: (n_fields, LANES) the plant records; ``X0``: (LANES, S, N_STATE); ``Tl``: (LANES, n)
     the loads per tick; outputs (LANES, S, length) of w1 and w2."""
     # the lanes' states, the tick's loads and the plant records in one array at constant
     # offsets, passed in: LLVM then proves the lanes independent and vectorises the RK4 over
@@ -133,7 +133,7 @@ def _segments_lanes(WS, P, X0, u, Tl, starts, length, kind, ts, substeps, w1_out
     for s in range(starts.shape[0]):
         for j in range(N_STATE):
             for i in range(W):
-                WS[at(xb, j, W, i)] = X0[s, j, i]
+                WS[at(xb, j, W, i)] = X0[i, s, j]
         k0 = starts[s]
         for j in range(length):
             k = k0 + j

@@ -184,14 +184,20 @@ def _run_tuned_c(exe: str, n: int, reps: int) -> dict | None:
         return None
 
 
+def _tuned_c_best(built: tuple | None, n: int) -> dict | None:
+    """The built tuned C reference (:func:`_tuned_c_built`) run for ``n`` steps, best of 3 in
+    its process: its speed, w1 at the end and its source; None without it."""
+    r = _run_tuned_c(built[0], n, 3) if built else None
+    if r is None:
+        return None
+    return {"tuned_c_steps_per_s": r["steps_per_s"], "tuned_c_w1_end": r["w1_end"], "tuned_c_source": str(built[1])}
+
+
 def _tuned_c_reference(n: int) -> dict | None:
     """The tuned C reference built and run for ``n`` steps, best of 3 in its process; None
     without it or without a C compiler."""
     with _tuned_c_built() as built:
-        r = _run_tuned_c(built[0], n, 3) if built else None
-        if r is None:
-            return None
-        return {"tuned_c_steps_per_s": r["steps_per_s"], "tuned_c_w1_end": r["w1_end"], "tuned_c_source": str(built[1])}
+        return _tuned_c_best(built, n)
 
 
 def _tuned_c_paired(exe: str, n: int, rounds: int) -> dict | None:
@@ -273,10 +279,10 @@ def run_benchmark(quick: bool = False, cold_compile: bool = True) -> dict:
         out.update(c)
         out["speed_vs_c"] = out["steps_per_s"] / c["c_steps_per_s"]
     with _tuned_c_built() as built:  # built once: its best of 3, then the pairs
-        t = _run_tuned_c(built[0], n_single, 3) if built else None
+        t = _tuned_c_best(built, n_single)
         if t is not None:
-            out.update(tuned_c_steps_per_s=t["steps_per_s"], tuned_c_w1_end=t["w1_end"], tuned_c_source=str(built[1]))
-            out["speed_vs_tuned_c_unpaired"] = out["steps_per_s"] / t["steps_per_s"]
+            out.update(t)
+            out["speed_vs_tuned_c_unpaired"] = out["steps_per_s"] / t["tuned_c_steps_per_s"]
             paired = _tuned_c_paired(built[0], n_single // 2, 3 if quick else 7)
             if paired is not None:  # the ratio reported: the median of paired runs
                 out.update(paired)

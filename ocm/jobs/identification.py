@@ -38,10 +38,10 @@ def identify_file(data: Path, cfg: ExperimentConfig, out: Path, *, estimate=DEFA
     if meta is not None:
         w2 = json.loads(meta)["signals"]["w2_rad_s"]
         sensors = sensors.model_copy(update={"w2_quantisation_rad_s": float(w2["resolution"])})
+        # (w2_frame_ages: the import's lateness summary; None for an import of a version before it)
         taken = {"w2_quantisation_rad_s": float(w2["resolution"]), "w2_frame_period_s": w2["period_s"],
                  "w2_jitter_s": w2["jitter_s"], "w2_delay_samples (config)": sensors.w2_delay_samples,
-                 "w2_frame_ages": (w2.get("lateness") or {"estimated": False, "reason": "an import without them"})
-                 if rec.w2_late is not None or "lateness" in w2 else None}  # fmt: skip
+                 "w2_frame_ages": w2.get("lateness")}  # fmt: skip
     res = identify(rec, cfg.nominal_plant, sensors, cfg.timing, estimate=tuple(estimate), horizon_s=horizon_s,
                    load=load)
     out = Path(out)
