@@ -30,7 +30,7 @@ from ocm import loop as lp  # noqa: E402
 from ocm.evaluate.paper import paper_setup  # noqa: E402
 from ocm.jobs.fmu_build import build_fmu, parameters_for  # noqa: E402
 from sim.config import DriveConfig, FmuConfig  # noqa: E402
-from sim.fmu import load_fmu  # noqa: E402
+from sim.fmu import _fmi2_do_step, _fmi2_values, _fmi3_do_step, _fmi3_values, load_fmu  # noqa: E402
 
 N = 200_000
 
@@ -56,7 +56,7 @@ def raw_calls(fp, v2: bool) -> float:
     """SetReal x3, DoStep, GetReal x4 per tick from compiled code (the loop's calls, nothing else)."""
     inst = fp.instantiate(1)
     inst.initial_rows()
-    SET, GET, STEP = fp.functions
+    SET, GET, STEP = fp.functions  # their addresses, called as the loop calls them (sim.fmu's intrinsics)
     vr = np.array(fp.vr_inputs + fp.vr_outputs, dtype=np.uint32)
     val = np.zeros(8)
     if v2:
@@ -66,24 +66,24 @@ def raw_calls(fp, v2: bool) -> float:
             t = 0.0
             for k in range(n):
                 for j in range(3):
-                    SET(c, vr.ctypes.data + 4 * j, 1, val.ctypes.data + 8 * j)
-                STEP(c, t, 0.001, 1)
+                    _fmi2_values(SET, c, vr.ctypes.data + 4 * j, 1, val.ctypes.data + 8 * j)
+                _fmi2_do_step(STEP, c, t, 0.001, 1)
                 t += 0.001
                 for j in range(4):
-                    GET(c, vr.ctypes.data + 4 * (3 + j), 1, val.ctypes.data + 8 * (3 + j))
+                    _fmi2_values(GET, c, vr.ctypes.data + 4 * (3 + j), 1, val.ctypes.data + 8 * (3 + j))
     else:
 
         @njit
         def run(n, c, vr, val):
             t = 0.0
-            fl = val.ctypes.data + 56  # 8 bytes of scratch for the three flags (not a global: numba freezes those)
+            fl = val.ctypes.data + 56  # 8 bytes of scratch for the three flags
             for k in range(n):
                 for j in range(3):
-                    SET(c, vr.ctypes.data + 4 * j, 1, val.ctypes.data + 8 * j, 1)
-                STEP(c, t, 0.001, True, fl, fl + 1, fl + 2, val.ctypes.data + 48)
+                    _fmi3_values(SET, c, vr.ctypes.data + 4 * j, 1, val.ctypes.data + 8 * j, 1)
+                _fmi3_do_step(STEP, c, t, 0.001, 1, fl, fl + 1, fl + 2, val.ctypes.data + 48)
                 t += 0.001
                 for j in range(4):
-                    GET(c, vr.ctypes.data + 4 * (3 + j), 1, val.ctypes.data + 8 * (3 + j), 1)
+                    _fmi3_values(GET, c, vr.ctypes.data + 4 * (3 + j), 1, val.ctypes.data + 8 * (3 + j), 1)
     c = np.uint64(inst.addresses[0])
     run(10, c, vr, val)
     best = np.inf

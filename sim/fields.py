@@ -4,7 +4,7 @@
 __all__ = ["MODELS", "PLANT_FIELDS", "STATE_FIELDS"]
 
 #: model name -> kernel code used by the runners
-MODELS = {"two_mass": 0, "extended": 1, "user": 2, "fmu": 2}  # fmu: kernels from the plant model, like a user plant
+MODELS = {"two_mass": 0, "extended": 1, "user": 2, "fmu": 3}
 
 #: fields of the plant parameter record (one layout for both models)
 PLANT_FIELDS = (

@@ -5,19 +5,23 @@ FMPy reads and checks the model description, unpacks the FMU and runs the life c
 instance (instantiate, initialise with the start values, reset, free). The ticks do not go
 through FMPy's convenience calls (ctypes arrays made on every call, about 20 us a step): the
 loop's kernels call the FMU's own ``SetReal``/``SetFloat64``, ``DoStep`` and
-``GetReal``/``GetFloat64`` through their ctypes function pointers from compiled code, on value
-references fixed at compile time and values that live in the loop's state bank, so a tick
+``GetReal``/``GetFloat64`` by their addresses from compiled code, on value references and
+values that live in the loop's banks, so a tick
 costs the FMU's own work and a few nanoseconds (``benchmarks/fmu.py`` measures it against an
 empty FMU).
 
-The plant section of the loop's state holds, per vehicle, what the FMU gave at the last step
+The plant section of the loop's parameters holds, per vehicle, after the two-mass fields, the
+FMU's instance and functions, the value references and what differs between FMUs
+(``PARAM_FIELDS``); its state holds, per vehicle, what the FMU gave at the last step
 (``w1``, ``w2``, ``T_gear``, ``T_mot``), a scratch value, the FMU's time, the worst status it
 returned and FMI 3's flags. The FMU's own state lives in the FMU: a loop with an FMU plant runs
 forward only (:class:`FmuInstances` checks it), and its state cannot be copied into another run.
 
 Model exchange FMUs are not run (FMPy's solver would sit outside the compiled loop): the error
-says so. The compiled kernels are built once per FMU file and process (they call into the
-FMU's library, which numba cannot cache).
+says so. The compiled kernels (:func:`fmu_step`, :func:`fmu_outputs`) are one code for every
+FMU, in the loop's own runners: numba caches them on disk with the built-in models' (before
+2026-12-25 they were generated per FMU with its addresses in the code and compiled with the
+whole loop in every process, 7 - 11 s before an FMU's first tick).
 """
 
 from __future__ import annotations
@@ -31,15 +35,19 @@ import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 from sim.config import FmuConfig, PlantConfig
 from sim.layout import at
 from sim.plugins import PluginError
-from sim.userplant import N_BASE, Kernels
+from sim.userplant import N_BASE
 
-__all__ = ["FmuError", "FmuPlant", "FmuInstances", "load_fmu", "STATE_FIELDS", "FMI_ERROR"]
+__all__ = ["FmuError", "FmuPlant", "FmuInstances", "load_fmu", "STATE_FIELDS", "PARAM_FIELDS", "FMI_ERROR", "fmu_step",
+           "fmu_outputs"]
 
 #: the loop's plant state of an FMU vehicle
 STATE_FIELDS = ("w1", "w2", "T_gear", "T_mot", "scratch", "t", "status", "flags")
@@ -47,6 +55,12 @@ STATE_FIELDS = ("w1", "w2", "T_gear", "T_mot", "scratch", "t", "status", "flags"
 #: a status at or above this (fmi2Discard / fmi3Discard) stops the FMU's vehicle
 FMI_ERROR = 2
 _STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+
+#: the FMU's fields of the plant parameter record, after the two-mass fields (N_BASE)
+PARAM_FIELDS = ("instance", "set", "get", "do_step", "value_references", "flags", "has_load", "has_brake", "n_outputs",
+                "fmi3", "steps_per_tick")  # fmt: skip
+(P_INST, P_SET, P_GET, P_STEP, P_VR, P_FLAGS, P_HAS_LOAD, P_HAS_BRAKE, P_NOUT, P_FMI3, P_STEPS) = (
+    N_BASE + j for j in range(len(PARAM_FIELDS)))  # fmt: skip
 
 
 class FmuError(PluginError):
@@ -77,7 +91,7 @@ class FmuPlant:
     vr_params: dict[str, int]
     name: str = "fmu plant"
     state_fields: tuple[str, ...] = STATE_FIELDS
-    param_fields: tuple[str, ...] = ("instance",)
+    param_fields: tuple[str, ...] = PARAM_FIELDS
 
     def __post_init__(self):
         self._vr = np.array(self.vr_inputs + self.vr_outputs, dtype=np.uint32)  # kept alive: its address is compiled in
@@ -132,86 +146,184 @@ class FmuPlant:
 
     # --- compiled kernels ----------------------------------------------------------------
     @functools.cached_property
-    def functions(self) -> tuple:
-        """(set, get, doStep): the FMU's ``fmi2SetReal``, ``fmi2GetReal``, ``fmi2DoStep`` (FMI
-        2) or ``fmi3SetFloat64``, ``fmi3GetFloat64``, ``fmi3DoStep`` (FMI 3) as ctypes functions
-        with their argument types (pointers as ``c_void_p``), callable from compiled code."""
+    def functions(self) -> tuple[int, int, int]:
+        """The addresses of the FMU's ``fmi2SetReal``, ``fmi2GetReal``, ``fmi2DoStep`` (FMI 2)
+        or ``fmi3SetFloat64``, ``fmi3GetFloat64``, ``fmi3DoStep`` (FMI 3), which the compiled
+        kernels call (:func:`fmu_step`)."""
         if self._lib is None:
             self.instantiate(1).free()
-        lib = self._lib
-        P, D, S = ctypes.c_void_p, ctypes.c_double, ctypes.c_size_t
+        names = (("fmi2SetReal", "fmi2GetReal", "fmi2DoStep") if self.fmi_version.startswith("2") else
+                 ("fmi3SetFloat64", "fmi3GetFloat64", "fmi3DoStep"))  # fmt: skip
+        out = []
+        for n in names:
+            try:
+                f = getattr(self._lib, n)
+            except AttributeError:
+                raise FmuError(f"{self.path}: its binary has no function {n}") from None
+            out.append(_bank_address(ctypes.cast(f, ctypes.c_void_p).value, f"{self.path}: {n}"))
+        return tuple(out)
 
-        def fn(name, argtypes):
-            f = getattr(lib, name)
-            f.restype, f.argtypes = ctypes.c_int32, argtypes
-            return f
+    def param_row(self, instance_address: int) -> list[float]:
+        """The plant parameters of one vehicle after the two-mass fields (``PARAM_FIELDS``):
+        its instance, the FMU's functions, the value references and the FMI 3 flags by their
+        addresses, and what the kernels branch on."""
+        return [float(instance_address), *map(float, self.functions), float(_bank_address(self._vr.ctypes.data, "value references")),
+                float(_bank_address(self._flags.ctypes.data, "flags")), float(self.has_load), float(self.has_brake),
+                float(len(self.vr_outputs)), 0.0 if self.fmi_version.startswith("2") else 1.0,
+                float(self.cfg.steps_per_tick)]  # fmt: skip
 
-        if self.fmi_version.startswith("2"):
-            return fn("fmi2SetReal", (P, P, S, P)), fn("fmi2GetReal", (P, P, S, P)), fn("fmi2DoStep", (P, D, D, ctypes.c_int32))
-        return (fn("fmi3SetFloat64", (P, P, S, P, S)), fn("fmi3GetFloat64", (P, P, S, P, S)),
-                fn("fmi3DoStep", (P, D, D, ctypes.c_bool, P, P, P, P)))  # fmt: skip
 
-    @functools.cached_property
-    def kernels(self) -> Kernels:
-        """``step``, ``outputs`` and ``recorded`` for the loop (:mod:`ocm.loop.kernel`)."""
-        SET, GET, DOSTEP = self.functions
-        if self.fmi_version.startswith("2"):
-            step_call = "DOSTEP(inst, t, hs, 1)"
-            set_call, get_call = "SET(inst, {vr}, 1, {val})", "GET(inst, {vr}, 1, {val})"
+def _bank_address(a, what: str) -> int:
+    """An address, checked to be held exactly by the float64 parameter bank."""
+    a = int(a or 0)
+    if a == 0 or a >= 2**53:
+        raise FmuError(f"{what}: address {a:#x} cannot be held in the parameter bank")
+    return a
+
+
+# --- the compiled kernels of every FMU ----------------------------------------------------------
+# One code for every FMU, cached by numba like the built-in models' kernels: what differs
+# between FMUs (the library's functions, the instance, the value references, the FMI version,
+# the inputs mapped, the steps per tick) is read from the vehicle's parameter record, and the
+# FMU's C functions are called by address (the intrinsics below emit the indirect call; the
+# FMI's C types on x86-64 and arm64: pointers, size_t and doubles in their registers, fmi2Boolean
+# an int, fmi3Boolean a C bool, passed as an int whose low byte is the bool).
+
+_I8P, _I32, _I64, _F64 = ir.IntType(8).as_pointer(), ir.IntType(32), ir.IntType(64), ir.DoubleType()
+
+
+def _c_call(context, builder, sig, args, kinds: str):
+    """Call the C function at address args[0] with args[1:], of the C kinds ``kinds`` (p:
+    pointer, n: size_t, d: double, i: int), returning an int32."""
+    ll = {"p": _I8P, "n": _I64, "d": _F64, "i": _I32}
+    vals = []
+    for k, v, ty in zip(kinds, args[1:], sig.args[1:]):
+        if k == "d":
+            vals.append(context.cast(builder, v, ty, types.float64))
         else:
-            step_call = "DOSTEP(inst, t, hs, True, fl, fl + 1, fl + 2, base + 8 * iu)"
-            set_call, get_call = "SET(inst, {vr}, 1, {val}, 1)", "GET(inst, {vr}, 1, {val}, 1)"
-        vr = self._vr.ctypes.data
-        ins = [("Tref", 0)] + ([("Tl", 1)] if self.has_load else []) + ([("Tb", 2)] if self.has_brake else [])
-        lines = []
-        for k, (var, _) in enumerate(ins):
-            lines.append(f"    X[iu] = {var}")
-            lines.append(f"    st = max(st, {set_call.format(vr=vr + 4 * k, val='base + 8 * iu')})")
-        n_in = len(ins)
-        outs = [X_W1, X_W2, X_TG] + ([X_TM] if len(self.vr_outputs) == 4 else [])
-        gets = "\n".join(f"    st = max(st, {get_call.format(vr=vr + 4 * (n_in + j), val=f'base + 8 * at(xb, {x}, W, i)')})"
-                         for j, x in enumerate(outs))  # fmt: skip
-        no_tm = "" if len(outs) == 4 else f"    X[at(xb, {X_TM}, W, i)] = Tref\n"
-        src = f"""
-def step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
-    ist = at(xb, {X_ST}, W, i)
-    if X[ist] >= {FMI_ERROR}:  # the FMU failed: it is not called again, its outputs are NaN
-        for j in range({X_U}):
+            v = context.cast(builder, v, ty, types.int64)
+            vals.append(builder.inttoptr(v, _I8P) if k == "p" else builder.trunc(v, _I32) if k == "i" else v)
+    fnty = ir.FunctionType(_I32, [ll[k] for k in kinds])
+    fn = builder.inttoptr(context.cast(builder, args[0], sig.args[0], types.int64), fnty.as_pointer())
+    return builder.call(fn, vals)
+
+
+def _typed(kinds: str, *tys):
+    """The intrinsic's signature and code: an int32 from the C function at tys[0]."""
+    if len(tys) != len(kinds) + 1 or not all(isinstance(t, (types.Integer, types.Float)) for t in tys):
+        return None
+    return types.int32(*tys), lambda context, builder, sig, args: _c_call(context, builder, sig, args, kinds)
+
+
+@intrinsic
+def _fmi2_values_c(typingctx, fn, inst, vr, nvr, value):
+    return _typed("ppnp", fn, inst, vr, nvr, value)
+
+
+@intrinsic
+def _fmi2_do_step_c(typingctx, fn, inst, t, h, no_prior):
+    return _typed("pddi", fn, inst, t, h, no_prior)
+
+
+@intrinsic
+def _fmi3_values_c(typingctx, fn, inst, vr, nvr, values, n_values):
+    return _typed("ppnpn", fn, inst, vr, nvr, values, n_values)
+
+
+@intrinsic
+def _fmi3_do_step_c(typingctx, fn, inst, t, h, no_prior, event, terminate, early, last_time):
+    return _typed("pddipppp", fn, inst, t, h, no_prior, event, terminate, early, last_time)
+
+
+def _c_python(kinds: str):
+    """The same call from Python (``NUMBA_DISABLE_JIT``, the interpreted loop)."""
+    ct = {"p": ctypes.c_void_p, "n": ctypes.c_size_t, "d": ctypes.c_double, "i": ctypes.c_int32}
+    proto = ctypes.CFUNCTYPE(ctypes.c_int32, *(ct[k] for k in kinds))
+
+    def call(fn, *args):
+        return proto(int(fn))(*(float(a) if k == "d" else int(a) for k, a in zip(kinds, args)))
+
+    return call
+
+
+#: fmi2SetReal / fmi2GetReal (instance, vr*, nvr, value*); fmi2DoStep (instance, t, h, noSetPrior);
+#: fmi3SetFloat64 / fmi3GetFloat64 (instance, vr*, nvr, values*, nValues); fmi3DoStep (instance,
+#: t, h, noSetPrior, eventHandlingNeeded*, terminateSimulation*, earlyReturn*, lastSuccessfulTime*)
+if numba.config.DISABLE_JIT:
+    _fmi2_values, _fmi2_do_step, _fmi3_values, _fmi3_do_step = map(_c_python, ("ppnp", "pddi", "ppnpn", "pddipppp"))
+else:
+    _fmi2_values, _fmi2_do_step, _fmi3_values, _fmi3_do_step = _fmi2_values_c, _fmi2_do_step_c, _fmi3_values_c, _fmi3_do_step_c
+
+@njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)
+def _values(fmi3, fn, inst, vr, value):
+    """Set or get one real value (``fn``: the FMU's set or get) at address ``value``."""
+    if fmi3:
+        return _fmi3_values(fn, inst, vr, 1, value, 1)
+    return _fmi2_values(fn, inst, vr, 1, value)
+
+
+@njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)
+def fmu_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
+    """One tick of the FMU of lane i: its inputs set, ``steps_per_tick`` doSteps, its outputs
+    read into the plant state (NaN from the first failed step on: the FMU is not called again)."""
+    ist = at(xb, X_ST, W, i)
+    if X[ist] >= FMI_ERROR:
+        for j in range(X_U):
             X[at(xb, j, W, i)] = np.nan
         return
-    inst = np.uint64(np.int64(P[at(pb, {N_BASE}, W, i)]))
-    base = X.ctypes.data
-    fl = {self._flags.ctypes.data}
-    iu = at(xb, {X_U}, W, i)
-    it = at(xb, {X_T}, W, i)
+    inst = np.int64(P[at(pb, P_INST, W, i)])
+    fset = np.int64(P[at(pb, P_SET, W, i)])
+    fget = np.int64(P[at(pb, P_GET, W, i)])
+    fstep = np.int64(P[at(pb, P_STEP, W, i)])
+    vr = np.int64(P[at(pb, P_VR, W, i)])
+    fl = np.int64(P[at(pb, P_FLAGS, W, i)])
+    fmi3 = P[at(pb, P_FMI3, W, i)] != 0.0
+    n_out = np.int64(P[at(pb, P_NOUT, W, i)])
+    steps = np.int64(P[at(pb, P_STEPS, W, i)])
+    base = np.int64(X.ctypes.data)
+    iu = at(xb, X_U, W, i)
+    it = at(xb, X_T, W, i)
+    scratch = base + 8 * np.int64(iu)
     st = 0
-{chr(10).join(lines)}
+    # the inputs in the order of vr_inputs: the torque, then the load and the brake if mapped
+    X[iu] = Tref
+    st = max(st, _values(fmi3, fset, inst, vr, scratch))
+    k = 1
+    if P[at(pb, P_HAS_LOAD, W, i)] != 0.0:
+        X[iu] = Tl
+        st = max(st, _values(fmi3, fset, inst, vr + 4 * k, scratch))
+        k += 1
+    if P[at(pb, P_HAS_BRAKE, W, i)] != 0.0:
+        X[iu] = Tb
+        st = max(st, _values(fmi3, fset, inst, vr + 4 * k, scratch))
+        k += 1
     t = X[it]
-    hs = h / {self.cfg.steps_per_tick}
-    for s in range({self.cfg.steps_per_tick}):
-        st = max(st, {step_call})
-        if st >= {FMI_ERROR}:
+    hs = h / steps
+    for s in range(steps):
+        if fmi3:
+            st = max(st, _fmi3_do_step(fstep, inst, t, hs, 1, fl, fl + 1, fl + 2, scratch))
+        else:
+            st = max(st, _fmi2_do_step(fstep, inst, t, hs, 1))
+        if st >= FMI_ERROR:
             break
         t = t + hs
     X[it] = t
-    if st < {FMI_ERROR}:
-{chr(10).join("    " + g for g in gets.splitlines())}
-{("    " + no_tm) if no_tm else ""}
+    if st < FMI_ERROR:
+        # the outputs in the order of vr_outputs: w1, w2, T_gear (, T_mot), the state's first fields
+        for j in range(n_out):
+            st = max(st, _values(fmi3, fget, inst, vr + 4 * (k + j), base + 8 * np.int64(at(xb, j, W, i))))
+        if n_out == 3:
+            X[at(xb, X_TM, W, i)] = Tref
     X[ist] = max(X[ist], float(st))
 
 
-def outputs(P, pb, X, xb, W, i, Tl, Tb):
-    # the load is what was fed to the FMU (an FMU without load inputs keeps its load to itself)
-    return X[at(xb, {X_TG}, W, i)], {"Tl" if self.has_load else "0.0"} + {"Tb" if self.has_brake else "0.0"}, X[at(xb, {X_TM}, W, i)]
-
-
-def recorded(X, xb, W, i):
-    return np.nan, np.nan
-"""
-        ns = {"at": at, "np": np, "SET": SET, "GET": GET, "DOSTEP": DOSTEP}
-        exec(compile(src, f"<sim.fmu kernels of {self.path.name}>", "exec"), ns)
-        opts = dict(error_model="numpy", _nrt=False, no_cpython_wrapper=True)
-        return Kernels(*(njit(**opts)(ns[f]) for f in ("step", "outputs", "recorded")))
+@njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)
+def fmu_outputs(P, pb, X, xb, W, i, Tl, Tb):
+    """(T_gear, T_load, T_mot): the load is what was fed to the FMU (an FMU without load
+    inputs keeps its load to itself)."""
+    load = Tl if P[at(pb, P_HAS_LOAD, W, i)] != 0.0 else 0.0
+    brake = Tb if P[at(pb, P_HAS_BRAKE, W, i)] != 0.0 else 0.0
+    return X[at(xb, X_TG, W, i)], load + brake, X[at(xb, X_TM, W, i)]
 
 
 class FmuInstances:

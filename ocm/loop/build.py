@@ -161,7 +161,8 @@ def make_closed_loop(
         rows[i, PARAM_LAYOUT["plant"].offset : OP_PLANT + len(PLANT_FIELDS)] = plant_record(p, timing)
         rows[i, OP_SENS : OP_SENS + len(SENSOR_FIELDS)] = sensor_record(sensors, timing, keys[i])
         if fmu is not None:
-            rows[i, OP_PLANT + N_BASE] = float(fmu.addresses[i])
+            rec = plant_model.param_row(fmu.addresses[i])
+            rows[i, OP_PLANT + N_BASE : OP_PLANT + N_BASE + len(rec)] = rec
         if isinstance(c, ParameterSet):
             rec = rt_record(c)
             rows[i, OP_RT0 : OP_RT0 + len(RT_FIELDS)] = rec

@@ -18,6 +18,7 @@ from ocm.loop.layout import (CONTROLLERS, CTRL_RT, CTRL_SEED, F_FAULTS, F_FULL_L
                              G_W2, G_W2M, G_W2NEW, G_W2V, G_W3, I_J, I_L, I_N, I_NOBS, I_NRING, I_NSUB, I_PF, I_TIMEOUT, NP, NW, OP_CTRL,
                              OP_PLANT, OP_RT0, OP_RT1, OP_SENS, OS_CTRL, OS_PLANT, OS_RT0, OS_RT1, OS_RTX, OS_SENS, OS_SIG,
                              OS_STAT, RT_W1H, RTX_ACTIVE, SEED_W1H)  # fmt: skip
+from sim.fmu import fmu_outputs, fmu_step
 from sim.layout import at
 from sim.plant import C0 as LOAD_C0
 from sim.plant import extended_outputs_kernel, extended_step_kernel, two_mass_outputs, two_mass_step
@@ -73,8 +74,8 @@ def _ol_realtime_step(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay
 
 
 # A user plant's kernels (sim.userplant): the loop's code compiled again with these names bound
-# to the model's kernels (:func:`user_runners`). The built-in models never reach them (the
-# branches on the literal ``model`` are pruned); the bodies here only keep the names typed.
+# to the model's kernels (:func:`user_runners`). The built-in models and FMUs never reach them
+# (the branches on the literal ``model`` are pruned); the bodies here only keep the names typed.
 @njit(cache=True, no_cpython_wrapper=True)
 def _user_outputs(P, pb, X, xb, W, i, T_load_in, T_brake):
     return 0.0, 0.0, 0.0
@@ -169,8 +170,10 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
                     T_gear, T_load, T_mot = two_mass_outputs(P, pp, S, sp, W, i, T_load_in, T_brake, full)
                 elif model == 1:
                     T_gear, T_load, T_mot = extended_outputs_kernel(P, pp, S, sp, W, i, T_load_in, T_brake)
-                else:
+                elif model == 2:
                     T_gear, T_load, T_mot = _user_outputs(P, pp, S, sp, W, i, T_load_in, T_brake)
+                else:
+                    T_gear, T_load, T_mot = fmu_outputs(P, pp, S, sp, W, i, T_load_in, T_brake)
                 w1 = S[at(sp, 0, W, i)]
                 w2 = S[at(sp, 1, W, i)]
                 w1_meas, w2_meas, w2_valid, T_mot_est, T_load_meas, w2_age, w2_new = sense(
@@ -214,6 +217,9 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
                         dph, w3 = _user_recorded(S, sp, W, i)
                         S[at(sg, G_DPHI, W, i)] = dph
                         S[at(sg, G_W3, W, i)] = w3
+                    elif model == 3:  # an FMU's twist and third mass are its own
+                        S[at(sg, G_DPHI, W, i)] = np.nan
+                        S[at(sg, G_W3, W, i)] = np.nan
                     else:
                         S[at(sg, G_DPHI, W, i)] = S[at(sp, 2, W, i)]
                         S[at(sg, G_W3, W, i)] = S[at(sp, 5, W, i)]
@@ -226,8 +232,10 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
                         two_mass_step(P, pp, S, sp, W, i, T_ref, T_load_in, T_brake, h, full)
                     elif model == 1:
                         extended_step_kernel(P, pp, S, sp, W, i, T_ref, T_load_in, T_brake, h)
-                    else:
+                    elif model == 2:
                         _user_step(P, pp, S, sp, W, i, T_ref, T_load_in, T_brake, h)
+                    else:
+                        fmu_step(P, pp, S, sp, W, i, T_ref, T_load_in, T_brake, h)
             if rec_now:
                 _record(REC, S, sg, sel, j_rec, g0 + t * W, W)
         wslot, s_nj, rslot_nj, fph = next_counters(wslot, s_nj, rslot_nj, fph, kk, N, Pf, L)
@@ -297,11 +305,11 @@ _ENTRY_POINTS: dict[tuple, object] = {}
 def user_runners(model) -> tuple:
     """(run_tiles, run_batch) for a user plant: the same code as :func:`run_tiles` and
     :func:`run_batch`, its plant names bound to the model's kernels. Compiled once per model
-    and process (numba cannot cache a function that calls a user's function)."""
-    from sim.fmu import FmuPlant
+    and process (numba cannot cache a function that calls a user's function). (An FMU runs in
+    :func:`run_tiles` itself: its kernels are one cached code for every FMU, ``sim.fmu``.)"""
     from sim.userplant import kernels
 
-    k = model.kernels if isinstance(model, FmuPlant) else kernels(model)
+    k = kernels(model)
 
     def rebind(f, **names):
         g = dict(f.py_func.__globals__, **names)

@@ -72,7 +72,8 @@ def advance(
     args = (WS, SR, CR, loop.drive.record, k0, n, loop.ints, loop.ts, REC, sel, rec_every, first)
     literals = (loop.W, loop.model, loop.ctrl, loop.features)
     typed = (loop.drive.record, loop.ints, sel, k0, n)  # the rest: float64 arrays made here, ts a float
-    tiles_fn, batch_fn = (run_tiles, run_batch) if loop.plant_model is None else user_runners(loop.plant_model)
+    tiles_fn, batch_fn = (run_tiles, run_batch) if loop.fmu is not None or loop.plant_model is None \
+        else user_runners(loop.plant_model)  # fmt: skip
     if loop.n_threads > 1:
         call_specialised(batch_fn, literals, args + (loop.n_threads,), typed)
     else:

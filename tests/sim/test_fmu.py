@@ -177,3 +177,46 @@ def test_fmu_is_loaded_once_per_content(fmus, tmp_path):
     a = load_fmu(fmu_plant(fmus["two_mass", "2.0"], plant, timing))
     assert load_fmu(fmu_plant(fmus["two_mass", "2.0"], plant, timing)) is a
     assert load_fmu(fmu_plant(fmus["two_mass", "2.0"], plant, timing, d=0.1)) is not a
+
+
+_CACHED_RUN = """
+import json, sys
+import numpy as np
+from ocm import loop as lp
+from ocm.evaluate.paper import paper_drive, paper_setup
+from ocm.loop.kernel import run_tiles
+from tests.sim.test_fmu import fmu_plant
+plant, sensors, timing = paper_setup()
+extra = json.loads(sys.argv[2])
+res = lp.simulate(lp.make_closed_loop(fmu_plant(sys.argv[1], plant, timing, **extra), sensors, timing, paper_drive(0.5), None),
+                  record=("T_gear_Nm",))
+s = run_tiles.stats
+print(json.dumps({"hits": sum(s.cache_hits.values()), "misses": sum(s.cache_misses.values()),
+                  "T_gear": float(np.abs(res.signals["T_gear_Nm"]).sum())}))
+"""
+
+
+def test_every_fmu_runs_on_the_loops_cached_code(fmus, tmp_path):
+    """The FMU kernels are one code for every FMU (their functions called by the addresses in
+    the parameter bank): a process that runs an FMU after another process ran a different one
+    (another FMI version, another model, other outputs) compiles nothing, it loads the loop
+    from numba's cache; and it gives what the same FMU gives in this process."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+
+    def run(path, **extra):
+        p = subprocess.run([sys.executable, "-c", _CACHED_RUN, str(path), json.dumps(extra)], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=600)  # fmt: skip
+        assert p.returncode == 0, p.stderr[-3000:]
+        return json.loads(p.stdout.strip().splitlines()[-1])
+
+    run(fmus["two_mass", "2.0"])
+    second = run(fmus["three_mass", "3.0"], J2=0.1, J3=1.6667)
+    assert second["misses"] == 0 and second["hits"] >= 1, second
+    plant, sensors, timing = paper_setup()
+    here = lp.simulate(lp.make_closed_loop(fmu_plant(fmus["three_mass", "3.0"], plant, timing, J2=0.1, J3=1.6667), sensors,
+                                           timing, paper_drive(0.5), None), record=("T_gear_Nm",))  # fmt: skip
+    assert second["T_gear"] == float(np.abs(here.signals["T_gear_Nm"]).sum()) > 0.0
