@@ -25,8 +25,10 @@ A :class:`PlantModel` is the protocol:
 
 The loop integrates ``derivatives`` with the built-in models' scheme (RK4, ``rk4_substeps``
 per tick, inputs held over the tick). The kernels that read the model's fields from the loop's
-banks are generated for the model's sizes and compiled with it (per process: a compiled
-function that calls a user's function cannot be cached by numba).
+banks are generated for the model's sizes (:func:`kernel_source`); the loop's runners with them
+are a module written for the model and cached by numba (:func:`ocm.loop.kernel.user_runners`),
+or, for a model whose functions are not importable by name, compiled in each process
+(:func:`kernels`).
 """
 
 from __future__ import annotations
@@ -181,9 +183,9 @@ def _tuple(items: list[str]) -> str:
     return "(" + ", ".join(items) + ",)"
 
 
-@functools.cache  # per model object (PlantModel hashes by identity)
-def kernels(m: PlantModel) -> Kernels:
-    """The model's bank kernels (generated and compiled lazily, once per model and process)."""
+def kernel_source(m: PlantModel) -> str:
+    """The source of the model's bank kernels ``step``, ``outputs`` and ``recorded``, generated
+    for its sizes; it names the model's functions ``deriv`` and ``outs`` (and ``at``, ``np``)."""
     n, q = len(m.state_fields), len(m.param_fields)
     p = _tuple([f"P[at(pb, {N_BASE + j}, W, i)]" for j in range(q)])
     x = _tuple([f"X[at(xb, {j}, W, i)]" for j in range(n)])
@@ -198,7 +200,7 @@ def kernels(m: PlantModel) -> Kernels:
     rec = ", ".join(
         f"X[at(xb, {m.state_fields.index(f)}, W, i)]" if f in m.state_fields else "np.nan" for f in ("dphi", "w3")
     )
-    src = f"""
+    return f"""
 def step(P, pb, X, xb, W, i, Tref, Tl, Tb, h):
     p = {p}
     x = {x}
@@ -219,7 +221,15 @@ def outputs(P, pb, X, xb, W, i, Tl, Tb):
 def recorded(X, xb, W, i):
     return {rec}
 """
+
+
+#: numba's options of the model's bank kernels
+KERNEL_OPTIONS = dict(error_model="numpy", _nrt=False, no_cpython_wrapper=True)
+
+
+@functools.cache  # per model object (PlantModel hashes by identity)
+def kernels(m: PlantModel) -> Kernels:
+    """The model's bank kernels (generated and compiled lazily, once per model and process)."""
     ns: dict = {"at": at, "np": np, "deriv": m.derivatives, "outs": m.outputs}
-    exec(compile(src, f"<sim.userplant kernels of {m.name}>", "exec"), ns)
-    opts = dict(error_model="numpy", _nrt=False, no_cpython_wrapper=True)
-    return Kernels(*(njit(**opts)(ns[f]) for f in ("step", "outputs", "recorded")))
+    exec(compile(kernel_source(m), f"<sim.userplant kernels of {m.name}>", "exec"), ns)
+    return Kernels(*(njit(**KERNEL_OPTIONS)(ns[f]) for f in ("step", "outputs", "recorded")))

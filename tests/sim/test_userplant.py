@@ -2,6 +2,7 @@
 runs inside the compiled closed loop with the built-in models' bits, chunked and batched like
 them; the shipped three-mass example keeps its physics; every broken model is named."""
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -302,3 +303,55 @@ def test_plant_config_user_section_rules():
         PlantConfig(user={"model": "a:b"})
     with pytest.raises(ValueError, match="pattern"):
         PlantConfig(model="user", user={"model": "not a spec"})
+
+
+_CACHED_RUN = """
+import json, sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from ocm import loop as lp
+from ocm.loop.kernel import user_runners
+from sim.config import TimingConfig
+from sim.userplant import resolve
+from tests.sim.test_userplant import DRIVE, NOISY, _plant
+plant = _plant("user")
+res = lp.simulate(lp.make_closed_loop(plant, NOISY, TimingConfig(), DRIVE))
+tiles = user_runners(resolve(plant))[0]
+print(json.dumps({"module": tiles.py_func.__module__, "hits": sum(tiles.stats.cache_hits.values()),
+                  "misses": sum(tiles.stats.cache_misses.values()), "S": res.state.S.tobytes().hex()}))
+"""
+
+
+def test_a_user_plant_runs_on_cached_code_in_the_next_process(user_module, tmp_path):
+    """The loop's runners for a user plant are a module generated for it and cached by numba:
+    a second process compiles nothing and gives the bits of the first; a model whose functions
+    are not importable by name (made in a function) still runs, compiled in the process, with
+    the same bits."""
+    import os
+
+    from numba import njit
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    folder = str(Path(user_module.__file__).parent)
+
+    def run():
+        p = subprocess.run([sys.executable, "-c", _CACHED_RUN, folder], cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=600)  # fmt: skip
+        assert p.returncode == 0, p.stderr[-3000:]
+        return json.loads(p.stdout.strip().splitlines()[-1])
+
+    first, second = run(), run()
+    assert second["misses"] == 0 and second["hits"] >= 1, second
+    assert second["module"].startswith("ocm_user_plant_") and second["S"] == first["S"]
+    here = lp.simulate(lp.make_closed_loop(_plant("user"), NOISY, TimingConfig(), DRIVE))
+    assert here.state.S.tobytes().hex() == first["S"]
+    # made in a function: not importable by its name, so the loop compiles it in this process
+    from ocm.loop.kernel import user_runners
+
+    deriv, outs = user_module.deriv, user_module.outs
+    user_module.local = PlantModel(user_module.two_mass.state_fields, user_module.FIELDS,
+                                   njit(lambda p, x, a, b, c: deriv(p, x, a, b, c)), njit(lambda p, x, a, b: outs(p, x, a, b)),
+                                   parameters=user_module.params, name="local")  # fmt: skip
+    assert user_runners(user_module.local)[0].py_func.__module__ == "ocm.loop.kernel"
+    there = lp.simulate(lp.make_closed_loop(_plant("user", "my_plants:local"), NOISY, TimingConfig(), DRIVE))
+    assert np.array_equal(there.state.S, here.state.S)
