@@ -5,10 +5,9 @@ FMPy reads and checks the model description, unpacks the FMU and runs the life c
 instance (instantiate, initialise with the start values, reset, free). The ticks do not go
 through FMPy's convenience calls (ctypes arrays made on every call, about 20 us a step): the
 loop's kernels call the FMU's own ``SetReal``/``SetFloat64``, ``DoStep`` and
-``GetReal``/``GetFloat64`` by their addresses from compiled code, on value references and
-values that live in the loop's banks, so a tick
-costs the FMU's own work and a few nanoseconds (``benchmarks/fmu.py`` measures it against an
-empty FMU).
+``GetReal``/``GetFloat64`` by their addresses from compiled code, with the value references
+and values at addresses the loop's banks hold, so a tick costs the FMU's own work and a few
+nanoseconds (``benchmarks/fmu.py`` measures it against an empty FMU).
 
 The plant section of the loop's parameters holds, per vehicle, after the two-mass fields, the
 FMU's instance and functions, the value references and what differs between FMUs
@@ -94,7 +93,7 @@ class FmuPlant:
     param_fields: tuple[str, ...] = PARAM_FIELDS
 
     def __post_init__(self):
-        self._vr = np.array(self.vr_inputs + self.vr_outputs, dtype=np.uint32)  # kept alive: its address is compiled in
+        self._vr = np.array(self.vr_inputs + self.vr_outputs, dtype=np.uint32)  # kept alive: its address is in the bank
         self._flags = np.zeros(4, dtype=np.uint8)
         self._lib = None
         self._finalizer = weakref.finalize(self, shutil.rmtree, self.unzip_dir, True)
@@ -185,9 +184,9 @@ def _bank_address(a, what: str) -> int:
 # One code for every FMU, cached by numba like the built-in models' kernels: what differs
 # between FMUs (the library's functions, the instance, the value references, the FMI version,
 # the inputs mapped, the steps per tick) is read from the vehicle's parameter record, and the
-# FMU's C functions are called by address (the intrinsics below emit the indirect call; the
-# FMI's C types on x86-64 and arm64: pointers, size_t and doubles in their registers, fmi2Boolean
-# an int, fmi3Boolean a C bool, passed as an int whose low byte is the bool).
+# FMU's C functions are called by address (the intrinsics below emit the indirect call with
+# the FMI's C types: pointers, size_t, doubles and ints as such; fmi3Boolean, a C bool, passed
+# as an int of value 0 or 1, which the 64-bit calling conventions pass in the same register).
 
 _I8P, _I32, _I64, _F64 = ir.IntType(8).as_pointer(), ir.IntType(32), ir.IntType(64), ir.DoubleType()
 
