@@ -16,7 +16,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, Callable, Sequence
 
-__all__ = ["PluginError", "import_plugin_module", "load_object", "load_callable"]
+__all__ = ["PluginError", "import_plugin_module", "exec_spec", "load_object", "load_callable"]
 
 
 class PluginError(ValueError):
@@ -34,15 +34,22 @@ def import_plugin_module(name: str, search_path: Sequence[str | Path] = ()) -> M
         for folder in search_path:
             spec = importlib.machinery.PathFinder.find_spec(top, [str(folder)])
             if spec is not None and spec.loader is not None:
-                module = importlib.util.module_from_spec(spec)
-                sys.modules[top] = module
-                try:
-                    spec.loader.exec_module(module)
-                except BaseException:
-                    del sys.modules[top]
-                    raise
+                exec_spec(spec, top)
                 break
     return importlib.import_module(name)
+
+
+def exec_spec(spec, name: str) -> ModuleType:
+    """The module of the import ``spec`` executed as ``name`` of ``sys.modules`` (taken out of
+    it again if it fails)."""
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
 
 
 def load_object(spec: str, what: str, form: str = "package.module:name", search_path: Sequence[str | Path] = ()) -> Any:

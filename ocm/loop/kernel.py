@@ -378,6 +378,7 @@ def _generated_runners(model):
     import inspect
     import sys
 
+    from sim.plugins import exec_spec
     from sim.userplant import kernel_source
 
     if numba.config.DISABLE_JIT or not getattr(numba.config, "CACHE_DIR", None):
@@ -406,12 +407,5 @@ def _generated_runners(model):
             os.replace(tmp, path)  # whole or not at all: another process may write the same file
         except OSError:  # a cache folder we cannot write: compiled in this process, as numba would
             return None
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    try:
-        spec.loader.exec_module(mod)
-    except Exception:
-        del sys.modules[name]
-        raise
+    mod = exec_spec(importlib.util.spec_from_file_location(name, path), name)
     return mod.run_tiles, mod.run_batch
