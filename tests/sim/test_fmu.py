@@ -220,3 +220,46 @@ def test_every_fmu_runs_on_the_loops_cached_code(fmus, tmp_path):
     here = lp.simulate(lp.make_closed_loop(fmu_plant(fmus["three_mass", "3.0"], plant, timing, J2=0.1, J3=1.6667), sensors,
                                            timing, paper_drive(0.5), None), record=("T_gear_Nm",))  # fmt: skip
     assert second["T_gear"] == float(np.abs(here.signals["T_gear_Nm"]).sum()) > 0.0
+
+
+@pytest.mark.parametrize("version", ["2.0", "3.0"])
+def test_the_kernel_steps_an_fmu_as_fmpy_does_with_fewer_inputs_and_outputs(fmus, version):
+    """An FMU mapped with the torque input alone (it keeps its own load), without a motor-torque
+    output and two FMU steps a tick: the loop's w1, w2 and shaft torque are what FMPy's own
+    calls give when they feed the same FMU the same torque demand, bit for bit (the kernel's
+    branches on what the parameter record says the FMU has: inputs, outputs, steps)."""
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi3 import FMU3Slave
+
+    plant, sensors, timing = paper_setup()
+    f = FmuConfig(path=str(fmus["two_mass", version]), torque_input="T_ref", motor_speed="w1", wheel_speed="w2",
+                  shaft_torque="T_gear", parameters=parameters_for(plant, timing), steps_per_tick=2)  # fmt: skip
+    fp = plant.model_copy(update={"model": "fmu", "fmu": f})
+    n = 1500
+    res = lp.simulate(lp.make_closed_loop(fp, sensors, timing, paper_drive(2.0), None), n=n,
+                      record=("T_ref_Nm", "w1_rad_s", "w2_rad_s", "T_gear_Nm", "T_mot_Nm"))  # fmt: skip
+    sig = {k: v[:, 0] for k, v in res.signals.items()}
+    # no motor-torque output: the demand the FMU stepped with stands for it (0 before the first step)
+    assert sig["T_mot_Nm"][0] == 0.0 and np.array_equal(sig["T_mot_Nm"][1:], sig["T_ref_Nm"][:-1])
+    model = load_fmu(fp)
+    cls = FMU2Slave if version == "2.0" else FMU3Slave
+    s = cls(guid=model.guid, unzipDirectory=model.unzip_dir, modelIdentifier=model.model_identifier, instanceName="fmpy")
+    s.instantiate()
+    try:
+        model.initialise(s)
+        vr_in, vr_out = list(model.vr_inputs), list(model.vr_outputs)
+        set_, get = (s.setReal, s.getReal) if version == "2.0" else (s.setFloat64, s.getFloat64)
+        out = np.empty((n, 3))
+        t, hs = 0.0, timing.sample_time_s / 2
+        for k in range(n):
+            out[k] = get(vr_out)
+            set_(vr_in, [float(sig["T_ref_Nm"][k])])
+            for _ in range(2):
+                s.doStep(currentCommunicationPoint=t, communicationStepSize=hs)
+                t = t + hs
+    finally:
+        s.terminate()
+        s.freeInstance()
+    assert np.abs(out[:, 2]).max() > 10.0  # the drive moves the shaft
+    for j, name in enumerate(("w1_rad_s", "w2_rad_s", "T_gear_Nm")):
+        assert np.array_equal(sig[name], out[:, j]), name
