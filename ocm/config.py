@@ -268,11 +268,17 @@ class ExperimentConfig(Model):
             raise ValueError('[nominal] is the two-mass design model; model = "fmu" belongs to [plant]')
         if self.plant.model != "fmu":
             return self
-        what = [k for k, v in (("[aging]", self.aging), ("[sweep]", self.sweep), ("[monte_carlo]", self.monte_carlo)) if v]
+        # a sweep or draw of [plant]'s own keys would change what the FMU does not read; the
+        # FMU's start values (plant.fmu.parameters.NAME) and the other sections may vary
+        paths = [*(self.sweep or {}), *(self.monte_carlo.parameters if self.monte_carlo else {})]
+        what = (["[aging]"] if self.aging else []) + [
+            f"{'[sweep]' if p in (self.sweep or {}) else '[monte_carlo]'} {p}" for p in paths
+            if p.startswith("plant.") and not p.startswith("plant.fmu.")]  # fmt: skip
         drifts = [s.name for s in self.scenario if s.drift]
         if what or drifts:
             raise ValueError(f"an FMU plant keeps its parameters inside the FMU: {', '.join(what + [f'drift in scenario {n!r}' for n in drifts])} "
-                             "would change [plant]'s keys, which the FMU does not read")  # fmt: skip
+                             "would change [plant]'s keys, which the FMU does not read (sweep or draw the FMU's own start "
+                             "values as plant.fmu.parameters.NAME)")  # fmt: skip
         return self
 
     @model_validator(mode="after")

@@ -263,3 +263,31 @@ def test_the_kernel_steps_an_fmu_as_fmpy_does_with_fewer_inputs_and_outputs(fmus
     assert np.abs(out[:, 2]).max() > 10.0  # the drive moves the shaft
     for j, name in enumerate(("w1_rad_s", "w2_rad_s", "T_gear_Nm")):
         assert np.array_equal(sig[name], out[:, j]), name
+
+
+def test_a_sweep_and_a_fleet_of_the_fmus_own_start_values(fmus):
+    """[sweep] and [monte_carlo] over the FMU's start values (plant.fmu.parameters.NAME) expand
+    into runs on other truths (the shaft half as stiff: its mode 1/sqrt 2 as high) with
+    the same design model, the two-mass keys; a sweep of [plant]'s own keys, which the FMU does
+    not read, is refused naming the path and what to sweep instead."""
+    import ocm
+    from ocm.config import ConfigError, parse_config
+    from ocm.jobs.fleet import expand
+
+    plant, sensors, timing = paper_setup()
+    base = {"plant": json.loads(fmu_plant(fmus["two_mass", "2.0"], plant, timing).model_dump_json()),
+            "sensors": sensors.model_dump(), "ocm": {"mode": "fixed"},
+            "scenario": [{"name": "tip", "duration_s": 2.0, "driver": {"kind": "steps", "points": [[0.0, 0.0], [0.5, 60.0]]}}]}  # fmt: skip
+    C = base["plant"]["fmu"]["parameters"]["C"]
+    runs = expand(parse_config(base | {"sweep": {"plant.fmu.parameters.C": [C, 0.5 * C]}}))
+    assert [r.config.plant.fmu.parameters["C"] for r in runs] == [C, 0.5 * C]
+    assert runs[0].config.plant.stiffness_Nm_per_rad == runs[1].config.plant.stiffness_Nm_per_rad == plant.stiffness_Nm_per_rad
+    s = [ocm.run(r.config).summary for r in runs]
+    assert s[0]["initial_set"] == s[1]["initial_set"] != "off"  # one design model, one design
+    f0 = [x["scenarios"]["tip"]["kpis"]["f0_hz"] for x in s]
+    assert 0.6 < f0[1] / f0[0] < 0.8  # the softer truth's mode (1/sqrt 2), measured on its shaft torque
+    drawn = expand(parse_config(base | {"monte_carlo": {"vehicles": 3, "parameters": {
+        "plant.fmu.parameters.J2": {"kind": "lognormal", "rel_std": 0.1}}}}))  # fmt: skip
+    assert len({r.config.plant.fmu.parameters["J2"] for r in drawn}) == 3
+    with pytest.raises(ConfigError, match=r"\[sweep\] plant\.J2_kgm2 would change \[plant\]'s keys.*plant\.fmu\.parameters\.NAME"):
+        parse_config(base | {"sweep": {"plant.J2_kgm2": [0.1, 0.2]}})
