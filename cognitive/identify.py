@@ -362,10 +362,12 @@ class _Problem:
         w1 = np.empty((W, S, L))
         w2 = np.empty((W, S, L))
         X0 = np.empty((W, S, N_STATE))
+        # the loads: the record's, or each segment's constant over its ticks (fill_inputs writes
+        # the same ticks every tile, the others stay 0)
+        Tl = np.repeat(self.Tl_rec[None, :], W, axis=0) if self.load_known else np.zeros((W, n))
         for t0 in range(0, len(xs), W):
             tile = xs[t0 : t0 + W]
             m = len(tile)
-            Tl = np.repeat(self.Tl_rec[None, :], W, axis=0) if self.load_known else np.zeros((W, n))
             rec = [self.fill_inputs(tile[min(i, m - 1)], X0[i], None if self.load_known else Tl[i])
                    for i in range(W)]  # (a short tile's free lanes repeat its last run)
             run_segments_lanes(np.column_stack(rec), X0, self.u, Tl, self.starts, L, self.kind,

@@ -214,24 +214,31 @@ def _typed(kinds: str, *tys):
     return types.int32(*tys), lambda context, builder, sig, args: _c_call(context, builder, sig, args, kinds)
 
 
+#: the C kinds of the calls: fmi2SetReal / fmi2GetReal (instance, vr*, nvr, value*); fmi2DoStep
+#: (instance, t, h, noSetPrior); fmi3SetFloat64 / fmi3GetFloat64 (instance, vr*, nvr, values*,
+#: nValues); fmi3DoStep (instance, t, h, noSetPrior, eventHandlingNeeded*, terminateSimulation*,
+#: earlyReturn*, lastSuccessfulTime*)
+_FMI2_VALUES, _FMI2_DO_STEP, _FMI3_VALUES, _FMI3_DO_STEP = "ppnp", "pddi", "ppnpn", "pddipppp"
+
+
 @intrinsic
 def _fmi2_values_c(typingctx, fn, inst, vr, nvr, value):
-    return _typed("ppnp", fn, inst, vr, nvr, value)
+    return _typed(_FMI2_VALUES, fn, inst, vr, nvr, value)
 
 
 @intrinsic
 def _fmi2_do_step_c(typingctx, fn, inst, t, h, no_prior):
-    return _typed("pddi", fn, inst, t, h, no_prior)
+    return _typed(_FMI2_DO_STEP, fn, inst, t, h, no_prior)
 
 
 @intrinsic
 def _fmi3_values_c(typingctx, fn, inst, vr, nvr, values, n_values):
-    return _typed("ppnpn", fn, inst, vr, nvr, values, n_values)
+    return _typed(_FMI3_VALUES, fn, inst, vr, nvr, values, n_values)
 
 
 @intrinsic
 def _fmi3_do_step_c(typingctx, fn, inst, t, h, no_prior, event, terminate, early, last_time):
-    return _typed("pddipppp", fn, inst, t, h, no_prior, event, terminate, early, last_time)
+    return _typed(_FMI3_DO_STEP, fn, inst, t, h, no_prior, event, terminate, early, last_time)
 
 
 def _c_python(kinds: str):
@@ -245,13 +252,12 @@ def _c_python(kinds: str):
     return call
 
 
-#: fmi2SetReal / fmi2GetReal (instance, vr*, nvr, value*); fmi2DoStep (instance, t, h, noSetPrior);
-#: fmi3SetFloat64 / fmi3GetFloat64 (instance, vr*, nvr, values*, nValues); fmi3DoStep (instance,
-#: t, h, noSetPrior, eventHandlingNeeded*, terminateSimulation*, earlyReturn*, lastSuccessfulTime*)
 if numba.config.DISABLE_JIT:
-    _fmi2_values, _fmi2_do_step, _fmi3_values, _fmi3_do_step = map(_c_python, ("ppnp", "pddi", "ppnpn", "pddipppp"))
+    _fmi2_values, _fmi2_do_step, _fmi3_values, _fmi3_do_step = map(_c_python, (_FMI2_VALUES, _FMI2_DO_STEP, _FMI3_VALUES,
+                                                                               _FMI3_DO_STEP))  # fmt: skip
 else:
     _fmi2_values, _fmi2_do_step, _fmi3_values, _fmi3_do_step = _fmi2_values_c, _fmi2_do_step_c, _fmi3_values_c, _fmi3_do_step_c
+
 
 @njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)
 def _values(fmi3, fn, inst, vr, value):
@@ -333,10 +339,7 @@ class FmuInstances:
         self.plant, self.slaves, self.k = plant, slaves, 0
         self.addresses = []
         for s in slaves:
-            a = int(ctypes.cast(s.component, ctypes.c_void_p).value or 0)
-            if a == 0 or float(a) != a or a >= 2**53:
-                raise FmuError(f"{plant.path}: instance address {a:#x} cannot be held in the parameter bank")
-            self.addresses.append(a)
+            self.addresses.append(_bank_address(ctypes.cast(s.component, ctypes.c_void_p).value, f"{plant.path}: instance"))
         self._fin = weakref.finalize(self, FmuInstances._free_all, list(slaves))
 
     @staticmethod

@@ -12,6 +12,7 @@ from ocm.loop.build import ClosedLoop, LoopState, initial_state
 from ocm.loop.inspection import plant_state, stats
 from ocm.loop.kernel import call_specialised, run_batch, run_tiles, user_runners
 from ocm.loop.layout import NP, NS, NW, SIGNALS
+from sim.fields import MODELS
 from sim.fmu import STATE_FIELDS as FMU_STATE
 from sim.layout import n_tiles
 
@@ -72,8 +73,7 @@ def advance(
     args = (WS, SR, CR, loop.drive.record, k0, n, loop.ints, loop.ts, REC, sel, rec_every, first)
     literals = (loop.W, loop.model, loop.ctrl, loop.features)
     typed = (loop.drive.record, loop.ints, sel, k0, n)  # the rest: float64 arrays made here, ts a float
-    tiles_fn, batch_fn = (run_tiles, run_batch) if loop.fmu is not None or loop.plant_model is None \
-        else user_runners(loop.plant_model)  # fmt: skip
+    tiles_fn, batch_fn = user_runners(loop.plant_model) if loop.model == MODELS["user"] else (run_tiles, run_batch)
     if loop.n_threads > 1:
         call_specialised(batch_fn, literals, args + (loop.n_threads,), typed)
     else:
