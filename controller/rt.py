@@ -93,7 +93,7 @@ NRS = len(RT_SLOT_STATE)
 NRX = len(RT_XFADE_STATE)
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def _finite(x):
     return x - x == 0.0  # False for NaN and +-inf
 
@@ -116,7 +116,7 @@ def ring_length(n_delay: int, w2_jitter_samples: int = 0) -> int:
     return n_delay + w2_jitter_samples if n_delay > 0 else 1
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def ring_read_slot(oslot, n_delay, n_ring, w2new, w2age):
     """The ring slot of w2_hat at the age of this tick's comparison: ``n_delay`` ticks back, or,
     at the tick a frame arrives late (its age ``w2age`` above the delay, when known), the
@@ -129,7 +129,7 @@ def ring_read_slot(oslot, n_delay, n_ring, w2new, w2age):
     return j - n_ring if j >= n_ring else j
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def slot_step(P, pb, S, sb, R, rb, W, i, oslot, n_delay, n_ring, w1, w2m, w2v, w2new, w2age, Tmot):
     """One tick of one parameter slot for lane i: returns (T_ctrl of this slot, T_gear_hat)."""
     bad_in = not (_finite(w1) and _finite(Tmot))

@@ -254,7 +254,7 @@ def reset_baseline(st: MonitorState) -> MonitorState:
     return replace(st, x=x)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, forceinline=True)
 def _finite0(v):
     """numpy's nan_to_num: NaN to 0, infinities to the largest finite values."""
     if v != v:
@@ -297,7 +297,7 @@ def _band_gain(sos, zx, zd, x, d, energy, excitation, smooth, min_exc, valid):
     return gain, energy, excitation
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, forceinline=True)
 def _learn(X, i_sum, i_w, i_base, gain, n, due):
     """The running sum of a gain weighted by ticks since the last reset, and its baseline: the
     mean so far, fixed once ``due`` (long enough after the reset) if not learnt yet."""
@@ -308,7 +308,7 @@ def _learn(X, i_sum, i_w, i_base, gain, n, due):
         X[i_base] = max(X[i_sum] / X[i_w], 1e-12)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, forceinline=True)
 def _run(values, valid, use_valid, last, run):
     """Length of the run of exactly equal values at the end of ``values`` (those not ``valid``
     count as NaN when ``use_valid``), continuing the run of ``last`` from the previous period;

@@ -53,7 +53,7 @@ def identification_record(cfg: PlantConfig, timing: TimingConfig, input_kind: st
     return P
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def _step(P, X, u, Tl, k, kind, ts, substeps):
     """The tick k of an open-loop run on state X, in place: for kind 1 the motor states set to
     T_mot(k) and its slope to the next tick (first-order hold; the last tick held), then

@@ -300,8 +300,8 @@ def _nonlinear_load(c2, cc, slope, w):
     return c2 * w * abs(w) + _clip(w * slope, -cc, cc)
 
 
-# inlined (numba IR) into the RK4 stages: see sim.profiles._steps_eval
-@njit(cache=True, no_cpython_wrapper=True, inline="always")
+# inlined (by LLVM) into the RK4 stages: see sim.profiles._steps_eval
+@njit(cache=True, no_cpython_wrapper=True, forceinline=True)
 def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, Tm, dTm, Tref, Tl, W, full):
     T = gear_torque(phi, w1 - w2, C, d, phiB, W)
     dw2 = T - Tl - c1 * w2
@@ -316,7 +316,7 @@ def _tm_deriv(C, d, phiB, c1, c2, cc, slope2, wm2, zw2, ij1, ij2, w1, w2, phi, T
     )
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h, full=True):
     """One RK4 step of length h of the two-mass model for lane i, in place on X.
 
@@ -363,7 +363,7 @@ def two_mass_step(P, pb, X, xb, W, i, Tref, Tl, Tb, h, full=True):
     X[at(xb, DTM, W, i)] = x4 + h6 * (a4 + 2.0 * b4 + 2.0 * e4 + f4)
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def two_mass_outputs(P, pb, X, xb, W, i, Tl, Tb, full=True):
     """(T_gear, T_load, T_mot) of lane i at the current state; T_load = everything resisting w2."""
     w1 = X[at(xb, W1, W, i)]
@@ -414,7 +414,7 @@ def _axpy8(x, a, k):
     )  # fmt: skip
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def _ext_params(P, pb, W, i):
     return (
         P[at(pb, C_, W, i)], P[at(pb, C3, W, i)], P[at(pb, D_, W, i)], P[at(pb, DHC, W, i)],

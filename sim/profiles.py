@@ -207,11 +207,14 @@ def _make_drive(cfg: DriveConfig, ts: float) -> Drive:
     return Drive(cfg, ts, record)
 
 
-# the drive's helpers and the RK4 derivative are inlined into their callers (numba IR): a call
-# between compiled functions passes each array as its seven fields and spills the caller's
-# registers, which cost the loop's tick more than a sine (SPEC workload 97 -> 83 ns a tick; the
-# same bits: no floating-point operation changes; the compile time the same)
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, inline="always")
+# the drive's helpers and the RK4 derivative are inlined into their callers: a call between
+# compiled functions passes each array as its seven fields and spills the caller's registers,
+# which cost the loop's tick more than a sine (SPEC workload 97 -> 83 ns a tick; the same bits:
+# no floating-point operation changes). Inlined by LLVM (``forceinline``: the function is
+# compiled once and marked alwaysinline), not in numba's IR (``inline="always"``), which types
+# the callee's body again at each call site of each loop variant: a loop's first compile
+# 24.5 -> 14.2 s (tests/ocm/determinism_probe.py's loop), the same bits and speed
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, forceinline=True)
 def _steps_eval(D, off, n, stepwise, t):
     """Piecewise-linear (or, stepwise, last-at-or-before) value of breakpoints (t_i, v_i) at t."""
     if t <= D[off]:
@@ -235,7 +238,7 @@ def _steps_eval(D, off, n, stepwise, t):
     return v0 + (v1 - v0) * (t - t0) / (t1 - t0) if t1 > t0 else v1
 
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, inline="always")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, forceinline=True)
 def _multisine_eval(D, off, n, t):
     s = 0.0
     for j in range(n):

@@ -146,7 +146,7 @@ def _quantise(x, q, iq):
     return q * np.floor(x * iq + 0.5) if q != 0.0 else x
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def can_transfer(P, pb, S, sb, R, rb, W, i, k, w2, wslot, s_nj, rslot_nj, N, J, Pf, L, jitter, noise):
     """CAN at tick k for lane i: send the frame of w2(k), fetch the candidate frame to receive.
 
@@ -175,7 +175,7 @@ def can_transfer(P, pb, S, sb, R, rb, W, i, k, w2, wslot, s_nj, rslot_nj, N, J, 
     S[at(sb, CAND_VALUE, W, i)] = R[at(rb, rslot, W, i)]
 
 
-@njit(inline="always")
+@njit(forceinline=True)
 def sense(P, pb, S, sb, W, i, k, w1, Tm, TL, timeout, noise, faults=True):
     """Sample lane i's sensors at tick k (after :func:`can_transfer`) from x_k's values.
 

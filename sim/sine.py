@@ -43,7 +43,7 @@ _C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015
 _C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
 
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, inline="always")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, forceinline=True)
 def sin_kernel(x):
     """sin(x) for |x| < :data:`KERNEL_LIMIT`, branch-free (selects only)."""
     n = math.floor(x * _INV_PIO2 + 0.5)  # the nearest quadrant
@@ -56,7 +56,7 @@ def sin_kernel(x):
     return -v if q >= 2.0 else v
 
 
-@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, inline="always")
+@njit(cache=True, error_model="numpy", no_cpython_wrapper=True, forceinline=True)
 def sin_fast(x):
     """sin(x) for any x: :func:`sin_kernel` below :data:`KERNEL_LIMIT`, ``math.sin`` beyond."""
     if abs(x) < KERNEL_LIMIT:

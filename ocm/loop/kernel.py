@@ -45,7 +45,7 @@ def realtime_step(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, n_
     return T_drv, 0.0, 0.0
 
 
-@overload(realtime_step, inline="always")
+@overload(realtime_step, jit_options={"forceinline": True})
 def _ol_realtime_step(ctrl, P, S, CR, tb, ring0, ring1, W, i, ring_slot, n_delay, n_ring, w1_meas, w2_meas, w2_valid,
                       w2_new, w2_age, T_mot_est, T_drv):  # fmt: skip
     if not isinstance(ctrl, numba.types.IntegerLiteral):
