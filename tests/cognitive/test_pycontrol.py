@@ -15,6 +15,9 @@ from cognitive import linear as lin
 from cognitive.design.frequency import gear_torque_row, loop_margins
 from ocm.evaluate.paper import paper_setup
 
+# the module on one xdist worker: its module fixtures (designs, runs) are built once, not on each worker
+pytestmark = pytest.mark.xdist_group("pycontrol")
+
 
 @pytest.fixture(scope="module", params=[(7.0, 10), (20.0, 5)])
 def designed(request):

@@ -19,7 +19,9 @@ from ocm.store.tables import read_table
 from ocm.report import write_report
 from ocm.store.events import read_events
 
-pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
+# the module's fixtures run lives, designs or user-plant compiles; the module on one xdist worker,
+# so that they are built once, not on each worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("experiment")]
 
 PLANT = {"J1_kgm2": 0.1, "J2_kgm2": 0.1, "stiffness_Nm_per_rad": 183.08, "backlash_half_width_rad": 0.02,
          "load": {"kind": "road"}}  # fmt: skip

@@ -15,7 +15,9 @@ from reflective.gate import Candidate, GateLimits
 from reflective.monitor import MonitorConfig
 from reflective.supervisor import Mode, Supervisor, SupervisorConfig
 
-pytestmark = pytest.mark.slow  # the module's fixtures run lives, designs or user-plant compiles
+# the module's fixtures run lives, designs or user-plant compiles; the module on one xdist worker,
+# so that they are built once, not on each worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("runner")]
 
 TS = 0.001
 

@@ -14,6 +14,9 @@ from ocm.layers.analysis import ModelAnalysis
 from reflective import gate
 from reflective.gate import Candidate, GateLimits, shadow_check, validate_dynamic, validate_static
 
+# the module on one xdist worker: its module fixtures (designs, runs) are built once, not on each worker
+pytestmark = pytest.mark.xdist_group("gate")
+
 TS, N = 0.001, 10
 
 

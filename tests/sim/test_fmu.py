@@ -21,6 +21,10 @@ from ocm.jobs.fmu_build import build_fmu, parameters_for
 from sim.config import FmuConfig
 from sim.fmu import FmuError, load_fmu
 
+# the module on one xdist worker: its module fixtures (FMUs built from C, a design) are built once,
+# not on each worker
+pytestmark = pytest.mark.xdist_group("fmu")
+
 ROOT = Path(__file__).resolve().parents[2]
 NAMES = ("T_gear_Nm", "w1_rad_s", "w2_rad_s", "T_mot_Nm", "w1_meas_rad_s")
 
