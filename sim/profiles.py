@@ -348,8 +348,9 @@ def _drive_at_py(D, k):
 #: for Python callers (tests, debugging; not cached, so it never shares a cache entry with the
 #: variant below); compiled code calls the variant below
 drive_at = njit(error_model="numpy")(_drive_at_py)
-#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-drive_at_kernel = njit(cache=True, error_model="numpy", no_cpython_wrapper=True)(_drive_at_py)
+#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python),
+#: inlined by LLVM into the loop (ocm.loop.kernel.run_tiles)
+drive_at_kernel = njit(cache=True, error_model="numpy", no_cpython_wrapper=True, forceinline=True)(_drive_at_py)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)

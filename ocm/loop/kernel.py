@@ -142,9 +142,9 @@ def run_tiles(W, model, ctrl, features, WS, SR, CR, D, k0, n, ints, ts, REC, sel
     rec_in = (rec_first - k0) if rec_every > 0 else -1  # ticks until the next recorded one
     j_rec = 0
     # the drive one tick ahead: its sines (a function of the tick alone) then run beside this
-    # tick's sensors, real-time step and RK4 instead of ahead of them on the tick's chain. A
-    # call, not inlined: inlined it was 3 % faster on the SPEC workload but made every
-    # specialisation of the loop compile 2 - 3 s longer (the suite compiles some 35)
+    # tick's sensors, real-time step and RK4 instead of ahead of them on the tick's chain.
+    # Inlined by LLVM (sim.profiles.drive_at_kernel): 2 % faster on the SPEC workload than a
+    # call; inlined in numba's IR it made every specialisation compile 2 - 3 s longer
     T_drv_n, T_brake_n, T_dist_n = drive_at_kernel(D, k0)
     for k in range(n):
         kk = k0 + k
