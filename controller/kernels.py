@@ -168,6 +168,7 @@ def _seed_step_py(P, pb, S, sb, R, rb, W, i, oslot, n_delay, w1, w2m, w2_valid, 
 #: for Python callers (tests, debugging; not cached, so it never shares a cache entry with the
 #: variant below); compiled code calls the variant below
 seed_step = njit(error_model="numpy")(_seed_step_py)
-#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-seed_step_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_seed_step_py)
+#: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python),
+#: inlined by LLVM into the loop's runners (``forceinline`` set here, as ``controller.rt.rt_step_kernel``)
+seed_step_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True, forceinline=True)(_seed_step_py)
 

@@ -223,8 +223,10 @@ def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, n_rin
     """One tick of the real-time layer for lane i; returns (T_ref, T_ctrl, T_gear_hat).
 
     Slot bases: parameters p0/p1, states s0/s1, rings r0/r1; ``sx`` the cross-fade state.
-    Compiled once as a function of its own (not inlined into every runner variant: it is
-    large, and the runners of the other controller kinds would compile it for nothing).
+    Typed and compiled once (``rt_step_kernel``) and inlined by LLVM into the loop's runners of
+    this controller kind only (``forceinline``, set here and not left to what a caller passes
+    down, so that whichever caller compiles it first, every runner gets the same code): the
+    runners of the other kinds never compile it.
     """
     other_active = S[lane_at(sx, ACTIVE, W, i)] != 0.0
     pa, sa, ra = (p1, s1, r1) if other_active else (p0, s0, r0)
@@ -260,7 +262,7 @@ def _rt_step_py(P, p0, p1, S, s0, s1, sx, R, r0, r1, W, i, oslot, n_delay, n_rin
 #: variant below); compiled code calls the variant below
 rt_step = njit(error_model="numpy")(_rt_step_py)
 #: compiled-only variant (no CPython wrapper: cheaper to compile; never call it from Python)
-rt_step_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True)(_rt_step_py)
+rt_step_kernel = njit(cache=True, error_model="numpy", _nrt=False, no_cpython_wrapper=True, forceinline=True)(_rt_step_py)
 
 
 # ---------------------------------------------------------------------------------------------
