@@ -559,21 +559,22 @@ def observation_flags(outs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 @njit(cache=True)
-def _periods_kernel(cv, sos, sosw, X, Z, Zf, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e, has_tref, c0, c1, c2, p, outs, Xs,
-                    Zs):  # fmt: skip
+def _periods_kernel(cv, sos, sosw, X, Z, w1, w2, w2v, Tm, Td, Tgh, Tref, e, has_e, has_tref, c0, c1, c2, p, outs, Xs, Zs):
     """:func:`monitor_kernel` over the periods j = 0 .. K-1 of ``p`` ticks of the signals
     (K = ``outs.shape[0]``), the state carried; period j's output in ``outs[j]``, the state after
-    it in ``Xs[j]`` and, flat, ``Zs[j]`` (``Zf``: Z's memory as one row). The states are copied
-    element by element: a slice assignment compiles numba's shape check, whose error message
-    compiled its string formatting, 3 s of this kernel's first compile."""
+    it in ``Xs[j]``, ``Zs[j]``. The states are copied element by element: a slice assignment
+    compiles numba's shape check, whose error message compiled its string formatting, 3 s of
+    this kernel's first compile."""
     for j in range(outs.shape[0]):
         a, b = j * p, (j + 1) * p
         monitor_kernel(cv, sos, sosw, X, Z, w1[a:b], w2[a:b], w2v[a:b], Tm[a:b], Td[a:b], Tgh[a:b],
                        Tref[a:b] if has_tref else Tref, e[a:b] if has_e else e, has_e, has_tref, c0, c1, c2, outs[j])  # fmt: skip
         for q in range(X.size):
             Xs[j, q] = X[q]
-        for q in range(Zf.size):
-            Zs[j, q] = Zf[q]
+        for f in range(Z.shape[0]):  # the filters' states: (filter, section, 2)
+            for q in range(Z.shape[1]):
+                for r in range(Z.shape[2]):
+                    Zs[j, f, q, r] = Z[f, q, r]
 
 
 def monitor_periods(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndarray], counters: dict[str, float],
@@ -595,8 +596,7 @@ def monitor_periods(cfg: MonitorConfig, st: MonitorState, sig: dict[str, np.ndar
     outs = np.empty((K, len(OUT_FIELDS)))
     Xs = np.empty((K, X.size))
     Zs = np.empty((K,) + Z.shape)
-    _periods_kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, Z.reshape(-1), *_inputs(sig, counters, n), np.int64(p),
-                    outs, Xs, Zs.reshape(K, Z.size))  # fmt: skip
+    _periods_kernel(_config_vector(cfg), st.sos, st.sos_wide, X, Z, *_inputs(sig, counters, n), np.int64(p), outs, Xs, Zs)
     return outs, Xs, Zs
 
 
