@@ -16,8 +16,9 @@ from cognitive.design.frequency import (DESIGN_GRID, SettlingProbe, band_poles, 
                                         loop_margins, noise_to_ctrl, plant_torque_response, reference_weight,
                                         tip_in_grid)  # fmt: skip
 from cognitive.design.dead_zone import DeadZoneCheck, DeadZoneResult, w2_deadband_set
-from cognitive.design.methods import (DampingInfeasibleWarning, LongDelayWarning, design_best, design_convex,
-                                      design_parameter_set, observer_gains, screened_observers)  # fmt: skip
+from cognitive.design.methods import (DESIGN_MEMO_SIZE, DampingInfeasibleWarning, LongDelayWarning, clear_design_memo,
+                                      design_best, design_convex, design_parameter_set, observer_gains,
+                                      screened_observers)  # fmt: skip
 from cognitive.design.observer import (default_kalman_gains, design_observer_gains, kalman_observer_candidates,
                                        kalman_observer_gains, observer_model, observer_noise_Nm)  # fmt: skip
 from cognitive.design.records import (ControllerDesign, DesignReport, DesignResult, DesignTargets, NominalPlant,
@@ -38,6 +39,6 @@ __all__ = [
     "controller_from_vector", "controller_bounds", "design_controller",
     "controller_matched", "design_root_locus",
     "design_parameter_set", "design_convex", "design_best", "observer_gains", "screened_observers", "DampingInfeasibleWarning",
-    "LongDelayWarning",
+    "LongDelayWarning", "clear_design_memo", "DESIGN_MEMO_SIZE",
     "DeadZoneCheck", "DeadZoneResult", "w2_deadband_set",
 ]  # fmt: skip

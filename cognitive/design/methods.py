@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
@@ -31,7 +32,8 @@ from cognitive.design.search import design_controller
 from controller.params import DampingController, Envelope
 
 __all__ = ["design_parameter_set", "design_convex", "design_best", "observer_gains", "screened_observers",
-           "DampingInfeasibleWarning", "LongDelayWarning", "GOOD_DAMPING", "LONG_DELAY_TICKS"]
+           "DampingInfeasibleWarning", "LongDelayWarning", "GOOD_DAMPING", "LONG_DELAY_TICKS", "clear_design_memo",
+           "DESIGN_MEMO_SIZE"]
 
 #: a convex design that meets the dead-zone condition and the margin with at least this damping
 #: of the drive-train mode ends the search over observers
@@ -180,6 +182,12 @@ def design_convex(
     the frequency responses the iteration shapes are those of the loop averaged over a period.
     With a given ``L`` the frame period is that of the gains' design (the caller's).
 
+    The design is deterministic (the same arguments give the same bits in a fresh process, after
+    other designs, on any thread count: tests/ocm/test_determinism.py), so without a ``designer``
+    the last :data:`DESIGN_MEMO_SIZE` designs are kept per process by their arguments and a design
+    asked again is the kept one (the CLI's design and the run's, a fleet's vehicles on one
+    model, a notebook); its warnings are said again. :func:`clear_design_memo` forgets them.
+
     Returns
     -------
     DesignResult
@@ -189,6 +197,62 @@ def design_convex(
     """
 
     warn_long_delay(delay_samples, ts)
+    kw = dict(L=L, targets=targets, robust=robust, start=start, zeta_ref=zeta_ref, envelope=envelope,
+              w1_noise_rad_s=w1_noise_rad_s, w2_noise_rad_s=w2_noise_rad_s, dead_zone=dead_zone, observers=observers,
+              max_iter=max_iter, frame_period_samples=frame_period_samples)  # fmt: skip
+    if designer is not None:  # the caller's designer: its problem solves (no memo)
+        out = _design_convex(nominal, ts, delay_samples, designer=designer, **kw)
+    else:
+        key = _memo_key(nominal, ts, delay_samples, kw)
+        out = _DESIGN_MEMO.get(key)
+        if out is None:
+            out = _design_convex(nominal, ts, delay_samples, **kw)
+            if len(_DESIGN_MEMO) >= DESIGN_MEMO_SIZE:
+                _DESIGN_MEMO.pop(next(iter(_DESIGN_MEMO)))  # the oldest
+            _DESIGN_MEMO[key] = out
+        out = replace(out, diagnostics=dict(out.diagnostics))  # (the caller's own dict)
+    if dead_zone and not out.report.dead_zone["met"]:  # said on every call, the memo's too
+        warnings.warn(out.report.notes[-1], DampingInfeasibleWarning, stacklevel=2)
+    return out
+
+
+#: how many convex designs :func:`design_convex` keeps per process
+DESIGN_MEMO_SIZE = 64
+_DESIGN_MEMO: dict = {}
+
+
+def clear_design_memo() -> None:
+    """Forget the convex designs kept by :func:`design_convex` (tests of its determinism)."""
+    _DESIGN_MEMO.clear()
+
+
+def _memo_key(nominal, ts, delay_samples, kw) -> bytes:
+    """What a convex design depends on, as bytes (its arguments; gains as float64 arrays)."""
+    kw = dict(kw, L=None if kw["L"] is None else np.asarray(kw["L"], dtype=float).tobytes() + bytes(np.shape(kw["L"])),
+              zeta_ref=tuple(float(z) for z in np.atleast_1d(kw["zeta_ref"])))  # fmt: skip
+    return pickle.dumps((nominal, float(ts), int(delay_samples), sorted(kw.items())), protocol=5)
+
+
+def _design_convex(
+    nominal: NominalPlant,
+    ts: float,
+    delay_samples: int,
+    *,
+    L=None,
+    designer=None,
+    targets=None,
+    robust: bool = True,
+    start: DampingController | None = None,
+    zeta_ref: float | tuple[float, ...] = (0.7, 1.0, 1.4, 3.0),
+    envelope: Envelope | None = None,
+    w1_noise_rad_s: float = 0.05,
+    w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
+    dead_zone: bool = True,
+    observers: int = 1,
+    max_iter: int | None = None,
+    frame_period_samples: int = 1,
+) -> DesignResult:
+    """The convex design of :func:`design_convex` (its long-delay warning said, no memo)."""
     targets = targets or ConvexTargets()
     report_plants = [nominal] + (uncertainty_corners(nominal) if robust else [])
     names = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(report_plants[1:])}
@@ -290,8 +354,7 @@ def design_convex(
                f"band modes damped >= {MIN_DAMPING} for the stiffness scaled by any kappa in 0.02 .. 1): "
                f"worst damping {min(rep.dead_zone['min_damping']):.3f}, radius {max(rep.dead_zone['radius']):.5f}; "
                f"damping this drive train would add oscillation at the backlash")  # fmt: skip
-        warnings.warn(msg, DampingInfeasibleWarning, stacklevel=2)
-        rep = replace(rep, notes=rep.notes + (msg,))
+        rep = replace(rep, notes=rep.notes + (msg,))  # (the last note: design_convex warns with it)
     prov = (f"cognitive.design.design_convex: nominal {nominal}, ts {ts}, delay {delay_samples}, "
             f"frames every {frame_period_samples} ticks, robust={robust}, "
             f"{targets}, zeta_ref {zr} of {zeta_ref}, dead_zone={dead_zone}, observer {how}; {res.iterations} iterations, "

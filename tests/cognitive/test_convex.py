@@ -59,16 +59,19 @@ def test_the_reference_dampings_on_threads_give_the_design_of_one_thread(monkeyp
     from cognitive.design.methods import design_threads
 
     monkeypatch.setenv("OCM_DESIGN_THREADS", "1")
+    ds.clear_design_memo()  # every design below designed, none kept from another
     one = ds.design_convex(plant(7.0), TS, N, max_iter=4)
     monkeypatch.setenv("OCM_DESIGN_THREADS", "zwei")
     with pytest.raises(ValueError, match="OCM_DESIGN_THREADS must be a whole number >= 1, got 'zwei'"):
         design_threads()
     monkeypatch.setenv("OCM_DESIGN_THREADS", "3")
     assert design_threads() == 3
+    ds.clear_design_memo()
     many = ds.design_convex(plant(7.0), TS, N, max_iter=4)
     assert many.parameter_set == one.parameter_set and many.report == one.report
     # two designs at once from two threads (the per-process designers shared): the same sets
     out = [None, None]
+    ds.clear_design_memo()
 
     def run(j):
         out[j] = ds.design_convex(plant(7.0), TS, N, max_iter=4).parameter_set
@@ -256,3 +259,53 @@ def test_a_long_can_delay_warns_before_the_design_works(monkeypatch):
         warnings.simplefilter("always")
         m.design_best(plant(7.0), TS, n)
     assert [type(w.message) for w in said] == [ds.LongDelayWarning]
+
+
+def test_a_design_asked_again_is_the_kept_one_and_says_its_warning_again(monkeypatch):
+    """design_convex keeps its designs per process by their arguments: the same arguments are
+    designed once (equal gains given as another array too), any other argument is a new design,
+    a caller's designer always designs, the oldest goes beyond DESIGN_MEMO_SIZE, and a kept
+    design that does not hold the dead-zone condition warns on every call."""
+    import warnings
+    from types import SimpleNamespace
+
+    import cognitive.design.methods as m
+
+    calls = []
+
+    def fake(nominal, ts, N, **kw):  # what the memo sees of a design: its arguments and its result
+        calls.append((nominal.f0_hz, kw.get("designer")))
+        met = nominal.f0_hz < 40.0
+        rep = SimpleNamespace(dead_zone={"met": met}, notes=("ok",) if met else ("no design holds the dead-zone condition",))
+        return ds.DesignResult(None, rep, "convex", {"n": len(calls)})
+
+    monkeypatch.setattr(m, "_design_convex", fake)
+    monkeypatch.setattr(m, "_DESIGN_MEMO", {})
+    L = np.arange(6.0).reshape(3, 2)
+    a = ds.design_convex(plant(7.0), TS, N, L=L)
+    b = ds.design_convex(plant(7.0), TS, N, L=L.copy().tolist())
+    assert len(calls) == 1 and a.diagnostics == b.diagnostics and a.diagnostics is not b.diagnostics
+    ds.design_convex(plant(7.0), TS, N, L=L, zeta_ref=1.0)
+    ds.design_convex(plant(7.1), TS, N, L=L)
+    ds.design_convex(plant(7.0), TS, N + 1, L=L)
+    ds.design_convex(plant(7.0), TS, N, L=L.T.copy())  # other gains (the same numbers, another shape)
+    assert len(calls) == 5
+    ds.design_convex(plant(7.0), TS, N, L=L, designer="own")
+    ds.design_convex(plant(7.0), TS, N, L=L, designer="own")
+    assert calls[-2:] == [(7.0, "own"), (7.0, "own")]
+    with pytest.warns(ds.DampingInfeasibleWarning, match="no design holds"):
+        ds.design_convex(plant(50.0), TS, N)
+    with pytest.warns(ds.DampingInfeasibleWarning, match="no design holds"):
+        ds.design_convex(plant(50.0), TS, N)
+    assert len(calls) == 8
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ds.DampingInfeasibleWarning)
+        ds.design_convex(plant(7.0), TS, N, L=L)  # kept, holds the condition: no warning
+    assert len(calls) == 8
+    monkeypatch.setattr(m, "DESIGN_MEMO_SIZE", 2)
+    ds.clear_design_memo()
+    for f0 in (3.0, 4.0, 5.0):
+        ds.design_convex(plant(f0), TS, N)
+    ds.design_convex(plant(5.0), TS, N)
+    ds.design_convex(plant(3.0), TS, N)  # the oldest, gone
+    assert [round(c[0], 6) for c in calls[8:]] == [3.0, 4.0, 5.0, 3.0]

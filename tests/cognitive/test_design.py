@@ -268,6 +268,7 @@ def test_design_is_deterministic_and_its_id_names_its_content():
                    lambda: ds.design_parameter_set(p, 0.001, 10, maxiter=2, robust=False)):  # fmt: skip
         found = design()
         a, ra = found.parameter_set, found.report
+        ds.clear_design_memo()  # designed again, not the kept design
         found = design()
         b, rb = found.parameter_set, found.report
         assert a == b and ra == rb and a.id.startswith("ps-")
