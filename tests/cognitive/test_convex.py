@@ -58,23 +58,24 @@ def test_the_reference_dampings_on_threads_give_the_design_of_one_thread(monkeyp
 
     from cognitive.design.methods import design_threads
 
+    ZRS = (0.7, 1.0, 1.4)  # (of the default four: the same round robin, a quarter less work)
     monkeypatch.setenv("OCM_DESIGN_THREADS", "1")
     ds.clear_design_memo()  # every design below designed, none kept from another
-    one = ds.design_convex(plant(7.0), TS, N, max_iter=4)
+    one = ds.design_convex(plant(7.0), TS, N, max_iter=4, zeta_ref=ZRS)
     monkeypatch.setenv("OCM_DESIGN_THREADS", "zwei")
     with pytest.raises(ValueError, match="OCM_DESIGN_THREADS must be a whole number >= 1, got 'zwei'"):
         design_threads()
-    monkeypatch.setenv("OCM_DESIGN_THREADS", "3")
-    assert design_threads() == 3
+    monkeypatch.setenv("OCM_DESIGN_THREADS", "2")
+    assert design_threads() == 2  # three reference dampings on two threads: one thread runs two
     ds.clear_design_memo()
-    many = ds.design_convex(plant(7.0), TS, N, max_iter=4)
+    many = ds.design_convex(plant(7.0), TS, N, max_iter=4, zeta_ref=ZRS)
     assert many.parameter_set == one.parameter_set and many.report == one.report
     # two designs at once from two threads (the per-process designers shared): the same sets
     out = [None, None]
     ds.clear_design_memo()
 
     def run(j):
-        out[j] = ds.design_convex(plant(7.0), TS, N, max_iter=4).parameter_set
+        out[j] = ds.design_convex(plant(7.0), TS, N, max_iter=4, zeta_ref=ZRS).parameter_set
 
     th = [threading.Thread(target=run, args=(j,)) for j in (0, 1)]
     for t in th:
