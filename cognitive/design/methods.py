@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
@@ -207,9 +208,10 @@ def design_convex(
         out = _DESIGN_MEMO.get(key)
         if out is None:
             out = _design_convex(nominal, ts, delay_samples, **kw)
-            if len(_DESIGN_MEMO) >= DESIGN_MEMO_SIZE:
-                _DESIGN_MEMO.pop(next(iter(_DESIGN_MEMO)))  # the oldest
-            _DESIGN_MEMO[key] = out
+            with _MEMO_LOCK:  # (designs may run on several threads)
+                while len(_DESIGN_MEMO) >= max(1, DESIGN_MEMO_SIZE):
+                    _DESIGN_MEMO.pop(next(iter(_DESIGN_MEMO)))  # the oldest
+                _DESIGN_MEMO[key] = out
         out = replace(out, diagnostics=dict(out.diagnostics))  # (the caller's own dict)
     if dead_zone and not out.report.dead_zone["met"]:  # said on every call, the memo's too
         warnings.warn(out.report.notes[-1], DampingInfeasibleWarning, stacklevel=2)
@@ -219,11 +221,13 @@ def design_convex(
 #: how many convex designs :func:`design_convex` keeps per process
 DESIGN_MEMO_SIZE = 64
 _DESIGN_MEMO: dict = {}
+_MEMO_LOCK = threading.Lock()
 
 
 def clear_design_memo() -> None:
     """Forget the convex designs kept by :func:`design_convex` (tests of its determinism)."""
-    _DESIGN_MEMO.clear()
+    with _MEMO_LOCK:
+        _DESIGN_MEMO.clear()
 
 
 def _memo_key(nominal, ts, delay_samples, kw) -> bytes:
