@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 import math
 import os
 import pickle
@@ -126,6 +128,59 @@ def _max_noise(nominal: NominalPlant, targets: ConvexTargets, w2_noise_rad_s: fl
     return None if targets.max_effort is None else targets.max_effort * sigma_ref
 
 
+#: how many convex designs :func:`design_convex` keeps per process
+DESIGN_MEMO_SIZE = 64
+_DESIGN_MEMO: dict = {}
+_MEMO_LOCK = threading.Lock()
+
+
+def clear_design_memo() -> None:
+    """Forget the convex designs kept by :func:`design_convex` (tests of its determinism)."""
+    with _MEMO_LOCK:
+        _DESIGN_MEMO.clear()
+
+
+def _memo_key(args: dict) -> bytes:
+    """What a convex design depends on, as bytes: its arguments (gains as float64 arrays)."""
+    L = args["L"]
+    args = dict(args, L=None if L is None else np.asarray(L, dtype=float).tobytes() + bytes(np.shape(L)),
+                zeta_ref=tuple(float(z) for z in np.atleast_1d(args["zeta_ref"])), ts=float(args["ts"]),
+                delay_samples=int(args["delay_samples"]))  # fmt: skip
+    return pickle.dumps(sorted(args.items()), protocol=5)
+
+
+def _kept(design):
+    """``design`` (:func:`design_convex`) with its memo: a design asked again with the same
+    arguments is the kept one (not with a caller's ``designer``: its problem solves), and the
+    warnings of the design, the long delay's and the dead-zone condition's, said on every call."""
+    sig = inspect.signature(design)
+
+    @functools.wraps(design)
+    def kept(*args, **kwargs):
+        a = sig.bind(*args, **kwargs)
+        a.apply_defaults()
+        a = a.arguments
+        warn_long_delay(a["delay_samples"], a["ts"])
+        if a["designer"] is not None:
+            out = design(*args, **kwargs)
+        else:
+            key = _memo_key(a)
+            out = _DESIGN_MEMO.get(key)
+            if out is None:
+                out = design(*args, **kwargs)
+                with _MEMO_LOCK:  # (designs may run on several threads)
+                    while len(_DESIGN_MEMO) >= max(1, DESIGN_MEMO_SIZE):
+                        _DESIGN_MEMO.pop(next(iter(_DESIGN_MEMO)))  # the oldest
+                    _DESIGN_MEMO[key] = out
+            out = replace(out, diagnostics=dict(out.diagnostics))  # (the caller's own dict)
+        if a["dead_zone"] and not out.report.dead_zone["met"]:
+            warnings.warn(out.report.notes[-1], DampingInfeasibleWarning, stacklevel=2)
+        return out
+
+    return kept
+
+
+@_kept
 @single_threaded
 def design_convex(
     nominal: NominalPlant,
@@ -197,66 +252,6 @@ def design_convex(
         ``diagnostics["observer"]``: how the observer was chosen.
     """
 
-    warn_long_delay(delay_samples, ts)
-    kw = dict(L=L, targets=targets, robust=robust, start=start, zeta_ref=zeta_ref, envelope=envelope,
-              w1_noise_rad_s=w1_noise_rad_s, w2_noise_rad_s=w2_noise_rad_s, dead_zone=dead_zone, observers=observers,
-              max_iter=max_iter, frame_period_samples=frame_period_samples)  # fmt: skip
-    if designer is not None:  # the caller's designer: its problem solves (no memo)
-        out = _design_convex(nominal, ts, delay_samples, designer=designer, **kw)
-    else:
-        key = _memo_key(nominal, ts, delay_samples, kw)
-        out = _DESIGN_MEMO.get(key)
-        if out is None:
-            out = _design_convex(nominal, ts, delay_samples, **kw)
-            with _MEMO_LOCK:  # (designs may run on several threads)
-                while len(_DESIGN_MEMO) >= max(1, DESIGN_MEMO_SIZE):
-                    _DESIGN_MEMO.pop(next(iter(_DESIGN_MEMO)))  # the oldest
-                _DESIGN_MEMO[key] = out
-        out = replace(out, diagnostics=dict(out.diagnostics))  # (the caller's own dict)
-    if dead_zone and not out.report.dead_zone["met"]:  # said on every call, the memo's too
-        warnings.warn(out.report.notes[-1], DampingInfeasibleWarning, stacklevel=2)
-    return out
-
-
-#: how many convex designs :func:`design_convex` keeps per process
-DESIGN_MEMO_SIZE = 64
-_DESIGN_MEMO: dict = {}
-_MEMO_LOCK = threading.Lock()
-
-
-def clear_design_memo() -> None:
-    """Forget the convex designs kept by :func:`design_convex` (tests of its determinism)."""
-    with _MEMO_LOCK:
-        _DESIGN_MEMO.clear()
-
-
-def _memo_key(nominal, ts, delay_samples, kw) -> bytes:
-    """What a convex design depends on, as bytes (its arguments; gains as float64 arrays)."""
-    kw = dict(kw, L=None if kw["L"] is None else np.asarray(kw["L"], dtype=float).tobytes() + bytes(np.shape(kw["L"])),
-              zeta_ref=tuple(float(z) for z in np.atleast_1d(kw["zeta_ref"])))  # fmt: skip
-    return pickle.dumps((nominal, float(ts), int(delay_samples), sorted(kw.items())), protocol=5)
-
-
-def _design_convex(
-    nominal: NominalPlant,
-    ts: float,
-    delay_samples: int,
-    *,
-    L=None,
-    designer=None,
-    targets=None,
-    robust: bool = True,
-    start: DampingController | None = None,
-    zeta_ref: float | tuple[float, ...] = (0.7, 1.0, 1.4, 3.0),
-    envelope: Envelope | None = None,
-    w1_noise_rad_s: float = 0.05,
-    w2_noise_rad_s: float = 0.5 / math.sqrt(12.0),
-    dead_zone: bool = True,
-    observers: int = 1,
-    max_iter: int | None = None,
-    frame_period_samples: int = 1,
-) -> DesignResult:
-    """The convex design of :func:`design_convex` (its long-delay warning said, no memo)."""
     targets = targets or ConvexTargets()
     report_plants = [nominal] + (uncertainty_corners(nominal) if robust else [])
     names = {"nominal": nominal} | {f"corner{i}": q for i, q in enumerate(report_plants[1:])}

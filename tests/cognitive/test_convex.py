@@ -274,39 +274,44 @@ def test_a_design_asked_again_is_the_kept_one_and_says_its_warning_again(monkeyp
 
     calls = []
 
-    def fake(nominal, ts, N, **kw):  # what the memo sees of a design: its arguments and its result
-        calls.append((nominal.f0_hz, kw.get("designer")))
+    def fake(nominal, ts, delay_samples, *, L=None, designer=None, zeta_ref=(0.7, 1.0), dead_zone=True):
+        """What the memo sees of a design: its arguments and its result."""
+        calls.append((nominal.f0_hz, designer))
         met = nominal.f0_hz < 40.0
         rep = SimpleNamespace(dead_zone={"met": met}, notes=("ok",) if met else ("no design holds the dead-zone condition",))
         return ds.DesignResult(None, rep, "convex", {"n": len(calls)})
 
-    monkeypatch.setattr(m, "_design_convex", fake)
+    # design_convex is such a kept design (its wrapper's code is the memo's)
+    assert ds.design_convex.__code__ is m._kept(fake).__code__ is not fake.__code__
+    design = m._kept(fake)
     monkeypatch.setattr(m, "_DESIGN_MEMO", {})
     L = np.arange(6.0).reshape(3, 2)
-    a = ds.design_convex(plant(7.0), TS, N, L=L)
-    b = ds.design_convex(plant(7.0), TS, N, L=L.copy().tolist())
+    a = design(plant(7.0), TS, N, L=L)
+    b = design(plant(7.0), TS, N, L=L.copy().tolist())
     assert len(calls) == 1 and a.diagnostics == b.diagnostics and a.diagnostics is not b.diagnostics
-    ds.design_convex(plant(7.0), TS, N, L=L, zeta_ref=1.0)
-    ds.design_convex(plant(7.1), TS, N, L=L)
-    ds.design_convex(plant(7.0), TS, N + 1, L=L)
-    ds.design_convex(plant(7.0), TS, N, L=L.T.copy())  # other gains (the same numbers, another shape)
+    design(plant(7.0), TS, N, L=L, zeta_ref=1.0)
+    design(plant(7.1), TS, N, L=L)
+    design(plant(7.0), TS, N + 1, L=L)
+    design(plant(7.0), TS, N, L=L.T.copy())  # other gains (the same numbers, another shape)
     assert len(calls) == 5
-    ds.design_convex(plant(7.0), TS, N, L=L, designer="own")
-    ds.design_convex(plant(7.0), TS, N, L=L, designer="own")
+    design(plant(7.0), TS, delay_samples=N, L=L, zeta_ref=(0.7, 1.0))  # the defaults given: the same design
+    assert len(calls) == 5
+    design(plant(7.0), TS, N, L=L, designer="own")
+    design(plant(7.0), TS, N, L=L, designer="own")
     assert calls[-2:] == [(7.0, "own"), (7.0, "own")]
     with pytest.warns(ds.DampingInfeasibleWarning, match="no design holds"):
-        ds.design_convex(plant(50.0), TS, N)
+        design(plant(50.0), TS, N)
     with pytest.warns(ds.DampingInfeasibleWarning, match="no design holds"):
-        ds.design_convex(plant(50.0), TS, N)
+        design(plant(50.0), TS, N)
     assert len(calls) == 8
     with warnings.catch_warnings():
         warnings.simplefilter("error", ds.DampingInfeasibleWarning)
-        ds.design_convex(plant(7.0), TS, N, L=L)  # kept, holds the condition: no warning
+        design(plant(7.0), TS, N, L=L)  # kept, holds the condition: no warning
     assert len(calls) == 8
     monkeypatch.setattr(m, "DESIGN_MEMO_SIZE", 2)
     ds.clear_design_memo()
     for f0 in (3.0, 4.0, 5.0):
-        ds.design_convex(plant(f0), TS, N)
-    ds.design_convex(plant(5.0), TS, N)
-    ds.design_convex(plant(3.0), TS, N)  # the oldest, gone
+        design(plant(f0), TS, N)
+    design(plant(5.0), TS, N)
+    design(plant(3.0), TS, N)  # the oldest, gone
     assert [round(c[0], 6) for c in calls[8:]] == [3.0, 4.0, 5.0, 3.0]
