@@ -72,7 +72,10 @@ def bench_life(tmp: Path) -> dict:
     t = time.perf_counter()
     r = run_life(_life_cfg(300, ["off", "fixed", "adaptive", "oracle"]), tmp / "four", figures=True)
     m = r.summary["modes"]
-    out["four_modes"] = {"wall_s": time.perf_counter() - t, "drive_train": r.summary["drive_train"],
+    out["four_modes"] = {"wall_s": time.perf_counter() - t,
+                         "process": "after the adaptive-only life in this process: the designs it asks again "
+                                    "(the first, the adaptive mode's re-designs) are kept (setup, design_convex's memo)",
+                         "drive_train": r.summary["drive_train"],
                          "regret": r.summary.get("regret"), "target_adaptive_of_oracle_damping_ratio": 0.9,
                          "damping_ratio_end": {k: v["damping_ratio_end"] for k, v in m.items()},
                          "oracle_designs": m["oracle"]["oracle_designs"], "modes": m}  # fmt: skip
