@@ -22,7 +22,7 @@ def case(name):
                          w2_jitter_samples=3, w2_frame_period_samples=2, w2_frame_loss_probability=0.1,
                          w2_min_speed_rad_s=1.0, T_mot_lag_s=0.003)
     drv = DriveConfig(duration_s=1.0, driver=StepsProfile(points=[(0.0, 0.0), (0.1, 90.0), (0.5, -30.0)], ramp_s=0.02),
-                      uneven=UnevenPedal(std_Nm=3.0), brake=StepsProfile(points=[(0.0, 0.0), (0.8, 200.0)], ramp_s=0.05))
+                      uneven=UnevenPedal(std_Nm=3.0), brake=StepsProfile(points=[(0.0, 0.0), (0.4, 200.0)], ramp_s=0.05))  # (within the 600 ticks run)
     if name == "noisy_batch":
         plants = bench.spec_batch_plants(plant, 3)
         return lp.make_closed_loop(plants, noisy, TimingConfig(rk4_substeps=2), drv, ctrl, seed=11), 600
